@@ -1,0 +1,153 @@
+"""Terminal-value handlers: what TD learning assumes after an episode ends.
+
+Implements the three exception handlings compared in Kobayashi, "Intentionally-
+underestimated Value Function at Terminal State for Temporal-difference Learning with
+Mis-designed Reward" (sections III-IV):
+
+* ``zero``     -- y = r                       (the usual V(terminal) = 0)
+* ``ignore``   -- y = r + gamma V(s')         (no exception at all)
+* ``underest`` -- y = r + gamma V(s') - U~    (eq. "proposal"), with
+  U~ = lam * kappa_max * { gamma max(dV', 0) - min(dV', 0) - gamma min(dVr, 0) + max(dVr, 0) },
+  dV' = V(s') - V(s), dVr = r / (1 - gamma) - V(s), kappa_max = gamma ((1 - sqrt(gamma)) / (1 - gamma))^2.
+
+Non-terminal transitions always get y = r + gamma V(s'). This module is the one place in
+tdterm where the terminal exception lives; learners call :func:`td_target` and nothing else.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "HANDLERS",
+    "TerminalHandler",
+    "get_handler",
+    "kappa_max",
+    "register_handler",
+    "td_target",
+    "underest_correction",
+]
+
+# A terminal rule maps (reward, V(s), V(s'), gamma, lam) to the target at a terminal transition.
+TerminalRule = Callable[[Tensor, Tensor, Tensor, float, float], Tensor]
+
+
+@dataclass(frozen=True)
+class TerminalHandler:
+    """A named rule for the TD target at terminal transitions."""
+
+    name: str
+    rule: TerminalRule
+    # Whether the rule reads V(s); learners skip computing it where it is not needed.
+    uses_value: bool
+    description: str = ""
+
+
+HANDLERS: dict[str, TerminalHandler] = {}
+
+
+def register_handler(
+    name: str, rule: TerminalRule, *, uses_value: bool = True, description: str = ""
+) -> TerminalHandler:
+    """Add a handler to the registry so that every learner can use it by name."""
+    if name in HANDLERS:
+        raise ValueError(f"handler {name!r} is already registered")
+    handler = TerminalHandler(name, rule, uses_value, description)
+    HANDLERS[name] = handler
+    return handler
+
+
+def get_handler(name: str) -> TerminalHandler:
+    try:
+        return HANDLERS[name]
+    except KeyError:
+        known = ", ".join(sorted(HANDLERS))
+        raise ValueError(f"unknown handler {name!r}; known handlers: {known}") from None
+
+
+def kappa_max(gamma: float) -> float:
+    """Eq. (kappa_max): the largest value the coefficient kappa can take for this gamma."""
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f"gamma must lie in (0, 1), got {gamma}")
+    return gamma * ((1.0 - math.sqrt(gamma)) / (1.0 - gamma)) ** 2
+
+
+def underest_correction(
+    reward: Tensor, value: Tensor, next_value: Tensor, gamma: float, lam: float
+) -> Tensor:
+    """U~ of eq. (proposal); non-negative by construction, zero where s is stationary."""
+    dv_next = next_value - value
+    dv_reward = reward / (1.0 - gamma) - value
+    bound = (
+        gamma * dv_next.clamp(min=0.0)
+        - dv_next.clamp(max=0.0)
+        - gamma * dv_reward.clamp(max=0.0)
+        + dv_reward.clamp(min=0.0)
+    )
+    return lam * kappa_max(gamma) * bound
+
+
+def _zero(reward, value, next_value, gamma, lam):
+    return reward
+
+
+def _ignore(reward, value, next_value, gamma, lam):
+    return reward + gamma * next_value
+
+
+def _underest(reward, value, next_value, gamma, lam):
+    return reward + gamma * next_value - underest_correction(reward, value, next_value, gamma, lam)
+
+
+register_handler("zero", _zero, uses_value=False, description="y = r: the value after termination is 0")
+register_handler(
+    "ignore", _ignore, uses_value=False, description="y = r + gamma V(s'): termination is not special"
+)
+register_handler(
+    "underest",
+    _underest,
+    uses_value=True,
+    description="y = r + gamma V(s') - U~: the paper's always-underestimating correction",
+)
+
+
+def td_target(
+    reward: Tensor,
+    value: Tensor,
+    next_value: Tensor,
+    terminated: Tensor,
+    *,
+    gamma: float,
+    handler: str,
+    lam: float = 0.5,
+    bounds: Optional[Tuple[float, float]] = None,
+) -> Tensor:
+    """TD targets y for a batch of transitions (all tensors of one shape).
+
+    ``terminated`` marks transitions whose next state is terminal; there the handler's
+    rule applies, elsewhere y = r + gamma V(s'). With ``bounds=(lo, hi)`` V(s) and V(s') are
+    clamped into [lo, hi] before the rule and y after it, for every transition; with
+    ``bounds=None`` the paper's formula stands as written. The result carries no gradient.
+    """
+    rule = get_handler(handler).rule
+    if not 0.0 <= lam <= 1.0:
+        raise ValueError(f"lam must lie in [0, 1], got {lam}")
+    with torch.no_grad():
+        reward, value, next_value = reward.detach(), value.detach(), next_value.detach()
+        if bounds is not None:
+            lo, hi = bounds
+            if lo > hi:
+                raise ValueError(f"bounds must satisfy lo <= hi, got {bounds}")
+            value = value.clamp(lo, hi)
+            next_value = next_value.clamp(lo, hi)
+        target = reward + gamma * next_value
+        terminal_target = rule(reward, value, next_value, gamma, lam)
+        target = torch.where(terminated.bool(), terminal_target, target)
+        if bounds is not None:
+            target = target.clamp(lo, hi)
+    return target

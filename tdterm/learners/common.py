@@ -1,0 +1,182 @@
+"""What the SAC- and PPO-based learners share: networks, the bounds, overrides, divergence."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from typing import Any, Iterable, Mapping, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+PRECISIONS = ("fp32", "bf16")
+
+
+class Diverged(RuntimeError):
+    """Losses or values became non-finite or left the value bounds by far."""
+
+
+def mlp(sizes: Iterable[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
+    sizes = list(sizes)
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(n_in, n_out))
+        if i < len(sizes) - 2:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+class EnsembleLinear(nn.Module):
+    """``n`` independent linear layers evaluated as one batched matrix product."""
+
+    def __init__(self, n: int, n_in: int, n_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(n, n_in, n_out))
+        self.bias = nn.Parameter(torch.empty(n, 1, n_out))
+        bound = 1.0 / math.sqrt(n_in)  # the same init as nn.Linear, member by member
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: Tensor) -> Tensor:  # x: (n, batch, n_in) -> (n, batch, n_out)
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleMLP(nn.Module):
+    """``n`` MLPs of one shape (the twin critics) run as one network."""
+
+    def __init__(self, n: int, sizes: Iterable[int]):
+        super().__init__()
+        sizes = list(sizes)
+        self.n = n
+        self.layers = nn.ModuleList(
+            EnsembleLinear(n, a, b) for a, b in zip(sizes[:-1], sizes[1:])
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.n, -1, -1)
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+def tanh_log_det(u: Tensor) -> Tensor:
+    """log(1 - tanh(u)^2) in the stable form 2 (log 2 - u - softplus(-2u))."""
+    return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
+
+
+def autocast(precision: str):
+    """bf16 matrix products with fp32 weights and optimizer state, or plain fp32."""
+    if precision == "bf16":
+        return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def make_adam(params, lr: float) -> torch.optim.Optimizer:
+    # One fused kernel per step instead of several ops per parameter tensor.
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # pragma: no cover - older torch without CPU fusion
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+class RewardRange:
+    """Running min/max of the learner's reward, giving the value bounds.
+
+    lo = min(0, min r) / (1 - gamma), hi = max(0, max r) / (1 - gamma): the range a
+    discounted return of the rewards seen so far can take when an episode may end. Keeping
+    0 inside matters: without it a short-lived agent with positive rewards has every value
+    squeezed up to min r / (1 - gamma) (measured: learning stalls).
+    """
+
+    def __init__(self) -> None:
+        self.low = math.inf
+        self.high = -math.inf
+
+    def update(self, reward: float) -> None:
+        if reward < self.low:
+            self.low = reward
+        if reward > self.high:
+            self.high = reward
+
+    def bounds(self, gamma: float) -> Tuple[float, float]:
+        low = min(0.0, self.low if math.isfinite(self.low) else 0.0)
+        high = max(0.0, self.high if math.isfinite(self.high) else 0.0)
+        return low / (1.0 - gamma), high / (1.0 - gamma)
+
+    def state_dict(self) -> dict:
+        return {"low": self.low, "high": self.high}
+
+    def load_state_dict(self, state: Mapping[str, float]) -> None:
+        self.low, self.high = float(state["low"]), float(state["high"])
+
+
+def check_divergence(
+    name: str, loss: float, value_mean: float, bounds: Tuple[float, float], factor: float,
+    gamma: float,
+) -> None:
+    """Raise :class:`Diverged` if a loss or value is non-finite or far outside the bounds."""
+    if not (math.isfinite(loss) and math.isfinite(value_mean)):
+        raise Diverged(f"{name}: non-finite loss ({loss}) or value ({value_mean})")
+    scale = max(abs(bounds[0]), abs(bounds[1]), 1.0 / (1.0 - gamma))
+    if abs(value_mean) > factor * scale:
+        raise Diverged(
+            f"{name}: mean value {value_mean:.4g} left the bounds "
+            f"[{bounds[0]:.4g}, {bounds[1]:.4g}] by more than {factor:g}x"
+        )
+
+
+def apply_overrides(config: Any, overrides: Optional[Mapping[str, Any]]) -> Any:
+    """A copy of a hyperparameter dataclass with fields replaced; strings are parsed by type."""
+    if not overrides:
+        return config
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    changes: dict[str, Any] = {}
+    for key, raw in overrides.items():
+        if key not in fields:
+            raise ValueError(
+                f"unknown {type(config).__name__} field {key!r}; known fields: {', '.join(fields)}"
+            )
+        current = getattr(config, key)
+        changes[key] = _coerce(key, raw, current, fields[key].type)
+    return dataclasses.replace(config, **changes)
+
+
+def _coerce(key: str, raw: Any, current: Any, annotation: Any) -> Any:
+    text = str(annotation)
+    if not isinstance(raw, str):
+        if isinstance(current, bool) and not isinstance(raw, bool):
+            raise ValueError(f"{key} must be true or false, got {raw!r}")
+        if isinstance(current, float) and isinstance(raw, int) and not isinstance(raw, bool):
+            return float(raw)
+        return raw
+    value = raw.strip()
+    try:
+        if isinstance(current, bool) or text == "bool":
+            lowered = value.lower()
+            if lowered in ("true", "1", "yes", "on"):
+                return True
+            if lowered in ("false", "0", "no", "off"):
+                return False
+            raise ValueError
+        if value.lower() in ("none", "null") and ("None" in text or "Optional" in text):
+            return None
+        if isinstance(current, int) or text == "int":
+            return int(float(value)) if float(value).is_integer() else int(value)
+        if isinstance(current, float) or "float" in text:
+            return float(value)
+    except ValueError:
+        raise ValueError(f"bad value {raw!r} for {key} (expected {text})") from None
+    return value
+
+
+def numpy_rng_state(rng: np.random.Generator) -> dict:
+    return rng.bit_generator.state
+
+
+def set_numpy_rng_state(rng: np.random.Generator, state: dict) -> None:
+    rng.bit_generator.state = state

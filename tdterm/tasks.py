@@ -1,0 +1,186 @@
+"""The paper's eight tasks, their reward offsets and the time-limit policy.
+
+One registry (:data:`TASKS`) names every task. ``make_env`` returns a Gymnasium env whose
+reward is the task's reward plus the offset of the chosen sign (paper, appendix "offset");
+``info["original_reward"]`` keeps the task's own reward, on which every return is reported.
+Actions are rescaled to [-1, 1] and observations are flat float32 vectors.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import gymnasium as gym
+import numpy as np
+
+__all__ = [
+    "MissingExtraError",
+    "SIGNS",
+    "TASKS",
+    "TRUNCATION_MODES",
+    "TaskSpec",
+    "get_task",
+    "make_env",
+    "reward_offset",
+]
+
+SIGNS = ("positive", "negative", "original")
+TRUNCATION_MODES = ("terminal", "bootstrap")
+
+
+class MissingExtraError(RuntimeError):
+    """A task's simulator is not installed; the message names the extra to install."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    table: int  # the paper's table the task belongs to (1 or 2)
+    backend: str  # "mujoco" (Gymnasium), "bullet" (pybullet-envs-gymnasium) or "dmc" (shimmy)
+    env_id: str
+    max_steps: int
+    # Offsets per sign; "original" (offset 0) is allowed for every task.
+    offsets: Mapping[str, float] = field(default_factory=dict)
+    column: str = ""  # the paper's column heading
+
+    @property
+    def signs(self) -> tuple[str, ...]:
+        return tuple(self.offsets) + ("original",)
+
+
+_TABLE1_OFFSETS = {
+    # Appendix: Pendulum is positive already; 10 (its maximum reward) is subtracted for negative.
+    "pendulum": {"positive": 0.0, "negative": -10.0},
+    # Reacher-Mujoco is negative already; 10 is added for positive.
+    "reacher-mujoco": {"positive": 10.0, "negative": 0.0},
+    # Reacher-Pybullet has both signs; 10 is added / subtracted.
+    "reacher-bullet": {"positive": 10.0, "negative": -10.0},
+}
+
+TASKS: dict[str, TaskSpec] = {
+    t.name: t
+    for t in [
+        TaskSpec("pendulum-mujoco", 1, "mujoco", "InvertedDoublePendulum-v4", 1000,
+                 _TABLE1_OFFSETS["pendulum"], "Pendulum Mujoco"),
+        TaskSpec("pendulum-bullet", 1, "bullet", "InvertedDoublePendulumBulletEnv-v0", 1000,
+                 _TABLE1_OFFSETS["pendulum"], "Pendulum Pybullet"),
+        TaskSpec("reacher-mujoco", 1, "mujoco", "Reacher-v4", 50,
+                 _TABLE1_OFFSETS["reacher-mujoco"], "Reacher Mujoco"),
+        TaskSpec("reacher-bullet", 1, "bullet", "ReacherBulletEnv-v0", 150,
+                 _TABLE1_OFFSETS["reacher-bullet"], "Reacher Pybullet"),
+        TaskSpec("cartpole-sparse", 2, "dmc", "dm_control/cartpole-swingup_sparse-v0", 1000, {},
+                 "CartPole (sparse)"),
+        TaskSpec("finger-spin", 2, "dmc", "dm_control/finger-spin-v0", 1000, {}, "FingerSpin (sparse)"),
+        TaskSpec("cheetah-run", 2, "dmc", "dm_control/cheetah-run-v0", 1000, {}, "Cheetah"),
+        TaskSpec("walker-walk", 2, "dmc", "dm_control/walker-walk-v0", 1000, {}, "Walker"),
+    ]
+}
+
+_EXTRA = {"mujoco": "mujoco", "bullet": "bullet", "dmc": "dmc"}
+
+
+def get_task(name: str) -> TaskSpec:
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+
+
+def reward_offset(task: str, sign: str) -> float:
+    """The offset added to the task's reward for this sign (0 for ``original``)."""
+    spec = get_task(task)
+    if sign == "original":
+        return 0.0
+    if sign not in SIGNS:
+        raise ValueError(f"unknown sign {sign!r}; known signs: {', '.join(SIGNS)}")
+    if sign not in spec.offsets:
+        raise ValueError(f"task {task!r} offers the signs {', '.join(spec.signs)}, not {sign!r}")
+    return float(spec.offsets[sign])
+
+
+class RewardOffset(gym.Wrapper):
+    """Adds a constant to the reward; the task's own reward goes to ``info["original_reward"]``."""
+
+    def __init__(self, env: gym.Env, offset: float):
+        super().__init__(env)
+        self.offset = float(offset)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        info["original_reward"] = float(reward)
+        return obs, float(reward) + self.offset, terminated, truncated, info
+
+
+class TimeLimitAsTermination(gym.Wrapper):
+    """The old Gym API the paper used: reaching the time limit ends the episode as a termination.
+
+    The end is still marked in ``info["time_limit"]`` so that nothing is lost.
+    """
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if truncated and not terminated:
+            info = dict(info)
+            info["time_limit"] = True
+            terminated, truncated = True, False
+        return obs, reward, terminated, truncated, info
+
+
+class Float32Observation(gym.ObservationWrapper):
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        space = env.observation_space
+        self.observation_space = gym.spaces.Box(
+            low=space.low.astype(np.float32), high=space.high.astype(np.float32), dtype=np.float32
+        )
+
+    def observation(self, observation):
+        return np.asarray(observation, dtype=np.float32)
+
+
+def _register_backend(spec: TaskSpec) -> None:
+    try:
+        if spec.backend == "mujoco":
+            import mujoco  # noqa: F401
+        elif spec.backend == "bullet":
+            import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet envs)
+        elif spec.backend == "dmc":
+            import shimmy  # noqa: F401
+            import dm_control  # noqa: F401
+
+            gym.register_envs(shimmy)
+    except ImportError as exc:
+        extra = _EXTRA[spec.backend]
+        raise MissingExtraError(
+            f"task {spec.name!r} needs the '{extra}' extra: pip install 'tdterm[{extra}]' ({exc})"
+        ) from None
+
+
+def make_env(task: str, sign: str, *, truncation: str = "terminal", **kwargs: Any) -> gym.Env:
+    """A Gymnasium env for ``task`` with the reward offset of ``sign``.
+
+    ``truncation="terminal"`` makes the time limit a termination (the paper's simulations);
+    ``"bootstrap"`` keeps it a truncation, so learners bootstrap through it.
+    """
+    spec = get_task(task)
+    offset = reward_offset(task, sign)
+    if truncation not in TRUNCATION_MODES:
+        raise ValueError(
+            f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}"
+        )
+    _register_backend(spec)
+    with warnings.catch_warnings():
+        # The v4 MuJoCo envs warn that they are deprecated; float64 spaces warn when cast.
+        warnings.simplefilter("ignore")
+        env = gym.make(spec.env_id, max_episode_steps=spec.max_steps, disable_env_checker=True, **kwargs)
+        if spec.backend == "dmc":
+            env = gym.wrappers.FlattenObservation(env)
+        env = Float32Observation(env)
+        env = gym.wrappers.RescaleAction(env, np.float32(-1.0), np.float32(1.0))
+    env = RewardOffset(env, offset)
+    if truncation == "terminal":
+        env = TimeLimitAsTermination(env)
+    return env

@@ -1,0 +1,1 @@
+"""The ``tdterm`` command line: thin Typer commands over the :mod:`tdterm` library."""

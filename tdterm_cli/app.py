@@ -1,0 +1,106 @@
+"""The Typer app. Heavy imports (torch, simulators) happen inside the commands that need them,
+so ``tdterm --help`` answers at once."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import List, Optional
+
+import typer
+
+app = typer.Typer(
+    name="tdterm",
+    help="Terminal-value handling in TD learning: train runs, run grids, report the paper's tables.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.callback()
+def _root() -> None:
+    """Terminal-value handling in TD learning: train runs, run grids, report the paper's tables."""
+
+
+class UsageError(Exception):
+    """Bad input from the user: reported as one line, exit code 2."""
+
+
+def fail(message: str) -> "typer.Exit":
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def parse_sets(pairs: Optional[List[str]]) -> dict:
+    overrides = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise UsageError(f"--set expects field=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        overrides[key.strip()] = value.strip()
+    return overrides
+
+
+def _stdout_for_results():
+    """A handle on the real stdout, with fd 1 sent to stderr from now on.
+
+    pybullet's C library writes to file descriptor 1 when it loads; results must not mix
+    with that, so machine-readable output goes through a duplicate of the original fd 1.
+    """
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    return os.fdopen(saved, "w")
+
+
+@app.command()
+def train(
+    algo: str = typer.Option(..., "--algo", help="Learner: sac or ppo."),
+    handler: str = typer.Option(..., "--handler", help="Terminal handler: zero, ignore or underest."),
+    task: str = typer.Option(..., "--task", help="Task name, e.g. pendulum-mujoco."),
+    sign: str = typer.Option("original", "--sign", help="Reward sign: positive, negative or original."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every random number generator of the run."),
+    episodes: int = typer.Option(2000, "--episodes", help="Training episodes."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop training at this many env steps."),
+    test_episodes: int = typer.Option(100, "--test-episodes", help="Test episodes for the median."),
+    truncation: str = typer.Option("terminal", "--truncation",
+                                   help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation."),
+    lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
+    sets: Optional[List[str]] = typer.Option(None, "--set", help="Learner hyperparameter field=value (repeatable)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a summary."),
+) -> None:
+    """Train one run, test its deterministic policy and print the result."""
+    from tdterm.tasks import MissingExtraError
+    from tdterm.training import RunConfig
+
+    out = _stdout_for_results() if as_json else sys.stdout
+    try:
+        config = RunConfig(algo, handler, task, sign, seed, episodes, max_steps, test_episodes,
+                           truncation, lam, parse_sets(sets))
+        config.validate()
+    except (ValueError, UsageError) as exc:
+        raise fail(str(exc))
+    from tdterm_cli.progress import train_with_progress
+
+    try:
+        result = train_with_progress(config)
+    except MissingExtraError as exc:
+        raise fail(str(exc))
+    if as_json:
+        keys = ("test_median", "test_returns", "episodes", "env_steps", "train_seconds",
+                "learning_curve", "status", "diverged_episode", "diverged_reason",
+                "code_version", "config", "hyperparameters")
+        out.write(json.dumps({k: getattr(result, k) for k in keys}) + "\n")
+        out.flush()
+        return
+    from tdterm_cli.progress import print_result
+
+    print_result(result)
+
+
+def main() -> None:
+    from tdterm_cli import grid_commands  # noqa: F401  (registers run/status/resume/export/db)
+
+    app()

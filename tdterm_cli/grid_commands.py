@@ -1,0 +1,1 @@
+"""Grid commands (run, status, resume, export, db): see the grid issue."""

@@ -1,0 +1,144 @@
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from tdterm.handlers import HANDLERS, register_handler
+from tdterm.learners import SACConfig, learner_config
+from tdterm.tasks import TASKS
+from tdterm.training import RunConfig, train
+
+TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.signs]
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+@pytest.mark.parametrize("task,sign", TASK_SIGNS)
+def test_every_task_sign_and_learner_trains_two_episodes(algo, task, sign, small):
+    config = RunConfig(algo, "underest", task, sign, seed=0, episodes=2, test_episodes=2,
+                       overrides=small[algo])
+    result = train(config)
+    assert result.status == "done"
+    assert result.episodes == 2 and len(result.learning_curve) == 2
+    assert len(result.test_returns) == 2
+    assert result.test_median == pytest.approx(sorted(result.test_returns)[0] / 2 + sorted(result.test_returns)[1] / 2)
+    assert result.env_steps >= 2
+    assert all(math.isfinite(x) for x in result.learning_curve + result.test_returns)
+    assert result.hyperparameters["hidden"] == 16
+
+
+def test_returns_are_reported_on_the_original_reward(small):
+    # reacher-mujoco positive: the learner sees r + 10, yet every original reward is < 0.
+    result = train(RunConfig("ppo", "zero", "reacher-mujoco", "positive", 0, 2, test_episodes=2,
+                             overrides=small["ppo"]))
+    assert all(r < 0 for r in result.learning_curve + result.test_returns)
+
+
+def _cli_json(*args):
+    out = subprocess.run([sys.executable, "-m", "tdterm_cli", "train", *args, "--json"],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def test_same_arguments_give_the_same_numbers():
+    args = ["--algo", "sac", "--handler", "underest", "--task", "pendulum-bullet", "--sign", "negative",
+            "--seed", "3", "--episodes", "6", "--test-episodes", "3",
+            "--set", "hidden=16", "--set", "batch_size=16", "--set", "learning_starts=30"]
+    a, b = _cli_json(*args), _cli_json(*args)
+    assert set(a) >= {"test_median", "test_returns", "episodes", "env_steps", "train_seconds", "learning_curve"}
+    for key in ("test_median", "test_returns", "episodes", "env_steps", "learning_curve"):
+        assert a[key] == b[key], key
+    c = _cli_json(*[x if x != "3" else "4" for x in args])
+    assert c["learning_curve"] != a["learning_curve"]
+
+
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_resuming_from_a_checkpoint_gives_the_uninterrupted_result(algo, small, tmp_path):
+    config = RunConfig(algo, "underest", "pendulum-mujoco", "negative", 1, episodes=12,
+                       test_episodes=3, overrides=small[algo])
+    whole = train(config)
+
+    class Killed(Exception):
+        pass
+
+    def die_at_7(episode, steps, ret):
+        if episode == 7:
+            raise Killed
+
+    path = tmp_path / "run.pt"
+    with pytest.raises(Killed):
+        train(config, progress=die_at_7, checkpoint_path=path, checkpoint_every=3)
+    assert path.exists()
+    resumed = train(config, checkpoint_path=path, checkpoint_every=3)
+    assert resumed.learning_curve == whole.learning_curve
+    assert resumed.test_returns == whole.test_returns
+    assert resumed.env_steps == whole.env_steps
+
+
+def test_divergence_is_reported_with_its_episode(small):
+    # A factor this small makes any learned value count as far outside the bounds.
+    overrides = {**small["sac"], "divergence_factor": 1e-9, "value_bounds": False}
+    result = train(RunConfig("sac", "underest", "pendulum-mujoco", "negative", 0, 50,
+                             test_episodes=2, overrides=overrides))
+    assert result.status == "diverged"
+    assert result.test_median is None
+    assert result.diverged_episode == result.episodes >= 1
+    assert "left the bounds" in result.diverged_reason
+
+
+def test_a_registered_handler_reaches_the_learner_unchanged(small):
+    calls = []
+
+    def recording_zero(r, v, v2, gamma, lam):
+        calls.append(r.shape)
+        return r
+
+    if "recording-zero" not in HANDLERS:
+        register_handler("recording-zero", recording_zero, uses_value=False)
+    train(RunConfig("sac", "recording-zero", "pendulum-mujoco", "negative", 0, 10, test_episodes=1,
+                    overrides=small["sac"]))
+    assert calls and calls[0] == (16,)
+
+
+def test_overrides_are_parsed_by_type_and_unknown_fields_fail():
+    c = learner_config("sac", {"hidden": "32", "lr": "1e-3", "value_bounds": "false", "target_entropy": "none"})
+    assert (c.hidden, c.lr, c.value_bounds, c.target_entropy) == (32, 1e-3, False, None)
+    assert learner_config("sac") == SACConfig()
+    with pytest.raises(ValueError, match="unknown SACConfig field 'hiden'"):
+        learner_config("sac", {"hiden": "3"})
+    with pytest.raises(ValueError, match="bad value 'many' for hidden"):
+        learner_config("sac", {"hidden": "many"})
+    with pytest.raises(ValueError, match="unknown algorithm 'dqn'"):
+        learner_config("dqn")
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [(["--algo", "dqn"], "unknown algorithm 'dqn'"),
+     (["--handler", "bogus"], "unknown handler 'bogus'"),
+     (["--task", "moon-lander"], "unknown task 'moon-lander'"),
+     (["--sign", "positive", "--task", "walker-walk"], "offers the signs original"),
+     (["--set", "hidden"], "--set expects field=value"),
+     (["--episodes", "0"], "episodes must be at least 1")],
+)
+def test_cli_bad_input_is_one_line_and_exit_2(args, message):
+    base = {"--algo": "sac", "--handler": "zero", "--task": "pendulum-mujoco", "--sign": "original"}
+    argv = []
+    for key, value in base.items():
+        if key not in args:
+            argv += [key, value]
+    proc = subprocess.run([sys.executable, "-m", "tdterm_cli", "train", *argv, *args],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_precision_bf16_trains(small):
+    result = train(RunConfig("sac", "underest", "pendulum-mujoco", "negative", 0, 5, test_episodes=2,
+                             overrides={**small["sac"], "precision": "bf16"}))
+    assert result.status == "done"
+    with pytest.raises(ValueError, match="unknown precision"):
+        train(RunConfig("sac", "zero", "pendulum-mujoco", "negative", 0, 1,
+                        overrides={**small["sac"], "precision": "fp8"}))
