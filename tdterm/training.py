@@ -92,32 +92,30 @@ class RunResult:
     learning_curve: list[float]
     diverged_episode: Optional[int] = None
     diverged_reason: Optional[str] = None
+    resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
 def code_version() -> str:
-    """The package version and, where the source is a git checkout, its commit."""
+    """The package version and, where the source is a git checkout, its commit (``.dirty``
+    when tracked files differ from it), so that every stored result names its code."""
+    import subprocess
+
     root = Path(__file__).resolve().parent.parent
-    head = root / ".git" / "HEAD"
-    commit = ""
+    if not (root / ".git").exists():
+        return __version__
     try:
-        ref = head.read_text().strip()
-        if ref.startswith("ref: "):
-            ref_path = root / ".git" / ref[5:]
-            if ref_path.exists():
-                commit = ref_path.read_text().strip()
-            else:
-                packed = root / ".git" / "packed-refs"
-                for line in packed.read_text().splitlines() if packed.exists() else []:
-                    if line.endswith(ref[5:]):
-                        commit = line.split()[0]
-        else:
-            commit = ref
-    except OSError:
-        pass
-    return f"{__version__}+{commit[:12]}" if commit else __version__
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+                                capture_output=True, text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    if not commit:
+        return __version__
+    return f"{__version__}+{commit}" + (".dirty" if dirty else "")
 
 
 def _seed(*parts: int) -> int:
@@ -219,6 +217,7 @@ def train(
         env_steps=env_steps, train_seconds=round(train_seconds, 3), learning_curve=curve,
         diverged_episode=diverged[0] if diverged else None,
         diverged_reason=diverged[1] if diverged else None,
+        resumed_from_episode=start_episode or None,
     )
 
 

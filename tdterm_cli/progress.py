@@ -46,3 +46,50 @@ def print_result(result) -> None:
     table.add_row(f"training returns (last {len(tail)} of {len(curve)})", ", ".join(f"{r:.1f}" for r in tail))
     table.add_row("code version", result.code_version)
     console.print(table)
+
+
+class GridReporter:
+    """Live grid progress: the grid (done/running/failed, ETA) and each running run's episodes."""
+
+    def __init__(self, store):
+        self.store = store
+        self.bars = Progress(
+            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+            console=err_console, transient=False, refresh_per_second=4)
+        self.grid_task = None
+        self.run_tasks: dict[int, int] = {}
+
+    def __enter__(self):
+        self.bars.__enter__()
+        counts = self.store.counts()
+        self.grid_task = self.bars.add_task("grid", total=sum(counts.values()), info="")
+        self.counts(counts)
+        return self
+
+    def __exit__(self, *exc):
+        self.bars.__exit__(*exc)
+
+    def started(self, run) -> None:
+        label = f"  run {run.id} {run.algorithm}/{run.handler} {run.task} {run.reward_sign} s{run.seed}"
+        self.run_tasks[run.id] = self.bars.add_task(label, total=run.episodes_budget,
+                                                        info=f"attempt {run.attempts}")
+
+    def progress(self, run_id: int, episodes: int) -> None:
+        if run_id in self.run_tasks:
+            self.bars.update(self.run_tasks[run_id], completed=episodes)
+
+    def finished(self, run_id: int, status: str) -> None:
+        task = self.run_tasks.pop(run_id, None)
+        if task is not None:
+            self.bars.remove_task(task)
+        if status != "done":
+            err_console.print(f"run {run_id}: {status}")
+
+    def counts(self, counts: dict) -> None:
+        if self.grid_task is None:
+            return
+        total = sum(counts.values())
+        self.bars.update(self.grid_task, total=total, completed=counts["done"] + counts["failed"],
+                             info=f"done {counts['done']} · running {counts['running']} · "
+                                  f"pending {counts['pending']} · failed {counts['failed']}")

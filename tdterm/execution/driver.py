@@ -1,0 +1,104 @@
+"""The grid driver: claims runs, hands them to an executor, and alone writes the database."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Any, Optional, Protocol
+
+from ..store import Store
+
+__all__ = ["DriveSummary", "Reporter", "drive"]
+
+
+class Reporter(Protocol):
+    def started(self, run: Any) -> None: ...
+    def progress(self, run_id: int, episodes: int) -> None: ...
+    def finished(self, run_id: int, status: str) -> None: ...
+    def counts(self, counts: dict[str, int]) -> None: ...
+
+
+class _Quiet:
+    def started(self, run): pass
+    def progress(self, run_id, episodes): pass
+    def finished(self, run_id, status): pass
+    def counts(self, counts): pass
+
+
+@dataclass
+class DriveSummary:
+    completed: int = 0
+    failed: int = 0
+    retried: int = 0
+    interrupted: bool = False
+    released: list[int] = field(default_factory=list)
+
+
+def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
+          stale_after: float = 300.0, heartbeat_every: float = 5.0,
+          reporter: Optional[Reporter] = None, poll_interval: float = 0.2) -> DriveSummary:
+    """Run every pending run of the database, at most ``workers`` at once.
+
+    SIGINT/SIGTERM stop cleanly: running runs are stopped and go back to pending.
+    """
+    reporter = reporter or _Quiet()
+    host, pid = socket.gethostname(), os.getpid()
+    summary = DriveSummary()
+    running: dict[int, Any] = {}
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    last_beat = 0.0
+    try:
+        store.recover_stale(stale_after=stale_after)
+        reporter.counts(store.counts())
+        while not stop["flag"]:
+            while len(running) < workers and not stop["flag"] \
+                    and store.claim_possible(max_attempts=max_attempts):
+                run = store.claim(host=host, pid=pid, max_attempts=max_attempts)
+                if run is None:
+                    break
+                running[run.id] = executor.submit(run.id, run.config_hash, run.config)
+                reporter.started(run)
+            for run_id, handle in list(running.items()):
+                outcome = handle.poll()
+                reporter.progress(run_id, handle.episodes)
+                if outcome is None:
+                    continue
+                del running[run_id]
+                if outcome.ok:
+                    store.finish(run_id, outcome.result)
+                    summary.completed += 1
+                    reporter.finished(run_id, "done")
+                else:
+                    status = store.fail(run_id, outcome.error, max_attempts=max_attempts)
+                    summary.retried += status == "pending"
+                    summary.failed += status == "failed"
+                    reporter.finished(run_id, "failed" if status == "failed" else "retry")
+                reporter.counts(store.counts())
+            if not running and not store.claim_possible(max_attempts=max_attempts):
+                break
+            now = time.monotonic()
+            if now - last_beat >= heartbeat_every:
+                store.heartbeat({rid: h.episodes for rid, h in running.items()})
+                last_beat = now
+            time.sleep(poll_interval)
+        if stop["flag"]:
+            summary.interrupted = True
+    finally:
+        for run_id, handle in running.items():
+            handle.cancel()
+        if running:
+            store.release(running.keys())
+            summary.released = list(running)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        executor.close()
+    reporter.counts(store.counts())
+    return summary

@@ -1,0 +1,208 @@
+"""Grid specs (TOML) and presets -> the list of runs.
+
+A spec's top-level keys are the axes ``algorithms``, ``handlers``, ``tasks``, ``signs``,
+``seeds`` (lists) and the budget ``episodes``, ``max_steps`` (optional), ``test_episodes``,
+plus optional ``lam``, ``truncation`` and tables ``[sac]`` / ``[ppo]`` overriding learner
+hyperparameters. Unknown keys and values are errors, never ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+from .training import RunConfig, config_hash
+
+__all__ = ["GridSpec", "PRESETS", "SpecError", "load_spec", "preset", "run_key"]
+
+AXES = ("algorithms", "handlers", "tasks", "signs", "seeds")
+SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name")
+TABLES = ("sac", "ppo")
+
+
+class SpecError(ValueError):
+    """A grid spec that cannot be run; the message names the offending key or value."""
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    algorithms: tuple[str, ...]
+    handlers: tuple[str, ...]
+    tasks: tuple[str, ...]
+    signs: tuple[str, ...]
+    seeds: tuple[int, ...]
+    episodes: int
+    max_steps: Optional[int] = None
+    test_episodes: int = 100
+    lam: float = 0.5
+    truncation: str = "terminal"
+    sac: Mapping[str, Any] = field(default_factory=dict)
+    ppo: Mapping[str, Any] = field(default_factory=dict)
+    name: str = "custom"
+
+    def runs(self) -> list[RunConfig]:
+        """Every grid point, in a stable order (seeds outermost, so early results span cells)."""
+        out = []
+        for seed, algo, task, sign, handler in itertools.product(
+                self.seeds, self.algorithms, self.tasks, self.signs, self.handlers):
+            out.append(RunConfig(algo, handler, task, sign, int(seed), self.episodes, self.max_steps,
+                                 self.test_episodes, self.truncation, self.lam,
+                                 dict(getattr(self, algo))))
+        return out
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k in AXES:
+            d[k] = list(d[k])
+        d["sac"], d["ppo"] = dict(self.sac), dict(self.ppo)
+        return d
+
+    def validate(self) -> "GridSpec":
+        from .handlers import HANDLERS
+        from .learners import ALGORITHMS, learner_config
+        from .tasks import TASKS, TRUNCATION_MODES, get_task
+
+        known = {"algorithms": ALGORITHMS, "handlers": HANDLERS, "tasks": TASKS}
+        for axis, registry in known.items():
+            for value in getattr(self, axis):
+                if value not in registry:
+                    raise SpecError(f"unknown {axis[:-1]} {value!r} in '{axis}'; known: {', '.join(registry)}")
+        for axis in AXES:
+            values = getattr(self, axis)
+            if not values:
+                raise SpecError(f"'{axis}' must list at least one value")
+            if len(set(values)) != len(values):
+                raise SpecError(f"'{axis}' lists a value twice: {list(values)}")
+        for seed in self.seeds:
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise SpecError(f"seeds must be non-negative integers, got {seed!r}")
+        for task in self.tasks:
+            offered = get_task(task).signs
+            for sign in self.signs:
+                if sign not in offered:
+                    raise SpecError(f"task {task!r} offers the signs {', '.join(offered)}, not {sign!r}")
+        for key in ("episodes", "test_episodes"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise SpecError(f"'{key}' must be a positive integer, got {value!r}")
+        if self.max_steps is not None and (isinstance(self.max_steps, bool)
+                                           or not isinstance(self.max_steps, int) or self.max_steps < 1):
+            raise SpecError(f"'max_steps' must be a positive integer, got {self.max_steps!r}")
+        if isinstance(self.lam, bool) or not isinstance(self.lam, (int, float)) or not 0 <= self.lam <= 1:
+            raise SpecError(f"'lam' must lie in [0, 1], got {self.lam!r}")
+        if self.truncation not in TRUNCATION_MODES:
+            raise SpecError(f"unknown truncation {self.truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
+        for algo in TABLES:
+            try:
+                learner_config(algo, getattr(self, algo))
+            except ValueError as exc:
+                raise SpecError(f"[{algo}]: {exc}") from None
+        return self
+
+    def core_hours(self) -> float:
+        """A rough upper estimate: every episode at its time limit, at the rates in RATES."""
+        from .tasks import get_task
+
+        total = 0.0
+        for algo, task in itertools.product(self.algorithms, self.tasks):
+            steps = self.episodes * get_task(task).max_steps
+            if self.max_steps is not None:
+                steps = min(steps, self.max_steps)
+            runs = len(self.handlers) * len(self.signs) * len(self.seeds)
+            total += runs * steps / RATES[algo]
+        return total / 3600.0
+
+
+# Env steps per second of one run on one core (benchmarks/throughput.py measures them).
+RATES = {"sac": 120.0, "ppo": 2500.0}
+
+
+def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
+    unknown = sorted(set(data) - set(AXES) - set(SCALARS) - set(TABLES))
+    if unknown:
+        raise SpecError(f"{origin}: unknown key {unknown[0]!r}; known keys: "
+                        f"{', '.join(AXES + SCALARS + TABLES)}")
+    missing = [k for k in AXES + ("episodes",) if k not in data]
+    if missing:
+        raise SpecError(f"{origin}: missing key {missing[0]!r}")
+    for axis in AXES:
+        if not isinstance(data[axis], list):
+            raise SpecError(f"{origin}: '{axis}' must be a list, got {data[axis]!r}")
+    for table in TABLES:
+        if table in data and not isinstance(data[table], dict):
+            raise SpecError(f"{origin}: '{table}' must be a table of hyperparameters")
+    kwargs = {k: tuple(data[k]) for k in AXES}
+    kwargs.update({k: data[k] for k in SCALARS if k in data})
+    kwargs.update({k: dict(data.get(k, {})) for k in TABLES})
+    return GridSpec(**kwargs).validate()
+
+
+def load_spec(path: Path | str) -> GridSpec:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SpecError(f"cannot read grid spec {str(path)!r}: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"malformed TOML in {str(path)!r}: {exc}") from None
+    data.setdefault("name", path.stem)
+    return _from_mapping(data, str(path))
+
+
+def spec_from_dict(data: Mapping[str, Any]) -> GridSpec:
+    return _from_mapping(data, "grid spec")
+
+
+TABLE1_TASKS = ["pendulum-mujoco", "pendulum-bullet", "reacher-mujoco", "reacher-bullet"]
+TABLE2_TASKS = ["cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"]
+ALL_HANDLERS = ["zero", "ignore", "underest"]
+
+PRESETS: dict[str, dict] = {
+    "paper-table1": {
+        "name": "paper-table1", "algorithms": ["ppo", "sac"], "handlers": ALL_HANDLERS,
+        "tasks": TABLE1_TASKS, "signs": ["positive", "negative"], "seeds": list(range(12)),
+        "episodes": 2000, "test_episodes": 100, "truncation": "terminal",
+    },
+    "paper-table2": {
+        "name": "paper-table2", "algorithms": ["ppo", "sac"], "handlers": ALL_HANDLERS,
+        "tasks": TABLE2_TASKS, "signs": ["original"], "seeds": list(range(12)),
+        "episodes": 2000, "test_episodes": 100, "truncation": "terminal",
+    },
+    # The paper's headline on a laptop: PPO on pendulum-mujoco, every handler, both signs,
+    # 200k env steps a run (the budget measured to separate zero from underest).
+    "quick": {
+        "name": "quick", "algorithms": ["ppo"], "handlers": ALL_HANDLERS,
+        "tasks": ["pendulum-mujoco"], "signs": ["positive", "negative"], "seeds": [0, 1, 2],
+        "episodes": 2000, "max_steps": 200_000, "test_episodes": 100, "truncation": "terminal",
+    },
+    # Every code path in seconds: both learners, two handlers, small networks.
+    "smoke": {
+        "name": "smoke", "algorithms": ["ppo", "sac"], "handlers": ["zero", "underest"],
+        "tasks": ["pendulum-mujoco"], "signs": ["negative"], "seeds": [0, 1],
+        "episodes": 20, "test_episodes": 3, "truncation": "terminal",
+        "sac": {"hidden": 16, "batch_size": 16, "learning_starts": 20},
+        "ppo": {"hidden": 16, "n_steps": 32, "minibatch_size": 16, "epochs": 2},
+    },
+}
+
+
+def preset(name: str) -> GridSpec:
+    try:
+        data = PRESETS[name]
+    except KeyError:
+        raise SpecError(f"unknown preset {name!r}; known presets: {', '.join(PRESETS)}") from None
+    return _from_mapping(data, f"preset {name!r}")
+
+
+def run_key(config: RunConfig) -> tuple[str, str, str, str, int, str]:
+    """(algorithm, handler, task, sign, seed, hash of everything else that changes the result)."""
+    rest = {"episodes": config.episodes, "max_steps": config.max_steps,
+            "test_episodes": config.test_episodes, "truncation": config.truncation,
+            "lam": config.lam, "hyperparameters": config.hyperparameters()}
+    return (config.algorithm, config.handler, config.task, config.sign, config.seed, config_hash(rest))

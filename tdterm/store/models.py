@@ -1,0 +1,92 @@
+"""SQLAlchemy 2 models of the results database (Alembic migrations in ``migrations/``)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Optional
+
+from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, MetaData, String, Text, UniqueConstraint
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+# Alembic's recommended naming convention: constraints get stable names, so that batch
+# migrations on SQLite can find and alter them.
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+STATUSES = ("pending", "running", "done", "failed")
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class Grid(Base):
+    """One launched grid spec; its runs are linked through ``grid_runs``."""
+
+    __tablename__ = "grids"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    spec: Mapped[dict] = mapped_column(JSON)
+    code_version: Mapped[str] = mapped_column(String(100))
+    created_at: Mapped[datetime] = mapped_column(DateTime)
+    runs: Mapped[list["Run"]] = relationship(secondary="grid_runs", back_populates="grids")
+
+
+class GridRun(Base):
+    __tablename__ = "grid_runs"
+
+    grid_id: Mapped[int] = mapped_column(ForeignKey("grids.id", ondelete="CASCADE"), primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+
+
+class Run(Base):
+    """One grid point: its key, the config it ran with, its state and its result."""
+
+    __tablename__ = "runs"
+    __table_args__ = (
+        UniqueConstraint("algorithm", "handler", "task", "reward_sign", "seed", "config_hash",
+                         name="uq_runs_key"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    algorithm: Mapped[str] = mapped_column(String(20))
+    handler: Mapped[str] = mapped_column(String(50))
+    task: Mapped[str] = mapped_column(String(50))
+    reward_sign: Mapped[str] = mapped_column(String(20))
+    seed: Mapped[int] = mapped_column(Integer)
+    config_hash: Mapped[str] = mapped_column(String(32))
+    # Budget, stored as columns so that reports can say what the cells were trained with.
+    episodes_budget: Mapped[int] = mapped_column(Integer)
+    max_steps: Mapped[Optional[int]] = mapped_column(Integer)
+    test_episodes: Mapped[int] = mapped_column(Integer)
+    config: Mapped[dict] = mapped_column(JSON)  # the full RunConfig
+    hyperparameters: Mapped[dict] = mapped_column(JSON)  # the learner's fields after overrides
+
+    status: Mapped[str] = mapped_column(String(10), default="pending", index=True)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    host: Mapped[Optional[str]] = mapped_column(String(255))
+    pid: Mapped[Optional[int]] = mapped_column(Integer)
+    heartbeat_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
+    started_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
+    finished_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
+    error_tail: Mapped[Optional[str]] = mapped_column(Text)
+    progress_episodes: Mapped[Optional[int]] = mapped_column(Integer)
+
+    code_version: Mapped[Optional[str]] = mapped_column(String(100))
+    test_median: Mapped[Optional[float]] = mapped_column(Float)
+    test_returns: Mapped[Optional[list]] = mapped_column(JSON)
+    learning_curve: Mapped[Optional[list]] = mapped_column(JSON)
+    episodes: Mapped[Optional[int]] = mapped_column(Integer)
+    env_steps: Mapped[Optional[int]] = mapped_column(Integer)
+    train_seconds: Mapped[Optional[float]] = mapped_column(Float)
+    diverged_episode: Mapped[Optional[int]] = mapped_column(Integer)
+    diverged_reason: Mapped[Optional[str]] = mapped_column(Text)
+    resumed_from_episode: Mapped[Optional[int]] = mapped_column(Integer)
+
+    grids: Mapped[list[Grid]] = relationship(secondary="grid_runs", back_populates="runs")

@@ -1,0 +1,70 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def tdterm(*args, check=False, timeout=600, **kwargs):
+    proc = subprocess.run([sys.executable, "-m", "tdterm_cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, **kwargs)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"tdterm {' '.join(map(str, args))} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def spawn_tdterm(*args):
+    return subprocess.Popen([sys.executable, "-m", "tdterm_cli", *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def status(db):
+    return json.loads(tdterm("status", "--db", db, "--json", check=True).stdout)
+
+
+def wait_for(predicate, timeout=300, interval=0.2, what="condition"):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def results(db):
+    """(key) -> (test_median, learning_curve, attempts, finished_at) of every run."""
+    from tdterm.store import Store
+
+    store = Store(str(db), must_exist=True)
+    out = {}
+    for run in store.runs():
+        key = (run.algorithm, run.handler, run.task, run.reward_sign, run.seed, run.config_hash)
+        out[key] = {"status": run.status, "test_median": run.test_median, "curve": run.learning_curve,
+                    "attempts": run.attempts, "finished_at": run.finished_at,
+                    "resumed_from": run.resumed_from_episode, "test_returns": run.test_returns}
+    store.dispose()
+    return out
+
+
+def worker_pids():
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"tdterm.execution.worker" in cmd:
+            pids.append(int(entry.name))
+    return pids
+
+
+def kill(pid, sig=signal.SIGKILL):
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass

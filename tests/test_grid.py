@@ -1,0 +1,272 @@
+"""The grid: presets, the database, launching, crashes and resume (each on a real SQLite file)."""
+
+import json
+import signal
+import sqlite3
+import threading
+
+import pytest
+
+from helpers import kill, results, spawn_tdterm, status, tdterm, wait_for, worker_pids
+from tdterm.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
+
+
+@pytest.fixture(scope="module")
+def smoke_db(tmp_path_factory):
+    """The smoke preset, run once without interruption: the reference for the other tests."""
+    db = tmp_path_factory.mktemp("smoke") / "smoke.db"
+    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
+    assert "8 runs, 8 new" in proc.stderr
+    return db
+
+
+def test_smoke_preset_completes_every_run(smoke_db):
+    assert status(smoke_db) == {"pending": 0, "running": 0, "done": 8, "failed": 0}
+    con = sqlite3.connect(smoke_db)
+    rows = con.execute("select algorithm, handler, seed, test_median, test_returns, learning_curve, "
+                       "code_version, config, hyperparameters, episodes_budget, test_episodes, "
+                       "attempts from runs").fetchall()
+    assert len(rows) == 8
+    for algo, handler, seed, median, returns, curve, version, config, hyper, budget, tests, attempts in rows:
+        assert median is not None and len(json.loads(returns)) == tests == 3
+        assert len(json.loads(curve)) == budget == 20
+        assert version.startswith("0.1.0")
+        assert json.loads(config)["seed"] == seed and json.loads(config)["handler"] == handler
+        assert json.loads(hyper)["hidden"] == 16
+        assert attempts == 1
+    assert con.execute("select count(*) from grid_runs").fetchone()[0] == 8
+    assert json.loads(con.execute("select spec from grids").fetchone()[0])["name"] == "smoke"
+    assert con.execute("pragma journal_mode").fetchone()[0] == "wal"
+
+
+def test_running_a_grid_again_runs_nothing_twice(smoke_db, tmp_path):
+    before = results(smoke_db)
+    proc = tdterm("run", "--preset", "smoke", "--db", smoke_db, "--workers", "2", check=True)
+    assert "8 runs, 0 new" in proc.stderr
+    assert results(smoke_db) == before
+
+
+def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp_path):
+    db = tmp_path / "killed.db"
+    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2",
+                          "--checkpoint-every", "2")
+    wait_for(lambda: db.exists() and status(db)["done"] >= 2, what="two runs done")
+    kill(driver.pid)
+    driver.wait()
+    wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
+    before_resume = results(db)
+    done_before = {k: v["finished_at"] for k, v in before_resume.items() if v["status"] == "done"}
+    assert 2 <= len(done_before) < 8, "the kill must land mid-grid"
+    assert any(v["status"] == "running" for v in before_resume.values())
+
+    tdterm("resume", "--db", db, "--workers", "2", check=True)
+    after = results(db)
+    reference = results(smoke_db)
+    assert status(db) == {"pending": 0, "running": 0, "done": 8, "failed": 0}
+    assert set(after) == set(reference)
+    for key, run in after.items():
+        assert run["test_median"] == reference[key]["test_median"], key
+        assert run["curve"] == reference[key]["curve"], key
+        if key in done_before:  # done before the kill: never run again
+            assert run["finished_at"] == done_before[key] and run["attempts"] == 1
+
+
+def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
+    spec = tmp_path / "one.toml"
+    spec.write_text('algorithms = ["ppo"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
+                    'signs = ["negative"]\nseeds = [5]\nepisodes = 400\ntest_episodes = 3\n'
+                    '[ppo]\nhidden = 16\nn_steps = 64\nminibatch_size = 32\nepochs = 2\n')
+    db = tmp_path / "one.db"
+    checkpoints = tmp_path / "ck"
+    driver = spawn_tdterm("run", spec, "--db", db, "--workers", "1", "--checkpoint-every", "50",
+                          "--checkpoint-dir", checkpoints)
+    wait_for(lambda: list(checkpoints.glob("*.pt")), what="a checkpoint")
+    (pid,) = wait_for(worker_pids, what="the worker")
+    kill(pid)
+    out, err = driver.communicate(timeout=600)
+    assert driver.returncode == 0, err
+    (run,) = results(db).values()
+    assert run["status"] == "done" and run["attempts"] == 2
+    assert run["resumed_from"] is not None and run["resumed_from"] % 50 == 0
+
+    from tdterm.grid import load_spec
+    from tdterm.training import train
+
+    whole = train(load_spec(spec).runs()[0])
+    assert run["curve"] == whole.learning_curve
+    assert run["test_returns"] == whole.test_returns
+    assert not list(checkpoints.glob("*.pt")), "a finished run's checkpoint is removed"
+
+
+def test_status_while_run_writes_never_sees_a_locked_database(tmp_path):
+    db = tmp_path / "busy.db"
+    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2")
+    wait_for(db.exists, what="the database")
+    errors, reads = [], 0
+    while driver.poll() is None:
+        proc = tdterm("status", "--db", db, "--json")
+        if proc.returncode != 0 or "locked" in proc.stderr:
+            errors.append(proc.stderr)
+        else:
+            assert set(json.loads(proc.stdout)) == {"pending", "running", "done", "failed"}
+            reads += 1
+    assert driver.returncode == 0
+    assert not errors, errors[0]
+    assert reads >= 3
+
+
+def test_two_drivers_never_run_the_same_grid_point(tmp_path):
+    db = tmp_path / "two.db"
+    tdterm("db", "upgrade", "--db", db, check=True)
+    a = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "1")
+    b = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "1")
+    assert a.wait(timeout=600) == 0 and b.wait(timeout=600) == 0
+    runs = results(db)
+    assert len(runs) == 8
+    assert all(r["status"] == "done" and r["attempts"] == 1 for r in runs.values())
+
+
+def test_ctrl_c_sends_running_runs_back_to_pending(tmp_path):
+    db = tmp_path / "int.db"
+    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2")
+    wait_for(lambda: db.exists() and status(db)["running"] >= 1, what="a running run")
+    driver.send_signal(signal.SIGINT)
+    out, err = driver.communicate(timeout=60)
+    assert driver.returncode == 130
+    assert "went back to pending" in err
+    counts = status(db)
+    assert counts["running"] == 0 and counts["pending"] >= 1
+    con = sqlite3.connect(db)
+    assert con.execute("select max(attempts) from runs where status = 'pending'").fetchone()[0] == 0
+    tdterm("resume", "--db", db, check=True)
+    assert status(db)["done"] == 8
+
+
+def test_export_csv_and_parquet(smoke_db, tmp_path):
+    import pandas as pd
+
+    csv = tdterm("export", "--db", smoke_db, "--format", "csv", check=True).stdout.splitlines()
+    assert csv[0].startswith("algorithm,handler,task,reward_sign,seed,status,test_median,episodes,"
+                             "env_steps,train_seconds")
+    assert len(csv) == 9
+    out = tmp_path / "runs.parquet"
+    tdterm("export", "--db", smoke_db, "--format", "parquet", "--out", out, check=True)
+    frame = pd.read_parquet(out)
+    assert len(frame) == 8 and (frame.status == "done").all() and frame.test_median.notna().all()
+
+
+def test_db_upgrade_on_an_empty_file_and_again(tmp_path):
+    db = tmp_path / "empty.db"
+    db.touch()
+    first = tdterm("db", "upgrade", "--db", db, check=True)
+    assert "empty -> 0001" in first.stdout
+    again = tdterm("db", "upgrade", "--db", db, check=True)
+    assert "already at 0001" in again.stdout
+    assert status(db) == {"pending": 0, "running": 0, "done": 0, "failed": 0}
+
+
+def test_list_presets_shows_runs_and_core_hours():
+    out = tdterm("run", "--list-presets", check=True).stdout
+    for name in PRESETS:
+        assert name in out
+    assert "576" in out and "288" in out  # paper-table1 / paper-table2 run counts
+
+
+def test_presets_follow_the_papers_protocol():
+    for name in ("paper-table1", "paper-table2"):
+        g = preset(name)
+        assert (g.episodes, len(g.seeds), g.test_episodes, g.truncation) == (2000, 12, 100, "terminal")
+    assert len(preset("smoke").runs()) >= 8
+    quick = preset("quick")
+    assert "negative" in quick.signs and {"zero", "underest"} <= set(quick.handlers)
+
+
+BAD_SPECS = [
+    ('algorithms = ["dqn"]', "unknown algorithm 'dqn'"),
+    ('handlers = ["half"]', "unknown handler 'half'"),
+    ('tasks = ["moon"]', "unknown task 'moon'"),
+    ('signs = ["sideways"]', "offers the signs"),
+    ('tasks = ["cheetah-run"]', "offers the signs original, not 'positive'"),
+    ("episodes = -5", "'episodes' must be a positive integer"),
+    ("test_episodes = 0", "'test_episodes' must be a positive integer"),
+    ("colour = 3", "unknown key 'colour'"),
+    ("[sac]\nhiden = 3", "[sac]: unknown SACConfig field 'hiden'"),
+    ("lam = 2.0", "'lam' must lie in [0, 1]"),
+    ("episodes = [", "malformed TOML"),
+]
+
+
+def _spec_text(change):
+    base = {"algorithms": '["ppo"]', "handlers": '["zero"]', "tasks": '["pendulum-mujoco"]',
+            "signs": '["positive"]', "seeds": "[0]", "episodes": "2", "test_episodes": "1"}
+    key = change.split("=")[0].strip()
+    lines = [f"{k} = {v}" for k, v in base.items() if k != key]
+    return "\n".join(lines) + "\n" + change + "\n"
+
+
+@pytest.mark.parametrize("change,message", BAD_SPECS)
+def test_bad_spec_is_exit_2_and_leaves_the_database_unchanged(smoke_db, tmp_path, change, message):
+    spec = tmp_path / "bad.toml"
+    spec.write_text(_spec_text(change))
+    before = smoke_db.read_bytes()
+    proc = tdterm("run", spec, "--db", smoke_db)
+    assert proc.returncode == 2, proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert smoke_db.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [(["--preset", "huge"], "unknown preset 'huge'"),
+     (["--preset", "smoke", "--workers", "0"], "--workers must be at least 1"),
+     (["--preset", "smoke", "--max-attempts", "0"], "--max-attempts must be at least 1")],
+)
+def test_bad_run_options_are_exit_2(smoke_db, args, message):
+    before = smoke_db.read_bytes()
+    proc = tdterm("run", *args, "--db", smoke_db)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert smoke_db.read_bytes() == before
+
+
+@pytest.mark.parametrize("command", [["run", "--preset", "smoke"], ["resume"], ["status"], ["export"],
+                                     ["db", "upgrade"]])
+def test_a_file_that_is_not_a_database(tmp_path, command):
+    junk = tmp_path / "notes.db"
+    junk.write_text("these are my notes, not a database\n" * 20)
+    before = junk.read_bytes()
+    proc = tdterm(*command, "--db", junk)
+    assert proc.returncode == 2 and "is not an SQLite database" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert junk.read_bytes() == before
+
+
+@pytest.mark.parametrize("command", [["run", "--preset", "smoke"], ["resume"], ["status"], ["db", "upgrade"]])
+def test_a_schema_newer_than_the_code(tmp_path, command):
+    db = tmp_path / "future.db"
+    tdterm("db", "upgrade", "--db", db, check=True)
+    con = sqlite3.connect(db)
+    con.execute("update alembic_version set version_num = '9999'")
+    con.commit()
+    con.close()
+    before = db.read_bytes()
+    proc = tdterm(*command, "--db", db)
+    assert proc.returncode == 2 and "newer than this tdterm" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert db.read_bytes() == before
+
+
+def test_status_of_a_missing_database(tmp_path):
+    proc = tdterm("status", "--db", tmp_path / "nothing.db")
+    assert proc.returncode == 2 and "no database at" in proc.stderr
+    assert not (tmp_path / "nothing.db").exists()
+
+
+def test_spec_library_api(tmp_path):
+    spec = tmp_path / "g.toml"
+    spec.write_text(_spec_text("seeds = [0, 1, 2]"))
+    g = load_spec(spec)
+    assert len(g.runs()) == 3 and g.name == "g"
+    with pytest.raises(SpecError, match="missing key 'seeds'"):
+        spec_from_dict({"algorithms": ["ppo"], "handlers": ["zero"], "tasks": ["pendulum-mujoco"],
+                        "signs": ["positive"], "episodes": 1})
