@@ -101,6 +101,6 @@ def train(
 
 
 def main() -> None:
-    from tdterm_cli import grid_commands  # noqa: F401  (registers run/status/resume/export/db)
+    from tdterm_cli import grid_commands, report_commands  # noqa: F401  (register their commands)
 
     app()

@@ -304,6 +304,17 @@ class Store:
         return pd.DataFrame(rows, columns=columns)
 
 
+    def curves_frame(self):
+        """algorithm, handler, task, reward_sign, seed, learning_curve of every done run."""
+        import pandas as pd
+
+        columns = ["algorithm", "handler", "task", "reward_sign", "seed", "learning_curve"]
+        with self.session() as s:
+            rows = s.execute(select(*[getattr(Run, c) for c in columns])
+                             .where(Run.status == "done").order_by(Run.id)).all()
+        return pd.DataFrame(rows, columns=columns)
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

@@ -1,0 +1,303 @@
+"""Per-seed results -> the paper's Tables I and II, with the underline test, and renderers.
+
+The underline rule (printed under every rendered table): within each (algorithm, task,
+reward_sign), the handler with the highest mean is the reference and is never underlined;
+each other handler gets a one-sided Welch t-test (alternative: its mean is lower than the
+reference's), the p-values of a group are Holm-adjusted, and a handler is underlined where
+its adjusted p is below alpha. A group where a handler has fewer than 2 seeds is not tested.
+Where both samples have zero variance, a strictly lower mean counts as p = 0, an equal one
+as p = 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from importlib import resources
+from typing import Optional
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["TABLES", "UNDERLINE_RULE", "holm", "load_published", "render", "summarize", "table_cells"]
+
+UNDERLINE_RULE = (
+    "Underlined: within each algorithm, task and reward sign, the handler with the highest mean is "
+    "the reference; each other handler gets a one-sided Welch t-test (its mean lower than the "
+    "reference's), p-values Holm-adjusted within the group, underlined where adjusted p < {alpha:g}. "
+    "Groups where a handler has fewer than 2 seeds are not tested."
+)
+
+ALGORITHM_LABELS = {"ppo": "PPO-based", "sac": "SAC-based"}
+HANDLER_ORDER = ["zero", "ignore", "underest"]
+
+
+@dataclass(frozen=True)
+class Column:
+    task: str
+    sign: str
+    label: str
+
+
+TABLES: dict[int, list[Column]] = {
+    1: [Column(task, sign, f"{label} {sign.capitalize()}")
+        for task, label in [("pendulum-mujoco", "Pendulum Mujoco"), ("pendulum-bullet", "Pendulum Pybullet"),
+                            ("reacher-mujoco", "Reacher Mujoco"), ("reacher-bullet", "Reacher Pybullet")]
+        for sign in ("positive", "negative")],
+    2: [Column("cartpole-sparse", "original", "CartPole (sparse)"),
+        Column("finger-spin", "original", "FingerSpin (sparse)"),
+        Column("cheetah-run", "original", "Cheetah"),
+        Column("walker-walk", "original", "Walker")],
+}
+
+GROUP = ["algorithm", "task", "reward_sign"]
+CELL = ["algorithm", "handler", "task", "reward_sign"]
+
+
+def holm(p_values: list[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values, in the input order."""
+    m = len(p_values)
+    order = sorted(range(m), key=lambda i: p_values[i])
+    adjusted = [0.0] * m
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * p_values[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+def _one_sided_welch(sample: np.ndarray, reference: np.ndarray) -> float:
+    from scipy import stats
+
+    if np.var(sample) == 0 and np.var(reference) == 0:
+        return 0.0 if sample.mean() < reference.mean() else 1.0
+    return float(stats.ttest_ind(sample, reference, equal_var=False, alternative="less").pvalue)
+
+
+def summarize(df: pd.DataFrame, alpha: float = 0.05) -> pd.DataFrame:
+    """One row per (algorithm, handler, task, reward_sign): n, mean, sd, underline, p_value.
+
+    ``df`` has one row per run with the columns algorithm, handler, task, reward_sign, seed,
+    test_median (rows without a test median are left out).
+    """
+    missing = set(CELL + ["seed", "test_median"]) - set(df.columns)
+    if missing:
+        raise ValueError(f"summarize needs the columns {sorted(missing)}")
+    df = df.dropna(subset=["test_median"])
+    rows = []
+    for key, cell in df.groupby(CELL, sort=False):
+        values = cell["test_median"].to_numpy(dtype=float)
+        rows.append({**dict(zip(CELL, key)), "n": len(values), "mean": float(values.mean()),
+                     "sd": float(values.std(ddof=1)) if len(values) > 1 else math.nan,
+                     "values": values})
+    out = pd.DataFrame(rows, columns=CELL + ["n", "mean", "sd", "values"])
+    out["underline"] = False
+    out["p_value"] = math.nan
+    for _, group in out.groupby(GROUP, sort=False):
+        if len(group) < 2 or (group["n"] < 2).any():
+            continue
+        reference = group["mean"].idxmax()
+        others = [i for i in group.index if i != reference]
+        raw = [_one_sided_welch(out.at[i, "values"], out.at[reference, "values"]) for i in others]
+        for i, p in zip(others, holm(raw)):
+            out.at[i, "p_value"] = p
+            out.at[i, "underline"] = bool(p < alpha)
+    return out.drop(columns="values").reset_index(drop=True)
+
+
+def load_published() -> pd.DataFrame:
+    """The paper's published Tables I and II (72 cells)."""
+    text = resources.files("tdterm").joinpath("data/published_tables.csv").read_text()
+    from io import StringIO
+
+    df = pd.read_csv(StringIO(text))
+    df["underlined"] = df["underlined"].astype(bool)
+    return df
+
+
+@dataclass
+class Cell:
+    algorithm: str
+    handler: str
+    column: Column
+    n: int = 0
+    planned: int = 0
+    mean: float = math.nan
+    sd: float = math.nan
+    underline: bool = False
+    p_value: float = math.nan
+    paper_mean: Optional[float] = None
+    paper_sd: Optional[float] = None
+    paper_underline: Optional[bool] = None
+
+    @property
+    def empty(self) -> bool:
+        return self.n == 0
+
+
+def table_cells(runs: pd.DataFrame, table: int, *, alpha: float = 0.05, paper: bool = False):
+    """(rows, cells, budget) for a table: rows are (algorithm, handler) pairs."""
+    if table not in TABLES:
+        raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
+    columns = TABLES[table]
+    wanted = {(c.task, c.sign) for c in columns}
+    mask = [(t, s) in wanted for t, s in zip(runs["task"], runs["reward_sign"])]
+    runs = runs[mask]
+    if runs.empty:
+        raise LookupError(f"the database holds no runs for Table {table}")
+    done = runs[(runs["status"] == "done") & runs["test_median"].notna()]
+    summary = summarize(done, alpha) if not done.empty else pd.DataFrame(columns=CELL)
+    planned = runs.groupby(CELL).size().to_dict()
+    published = load_published() if paper else None
+    algorithms = [a for a in ("ppo", "sac") if a in set(runs["algorithm"])] + \
+        sorted(set(runs["algorithm"]) - {"ppo", "sac"})
+    handlers = [h for h in HANDLER_ORDER if h in set(runs["handler"])] + \
+        sorted(set(runs["handler"]) - set(HANDLER_ORDER))
+    index = {tuple(r[c] for c in CELL): r for _, r in summary.iterrows()}
+    cells: dict[tuple[str, str, int], Cell] = {}
+    for algorithm in algorithms:
+        for handler in handlers:
+            for j, column in enumerate(columns):
+                cell = Cell(algorithm, handler, column,
+                            planned=int(planned.get((algorithm, handler, column.task, column.sign), 0)))
+                row = index.get((algorithm, handler, column.task, column.sign))
+                if row is not None:
+                    cell.n, cell.mean, cell.sd = int(row["n"]), float(row["mean"]), float(row["sd"])
+                    cell.underline, cell.p_value = bool(row["underline"]), float(row["p_value"])
+                if published is not None:
+                    match = published[(published.algorithm == algorithm) & (published.handler == handler)
+                                      & (published.task == column.task)
+                                      & (published.reward_sign == column.sign)]
+                    if len(match):
+                        p = match.iloc[0]
+                        cell.paper_mean, cell.paper_sd = float(p["mean"]), float(p["sd"])
+                        cell.paper_underline = bool(p["underlined"])
+                cells[(algorithm, handler, j)] = cell
+    budget = {
+        "episodes": sorted({int(x) for x in runs["episodes_budget"].dropna()}),
+        "max_steps": sorted({int(x) for x in runs["max_steps"].dropna()}),
+        "test_episodes": sorted({int(x) for x in runs["test_episodes"].dropna()}),
+        "seeds": int(runs["seed"].nunique()),
+    }
+    return [(a, h) for a in algorithms for h in handlers], cells, budget
+
+
+def _fmt(x: float) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+
+
+def budget_line(table: int, budget: dict, alpha: float) -> str:
+    def join(values):
+        return "/".join(str(v) for v in values) if values else "—"
+
+    steps = f", at most {join(budget['max_steps'])} env steps" if budget["max_steps"] else ""
+    return (f"Table {table}: mean (SD) over seeds of each run's test median; trained {join(budget['episodes'])} "
+            f"episodes{steps}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
+            f"(the paper: 2000 episodes, 12 seeds, 100 test episodes).")
+
+
+def render(runs: pd.DataFrame, table: int, fmt: str = "markdown", *, alpha: float = 0.05,
+           paper: bool = False) -> str:
+    """The table as text in ``fmt`` (markdown, latex, csv); ``rich`` returns a markdown fallback
+    here (the CLI renders Rich tables itself via :func:`table_cells`)."""
+    if fmt not in ("markdown", "latex", "csv", "rich"):
+        raise ValueError(f"unknown format {fmt!r}; known formats: rich, markdown, latex, csv")
+    rows, cells, budget = table_cells(runs, table, alpha=alpha, paper=paper)
+    columns = TABLES[table]
+    if fmt == "csv":
+        records = []
+        for (a, h) in rows:
+            for j, col in enumerate(columns):
+                c = cells[(a, h, j)]
+                rec = {"table": table, "algorithm": a, "handler": h, "task": col.task, "reward_sign": col.sign,
+                       "n": c.n, "planned": c.planned, "mean": c.mean, "sd": c.sd,
+                       "underline": c.underline, "p_value": c.p_value}
+                if paper:
+                    rec.update(paper_mean=c.paper_mean, paper_sd=c.paper_sd, paper_underline=c.paper_underline)
+                records.append(rec)
+        return pd.DataFrame(records).to_csv(index=False)
+
+    def cell_text(c: Cell, under) -> str:
+        if c.empty:
+            text = "—"
+        else:
+            text = f"{under(_fmt(c.mean))} ({_fmt(c.sd)})"
+            if c.n < c.planned:
+                text += f" n={c.n}"
+        if paper:
+            if c.paper_mean is None:
+                text += " · paper —"
+            else:
+                text += f" · paper {under(_fmt(c.paper_mean)) if c.paper_underline else _fmt(c.paper_mean)} ({_fmt(c.paper_sd)})"
+        return text
+
+    lines = []
+    head = budget_line(table, budget, alpha)
+    rule = UNDERLINE_RULE.format(alpha=alpha)
+    if fmt in ("markdown", "rich"):
+        lines.append(head)
+        lines.append("")
+        lines.append("| method | handler | " + " | ".join(c.label for c in columns) + " |")
+        lines.append("| --- | --- | " + " | ".join("---" for _ in columns) + " |")
+        for (a, h) in rows:
+            texts = []
+            for j in range(len(columns)):
+                c = cells[(a, h, j)]
+                texts.append(cell_text(c, lambda s, c=c: f"<u>{s}</u>" if c.underline else s)
+                             if not paper else _paper_markdown(c))
+            lines.append(f"| {ALGORITHM_LABELS.get(a, a)} | {h} | " + " | ".join(texts) + " |")
+        lines.append("")
+        lines.append(rule)
+        if paper:
+            lines.append(agreement_line(cells))
+        return "\n".join(lines) + "\n"
+    # LaTeX, in the paper's layout
+    def tex_under(c: Cell):
+        return lambda s: f"\\underline{{{s}}}" if c.underline else s
+
+    lines.append(f"% {head}")
+    lines.append("\\begin{tabular}{l l | " + " ".join("c" for _ in columns) + "}")
+    lines.append("\\hline\\hline")
+    lines.append("Method & & " + " & ".join(c.label for c in columns) + " \\\\")
+    lines.append("\\hline")
+    for i, (a, h) in enumerate(rows):
+        label = ALGORITHM_LABELS.get(a, a) if i == 0 or rows[i - 1][0] != a else ""
+        texts = []
+        for j in range(len(columns)):
+            c = cells[(a, h, j)]
+            t = "---" if c.empty else f"{tex_under(c)(_fmt(c.mean))} ({_fmt(c.sd)})" + \
+                (f" $n={c.n}$" if c.n < c.planned else "")
+            if paper and c.paper_mean is not None:
+                pm = _fmt(c.paper_mean)
+                pm = "\\underline{" + pm + "}" if c.paper_underline else pm
+                t += f" [paper {pm}]"
+            texts.append(t)
+        lines.append(f"{label} & \\textit{{{h}}} & " + " & ".join(texts) + " \\\\")
+        if i + 1 == len(rows) or rows[i + 1][0] != a:
+            lines.append("\\hline")
+    lines.append("\\hline")
+    lines.append("\\end{tabular}")
+    lines.append(f"% {rule}")
+    if paper:
+        lines.append(f"% {agreement_line(cells)}")
+    return "\n".join(lines) + "\n"
+
+
+def _paper_markdown(c: Cell) -> str:
+    measured = "—" if c.empty else (f"<u>{_fmt(c.mean)}</u>" if c.underline else _fmt(c.mean)) + \
+        f" ({_fmt(c.sd)})" + (f" n={c.n}" if c.n < c.planned else "")
+    if c.paper_mean is None:
+        return f"{measured} · paper —"
+    pm = f"<u>{_fmt(c.paper_mean)}</u>" if c.paper_underline else _fmt(c.paper_mean)
+    return f"{measured} · paper {pm} ({_fmt(c.paper_sd)})"
+
+
+def agreement(cells: dict) -> tuple[int, int]:
+    """(cells whose underline verdict agrees with the paper's, cells compared)."""
+    compared = [c for c in cells.values() if not c.empty and c.paper_underline is not None]
+    return sum(c.underline == c.paper_underline for c in compared), len(compared)
+
+
+def agreement_line(cells: dict) -> str:
+    agree, total = agreement(cells)
+    return f"Underline verdicts agree with the paper in {agree} of {total} cells that have results."

@@ -1,0 +1,199 @@
+import math
+import sqlite3
+import struct
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from helpers import tdterm
+from tdterm.report import holm, load_published, render, summarize
+
+
+def frame(cells):
+    """cells: {(algorithm, handler, task, sign): [test medians]} -> one row per seed."""
+    rows = []
+    for (a, h, t, s), values in cells.items():
+        for seed, v in enumerate(values):
+            rows.append({"algorithm": a, "handler": h, "task": t, "reward_sign": s, "seed": seed, "test_median": v})
+    return pd.DataFrame(rows)
+
+
+def row(summary, handler):
+    (r,) = summary[summary.handler == handler].to_dict("records")
+    return r
+
+
+CELL = ("sac", "{}", "pendulum-mujoco", "negative")
+
+
+def cells(**by_handler):
+    return frame({(CELL[0], h, CELL[2], CELL[3]): v for h, v in by_handler.items()})
+
+
+def test_clear_loser_is_underlined_and_the_reference_never():
+    s = summarize(cells(zero=[35.0, 36.0, 35.5, 34.9], underest=[9000.0, 8000.0, 9300.0, 8800.0]))
+    zero, under = row(s, "zero"), row(s, "underest")
+    assert zero["underline"] and zero["p_value"] < 0.01
+    assert not under["underline"] and math.isnan(under["p_value"])
+    assert zero["n"] == 4 and zero["mean"] == pytest.approx(35.35)
+    assert zero["sd"] == pytest.approx(np.std([35.0, 36.0, 35.5, 34.9], ddof=1))
+
+
+def test_near_tie_is_not_underlined():
+    s = summarize(cells(zero=[100.0, 120.0, 90.0], ignore=[101.0, 119.0, 92.0]))
+    assert not s.underline.any()
+
+
+def test_holm_changes_a_verdict():
+    # Each loser alone is clearly below the reference (one-sided p 0.040 and 0.029 < 0.05);
+    # tested together, Holm doubles the smaller p (0.058) and both verdicts flip.
+    from scipy import stats
+
+    ref = [10.0, 11.0, 12.0, 10.5, 11.5]
+    zero = [9.1, 9.9, 11.05, 9.45, 10.5]
+    ignore = [9.0, 9.8, 10.95, 9.35, 10.4]
+    p_zero = stats.ttest_ind(zero, ref, equal_var=False, alternative="less").pvalue
+    p_ignore = stats.ttest_ind(ignore, ref, equal_var=False, alternative="less").pvalue
+    assert p_ignore < p_zero < 0.05 < 2 * p_ignore
+    assert row(summarize(cells(underest=ref, zero=zero)), "zero")["underline"]
+    assert row(summarize(cells(underest=ref, ignore=ignore)), "ignore")["underline"]
+    together = summarize(cells(underest=ref, zero=zero, ignore=ignore))
+    assert not together.underline.any()
+    assert row(together, "ignore")["p_value"] == pytest.approx(2 * p_ignore)
+    assert row(together, "zero")["p_value"] == pytest.approx(2 * p_ignore)  # Holm keeps order
+
+
+def test_holm_adjustment_by_hand():
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm([0.5]) == [0.5]
+
+
+def test_zero_variance_cases():
+    s = summarize(cells(zero=[35.5, 35.5, 35.5], underest=[40.0, 40.0, 40.0]))
+    assert row(s, "zero")["underline"] and row(s, "zero")["p_value"] == 0.0
+    s = summarize(cells(zero=[40.0, 40.0], underest=[40.0, 40.0]))
+    assert not s.underline.any()
+    assert sorted(s.p_value.fillna(-1)) == [-1, 1.0]
+
+
+def test_a_handler_with_fewer_than_two_seeds_leaves_the_group_untested():
+    s = summarize(cells(zero=[1.0], underest=[9000.0, 9100.0]))
+    assert not s.underline.any() and s.p_value.isna().all()
+    assert math.isnan(row(s, "zero")["sd"])
+
+
+def test_groups_are_separate_per_algorithm_task_and_sign():
+    df = frame({("sac", "zero", "pendulum-mujoco", "negative"): [1.0, 1.1, 0.9],
+                ("sac", "underest", "pendulum-mujoco", "negative"): [50.0, 51.0, 49.0],
+                ("ppo", "zero", "pendulum-mujoco", "negative"): [50.0, 51.0, 49.0],
+                ("ppo", "underest", "pendulum-mujoco", "negative"): [1.0, 1.1, 0.9]})
+    s = summarize(df)
+    assert set(s[s.underline].apply(lambda r: (r.algorithm, r.handler), axis=1)) == {("sac", "zero"), ("ppo", "underest")}
+
+
+def test_published_tables_ship_with_the_package():
+    p = load_published()
+    assert len(p) == 72
+    cell = p[(p.algorithm == "ppo") & (p.handler == "zero") & (p.task == "pendulum-mujoco") & (p.reward_sign == "negative")]
+    assert cell.iloc[0]["mean"] == 35.6 and bool(cell.iloc[0]["underlined"])
+
+
+@pytest.fixture(scope="module")
+def smoke_report_db(tmp_path_factory):
+    db = tmp_path_factory.mktemp("report") / "smoke.db"
+    tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
+    return db
+
+
+@pytest.mark.parametrize("fmt", ["rich", "markdown", "latex", "csv"])
+def test_each_format_renders_the_smoke_database(smoke_report_db, fmt):
+    proc = tdterm("report", "--db", smoke_report_db, "--table", "1", "--format", fmt, check=True)
+    out = proc.stdout
+    if fmt == "csv":
+        table = pd.read_csv(__import__("io").StringIO(out))
+        measured = table[table.n > 0]
+        assert set(measured.task) == {"pendulum-mujoco"} and set(measured.reward_sign) == {"negative"}
+        assert len(table) == 4 * 8 and {"underline", "p_value", "mean", "sd"} <= set(table.columns)
+        return
+    assert "20 episodes" in out and "2 seeds" in out and "3 test episodes" in out
+    assert "—" in out or "---" in out  # cells nothing ran in
+    if fmt == "markdown":
+        assert "| PPO-based | zero |" in out and "Holm" in out
+    if fmt == "latex":
+        assert "\\begin{tabular}" in out and "\\textit{underest}" in out
+    if fmt == "rich":
+        assert "PPO-based" in out and "SAC-based" in out
+
+
+def test_underline_markup_in_markdown_and_latex(tmp_path):
+    """A database with a clear loser: markdown and LaTeX carry their underline markup."""
+    from tdterm.store import Store
+
+    db = tmp_path / "u.db"
+    tdterm("db", "upgrade", "--db", db, check=True)
+    _insert(db, {"zero": [35.0, 36.0, 35.2], "underest": [9000.0, 9100.0, 8900.0]})
+    md = tdterm("report", "--db", db, "--format", "markdown", check=True).stdout
+    assert "<u>35.4</u> (0.5)" in md and "9000.0 (100.0)" in md
+    tex = tdterm("report", "--db", db, "--format", "latex", check=True).stdout
+    assert "\\underline{35.4} (0.5)" in tex
+
+
+def test_missing_seeds_show_n_and_paper_side_by_side(tmp_path):
+    db = tmp_path / "n.db"
+    tdterm("db", "upgrade", "--db", db, check=True)
+    _insert(db, {"zero": [35.0, 36.0, None], "underest": [9000.0, 9100.0, 8900.0]})
+    md = tdterm("report", "--db", db, "--format", "markdown", "--paper", check=True).stdout
+    assert "n=2" in md
+    assert "paper <u>35.5</u> (0.0)" in md  # the published SAC zero cell
+    assert "Underline verdicts agree with the paper in 2 of 2 cells" in md
+
+
+def _insert(db, medians):
+    con = sqlite3.connect(db)
+    for handler, values in medians.items():
+        for seed, v in enumerate(values):
+            con.execute(
+                "insert into runs (algorithm, handler, task, reward_sign, seed, config_hash, episodes_budget, "
+                "max_steps, test_episodes, config, hyperparameters, status, attempts, test_median, "
+                "learning_curve) values ('sac', ?, 'pendulum-mujoco', 'negative', ?, 'h', 2000, null, 100, "
+                "'{}', '{}', ?, 1, ?, ?)",
+                (handler, seed, "done" if v is not None else "failed", v, "[1.0, 2.0, 3.0]"))
+    con.commit()
+    con.close()
+
+
+def test_plot_writes_a_png_that_opens(smoke_report_db, tmp_path):
+    out = tmp_path / "curves.png"
+    tdterm("plot", "--db", smoke_report_db, "--out", out, check=True)
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    width, height = struct.unpack(">II", data[16:24])
+    assert width > 400 and height > 200
+    from matplotlib import image
+
+    pixels = image.imread(out)
+    assert pixels.shape[0] == height and pixels.std() > 0  # not a blank image
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [(["--table", "3"], "unknown table 3"),
+     (["--format", "html"], "unknown format 'html'")],
+)
+def test_report_bad_input(smoke_report_db, args, message):
+    proc = tdterm("report", "--db", smoke_report_db, *args)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_report_on_a_file_that_is_not_a_database_and_on_an_empty_one(tmp_path):
+    junk = tmp_path / "junk.db"
+    junk.write_bytes(b"\x00\x01 not sqlite" * 10)
+    proc = tdterm("report", "--db", junk)
+    assert proc.returncode == 2 and "not an SQLite database" in proc.stderr
+    empty = tmp_path / "empty.db"
+    tdterm("db", "upgrade", "--db", empty, check=True)
+    proc = tdterm("report", "--db", empty, "--table", "1")
+    assert proc.returncode == 2 and "holds no runs" in proc.stderr and "Traceback" not in proc.stderr
+    proc = tdterm("plot", "--db", empty, "--out", tmp_path / "x.png")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
