@@ -35,9 +35,8 @@ def _default_checkpoint_dir(store) -> Path:
     return Path("tdterm-checkpoints")
 
 
-def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_every: int) -> int:
-    workers = os.cpu_count() or 1 if workers is None else workers
-    if workers < 1:
+def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_every: int) -> Optional[int]:
+    if workers is not None and workers < 1:
         raise fail(f"--workers must be at least 1, got {workers}")
     if max_attempts < 1:
         raise fail(f"--max-attempts must be at least 1, got {max_attempts}")
@@ -57,6 +56,7 @@ def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[
         from tdterm.execution.local import LocalExecutor
 
         ex = LocalExecutor(checkpoint_dir, checkpoint_every)
+        workers = workers or os.cpu_count() or 1
     elif executor == "dask":
         try:
             from tdterm.execution.dask import DaskExecutor
@@ -67,7 +67,9 @@ def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[
         try:
             ex = DaskExecutor(checkpoint_dir, checkpoint_every, scheduler=scheduler,
                               local_cluster=local_cluster)
-        except (OSError, ValueError, TimeoutError) as exc:
+        except ValueError as exc:
+            raise fail(str(exc))
+        except (OSError, TimeoutError) as exc:
             raise fail(f"cannot reach the Dask scheduler {scheduler}: {exc}")
         workers = ex.slots(workers)
     else:
@@ -80,7 +82,7 @@ def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[
                f"{counts['failed']} failed", err=True)
     if summary.interrupted:
         typer.echo(f"interrupted: {len(summary.released)} running runs went back to pending; "
-                   f"continue with: tdterm resume --db {store.url}", err=True)
+                   f"continue with: tdterm resume --db {store.display_url}", err=True)
         raise typer.Exit(130)
     if counts["failed"]:
         raise typer.Exit(1)
@@ -149,7 +151,7 @@ def run(
     except DatabaseError as exc:
         raise fail(str(exc))
     grid_id, new = store.add_grid(grid, code_version=code_version())
-    typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.url}", err=True)
+    typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
     _launch(store, workers=workers, max_attempts=max_attempts, checkpoint_dir=checkpoint_dir,
             checkpoint_every=checkpoint_every, executor=executor, scheduler=scheduler,
             local_cluster=local_cluster, stale_after=stale_after)
@@ -193,7 +195,7 @@ def status(
     from rich.table import Table
 
     console = Console()
-    table = Table(title=f"tdterm status: {store.url}")
+    table = Table(title=f"tdterm status: {store.display_url}")
     for key in counts:
         table.add_column(key, justify="right")
     table.add_row(*[str(v) for v in counts.values()])
@@ -248,5 +250,5 @@ def db_upgrade(db: Db = "experiments.db") -> None:
         head = store.upgrade()
     except DatabaseError as exc:
         raise fail(str(exc))
-    typer.echo(f"database {store.url}: schema {before or 'empty'} -> {head}"
-               if before != head else f"database {store.url}: schema already at {head}")
+    typer.echo(f"database {store.display_url}: schema {before or 'empty'} -> {head}"
+               if before != head else f"database {store.display_url}: schema already at {head}")

@@ -34,7 +34,7 @@ def report(
     store = _open_store(db, must_exist=True, allow_empty=False)
     runs = store.runs_frame()
     if runs.empty:
-        raise fail(f"the database {store.url} holds no runs")
+        raise fail(f"the database {store.display_url} holds no runs")
     from tdterm.report import render
 
     try:

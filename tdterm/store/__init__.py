@@ -40,7 +40,10 @@ def database_url(db: str) -> str:
 
 
 def _sqlite_path(url: str) -> Optional[Path]:
-    u = make_url(url)
+    try:
+        u = make_url(url)
+    except Exception:
+        raise DatabaseError(f"not a database path or SQLAlchemy URL: {url!r}") from None
     if u.get_backend_name() != "sqlite" or not u.database or u.database == ":memory:":
         return None
     return Path(u.database)
@@ -93,7 +96,13 @@ class Store:
                 raise DatabaseError(f"no database at {str(path)!r}")
             elif not path.parent.exists():
                 raise DatabaseError(f"the folder of {str(path)!r} does not exist")
-        self.is_sqlite = make_url(self.url).get_backend_name() == "sqlite"
+        try:
+            parsed = make_url(self.url)
+        except Exception:
+            raise DatabaseError(f"not a database path or SQLAlchemy URL: {db!r}") from None
+        self.is_sqlite = parsed.get_backend_name() == "sqlite"
+        # For messages: never print a password.
+        self.display_url = parsed.render_as_string(hide_password=True)
         self.path = path
         kwargs = {"connect_args": {"timeout": 30}} if self.is_sqlite else {"pool_pre_ping": True}
         try:
@@ -117,7 +126,7 @@ class Store:
             with self.engine.connect() as conn:
                 return MigrationContext.configure(conn).get_current_revision()
         except Exception as exc:
-            raise DatabaseError(f"cannot read database {self.url!r}: {exc.__class__.__name__}: "
+            raise DatabaseError(f"cannot read database {self.display_url!r}: {exc.__class__.__name__}: "
                                 f"{str(exc).splitlines()[0]}") from None
 
     def check_schema(self, *, allow_empty: bool = True) -> Optional[str]:
@@ -131,7 +140,7 @@ class Store:
             raise DatabaseError(f"the database schema ({current}) is newer than this tdterm "
                                 f"(head {script.get_current_head()}): upgrade tdterm")
         if current is None and not allow_empty:
-            raise DatabaseError(f"{self.url!r} holds no tdterm results (run 'tdterm db upgrade' or 'tdterm run')")
+            raise DatabaseError(f"{self.display_url!r} holds no tdterm results (run 'tdterm db upgrade' or 'tdterm run')")
         return current
 
     def upgrade(self) -> str:
