@@ -142,3 +142,24 @@ def test_precision_bf16_trains(small):
     with pytest.raises(ValueError, match="unknown precision"):
         train(RunConfig("sac", "zero", "pendulum-mujoco", "negative", 0, 1,
                         overrides={**small["sac"], "precision": "fp8"}))
+
+
+def test_bf16_compute_copies_follow_the_fp32_master(small):
+    import torch
+
+    from tdterm.learners import make_learner
+
+    learner = make_learner("sac", 5, 2, handler="underest", lam=0.5, seed=0, capacity_hint=100,
+                           overrides={**small["sac"], "precision": "bf16"})
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        learner.observe(rng.standard_normal(5).astype(np.float32), rng.uniform(-1, 1, 2).astype(np.float32),
+                        -1.0, rng.standard_normal(5).astype(np.float32), bool(rng.random() < 0.2), False)
+    assert learner.updates > 0
+    for copy in (learner.actor_c, learner.critic_c, learner.target_c):
+        for master, low in zip(copy.master, copy.params):
+            assert master.dtype == torch.float32 and low.dtype == torch.bfloat16
+            assert torch.equal(low, master.detach().to(torch.bfloat16))
+    assert all(s["exp_avg"].dtype == torch.float32 for s in learner.critic_opt.state.values())

@@ -20,13 +20,13 @@ from torch import Tensor, nn
 
 from ..handlers import get_handler, td_target
 from .common import (
+    MLP,
     PRECISIONS,
+    ComputeCopy,
     EnsembleMLP,
     RewardRange,
-    autocast,
     check_divergence,
     make_adam,
-    mlp,
     numpy_rng_state,
     set_numpy_rng_state,
     tanh_log_det,
@@ -57,16 +57,16 @@ class SACConfig:
 class TanhGaussianActor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int):
         super().__init__()
-        self.body = mlp([obs_dim, hidden, hidden, 2 * act_dim])
+        self.body = MLP([obs_dim, hidden, hidden, 2 * act_dim])
         self.act_dim = act_dim
 
-    def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.body(obs).float().split(self.act_dim, dim=-1)
+    def forward(self, obs: Tensor, params: Optional[list[Tensor]] = None) -> tuple[Tensor, Tensor]:
+        mean, log_std = self.body(obs, params).float().split(self.act_dim, dim=-1)
         return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
-    def sample(self, obs: Tensor) -> tuple[Tensor, Tensor]:
-        """A reparameterized action in (-1, 1) and its log-probability."""
-        mean, log_std = self(obs)
+    def sample(self, obs: Tensor, params: Optional[list[Tensor]] = None) -> tuple[Tensor, Tensor]:
+        """A reparameterized action in (-1, 1) and its log-probability (fp32)."""
+        mean, log_std = self(obs, params)
         std = log_std.exp()
         noise = torch.randn_like(mean)
         u = mean + std * noise
@@ -148,6 +148,10 @@ class SACLearner:
         self.updates = 0
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
+        # What the updates compute with: the fp32 parameters, or bf16 copies of them.
+        self.actor_c = ComputeCopy(self.actor, c.precision)
+        self.critic_c = ComputeCopy(self.critic, c.precision)
+        self.target_c = ComputeCopy(self.critic_target, c.precision)
         self._last_loss = torch.zeros(())
         self._last_q = torch.zeros(())
 
@@ -177,14 +181,15 @@ class SACLearner:
 
     def update(self) -> None:
         c = self.config
+        actor_c, critic_c, target_c = self.actor_c, self.critic_c, self.target_c
         obs, action, reward, next_obs, terminated = self.buffer.sample(c.batch_size, self.generator)
         alpha = self.log_alpha.detach().exp()
-        with torch.no_grad(), autocast(c.precision):
+        with torch.no_grad():
             # One actor pass and one target-critic pass serve V(s) and V(s') together.
             states = torch.cat([obs, next_obs]) if self.uses_value else next_obs
-            sampled, log_prob = self.actor.sample(states)
-            q_target = self.critic_target(torch.cat([states, sampled], -1)).float().amin(0).squeeze(-1)
-            soft_value = q_target - alpha * log_prob
+            sampled, log_prob = self.actor.sample(actor_c.cast(states), actor_c.params)
+            q_target = self.critic_target(target_c.cast(torch.cat([states, sampled], -1)), target_c.params)
+            soft_value = q_target.float().amin(0).squeeze(-1) - alpha * log_prob
             if self.uses_value:
                 value, next_value = soft_value.split(c.batch_size)
             else:
@@ -193,22 +198,25 @@ class SACLearner:
                            handler=self.handler, lam=self.lam,
                            bounds=self.bounds() if c.value_bounds else None)
 
-        with autocast(c.precision):
-            q = self.critic(torch.cat([obs, action], -1)).float().squeeze(-1)
+        obs_in = critic_c.cast(obs)
+        q = self.critic(torch.cat([obs_in, critic_c.cast(action)], -1), critic_c.params).float().squeeze(-1)
         critic_loss = 0.5 * (q - target).pow(2).mean(-1).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
+        critic_c.grads_to_master()
         self.critic_opt.step()
+        critic_c.refresh()
 
-        self.critic.requires_grad_(False)
-        with autocast(c.precision):
-            new_action, log_prob = self.actor.sample(obs)
-            q_new = self.critic(torch.cat([obs, new_action], -1)).float().amin(0).squeeze(-1)
-        actor_loss = (alpha * log_prob - q_new).mean()
+        critic_c.requires_grad_(False)
+        new_action, log_prob = self.actor.sample(actor_c.cast(obs), actor_c.params)
+        q_new = self.critic(torch.cat([obs_in, critic_c.cast(new_action)], -1), critic_c.params)
+        actor_loss = (alpha * log_prob - q_new.float().amin(0).squeeze(-1)).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
+        actor_c.grads_to_master()
         self.actor_opt.step()
-        self.critic.requires_grad_(True)
+        actor_c.refresh()
+        critic_c.requires_grad_(True)
 
         alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
@@ -217,6 +225,7 @@ class SACLearner:
 
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._critic_params, c.tau)
+        target_c.refresh()
         self._last_loss = critic_loss.detach() + actor_loss.detach()
         self._last_q = q.detach().mean()
         self.updates += 1
@@ -260,3 +269,5 @@ class SACLearner:
         set_numpy_rng_state(self.rng, state["rng"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
+        for copy in (self.actor_c, self.critic_c, self.target_c):
+            copy.refresh()

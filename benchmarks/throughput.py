@@ -1,0 +1,156 @@
+"""Throughput: tdterm's learners against Stable-Baselines3's, side by side, one core each.
+
+For SAC and PPO on pendulum-mujoco (and on one dm_control task), each learner trains the
+same number of env steps with the same network sizes, batch size, update ratio and
+optimizer, in its own process pinned to one torch thread, alternating A B A B over the
+repeats. Prints env-steps/s of each, the median ratio tdterm/SB3, peak memory, and the
+core-hours the paper presets need at each rate.
+
+Usage: python benchmarks/throughput.py [--repeats 3] [--sac-steps 3000] [--ppo-steps 20480]
+       [--dmc-task walker-walk] [--only sac|ppo] [--json-out FILE]
+Needs the 'bench' extra (stable-baselines3), which tdterm itself never imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+# The shared settings: SB3's SAC/PPO defaults, which tdterm's defaults follow.
+SAC_WARMUP = 1000  # random-action steps before updates (both sides)
+
+
+def child(args) -> None:
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import resource
+
+    import torch
+
+    torch.set_num_threads(1)
+    from tdterm.tasks import make_env
+
+    env = make_env(args.task, "original", truncation="bootstrap")
+    steps = args.steps
+    if args.impl == "sb3":
+        from stable_baselines3 import PPO, SAC
+
+        if args.algo == "sac":
+            model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=max(steps, 1000), batch_size=256,
+                        learning_starts=SAC_WARMUP, train_freq=1, gradient_steps=1, tau=0.005, gamma=0.99,
+                        policy_kwargs={"net_arch": [256, 256]}, device="cpu", seed=0, verbose=0)
+        else:
+            model = PPO("MlpPolicy", env, learning_rate=3e-4, n_steps=2048, batch_size=64, n_epochs=10,
+                        gamma=0.99, gae_lambda=0.95, policy_kwargs={"net_arch": [64, 64]}, device="cpu",
+                        seed=0, verbose=0)
+        start = time.perf_counter()
+        model.learn(total_timesteps=steps)
+        seconds = time.perf_counter() - start
+    else:
+        from tdterm.training import RunConfig, train
+
+        overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
+        if args.precision != "fp32":
+            overrides["precision"] = args.precision
+        config = RunConfig(args.algo, "underest", args.task, "original", 0, episodes=10**9, max_steps=steps,
+                           test_episodes=1, truncation="bootstrap", overrides=overrides)
+        start = time.perf_counter()
+        result = train(config)
+        seconds = result.train_seconds
+        del start
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(json.dumps({"steps_per_s": steps / seconds, "seconds": seconds, "peak_mb": peak}))
+
+
+def measure(impl: str, algo: str, task: str, steps: int, precision: str = "fp32") -> dict:
+    cmd = [sys.executable, __file__, "--child", impl, "--algo", algo, "--task", task, "--steps", str(steps),
+           "--precision", precision]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    if out.returncode != 0:
+        raise RuntimeError(f"{impl} {algo} failed:\n{out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--child", choices=["tdterm", "sb3"])
+    parser.add_argument("--algo", default="sac")
+    parser.add_argument("--task", default="pendulum-mujoco")
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--precision", default="fp32")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sac-steps", type=int, default=4000)
+    parser.add_argument("--ppo-steps", type=int, default=20480)
+    parser.add_argument("--dmc-task", default="walker-walk")
+    parser.add_argument("--only", choices=["sac", "ppo"])
+    parser.add_argument("--json-out", type=Path)
+    args = parser.parse_args()
+    if args.child:
+        args.impl = args.child
+        child(args)
+        return 0
+
+    import platform
+
+    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+               platform.processor())
+    print(f"CPU: {cpu}; one torch thread per process; {args.repeats} repeats, alternating A B A B")
+    cases = []
+    for task in ("pendulum-mujoco", args.dmc_task):
+        if args.only in (None, "sac"):
+            cases.append(("sac", task, args.sac_steps, ["fp32", "bf16"]))
+        if args.only in (None, "ppo"):
+            cases.append(("ppo", task, args.ppo_steps, ["fp32"]))
+    table = []
+    rates: dict[str, dict[str, float]] = {}
+    for algo, task, steps, precisions in cases:
+        runs = {("sb3", "fp32"): []} | {("tdterm", p): [] for p in precisions}
+        for _ in range(args.repeats):
+            for impl, precision in runs:  # A B A B: one of each per repeat, in turn
+                runs[(impl, precision)].append(measure(impl, algo, task, steps, precision))
+        sb3 = statistics.median(r["steps_per_s"] for r in runs[("sb3", "fp32")])
+        for (impl, precision), rs in runs.items():
+            rate = statistics.median(r["steps_per_s"] for r in rs)
+            ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, runs[("sb3", "fp32")])]
+            row = {"algo": algo, "task": task, "impl": impl, "precision": precision, "steps": steps,
+                   "steps_per_s": rate, "ratio_vs_sb3": statistics.median(ratios) if impl != "sb3" else 1.0,
+                   "peak_mb": max(r["peak_mb"] for r in rs), "all": [round(r["steps_per_s"], 1) for r in rs]}
+            table.append(row)
+            if task == "pendulum-mujoco":
+                rates.setdefault(f"{impl}-{precision}", {})[algo] = rate
+            print(f"{algo.upper():4s} {task:16s} {impl:7s} {precision:5s} {rate:9.1f} env-steps/s  "
+                  f"ratio tdterm/SB3 {row['ratio_vs_sb3']:.2f}  peak {row['peak_mb']:.0f} MB  runs {row['all']}",
+                  flush=True)
+        del sb3
+
+    from tdterm.grid import preset
+    from tdterm.tasks import get_task
+
+    print("\nCore-hours for the paper presets (upper bound: every episode at its time limit):")
+    for name in ("paper-table1", "paper-table2"):
+        grid = preset(name)
+        for label, by_algo in rates.items():
+            if not all(a in by_algo for a in grid.algorithms):
+                continue
+            hours = 0.0
+            for algo in grid.algorithms:
+                for task in grid.tasks:
+                    n = len(grid.handlers) * len(grid.signs) * len(grid.seeds)
+                    hours += n * grid.episodes * get_task(task).max_steps / by_algo[algo] / 3600
+            print(f"  {name:13s} at {label:12s} rates: {hours:9.0f} core-hours")
+    if args.json_out:
+        args.json_out.write_text(json.dumps({"cpu": cpu, "rows": table, "rates": rates}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
