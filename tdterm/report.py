@@ -67,11 +67,20 @@ def holm(p_values: list[float]) -> list[float]:
 
 
 def _one_sided_welch(sample: np.ndarray, reference: np.ndarray) -> float:
-    from scipy import stats
+    """p of Welch's t-test, alternative: mean(sample) < mean(reference).
 
-    if np.var(sample) == 0 and np.var(reference) == 0:
+    The same as scipy.stats.ttest_ind(sample, reference, equal_var=False, alternative="less")
+    (the tests check it), computed from scipy.special's Student-t CDF, which imports in a
+    fraction of the time scipy.stats takes, so that `tdterm report` starts fast."""
+    from scipy.special import stdtr
+
+    var_s, var_r = np.var(sample, ddof=1), np.var(reference, ddof=1)
+    if var_s == 0 and var_r == 0:
         return 0.0 if sample.mean() < reference.mean() else 1.0
-    return float(stats.ttest_ind(sample, reference, equal_var=False, alternative="less").pvalue)
+    a, b = var_s / len(sample), var_r / len(reference)
+    t = (sample.mean() - reference.mean()) / math.sqrt(a + b)
+    dof = (a + b) ** 2 / (a ** 2 / (len(sample) - 1) + b ** 2 / (len(reference) - 1))
+    return float(stdtr(dof, t))
 
 
 def summarize(df: pd.DataFrame, alpha: float = 0.05) -> pd.DataFrame:

@@ -18,3 +18,31 @@ SMALL = {
 @pytest.fixture
 def small():
     return SMALL
+
+
+@pytest.fixture(scope="session")
+def smoke_db(tmp_path_factory):
+    """The smoke preset, run once without interruption: the reference for many tests."""
+    from helpers import tdterm
+
+    db = tmp_path_factory.mktemp("smoke") / "smoke.db"
+    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
+    assert "8 runs, 8 new" in proc.stderr
+    return db
+
+
+@pytest.fixture
+def fresh_copy(tmp_path):
+    """A private copy of a database file (its WAL checkpointed), for tests that change it."""
+    import shutil
+    import sqlite3
+
+    def copy(db):
+        con = sqlite3.connect(db)
+        con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        con.close()
+        target = tmp_path / f"copy-{db.name}"
+        shutil.copy(db, target)
+        return target
+
+    return copy

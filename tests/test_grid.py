@@ -11,15 +11,6 @@ from helpers import kill, results, spawn_tdterm, status, tdterm, wait_for, worke
 from tdterm.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
 
 
-@pytest.fixture(scope="module")
-def smoke_db(tmp_path_factory):
-    """The smoke preset, run once without interruption: the reference for the other tests."""
-    db = tmp_path_factory.mktemp("smoke") / "smoke.db"
-    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
-    assert "8 runs, 8 new" in proc.stderr
-    return db
-
-
 def test_smoke_preset_completes_every_run(smoke_db):
     assert status(smoke_db) == {"pending": 0, "running": 0, "done": 8, "failed": 0}
     con = sqlite3.connect(smoke_db)
@@ -39,11 +30,12 @@ def test_smoke_preset_completes_every_run(smoke_db):
     assert con.execute("pragma journal_mode").fetchone()[0] == "wal"
 
 
-def test_running_a_grid_again_runs_nothing_twice(smoke_db, tmp_path):
-    before = results(smoke_db)
-    proc = tdterm("run", "--preset", "smoke", "--db", smoke_db, "--workers", "2", check=True)
+def test_running_a_grid_again_runs_nothing_twice(smoke_db, fresh_copy):
+    db = fresh_copy(smoke_db)
+    before = results(db)
+    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
     assert "8 runs, 0 new" in proc.stderr
-    assert results(smoke_db) == before
+    assert results(db) == before
 
 
 def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp_path):

@@ -99,16 +99,9 @@ def test_published_tables_ship_with_the_package():
     assert cell.iloc[0]["mean"] == 35.6 and bool(cell.iloc[0]["underlined"])
 
 
-@pytest.fixture(scope="module")
-def smoke_report_db(tmp_path_factory):
-    db = tmp_path_factory.mktemp("report") / "smoke.db"
-    tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
-    return db
-
-
 @pytest.mark.parametrize("fmt", ["rich", "markdown", "latex", "csv"])
-def test_each_format_renders_the_smoke_database(smoke_report_db, fmt):
-    proc = tdterm("report", "--db", smoke_report_db, "--table", "1", "--format", fmt, check=True)
+def test_each_format_renders_the_smoke_database(smoke_db, fmt):
+    proc = tdterm("report", "--db", smoke_db, "--table", "1", "--format", fmt, check=True)
     out = proc.stdout
     if fmt == "csv":
         table = pd.read_csv(__import__("io").StringIO(out))
@@ -163,9 +156,9 @@ def _insert(db, medians):
     con.close()
 
 
-def test_plot_writes_a_png_that_opens(smoke_report_db, tmp_path):
+def test_plot_writes_a_png_that_opens(smoke_db, tmp_path):
     out = tmp_path / "curves.png"
-    tdterm("plot", "--db", smoke_report_db, "--out", out, check=True)
+    tdterm("plot", "--db", smoke_db, "--out", out, check=True)
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     width, height = struct.unpack(">II", data[16:24])
@@ -181,8 +174,8 @@ def test_plot_writes_a_png_that_opens(smoke_report_db, tmp_path):
     [(["--table", "3"], "unknown table 3"),
      (["--format", "html"], "unknown format 'html'")],
 )
-def test_report_bad_input(smoke_report_db, args, message):
-    proc = tdterm("report", "--db", smoke_report_db, *args)
+def test_report_bad_input(smoke_db, args, message):
+    proc = tdterm("report", "--db", smoke_db, *args)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
 
 
@@ -197,3 +190,15 @@ def test_report_on_a_file_that_is_not_a_database_and_on_an_empty_one(tmp_path):
     assert proc.returncode == 2 and "holds no runs" in proc.stderr and "Traceback" not in proc.stderr
     proc = tdterm("plot", "--db", empty, "--out", tmp_path / "x.png")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_welch_matches_scipy_stats(seed):
+    from scipy import stats
+
+    from tdterm.report import _one_sided_welch
+
+    rng = np.random.default_rng(seed)
+    a, b = rng.normal(0, 1 + seed, 3 + seed), rng.normal(0.5, 1, 12)
+    expected = stats.ttest_ind(a, b, equal_var=False, alternative="less").pvalue
+    assert _one_sided_welch(a, b) == pytest.approx(expected, rel=1e-9)

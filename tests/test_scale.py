@@ -11,10 +11,8 @@ pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
 
 
 @pytest.fixture(scope="module")
-def local_reference(tmp_path_factory):
-    db = tmp_path_factory.mktemp("ref") / "local.db"
-    tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
-    return results(db)
+def local_reference(smoke_db):
+    return results(smoke_db)
 
 
 def _medians(runs):

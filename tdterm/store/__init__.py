@@ -72,6 +72,15 @@ def _alembic_config(connection):
     return config
 
 
+def known_revisions() -> set[str]:
+    """The revisions of the migrations shipped with this code (read from their files)."""
+    import re
+
+    pattern = re.compile(r"^revision\s*=\s*['\"]([^'\"]+)['\"]", re.M)
+    return {m.group(1) for path in (MIGRATIONS / "versions").glob("*.py")
+            for m in [pattern.search(path.read_text())] if m}
+
+
 def head_revision() -> str:
     from alembic.script import ScriptDirectory
 
@@ -120,25 +129,27 @@ class Store:
 
     # -- schema --------------------------------------------------------------------------
     def current_revision(self) -> Optional[str]:
-        from alembic.runtime.migration import MigrationContext
+        """The schema revision stored in the database (None: no tdterm schema yet).
+
+        Read with a plain query rather than through Alembic, so read-only commands stay quick."""
+        from sqlalchemy import inspect, text
 
         try:
             with self.engine.connect() as conn:
-                return MigrationContext.configure(conn).get_current_revision()
+                if not inspect(conn).has_table("alembic_version"):
+                    return None
+                return conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
         except Exception as exc:
             raise DatabaseError(f"cannot read database {self.display_url!r}: {exc.__class__.__name__}: "
                                 f"{str(exc).splitlines()[0]}") from None
 
     def check_schema(self, *, allow_empty: bool = True) -> Optional[str]:
         """Refuse a schema newer than this code (or, with ``allow_empty=False``, none at all)."""
-        from alembic.script import ScriptDirectory
-
         current = self.current_revision()
-        script = ScriptDirectory.from_config(_alembic_config(None))
-        known = {rev.revision for rev in script.walk_revisions()}
+        known = known_revisions()
         if current is not None and current not in known:
             raise DatabaseError(f"the database schema ({current}) is newer than this tdterm "
-                                f"(head {script.get_current_head()}): upgrade tdterm")
+                                f"(which knows {', '.join(sorted(known))}): upgrade tdterm")
         if current is None and not allow_empty:
             raise DatabaseError(f"{self.display_url!r} holds no tdterm results (run 'tdterm db upgrade' or 'tdterm run')")
         return current

@@ -1,0 +1,46 @@
+"""The read-only commands answer without loading torch or any simulator."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HEAVY = ["torch", "mujoco", "pybullet", "pybullet_envs_gymnasium", "dm_control", "shimmy", "gymnasium",
+         "stable_baselines3", "distributed"]
+
+PROBE = """
+import json, sys
+watch = json.loads(sys.argv[2])
+sys.argv = ["tdterm"] + json.loads(sys.argv[1])
+from tdterm_cli.app import main
+try:
+    main()
+except SystemExit:
+    pass
+heavy = [m for m in watch if m in sys.modules]
+print("HEAVY=" + json.dumps(heavy), file=sys.stderr)
+"""
+
+
+def loaded_heavy_modules(args):
+    proc = subprocess.run([sys.executable, "-c", PROBE, json.dumps(args), json.dumps(HEAVY)],
+                          capture_output=True, text=True, timeout=120)
+    line = [l for l in proc.stderr.splitlines() if l.startswith("HEAVY=")]
+    assert line, proc.stderr
+    return json.loads(line[-1][len("HEAVY="):]), proc
+
+
+@pytest.mark.parametrize("args", [
+    ["--help"],
+    ["status", "--db", "{db}"],
+    ["status", "--db", "{db}", "--json"],
+    ["report", "--db", "{db}", "--table", "1"],
+    ["report", "--db", "{db}", "--format", "markdown", "--paper"],
+    ["export", "--db", "{db}"],
+])
+def test_read_only_commands_import_no_torch_or_simulator(smoke_db, args):
+    args = [a.format(db=smoke_db) for a in args]
+    heavy, proc = loaded_heavy_modules(args)
+    assert heavy == [], f"{args} imported {heavy}"
+    assert "Traceback" not in proc.stderr
