@@ -24,6 +24,12 @@ def status(db):
     return json.loads(tdterm("status", "--db", db, "--json", check=True).stdout)
 
 
+def status_when_ready(db):
+    """Status counts, or None while the database does not exist or has no schema yet."""
+    proc = tdterm("status", "--db", db, "--json")
+    return json.loads(proc.stdout) if proc.returncode == 0 else None
+
+
 def wait_for(predicate, timeout=300, interval=0.2, what="condition"):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

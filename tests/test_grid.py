@@ -7,7 +7,7 @@ import threading
 
 import pytest
 
-from helpers import kill, results, spawn_tdterm, status, tdterm, wait_for, worker_pids
+from helpers import kill, results, spawn_tdterm, status, status_when_ready, tdterm, wait_for, worker_pids
 from tdterm.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
 
 
@@ -42,7 +42,7 @@ def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp
     db = tmp_path / "killed.db"
     driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2",
                           "--checkpoint-every", "2")
-    wait_for(lambda: db.exists() and status(db)["done"] >= 2, what="two runs done")
+    wait_for(lambda: (status_when_ready(db) or {"done": 0})["done"] >= 2, what="two runs done")
     kill(driver.pid)
     driver.wait()
     wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
@@ -93,7 +93,7 @@ def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
 def test_status_while_run_writes_never_sees_a_locked_database(tmp_path):
     db = tmp_path / "busy.db"
     driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2")
-    wait_for(db.exists, what="the database")
+    wait_for(lambda: status_when_ready(db), what="the database and its schema")
     errors, reads = [], 0
     while driver.poll() is None:
         proc = tdterm("status", "--db", db, "--json")
@@ -121,7 +121,7 @@ def test_two_drivers_never_run_the_same_grid_point(tmp_path):
 def test_ctrl_c_sends_running_runs_back_to_pending(tmp_path):
     db = tmp_path / "int.db"
     driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2")
-    wait_for(lambda: db.exists() and status(db)["running"] >= 1, what="a running run")
+    wait_for(lambda: (status_when_ready(db) or {"running": 0})["running"] >= 1, what="a running run")
     driver.send_signal(signal.SIGINT)
     out, err = driver.communicate(timeout=60)
     assert driver.returncode == 130

@@ -5,7 +5,7 @@ import uuid
 
 import pytest
 
-from helpers import kill, results, spawn_tdterm, status, tdterm, wait_for, worker_pids
+from helpers import kill, results, spawn_tdterm, status, status_when_ready, tdterm, wait_for, worker_pids
 
 pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
 
@@ -88,8 +88,7 @@ def test_postgres_migrations(pg_url):
 
 def test_postgres_smoke_grid_resume_and_report(pg_url, local_reference):
     driver = spawn_tdterm("run", "--preset", "smoke", "--db", pg_url, "--workers", "2")
-    wait_for(lambda: tdterm("status", "--db", pg_url, "--json").returncode == 0
-             and status(pg_url)["done"] >= 2, what="two runs done on PostgreSQL")
+    wait_for(lambda: (status_when_ready(pg_url) or {"done": 0})["done"] >= 2, what="two runs done on PostgreSQL")
     kill(driver.pid)
     driver.wait()
     wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
