@@ -163,3 +163,25 @@ def test_bf16_compute_copies_follow_the_fp32_master(small):
             assert master.dtype == torch.float32 and low.dtype == torch.bfloat16
             assert torch.equal(low, master.detach().to(torch.bfloat16))
     assert all(s["exp_avg"].dtype == torch.float32 for s in learner.critic_opt.state.values())
+
+
+@pytest.mark.parametrize("truncation,flag", [("terminal", 1.0), ("bootstrap", 0.0)])
+def test_time_limit_reaches_the_learner_as_set(truncation, flag, small, monkeypatch):
+    """reacher-mujoco ends only at its 50-step limit: a termination for the handler in
+    'terminal' mode (the paper), a bootstrapped truncation in 'bootstrap' mode."""
+    from tdterm.learners.sac import SACLearner
+
+    seen = []
+    original = SACLearner.observe
+
+    def spy(self, obs, action, reward, next_obs, terminated, truncated):
+        seen.append((terminated, truncated))
+        original(self, obs, action, reward, next_obs, terminated, truncated)
+
+    monkeypatch.setattr(SACLearner, "observe", spy)
+    train(RunConfig("sac", "zero", "reacher-mujoco", "negative", 0, 2, test_episodes=1,
+                    truncation=truncation, overrides=small["sac"]))
+    assert len(seen) == 100
+    ends = [i for i, (te, tr) in enumerate(seen) if te or tr]
+    assert ends == [49, 99]
+    assert all(seen[i] == ((True, False) if flag else (False, True)) for i in ends)

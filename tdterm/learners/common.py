@@ -76,6 +76,28 @@ class EnsembleMLP(nn.Module):
         return x
 
 
+class NumpyMLP:
+    """Batch-1 inference of an MLP in NumPy, on views of the module's own parameters.
+
+    Selecting one action costs a few microseconds per layer in NumPy against tens in torch's
+    dispatcher; the views share memory with the fp32 parameters, which the optimizers update
+    in place, so they never need refreshing.
+    """
+
+    def __init__(self, module: nn.Module, activation: str):
+        linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
+        self.layers = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in linears]
+        self.activation = {"relu": lambda x: np.maximum(x, 0.0, out=x), "tanh": lambda x: np.tanh(x, out=x)}[activation]
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        last = len(self.layers) - 1
+        for i, (weight, bias) in enumerate(self.layers):
+            x = weight @ x + bias
+            if i < last:
+                x = self.activation(x)
+        return x
+
+
 class ComputeCopy:
     """The tensors a network computes with: its own fp32 parameters, or bf16 copies of them.
 

@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from ..handlers import td_target
 from .common import (
     PRECISIONS,
+    NumpyMLP,
     RewardRange,
     autocast,
     check_divergence,
@@ -63,29 +64,32 @@ def _orthogonal(module: nn.Sequential, out_gain: float) -> nn.Sequential:
 
 
 class Rollout:
-    """The transitions of one rollout, preallocated."""
+    """The transitions of one rollout, preallocated (NumPy: one item store costs little)."""
+
+    KEYS = ("obs", "next_obs", "action", "log_prob", "reward", "terminated", "done")
 
     def __init__(self, n: int, obs_dim: int, act_dim: int):
         self.n = n
-        self.obs = torch.empty(n, obs_dim)
-        self.next_obs = torch.empty(n, obs_dim)
-        self.action = torch.empty(n, act_dim)
-        self.log_prob = torch.empty(n)
-        self.reward = torch.empty(n)
-        self.terminated = torch.empty(n)
-        self.done = torch.empty(n)  # the episode ended here (terminated or truncated)
+        self.obs = np.empty((n, obs_dim), np.float32)
+        self.next_obs = np.empty((n, obs_dim), np.float32)
+        self.action = np.empty((n, act_dim), np.float32)
+        self.log_prob = np.empty(n, np.float32)
+        self.reward = np.empty(n, np.float32)
+        self.terminated = np.empty(n, np.float32)
+        self.done = np.empty(n, np.float32)  # the episode ended here (terminated or truncated)
         self.size = 0
+
+    def tensors(self) -> dict[str, Tensor]:
+        return {k: torch.from_numpy(getattr(self, k)) for k in self.KEYS}
 
     def state_dict(self) -> dict:
         n = self.size
-        keys = ("obs", "next_obs", "action", "log_prob", "reward", "terminated", "done")
-        return {"size": n, **{k: getattr(self, k)[:n].clone() for k in keys}}
+        return {"size": n, **{k: getattr(self, k)[:n].copy() for k in self.KEYS}}
 
     def load_state_dict(self, state: dict) -> None:
         n = state["size"]
-        for k, v in state.items():
-            if k != "size":
-                getattr(self, k)[:n] = v
+        for k in self.KEYS:
+            getattr(self, k)[:n] = np.asarray(state[k])
         self.size = n
 
 
@@ -106,6 +110,8 @@ class PPOLearner:
         self.value = _orthogonal(mlp([obs_dim, c.hidden, c.hidden, 1], nn.Tanh), 1.0)
         self.log_std = nn.Parameter(torch.full((act_dim,), c.init_log_std))
         self.params = [*self.policy.parameters(), *self.value.parameters(), self.log_std]
+        self._policy_np = NumpyMLP(self.policy, "tanh")
+        self._log_std_np = self.log_std.detach().numpy()
         self.opt = make_adam(self.params, c.lr)
         self.rollout = Rollout(c.n_steps, obs_dim, act_dim)
         self.rewards = RewardRange()
@@ -116,15 +122,15 @@ class PPOLearner:
         self._last_value = 0.0
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        with torch.inference_mode():
-            mean = self.policy(torch.from_numpy(obs).unsqueeze(0))[0]
-            if deterministic:
-                return mean.clamp(-1.0, 1.0).numpy()
-            action = mean + self.log_std.exp() * torch.randn(mean.shape, generator=self.generator)
-            log_prob = self._log_prob(mean, action)
+        mean = self._policy_np(obs)
+        if deterministic:
+            return np.clip(mean, -1.0, 1.0)
+        noise = self.rng.standard_normal(mean.shape).astype(np.float32)
+        action = mean + np.exp(self._log_std_np) * noise
+        log_prob = float((-0.5 * noise * noise - self._log_std_np).sum() - 0.5 * math.log(2 * math.pi) * mean.size)
         self._pending = (action, log_prob)
         # The env sees the clipped action; the rollout keeps the sampled one for the ratio.
-        return action.clamp(-1.0, 1.0).numpy()
+        return np.clip(action, -1.0, 1.0)
 
     def _log_prob(self, mean: Tensor, action: Tensor) -> Tensor:
         return (-0.5 * ((action - mean) / self.log_std.exp()).pow(2) - self.log_std
@@ -135,8 +141,8 @@ class PPOLearner:
         sampled, log_prob = self._pending
         self._pending = None
         r, i = self.rollout, self.rollout.size
-        r.obs[i] = torch.from_numpy(obs)
-        r.next_obs[i] = torch.from_numpy(next_obs)
+        r.obs[i] = obs
+        r.next_obs[i] = next_obs
         r.action[i] = sampled
         r.log_prob[i] = log_prob
         r.reward[i] = reward
@@ -153,18 +159,20 @@ class PPOLearner:
         return self.rewards.bounds(self.config.gamma)
 
     def update(self) -> None:
-        c, r = self.config, self.rollout
+        c = self.config
+        r = self.rollout.tensors()
+        n = self.rollout.n
         bounds = self.bounds() if c.value_bounds else None
         with torch.no_grad(), autocast(c.precision):
-            values = self.value(torch.cat([r.obs, r.next_obs])).float().squeeze(-1)
-        value, next_value = values.split(r.n)
-        target = td_target(r.reward, value, next_value, r.terminated, gamma=c.gamma,
+            values = self.value(torch.cat([r["obs"], r["next_obs"]])).float().squeeze(-1)
+        value, next_value = values.split(n)
+        target = td_target(r["reward"], value, next_value, r["terminated"], gamma=c.gamma,
                            handler=self.handler, lam=self.lam, bounds=bounds)
         delta = (target - value).tolist()
-        not_done = (1.0 - r.done).tolist()
-        advantages = [0.0] * r.n
+        not_done = (1.0 - self.rollout.done).tolist()
+        advantages = [0.0] * n
         running = 0.0
-        for t in range(r.n - 1, -1, -1):
+        for t in range(n - 1, -1, -1):
             running = delta[t] + c.gamma * c.gae_lambda * not_done[t] * running
             advantages[t] = running
         advantage = torch.tensor(advantages)
@@ -174,17 +182,17 @@ class PPOLearner:
 
         loss_sum, batches = 0.0, 0
         for _ in range(c.epochs):
-            order = torch.randperm(r.n, generator=self.generator)
-            for start in range(0, r.n, c.minibatch_size):
+            order = torch.randperm(n, generator=self.generator)
+            for start in range(0, n, c.minibatch_size):
                 idx = order[start:start + c.minibatch_size]
                 adv = advantage[idx]
                 if c.normalize_advantage and len(idx) > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                 with autocast(c.precision):
-                    mean = self.policy(r.obs[idx]).float()
-                    v = self.value(r.obs[idx]).float().squeeze(-1)
-                log_prob = self._log_prob(mean, r.action[idx])
-                ratio = (log_prob - r.log_prob[idx]).exp()
+                    mean = self.policy(r["obs"][idx]).float()
+                    v = self.value(r["obs"][idx]).float().squeeze(-1)
+                log_prob = self._log_prob(mean, r["action"][idx])
+                ratio = (log_prob - r["log_prob"][idx]).exp()
                 policy_loss = -torch.min(ratio * adv,
                                          ratio.clamp(1 - c.clip_range, 1 + c.clip_range) * adv).mean()
                 value_loss = (returns[idx] - v).pow(2).mean()

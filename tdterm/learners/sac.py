@@ -22,6 +22,7 @@ from ..handlers import get_handler, td_target
 from .common import (
     MLP,
     PRECISIONS,
+    NumpyMLP,
     ComputeCopy,
     EnsembleMLP,
     RewardRange,
@@ -149,6 +150,7 @@ class SACLearner:
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.critic_target.parameters())
         # What the updates compute with: the fp32 parameters, or bf16 copies of them.
+        self._actor_np = NumpyMLP(self.actor.body, "relu")
         self.actor_c = ComputeCopy(self.actor, c.precision)
         self.critic_c = ComputeCopy(self.critic, c.precision)
         self.target_c = ComputeCopy(self.critic_target, c.precision)
@@ -159,13 +161,11 @@ class SACLearner:
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         if not deterministic and self.env_steps < self.config.learning_starts:
             return self.rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
-        with torch.inference_mode():
-            mean, log_std = self.actor(torch.from_numpy(obs).unsqueeze(0))
-            if deterministic:
-                action = torch.tanh(mean)
-            else:
-                action = torch.tanh(mean + log_std.exp() * torch.randn_like(mean))
-        return action[0].numpy()
+        mean, log_std = np.split(self._actor_np(obs), 2)
+        if deterministic:
+            return np.tanh(mean)
+        std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
+        return np.tanh(mean + std * self.rng.standard_normal(self.act_dim).astype(np.float32))
 
     def observe(self, obs, action, reward, next_obs, terminated, truncated) -> None:
         self.buffer.add(obs, action, reward, next_obs, terminated)
