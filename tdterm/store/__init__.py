@@ -49,14 +49,17 @@ def _sqlite_path(url: str) -> Optional[Path]:
     return Path(u.database)
 
 
-def _on_connect_sqlite(dbapi_connection, _record) -> None:
+def _on_connect_sqlite(dbapi_connection, _record, *, writer: bool) -> None:
     # tdterm issues BEGIN itself (below), so that writers can take the write lock up front.
     dbapi_connection.isolation_level = None
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA busy_timeout = 30000")
-    cursor.execute("PRAGMA journal_mode = WAL")
-    cursor.execute("PRAGMA synchronous = FULL")
     cursor.execute("PRAGMA foreign_keys = ON")
+    if writer:
+        # WAL persists in the file; readers leave the file's journal mode as they find it,
+        # so a read-only command never changes a database (experiments.db.example included).
+        cursor.execute("PRAGMA journal_mode = WAL")
+        cursor.execute("PRAGMA synchronous = FULL")
     cursor.close()
 
 
@@ -124,7 +127,9 @@ class Store:
             raise DatabaseError(f"cannot open database {db!r}: {exc}") from None
         if self.is_sqlite:
             for engine, begin in ((self.engine, "BEGIN"), (self.write_engine, "BEGIN IMMEDIATE")):
-                event.listen(engine, "connect", _on_connect_sqlite)
+                writer = engine is self.write_engine
+                event.listen(engine, "connect",
+                             lambda c, r, writer=writer: _on_connect_sqlite(c, r, writer=writer))
                 event.listen(engine, "begin", lambda conn, begin=begin: conn.exec_driver_sql(begin))
 
     # -- schema --------------------------------------------------------------------------
