@@ -146,12 +146,12 @@ def autocast(precision: str):
     return contextlib.nullcontext()
 
 
-def make_adam(params, lr: float) -> torch.optim.Optimizer:
+def make_adam(params, lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:
     # One fused kernel per step instead of several ops per parameter tensor.
     try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
+        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
     except (RuntimeError, TypeError):  # pragma: no cover - older torch without CPU fusion
-        return torch.optim.Adam(params, lr=lr, foreach=True)
+        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
 
 
 class RewardRange:

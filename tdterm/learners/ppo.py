@@ -44,6 +44,7 @@ class PPOConfig:
     epochs: int = 10  # passes over each rollout
     minibatch_size: int = 64  # transitions per gradient step
     lr: float = 3e-4  # Adam step size
+    adam_eps: float = 1e-5  # Adam's epsilon (Stable-Baselines3's PPO value)
     clip_range: float = 0.2  # PPO's ratio clip
     ent_coef: float = 0.0  # entropy bonus weight
     vf_coef: float = 0.5  # value loss weight
@@ -112,7 +113,7 @@ class PPOLearner:
         self.params = [*self.policy.parameters(), *self.value.parameters(), self.log_std]
         self._policy_np = NumpyMLP(self.policy, "tanh")
         self._log_std_np = self.log_std.detach().numpy()
-        self.opt = make_adam(self.params, c.lr)
+        self.opt = make_adam(self.params, c.lr, c.adam_eps)
         self.rollout = Rollout(c.n_steps, obs_dim, act_dim)
         self.rewards = RewardRange()
         self.env_steps = 0
