@@ -175,11 +175,13 @@ PRESETS: dict[str, dict] = {
         "episodes": 2000, "test_episodes": 100, "truncation": "terminal",
     },
     # The paper's headline on a laptop: PPO on pendulum-mujoco, every handler, both signs,
-    # 200k env steps a run (the budget measured to separate zero from underest).
+    # 200k env steps a run (the budget measured to separate zero from underest). The step
+    # budget binds, not the episodes: 2000 episodes of an agent that falls at once are only
+    # ~10k steps, too few for a standard PPO to learn anything.
     "quick": {
         "name": "quick", "algorithms": ["ppo"], "handlers": ALL_HANDLERS,
         "tasks": ["pendulum-mujoco"], "signs": ["positive", "negative"], "seeds": [0, 1, 2],
-        "episodes": 2000, "max_steps": 200_000, "test_episodes": 100, "truncation": "terminal",
+        "episodes": 100_000, "max_steps": 200_000, "test_episodes": 100, "truncation": "terminal",
     },
     # Every code path in seconds: both learners, two handlers, small networks.
     "smoke": {

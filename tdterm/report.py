@@ -183,6 +183,8 @@ def table_cells(runs: pd.DataFrame, table: int, *, alpha: float = 0.05, paper: b
                         cell.paper_underline = bool(p["underlined"])
                 cells[(algorithm, handler, j)] = cell
     budget = {
+        "trained_episodes": float(done["episodes"].median()) if len(done) and "episodes" in done else None,
+        "trained_steps": float(done["env_steps"].median()) if len(done) and "env_steps" in done else None,
         "episodes": sorted({int(x) for x in runs["episodes_budget"].dropna()}),
         "max_steps": sorted({int(x) for x in runs["max_steps"].dropna()}),
         "test_episodes": sorted({int(x) for x in runs["test_episodes"].dropna()}),
@@ -199,9 +201,13 @@ def budget_line(table: int, budget: dict, alpha: float) -> str:
     def join(values):
         return "/".join(str(v) for v in values) if values else "—"
 
-    steps = f", at most {join(budget['max_steps'])} env steps" if budget["max_steps"] else ""
-    return (f"Table {table}: mean (SD) over seeds of each run's test median; trained {join(budget['episodes'])} "
-            f"episodes{steps}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
+    steps = f" or {join(budget['max_steps'])} env steps, whichever came first" if budget["max_steps"] else ""
+    trained = ""
+    if budget.get("trained_steps") is not None:
+        trained = (f" (median run: {budget['trained_episodes']:.0f} episodes, "
+                   f"{budget['trained_steps']:.0f} env steps)")
+    return (f"Table {table}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
+            f"episodes{steps}{trained}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
             f"(the paper: 2000 episodes, 12 seeds, 100 test episodes).")
 
 
