@@ -100,7 +100,9 @@ class RunResult:
 
 def code_version() -> str:
     """The package version and, where the source is a git checkout, its commit (``.dirty``
-    when tracked files differ from it), so that every stored result names its code."""
+    when tracked code -- the packages, migrations, pyproject.toml -- differs from it), so that
+    every stored result names its code. Data files (a results database in the tree) do not
+    count."""
     import subprocess
 
     root = Path(__file__).resolve().parent.parent
@@ -109,7 +111,8 @@ def code_version() -> str:
     try:
         commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
                                 capture_output=True, text=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
+                                "tdterm", "tdterm_cli", "migrations", "pyproject.toml"],
                                capture_output=True, text=True, timeout=5).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return __version__
