@@ -32,7 +32,10 @@ def plot_learning_curves(runs: pd.DataFrame, out: Path, *, table: int = 1, smoot
     algorithms = [a for a in ("ppo", "sac") if a in set(runs["algorithm"])]
     if not algorithms:
         raise LookupError(f"the database holds no learning curves for Table {table}")
-    fig, axes = plt.subplots(len(algorithms), len(columns), figsize=(3.2 * len(columns), 2.8 * len(algorithms)),
+    # Columns nothing ran in are left out (all of them shown when none has runs).
+    present = [c for c in columns if ((runs.task == c.task) & (runs.reward_sign == c.sign)).any()]
+    columns = present or columns
+    fig, axes = plt.subplots(len(algorithms), len(columns), figsize=(4.2 * len(columns), 3.2 * len(algorithms)),
                              squeeze=False)
     colors = {"zero": "tab:red", "ignore": "tab:blue", "underest": "tab:green"}
     for i, algorithm in enumerate(algorithms):
