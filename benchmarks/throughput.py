@@ -139,6 +139,8 @@ def main() -> int:
     for name in ("paper-table1", "paper-table2"):
         grid = preset(name)
         for label, by_algo in rates.items():
+            # A precision measured for one algorithm only (bf16: SAC) borrows the other's fp32 rate.
+            by_algo = {**rates.get(label.split("-")[0] + "-fp32", {}), **by_algo}
             if not all(a in by_algo for a in grid.algorithms):
                 continue
             hours = 0.0

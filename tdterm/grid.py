@@ -117,8 +117,9 @@ class GridSpec:
         return total / 3600.0
 
 
-# Env steps per second of one run on one core (benchmarks/throughput.py measures them).
-RATES = {"sac": 120.0, "ppo": 2500.0}
+# Env steps per second of one run on one core, as benchmarks/throughput.py measured them on
+# pendulum-mujoco (fp32, 2-core Xeon with AMX; see the README).
+RATES = {"sac": 119.0, "ppo": 3770.0}
 
 
 def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
