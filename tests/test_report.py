@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from helpers import tdterm
-from tdterm.report import holm, load_published, render, summarize
+from tdterm.report import holm, load_published, summarize
 
 
 def frame(cells):
@@ -121,7 +121,6 @@ def test_each_format_renders_the_smoke_database(smoke_db, fmt):
 
 def test_underline_markup_in_markdown_and_latex(tmp_path):
     """A database with a clear loser: markdown and LaTeX carry their underline markup."""
-    from tdterm.store import Store
 
     db = tmp_path / "u.db"
     tdterm("db", "upgrade", "--db", db, check=True)
