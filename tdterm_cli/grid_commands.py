@@ -77,6 +77,9 @@ def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[
     with GridReporter(store) as reporter:
         summary = drive(store, ex, workers=workers, max_attempts=max_attempts,
                         stale_after=stale_after, reporter=reporter)
+    if summary.recovered:
+        typer.echo(f"{len(summary.recovered)} interrupted runs (driver gone or heartbeat stale) went back "
+                   "to pending and ran again", err=True)
     counts = store.counts()
     typer.echo(f"grid: {counts['done']} done, {counts['running']} running, {counts['pending']} pending, "
                f"{counts['failed']} failed", err=True)
@@ -172,9 +175,8 @@ def resume(
     """Continue the grid stored in the database after a crash; done runs are never run again."""
     workers = _check_launch_options(workers, max_attempts, checkpoint_every)
     store = _open_store(db, must_exist=True, allow_empty=False)
-    recovered = store.recover_stale(stale_after=stale_after)
     retried = store.retry_failed(max_attempts=max_attempts)
-    typer.echo(f"resume: {len(recovered)} interrupted runs and {retried} failed runs back to pending", err=True)
+    typer.echo(f"resume: {retried} failed runs back to pending", err=True)
     _launch(store, workers=workers, max_attempts=max_attempts, checkpoint_dir=checkpoint_dir,
             checkpoint_every=checkpoint_every, executor=executor, scheduler=scheduler,
             local_cluster=local_cluster, stale_after=stale_after)

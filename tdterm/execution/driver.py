@@ -34,6 +34,7 @@ class DriveSummary:
     failed: int = 0
     retried: int = 0
     interrupted: bool = False
+    recovered: list[int] = field(default_factory=list)  # stale running rows sent back to pending
     released: list[int] = field(default_factory=list)
 
 
@@ -56,7 +57,7 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     last_beat = 0.0
     try:
-        store.recover_stale(stale_after=stale_after)
+        summary.recovered = store.recover_stale(stale_after=stale_after)
         reporter.counts(store.counts())
         while not stop["flag"]:
             while len(running) < workers and not stop["flag"] \

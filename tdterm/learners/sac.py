@@ -147,8 +147,6 @@ class SACLearner:
         self.rewards = RewardRange()
         self.env_steps = 0
         self.updates = 0
-        self._critic_params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
         # What the updates compute with: the fp32 parameters, or bf16 copies of them.
         self._actor_np = NumpyMLP(self.actor.body, "relu")
         self.actor_c = ComputeCopy(self.actor, c.precision)
@@ -224,7 +222,7 @@ class SACLearner:
         self.alpha_opt.step()
 
         with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, self._critic_params, c.tau)
+            torch._foreach_lerp_(target_c.master, critic_c.master, c.tau)
         target_c.refresh()
         self._last_loss = critic_loss.detach() + actor_loss.detach()
         self._last_q = q.detach().mean()

@@ -288,9 +288,9 @@ class Store:
                 dead = run.host == host and run.pid is not None and not _pid_alive(run.pid)
                 stale = run.heartbeat_at is None or run.heartbeat_at < cutoff
                 if dead or stale:
-                    run.status, run.pid = "pending", None
                     run.error_tail = ("driver gone" if dead else "heartbeat stale") + \
                         f" (host {run.host}, pid {run.pid}); back to pending"
+                    run.status, run.pid = "pending", None
                     recovered.append(run.id)
         return recovered
 
