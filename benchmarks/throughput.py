@@ -6,8 +6,11 @@ optimizer, in its own process pinned to one torch thread, alternating A B A B ov
 repeats. Prints env-steps/s of each, the median ratio tdterm/SB3, peak memory, and the
 core-hours the paper presets need at each rate.
 
+SAC runs one seed per process and, stacked, ``--seed-batch`` seeds per process (the rate
+is then per seed: each seed's env steps over the process's wall time).
+
 Usage: python benchmarks/throughput.py [--repeats 3] [--sac-steps 3000] [--ppo-steps 20480]
-       [--dmc-task walker-walk] [--only sac|ppo] [--json-out FILE]
+       [--seed-batch 4] [--dmc-task walker-walk] [--only sac|ppo] [--json-out FILE]
 Needs the 'bench' extra (stable-baselines3), which tdterm itself never imports.
 """
 
@@ -55,24 +58,24 @@ def child(args) -> None:
         model.learn(total_timesteps=steps)
         seconds = time.perf_counter() - start
     else:
-        from tdterm.training import RunConfig, train
+        from tdterm.training import RunConfig, train_group
 
         overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
         if args.precision != "fp32":
             overrides["precision"] = args.precision
-        config = RunConfig(args.algo, "underest", args.task, "original", 0, episodes=10**9, max_steps=steps,
-                           test_episodes=1, truncation="bootstrap", overrides=overrides)
-        start = time.perf_counter()
-        result = train(config)
-        seconds = result.train_seconds
-        del start
+        configs = [RunConfig(args.algo, "underest", args.task, "original", seed, episodes=10**9,
+                             max_steps=steps, test_episodes=1, truncation="bootstrap", overrides=overrides)
+                   for seed in range(args.seed_batch)]
+        results = train_group(configs)
+        # Per seed: each seed's steps over the wall time the group trained for.
+        seconds = max(r.train_seconds for r in results)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({"steps_per_s": steps / seconds, "seconds": seconds, "peak_mb": peak}))
 
 
-def measure(impl: str, algo: str, task: str, steps: int, precision: str = "fp32") -> dict:
+def measure(impl: str, algo: str, task: str, steps: int, precision: str = "fp32", seed_batch: int = 1) -> dict:
     cmd = [sys.executable, __file__, "--child", impl, "--algo", algo, "--task", task, "--steps", str(steps),
-           "--precision", precision]
+           "--precision", precision, "--seed-batch", str(seed_batch)]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     if out.returncode != 0:
@@ -87,6 +90,8 @@ def main() -> int:
     parser.add_argument("--task", default="pendulum-mujoco")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--precision", default="fp32")
+    parser.add_argument("--seed-batch", type=int, default=4,
+                        help="seeds trained together in one process (SAC's stacked variant)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sac-steps", type=int, default=4000)
     parser.add_argument("--ppo-steps", type=int, default=20480)
@@ -105,32 +110,35 @@ def main() -> int:
                platform.processor())
     print(f"CPU: {cpu}; one torch thread per process; {args.repeats} repeats, alternating A B A B")
     cases = []
+    sac_variants = [("fp32", 1), ("bf16", 1), ("fp32", args.seed_batch), ("bf16", args.seed_batch)]
+    sac_variants = list(dict.fromkeys(sac_variants))
     for task in ("pendulum-mujoco", args.dmc_task):
         if args.only in (None, "sac"):
-            cases.append(("sac", task, args.sac_steps, ["fp32", "bf16"]))
+            cases.append(("sac", task, args.sac_steps, sac_variants))
         if args.only in (None, "ppo"):
-            cases.append(("ppo", task, args.ppo_steps, ["fp32"]))
+            cases.append(("ppo", task, args.ppo_steps, [("fp32", 1)]))
     table = []
     rates: dict[str, dict[str, float]] = {}
-    for algo, task, steps, precisions in cases:
-        runs = {("sb3", "fp32"): []} | {("tdterm", p): [] for p in precisions}
+    for algo, task, steps, variants in cases:
+        runs = {("sb3", "fp32", 1): []} | {("tdterm", p, k): [] for p, k in variants}
         for _ in range(args.repeats):
-            for impl, precision in runs:  # A B A B: one of each per repeat, in turn
-                runs[(impl, precision)].append(measure(impl, algo, task, steps, precision))
-        sb3 = statistics.median(r["steps_per_s"] for r in runs[("sb3", "fp32")])
-        for (impl, precision), rs in runs.items():
+            for impl, precision, k in runs:  # A B A B: one of each per repeat, in turn
+                runs[(impl, precision, k)].append(measure(impl, algo, task, steps, precision, k))
+        for (impl, precision, k), rs in runs.items():
             rate = statistics.median(r["steps_per_s"] for r in rs)
-            ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, runs[("sb3", "fp32")])]
-            row = {"algo": algo, "task": task, "impl": impl, "precision": precision, "steps": steps,
-                   "steps_per_s": rate, "ratio_vs_sb3": statistics.median(ratios) if impl != "sb3" else 1.0,
+            ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, runs[("sb3", "fp32", 1)])]
+            row = {"algo": algo, "task": task, "impl": impl, "precision": precision, "seed_batch": k,
+                   "steps": steps, "steps_per_s": rate,
+                   "ratio_vs_sb3": statistics.median(ratios) if impl != "sb3" else 1.0,
                    "peak_mb": max(r["peak_mb"] for r in rs), "all": [round(r["steps_per_s"], 1) for r in rs]}
             table.append(row)
+            label = f"{impl}-{precision}-x{k}"
             if task == "pendulum-mujoco":
-                rates.setdefault(f"{impl}-{precision}", {})[algo] = rate
-            print(f"{algo.upper():4s} {task:16s} {impl:7s} {precision:5s} {rate:9.1f} env-steps/s  "
-                  f"ratio tdterm/SB3 {row['ratio_vs_sb3']:.2f}  peak {row['peak_mb']:.0f} MB  runs {row['all']}",
-                  flush=True)
-        del sb3
+                rates.setdefault(label, {})[algo] = rate
+            seeds = f"{k} seed{'s' if k > 1 else ''}/process"
+            print(f"{algo.upper():4s} {task:16s} {impl:7s} {precision:5s} {seeds:16s} {rate:8.1f} env-steps/s per seed  "
+                  f"ratio tdterm/SB3 {row['ratio_vs_sb3']:.2f}  peak {row['peak_mb']:.0f} MB/process  "
+                  f"runs {row['all']}", flush=True)
 
     from tdterm.grid import preset
     from tdterm.tasks import get_task
@@ -139,8 +147,9 @@ def main() -> int:
     for name in ("paper-table1", "paper-table2"):
         grid = preset(name)
         for label, by_algo in rates.items():
-            # A precision measured for one algorithm only (bf16: SAC) borrows the other's fp32 rate.
-            by_algo = {**rates.get(label.split("-")[0] + "-fp32", {}), **by_algo}
+            # A variant measured for one algorithm only (SAC's bf16 and batches) borrows the
+            # other algorithm's one-seed fp32 rate.
+            by_algo = {**rates.get(label.split("-")[0] + "-fp32-x1", {}), **by_algo}
             if not all(a in by_algo for a in grid.algorithms):
                 continue
             hours = 0.0
@@ -148,7 +157,7 @@ def main() -> int:
                 for task in grid.tasks:
                     n = len(grid.handlers) * len(grid.signs) * len(grid.seeds)
                     hours += n * grid.episodes * get_task(task).max_steps / by_algo[algo] / 3600
-            print(f"  {name:13s} at {label:12s} rates: {hours:9.0f} core-hours")
+            print(f"  {name:13s} at {label:16s} rates: {hours:9.0f} core-hours")
     if args.json_out:
         args.json_out.write_text(json.dumps({"cpu": cpu, "rows": table, "rates": rates}, indent=1))
     return 0

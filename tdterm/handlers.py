@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple
+from typing import Callable, Optional, Tuple, Union
 
 import torch
 from torch import Tensor
@@ -125,13 +125,14 @@ def td_target(
     gamma: float,
     handler: str,
     lam: float = 0.5,
-    bounds: Optional[Tuple[float, float]] = None,
+    bounds: Optional[Tuple[Union[float, Tensor], Union[float, Tensor]]] = None,
 ) -> Tensor:
     """TD targets y for a batch of transitions (all tensors of one shape).
 
     ``terminated`` marks transitions whose next state is terminal; there the handler's
     rule applies, elsewhere y = r + gamma V(s'). With ``bounds=(lo, hi)`` V(s) and V(s') are
-    clamped into [lo, hi] before the rule and y after it, for every transition; with
+    clamped into [lo, hi] before the rule and y after it, for every transition (lo and hi
+may be tensors that broadcast against the batch: one range per seed); with
     ``bounds=None`` the paper's formula stands as written. The result carries no gradient.
     """
     rule = get_handler(handler).rule
@@ -141,7 +142,7 @@ def td_target(
         reward, value, next_value = reward.detach(), value.detach(), next_value.detach()
         if bounds is not None:
             lo, hi = bounds
-            if lo > hi:
+            if bool(torch.as_tensor(lo > hi).any()):
                 raise ValueError(f"bounds must satisfy lo <= hi, got {bounds}")
             value = value.clamp(lo, hi)
             next_value = next_value.clamp(lo, hi)

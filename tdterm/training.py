@@ -17,7 +17,7 @@ import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from . import __version__
 from .handlers import get_handler
 from .tasks import TRUNCATION_MODES, get_task, reward_offset
 
-__all__ = ["RunConfig", "RunResult", "code_version", "train"]
+__all__ = ["RunConfig", "RunResult", "check_group", "code_version", "train", "train_group"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,7 @@ class RunResult:
     diverged_episode: Optional[int] = None
     diverged_reason: Optional[str] = None
     resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
+    seed_group: Optional[list[int]] = None  # the seeds trained with it in one process, if any
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -134,6 +135,7 @@ def _test_seed(seed: int, index: int) -> int:
 
 
 ProgressFn = Callable[[int, int, float], None]  # (episodes done, env steps, last return)
+GroupProgressFn = Callable[[int, int, int, float], None]  # (member, episodes, env steps, return)
 
 
 def train(
@@ -145,87 +147,264 @@ def train(
 ) -> RunResult:
     """Train and test one run. With ``checkpoint_path``, state is saved every
     ``checkpoint_every`` episodes and a run finding a checkpoint there continues from it."""
+    member_progress = None if progress is None else (lambda m, e, s, r: progress(e, s, r))
+    return train_group([config], progress=member_progress,
+                       checkpoint_paths=None if checkpoint_path is None else [checkpoint_path],
+                       checkpoint_every=checkpoint_every)[0]
+
+
+def check_group(configs: Sequence[RunConfig]) -> None:
+    """Runs trained together must be seeds of one grid cell: equal but for the seed."""
+    if not configs:
+        raise ValueError("a group needs at least one run")
+    first = {k: v for k, v in configs[0].to_dict().items() if k != "seed"}
+    for config in configs[1:]:
+        other = {k: v for k, v in config.to_dict().items() if k != "seed"}
+        if other != first:
+            differ = sorted(k for k in first if first[k] != other.get(k))
+            raise ValueError(f"runs trained together may differ only in their seed; these differ in {', '.join(differ)}")
+    seeds = [c.seed for c in configs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"a group lists a seed twice: {seeds}")
+
+
+class _Separate:
+    """Lone learners side by side behind the members interface of the stacked SAC (PPO has
+    no stacked version: its seeds in one process simply take turns)."""
+
+    def __init__(self, learners: list, act_dim: int):
+        self.learners = learners
+        self.n = len(learners)
+        self.act_dim = act_dim
+
+    def act(self, obs: np.ndarray, active: np.ndarray) -> np.ndarray:
+        actions = np.zeros((self.n, self.act_dim), np.float32)
+        for m in map(int, np.flatnonzero(active)):
+            actions[m] = self.learners[m].act(obs[m])
+        return actions
+
+    def act_member(self, m: int, obs: np.ndarray) -> np.ndarray:
+        return self.learners[m].act(obs, deterministic=True)
+
+    def observe(self, obs, action, reward, next_obs, terminated, truncated, active) -> None:
+        for m in map(int, np.flatnonzero(active)):
+            self.learners[m].observe(obs[m], action[m], float(reward[m]), next_obs[m], bool(terminated[m]),
+                                     bool(truncated[m]))
+
+    def retire(self, m: int) -> None:
+        pass
+
+    def check_divergence(self, m: int) -> None:
+        self.learners[m].check_divergence()
+
+    def member_state(self, m: int) -> dict:
+        return self.learners[m].state_dict()
+
+    def load_member(self, m: int, state: dict) -> None:
+        self.learners[m].load_state_dict(state)
+
+
+_MALLOC_TUNED = False
+
+
+def tune_malloc() -> None:
+    """Keep freed memory in the process instead of returning it to the kernel (glibc).
+
+    An update allocates and frees activation tensors of a few MB each; above glibc's default
+    mmap threshold each one is a fresh mmap whose pages fault in again on first touch.
+    Measured on one SAC update: 15% of its time. A no-op where glibc is absent."""
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return
+    _MALLOC_TUNED = True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: glibc's largest (32 MiB on 64-bit)
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+        libc.mallopt(-2, 64 << 20)  # M_TOP_PAD
+    except (OSError, AttributeError):
+        pass
+
+
+def _make_members(configs: Sequence[RunConfig], obs_dim: int, act_dim: int, capacity_hint: int):
+    from .learners import make_learner
+
+    c = configs[0]
+    if c.algorithm == "sac":
+        return make_learner("sac", obs_dim, act_dim, handler=c.handler, lam=c.lam,
+                            seed=[x.seed for x in configs], overrides=c.overrides,
+                            capacity_hint=capacity_hint)
+    return _Separate([make_learner(c.algorithm, obs_dim, act_dim, handler=c.handler, lam=c.lam,
+                                   seed=x.seed, overrides=c.overrides, capacity_hint=capacity_hint)
+                      for x in configs], act_dim)
+
+
+class _Member:
+    """One seed's bookkeeping in the lockstep loop."""
+
+    def __init__(self, config: RunConfig, env):
+        self.config, self.env = config, env
+        self.curve: list[float] = []
+        self.env_steps, self.train_seconds, self.start_episode = 0, 0.0, 0
+        self.obs = None
+        self.episode_return = 0.0
+        self.diverged: Optional[tuple[int, str]] = None
+        self.done = False
+
+    def budget_left(self) -> bool:
+        return self.config.max_steps is None or self.env_steps < self.config.max_steps
+
+    def reset(self) -> None:
+        self.obs, _ = self.env.reset(seed=_episode_seed(self.config.seed, len(self.curve)))
+        self.episode_return = 0.0
+
+
+def train_group(
+    configs: Sequence[RunConfig],
+    *,
+    progress: Optional[GroupProgressFn] = None,
+    checkpoint_paths: Optional[Sequence[Optional[Path]]] = None,
+    checkpoint_every: int = 0,
+    on_result: Optional[Callable[[int, "RunResult"], None]] = None,
+) -> list[RunResult]:
+    """Train and test several seeds of one grid cell in one process, in lockstep.
+
+    Every member steps its own environment once per iteration and one batched update then
+    serves all of them (SAC; PPO's seeds take turns). Each member is checkpointed on its own,
+    at its own episode boundaries, to its own path, and continues from there: any subset of
+    seeds can be resumed together. A member that reaches its budget is tested at once and
+    handed to ``on_result`` while the others go on.
+    """
     import torch
 
-    from .learners import Diverged, make_learner
+    from .learners import Diverged
     from .tasks import make_env
 
-    config.validate()
+    check_group(configs)
+    for config in configs:
+        config.validate()
+    tune_malloc()
     torch.set_num_threads(1)
-    torch.manual_seed(config.seed)
-    spec = get_task(config.task)
-    env = make_env(config.task, config.sign, truncation=config.truncation)
-    obs_dim = int(np.prod(env.observation_space.shape))
-    act_dim = int(np.prod(env.action_space.shape))
-    capacity_hint = config.max_steps or config.episodes * spec.max_steps
-    learner = make_learner(config.algorithm, obs_dim, act_dim, handler=config.handler,
-                           lam=config.lam, seed=config.seed, overrides=config.overrides,
-                           capacity_hint=capacity_hint)
+    torch.manual_seed(configs[0].seed)
+    n = len(configs)
+    paths = list(checkpoint_paths) if checkpoint_paths is not None else [None] * n
+    if len(paths) != n:
+        raise ValueError(f"{n} runs but {len(paths)} checkpoint paths")
+    c0 = configs[0]
+    spec = get_task(c0.task)
+    members = [_Member(config, make_env(config.task, config.sign, truncation=config.truncation))
+               for config in configs]
+    space = members[0].env
+    obs_dim = int(np.prod(space.observation_space.shape))
+    act_dim = int(np.prod(space.action_space.shape))
+    capacity_hint = c0.max_steps or c0.episodes * spec.max_steps
+    learner = _make_members(configs, obs_dim, act_dim, capacity_hint)
 
-    curve: list[float] = []
-    env_steps, train_seconds, start_episode = 0, 0.0, 0
-    if checkpoint_path is not None and Path(checkpoint_path).exists():
-        state = torch.load(checkpoint_path, weights_only=False)
-        if state["config"] != config.to_dict():
-            raise ValueError(f"checkpoint {checkpoint_path} belongs to another run")
-        learner.load_state_dict(state["learner"])
-        curve = list(state["curve"])
-        env_steps, train_seconds = state["env_steps"], state["train_seconds"]
-        start_episode = len(curve)
+    for m, (member, path) in enumerate(zip(members, paths)):
+        if path is not None and Path(path).exists():
+            state = torch.load(path, weights_only=False)
+            if state["config"] != member.config.to_dict():
+                raise ValueError(f"checkpoint {path} belongs to another run")
+            learner.load_member(m, state["learner"])
+            member.curve = list(state["curve"])
+            member.env_steps, member.train_seconds = state["env_steps"], state["train_seconds"]
+            member.start_episode = len(member.curve)
 
-    diverged: Optional[tuple[int, str]] = None
-    budget_left = lambda: config.max_steps is None or env_steps < config.max_steps  # noqa: E731
-    episode = start_episode
-    started = time.perf_counter()
-    while episode < config.episodes and budget_left():
-        obs, _ = env.reset(seed=_episode_seed(config.seed, episode))
-        episode_return = 0.0
-        while True:
-            action = learner.act(obs)
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            learner.observe(obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
-            episode_return += info["original_reward"]
-            env_steps += 1
-            obs = next_obs
-            if terminated or truncated or not budget_left():
-                break
-        episode += 1
-        curve.append(episode_return)
-        try:
-            learner.check_divergence()
-        except Diverged as exc:
-            diverged = (episode, str(exc))
-            break
-        if progress is not None:
-            progress(episode, env_steps, episode_return)
-        if checkpoint_path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0 \
-                and episode < config.episodes and budget_left():
-            _save_checkpoint(checkpoint_path, {
-                "config": config.to_dict(), "learner": learner.state_dict(), "curve": curve,
-                "env_steps": env_steps,
-                "train_seconds": train_seconds + time.perf_counter() - started,
-            })
-    train_seconds += time.perf_counter() - started
-    env.close()
+    results: list[Optional[RunResult]] = [None] * n
+    active = np.ones(n, bool)
 
+    def finish(m: int) -> None:
+        member = members[m]
+        member.done = True
+        active[m] = False
+        if hasattr(learner, "retire"):
+            learner.retire(m)
+        member.env.close()
+        results[m] = _result(member, lambda o: learner.act_member(m, o), [c.seed for c in configs])
+        if on_result is not None:
+            on_result(m, results[m])
+
+    for m, member in enumerate(members):
+        if len(member.curve) >= member.config.episodes or not member.budget_left():
+            finish(m)
+        else:
+            member.reset()
+
+    obs = np.zeros((n, obs_dim), np.float32)
+    next_obs = np.zeros((n, obs_dim), np.float32)
+    rewards = np.zeros(n, np.float32)
+    terminated = np.zeros(n, bool)
+    truncated = np.zeros(n, bool)
+    while active.any():
+        started = time.perf_counter()
+        for m in map(int, np.flatnonzero(active)):
+            obs[m] = members[m].obs
+        actions = learner.act(obs, active)
+        infos: dict[int, dict] = {}
+        for m in map(int, np.flatnonzero(active)):
+            member = members[m]
+            o, r, te, tr, info = member.env.step(actions[m])
+            next_obs[m], rewards[m], terminated[m], truncated[m] = o, r, te, tr
+            infos[m] = info
+        learner.observe(obs, actions, rewards, next_obs, terminated, truncated, active.copy())
+        elapsed = time.perf_counter() - started
+        for m in map(int, np.flatnonzero(active)):
+            member = members[m]
+            member.train_seconds += elapsed
+            member.episode_return += infos[m]["original_reward"]
+            member.env_steps += 1
+            member.obs = next_obs[m].copy()
+            if not (terminated[m] or truncated[m] or not member.budget_left()):
+                continue
+            member.curve.append(member.episode_return)
+            episode = len(member.curve)
+            try:
+                learner.check_divergence(m)
+            except Diverged as exc:
+                member.diverged = (episode, str(exc))
+                finish(m)
+                continue
+            if progress is not None:
+                progress(m, episode, member.env_steps, member.episode_return)
+            if episode >= member.config.episodes or not member.budget_left():
+                finish(m)
+                continue
+            path = paths[m]
+            if path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0:
+                _save_checkpoint(path, {
+                    "config": member.config.to_dict(), "learner": learner.member_state(m),
+                    "curve": member.curve, "env_steps": member.env_steps,
+                    "train_seconds": member.train_seconds,
+                })
+            member.reset()
+    return results  # type: ignore[return-value]
+
+
+def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: list[int]) -> RunResult:
+    config = member.config
     test_returns: list[float] = []
     test_median: Optional[float] = None
-    if diverged is None:
-        test_returns = evaluate(learner, config)
+    if member.diverged is None:
+        test_returns = evaluate(policy, config)
         test_median = float(statistics.median(test_returns))
+    diverged = member.diverged
     return RunResult(
         config=config.to_dict(), hyperparameters=config.hyperparameters(),
         code_version=code_version(), status="done" if diverged is None else "diverged",
-        test_median=test_median, test_returns=test_returns, episodes=len(curve),
-        env_steps=env_steps, train_seconds=round(train_seconds, 3), learning_curve=curve,
+        test_median=test_median, test_returns=test_returns, episodes=len(member.curve),
+        env_steps=member.env_steps, train_seconds=round(member.train_seconds, 3),
+        learning_curve=member.curve,
         diverged_episode=diverged[0] if diverged else None,
         diverged_reason=diverged[1] if diverged else None,
-        resumed_from_episode=start_episode or None,
+        resumed_from_episode=member.start_episode or None,
+        seed_group=group if len(group) > 1 else None,
     )
 
 
-def evaluate(learner, config: RunConfig) -> list[float]:
-    """Returns (original reward) of the deterministic policy on separately seeded episodes."""
+def evaluate(policy: Callable[[np.ndarray], np.ndarray], config: RunConfig) -> list[float]:
+    """Returns (original reward) of a deterministic policy on separately seeded episodes."""
     from .tasks import make_env
 
     env = make_env(config.task, config.sign, truncation=config.truncation)
@@ -234,7 +413,7 @@ def evaluate(learner, config: RunConfig) -> list[float]:
         obs, _ = env.reset(seed=_test_seed(config.seed, i))
         total = 0.0
         while True:
-            obs, _, terminated, truncated, info = env.step(learner.act(obs, deterministic=True))
+            obs, _, terminated, truncated, info = env.step(policy(obs))
             total += info["original_reward"]
             if terminated or truncated:
                 break

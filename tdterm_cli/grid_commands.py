@@ -18,11 +18,17 @@ app.add_typer(db_app, name="db")
 DB_HELP = "Results database: a path (SQLite) or an SQLAlchemy URL."
 
 
-def _open_store(db: str, *, must_exist: bool, allow_empty: bool = True):
+def _open_store(db: str, *, must_exist: bool, allow_empty: bool = True, upgrade: bool = False):
+    """Open a results database; with ``upgrade``, one of an older schema is migrated first."""
     from tdterm.store import DatabaseError, Store
 
     try:
         store = Store(db, must_exist=must_exist)
+        current = store.check_schema(allow_empty=allow_empty or upgrade)
+        if upgrade:
+            if current is None and not allow_empty:
+                store.check_schema(allow_empty=False)
+            store.upgrade()
         store.check_schema(allow_empty=allow_empty)
     except DatabaseError as exc:
         raise fail(str(exc))
@@ -35,7 +41,10 @@ def _default_checkpoint_dir(store) -> Path:
     return Path("tdterm-checkpoints")
 
 
-def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_every: int) -> Optional[int]:
+def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_every: int,
+                          seed_batch: int = 1) -> Optional[int]:
+    if seed_batch < 1:
+        raise fail(f"--seed-batch must be at least 1, got {seed_batch}")
     if workers is not None and workers < 1:
         raise fail(f"--workers must be at least 1, got {workers}")
     if max_attempts < 1:
@@ -47,7 +56,7 @@ def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_
 
 def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[Path],
             checkpoint_every: int, executor: str, scheduler: Optional[str],
-            local_cluster: Optional[int], stale_after: float) -> None:
+            local_cluster: Optional[int], stale_after: float, seed_batch: int = 1) -> None:
     from tdterm.execution.driver import drive
     from tdterm_cli.progress import GridReporter
 
@@ -76,7 +85,7 @@ def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[
         raise fail(f"unknown executor {executor!r}; known: local, dask")
     with GridReporter(store) as reporter:
         summary = drive(store, ex, workers=workers, max_attempts=max_attempts,
-                        stale_after=stale_after, reporter=reporter)
+                        stale_after=stale_after, reporter=reporter, seed_batch=seed_batch)
     if summary.recovered:
         typer.echo(f"{len(summary.recovered)} interrupted runs (driver gone or heartbeat stale) went back "
                    "to pending and ran again", err=True)
@@ -103,6 +112,9 @@ Scheduler = Annotated[Optional[str], typer.Option("--scheduler", help="Dask sche
 LocalCluster = Annotated[Optional[int], typer.Option("--local-cluster", help="Start a Dask LocalCluster of N workers.")]
 StaleAfter = Annotated[float, typer.Option(
     "--stale-after", help="Seconds without a heartbeat before a running run is taken back.")]
+SeedBatch = Annotated[int, typer.Option(
+    "--seed-batch", help="Train up to N seeds of one SAC grid cell together in one process (stacked "
+    "networks: faster per seed, most with precision=bf16; each seed's numbers are unchanged).")]
 
 
 @app.command()
@@ -118,6 +130,7 @@ def run(
     scheduler: Scheduler = None,
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
+    seed_batch: SeedBatch = 1,
     list_presets: bool = typer.Option(False, "--list-presets", help="List the presets and exit."),
 ) -> None:
     """Run a method x task x reward-sign x seed grid, storing every result in the database."""
@@ -138,7 +151,7 @@ def run(
         Console().print(table)
         typer.echo("core-hours: every episode at its time limit, at one core's measured rate per algorithm")
         return
-    workers = _check_launch_options(workers, max_attempts, checkpoint_every)
+    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch)
     if spec is not None and preset is not None:
         raise fail("give a spec file or --preset, not both")
     try:
@@ -157,7 +170,7 @@ def run(
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
     _launch(store, workers=workers, max_attempts=max_attempts, checkpoint_dir=checkpoint_dir,
             checkpoint_every=checkpoint_every, executor=executor, scheduler=scheduler,
-            local_cluster=local_cluster, stale_after=stale_after)
+            local_cluster=local_cluster, stale_after=stale_after, seed_batch=seed_batch)
 
 
 @app.command()
@@ -171,15 +184,16 @@ def resume(
     scheduler: Scheduler = None,
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
+    seed_batch: SeedBatch = 1,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
-    workers = _check_launch_options(workers, max_attempts, checkpoint_every)
-    store = _open_store(db, must_exist=True, allow_empty=False)
+    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch)
+    store = _open_store(db, must_exist=True, allow_empty=False, upgrade=True)
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
     _launch(store, workers=workers, max_attempts=max_attempts, checkpoint_dir=checkpoint_dir,
             checkpoint_every=checkpoint_every, executor=executor, scheduler=scheduler,
-            local_cluster=local_cluster, stale_after=stale_after)
+            local_cluster=local_cluster, stale_after=stale_after, seed_batch=seed_batch)
 
 
 @app.command()

@@ -41,7 +41,8 @@ def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp
     db = tmp_path / "killed.db"
     driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2",
                           "--checkpoint-every", "2")
-    wait_for(lambda: (status_when_ready(db) or {"done": 0})["done"] >= 2, what="two runs done")
+    wait_for(lambda: (lambda c: c["done"] >= 2 and c["running"] >= 1)(status_when_ready(db) or {"done": 0, "running": 0}),
+             what="two runs done and one running")
     kill(driver.pid)
     driver.wait()
     wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
@@ -150,9 +151,9 @@ def test_db_upgrade_on_an_empty_file_and_again(tmp_path):
     db = tmp_path / "empty.db"
     db.touch()
     first = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "empty -> 0001" in first.stdout
+    assert "empty -> 0002" in first.stdout
     again = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "already at 0001" in again.stdout
+    assert "already at 0002" in again.stdout
     assert status(db) == {"pending": 0, "running": 0, "done": 0, "failed": 0}
 
 

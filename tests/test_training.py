@@ -98,7 +98,7 @@ def test_a_registered_handler_reaches_the_learner_unchanged(small):
         register_handler("recording-zero", recording_zero, uses_value=False)
     train(RunConfig("sac", "recording-zero", "pendulum-mujoco", "negative", 0, 10, test_episodes=1,
                     overrides=small["sac"]))
-    assert calls and calls[0] == (16,)
+    assert calls and calls[0] == (1, 16)  # (seeds, batch)
 
 
 def test_overrides_are_parsed_by_type_and_unknown_fields_fail():
@@ -145,24 +145,24 @@ def test_precision_bf16_trains(small):
 
 
 def test_bf16_compute_copies_follow_the_fp32_master(small):
+    import numpy as np
     import torch
 
     from tdterm.learners import make_learner
 
-    learner = make_learner("sac", 5, 2, handler="underest", lam=0.5, seed=0, capacity_hint=100,
+    learner = make_learner("sac", 5, 2, handler="underest", lam=0.5, seed=[0, 1], capacity_hint=100,
                            overrides={**small["sac"], "precision": "bf16"})
-    import numpy as np
-
     rng = np.random.default_rng(0)
     for _ in range(40):
-        learner.observe(rng.standard_normal(5).astype(np.float32), rng.uniform(-1, 1, 2).astype(np.float32),
-                        -1.0, rng.standard_normal(5).astype(np.float32), bool(rng.random() < 0.2), False)
-    assert learner.updates > 0
-    for copy in (learner.actor_c, learner.critic_c, learner.target_c):
-        for master, low in zip(copy.master, copy.params):
-            assert master.dtype == torch.float32 and low.dtype == torch.bfloat16
-            assert torch.equal(low, master.detach().to(torch.bfloat16))
-    assert all(s["exp_avg"].dtype == torch.float32 for s in learner.critic_opt.state.values())
+        learner.observe(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
+                        -np.ones(2, np.float32), rng.standard_normal((2, 5)).astype(np.float32),
+                        rng.random(2) < 0.2, np.zeros(2, bool), np.ones(2, bool))
+    assert (learner.updates > 0).all()
+    for net in (learner.actor, learner.critic, learner.target):
+        assert net.flat.dtype == torch.float32 and net.flat_c.dtype == torch.bfloat16
+        assert torch.equal(net.flat_c, net.flat.to(torch.bfloat16))
+    for opt in (learner.actor_opt, learner.critic_opt):
+        assert all(t.dtype == torch.float32 for t in opt.exp_avg + opt.exp_avg_sq)
 
 
 @pytest.mark.parametrize("truncation,flag", [("terminal", 1.0), ("bootstrap", 0.0)])
@@ -174,9 +174,9 @@ def test_time_limit_reaches_the_learner_as_set(truncation, flag, small, monkeypa
     seen = []
     original = SACLearner.observe
 
-    def spy(self, obs, action, reward, next_obs, terminated, truncated):
-        seen.append((terminated, truncated))
-        original(self, obs, action, reward, next_obs, terminated, truncated)
+    def spy(self, obs, action, reward, next_obs, terminated, truncated, active):
+        seen.append((bool(terminated[0]), bool(truncated[0])))
+        original(self, obs, action, reward, next_obs, terminated, truncated, active)
 
     monkeypatch.setattr(SACLearner, "observe", spy)
     train(RunConfig("sac", "zero", "reacher-mujoco", "negative", 0, 2, test_episodes=1,

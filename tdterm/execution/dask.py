@@ -23,39 +23,47 @@ class RunFailed(RuntimeError):
     pass
 
 
-def run_on_worker(run_id: int, config_hash: str, config: dict, checkpoint_dir: str,
-                  checkpoint_every: int) -> dict:
-    """The Dask task: one run as a subprocess of this worker, its result handed back."""
-    handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every).submit(run_id, config_hash, config)
+def run_on_worker(runs: list, checkpoint_dir: str, checkpoint_every: int) -> list[dict]:
+    """The Dask task: one run (or seeds of one cell) as a subprocess of this worker; the
+    results come back together when the process ends."""
+    handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every).submit([tuple(r) for r in runs])
+    outcomes: dict[int, Outcome] = {}
     try:
-        while True:
-            outcome = handle.poll()
-            if outcome is not None:
-                break
+        while not handle.done:
+            outcomes.update(handle.poll())
             time.sleep(0.2)
+        outcomes.update(handle.poll())
     finally:
         handle.cancel()
-    if not outcome.ok:
-        raise RunFailed(outcome.error)
-    return outcome.result
+    failed = [o.error for o in outcomes.values() if not o.ok]
+    if failed:
+        raise RunFailed(failed[0])
+    return [outcomes[r[0]].result for r in runs]
 
 
 class DaskHandle:
-    def __init__(self, run_id: int, future):
-        self.run_id = run_id
+    def __init__(self, run_ids: list[int], future):
+        self.run_ids = list(run_ids)
         self.future = future
-        self.episodes = 0  # per-episode progress stays on the worker
+        self.episodes: dict[int, int] = {}  # per-episode progress stays on the worker
+        self.open = set(self.run_ids)
 
-    def poll(self) -> Optional[Outcome]:
-        if not self.future.done():
-            return None
+    @property
+    def done(self) -> bool:
+        return not self.open
+
+    def poll(self) -> list[tuple[int, Outcome]]:
+        if not self.open or not self.future.done():
+            return []
+        self.open.clear()
         if self.future.status == "finished":
-            return Outcome(True, self.future.result())
+            return [(rid, Outcome(True, result)) for rid, result in zip(self.run_ids, self.future.result())]
         try:
             exc = self.future.exception()
         except Exception as e:  # cancelled, or the scheduler went away
             exc = e
-        return Outcome(False, error=f"dask task failed: {type(exc).__name__}: {exc}")
+        return [(rid, Outcome(False, error=f"dask task failed: {type(exc).__name__}: {exc}"))
+                for rid in self.run_ids]
 
     def cancel(self) -> None:
         self.future.cancel()
@@ -82,12 +90,12 @@ class DaskExecutor:
         threads = sum(self.client.nthreads().values()) or 1
         return requested if requested is not None else threads
 
-    def submit(self, run_id: int, config_hash: str, config: dict) -> DaskHandle:
+    def submit(self, runs: list[tuple[int, str, dict]]) -> DaskHandle:
         self.attempt += 1
-        future = self.client.submit(run_on_worker, run_id, config_hash, config, str(self.checkpoint_dir),
-                                    self.checkpoint_every, key=f"tdterm-run-{run_id}-{self.attempt}",
+        future = self.client.submit(run_on_worker, [list(r) for r in runs], str(self.checkpoint_dir),
+                                    self.checkpoint_every, key=f"tdterm-run-{runs[0][0]}-{self.attempt}",
                                     pure=False)
-        return DaskHandle(run_id, future)
+        return DaskHandle([r[0] for r in runs], future)
 
     def close(self) -> None:
         self.client.close()

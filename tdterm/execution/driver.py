@@ -38,17 +38,26 @@ class DriveSummary:
     released: list[int] = field(default_factory=list)
 
 
+# Algorithms whose seeds of one cell can train together in one process (stacked networks).
+STACKED = ("sac",)
+
+
 def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
           stale_after: float = 300.0, heartbeat_every: float = 5.0,
-          reporter: Optional[Reporter] = None, poll_interval: float = 0.2) -> DriveSummary:
-    """Run every pending run of the database, at most ``workers`` at once.
+          reporter: Optional[Reporter] = None, poll_interval: float = 0.2,
+          seed_batch: int = 1) -> DriveSummary:
+    """Run every pending run of the database, at most ``workers`` processes at once.
 
+    With ``seed_batch`` > 1 a process trains up to that many pending seeds of one SAC grid
+    cell together; each still gets its own row, checkpoint and result.
     SIGINT/SIGTERM stop cleanly: running runs are stopped and go back to pending.
     """
+    if seed_batch < 1:
+        raise ValueError(f"seed_batch must be at least 1, got {seed_batch}")
     reporter = reporter or _Quiet()
     host, pid = socket.gethostname(), os.getpid()
     summary = DriveSummary()
-    running: dict[int, Any] = {}
+    running: list[Any] = []  # handles, each with run_ids, open (runs still without outcome), done
     stop = {"flag": False}
 
     def on_signal(signum, frame):
@@ -65,39 +74,47 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
                 run = store.claim(host=host, pid=pid, max_attempts=max_attempts)
                 if run is None:
                     break
-                running[run.id] = executor.submit(run.id, run.config_hash, run.config)
-                reporter.started(run)
-            for run_id, handle in list(running.items()):
-                outcome = handle.poll()
-                reporter.progress(run_id, handle.episodes)
-                if outcome is None:
-                    continue
-                del running[run_id]
-                if outcome.ok:
-                    store.finish(run_id, outcome.result)
-                    summary.completed += 1
-                    reporter.finished(run_id, "done")
-                else:
-                    status = store.fail(run_id, outcome.error, max_attempts=max_attempts)
-                    summary.retried += status == "pending"
-                    summary.failed += status == "failed"
-                    reporter.finished(run_id, "failed" if status == "failed" else "retry")
-                reporter.counts(store.counts())
+                group = [run]
+                if seed_batch > 1 and run.algorithm in STACKED:
+                    group += store.claim_companions(run, host=host, pid=pid, max_attempts=max_attempts,
+                                                    limit=seed_batch - 1)
+                running.append(executor.submit([(r.id, r.config_hash, r.config) for r in group]))
+                for r in group:
+                    reporter.started(r)
+            for handle in list(running):
+                settled = handle.poll()
+                for run_id in handle.open:
+                    reporter.progress(run_id, handle.episodes.get(run_id, 0))
+                for run_id, outcome in settled:
+                    if outcome.ok:
+                        store.finish(run_id, outcome.result)
+                        summary.completed += 1
+                        reporter.finished(run_id, "done")
+                    else:
+                        status = store.fail(run_id, outcome.error, max_attempts=max_attempts)
+                        summary.retried += status == "pending"
+                        summary.failed += status == "failed"
+                        reporter.finished(run_id, "failed" if status == "failed" else "retry")
+                if settled:
+                    reporter.counts(store.counts())
+                if handle.done:
+                    running.remove(handle)
             if not running and not store.claim_possible(max_attempts=max_attempts):
                 break
             now = time.monotonic()
             if now - last_beat >= heartbeat_every:
-                store.heartbeat({rid: h.episodes for rid, h in running.items()})
+                store.heartbeat({rid: h.episodes.get(rid, 0) for h in running for rid in h.open})
                 last_beat = now
             time.sleep(poll_interval)
         if stop["flag"]:
             summary.interrupted = True
     finally:
-        for run_id, handle in running.items():
+        unfinished = [rid for h in running for rid in h.open]
+        for handle in running:
             handle.cancel()
-        if running:
-            store.release(running.keys())
-            summary.released = list(running)
+        if unfinished:
+            store.release(unfinished)
+            summary.released = unfinished
         for s, handler in previous.items():
             signal.signal(s, handler)
         executor.close()

@@ -1,9 +1,11 @@
-"""One run in its own process: ``python -m tdterm.execution.worker SPEC.json``.
+"""Runs in their own process: ``python -m tdterm.execution.worker SPEC.json``.
 
-SPEC.json holds ``config`` (a RunConfig as a dict), ``result`` (where to write the result),
-``checkpoint`` and ``checkpoint_every``. Progress goes as JSON lines to the file descriptor
-named by ``--progress-fd``; stdout is sent to stderr at once, because pybullet's C library
-writes to file descriptor 1 when it loads.
+SPEC.json holds ``runs`` -- one entry per run, each with ``config`` (a RunConfig as a dict),
+``result`` (where to write its result) and ``checkpoint`` -- and ``checkpoint_every``.
+Several runs in one spec are seeds of one grid cell, trained together (stacked SAC).
+Progress goes as JSON lines to the file descriptor named by ``--progress-fd``; stdout is
+sent to stderr at once, because pybullet's C library writes to file descriptor 1 when it
+loads.
 """
 
 from __future__ import annotations
@@ -24,27 +26,34 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def run_spec(spec: dict, progress_fd: int | None = None) -> dict:
-    from tdterm.training import RunConfig, train
+def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
+    """Train the spec's runs -- one, or several seeds of one cell together -- writing each
+    run's result file the moment that run is done."""
+    from tdterm.training import RunConfig, train_group
 
-    config = RunConfig.from_dict(spec["config"])
+    members = spec["runs"]
+    configs = [RunConfig.from_dict(m["config"]) for m in members]
     parent = os.getppid()
     progress_file = os.fdopen(progress_fd, "w", buffering=1) if progress_fd is not None else None
 
-    def on_episode(episode: int, steps: int, ret: float) -> None:
+    def on_episode(member: int, episode: int, steps: int, ret: float) -> None:
         if os.getppid() != parent:  # the driver is gone: stop rather than run unobserved
             raise SystemExit(3)
         if progress_file is not None:
-            progress_file.write(json.dumps({"episode": episode, "steps": steps}) + "\n")
+            progress_file.write(json.dumps({"member": member, "episode": episode, "steps": steps}) + "\n")
 
-    checkpoint = Path(spec["checkpoint"]) if spec.get("checkpoint") else None
-    result = train(config, progress=on_episode, checkpoint_path=checkpoint,
-                   checkpoint_every=int(spec.get("checkpoint_every") or 0)).to_dict()
-    if spec.get("result"):
-        _write_atomic(Path(spec["result"]), json.dumps(result))
-    if checkpoint is not None and checkpoint.exists():
-        checkpoint.unlink()
-    return result
+    def on_result(member: int, result) -> None:
+        entry = members[member]
+        if entry.get("result"):
+            _write_atomic(Path(entry["result"]), json.dumps(result.to_dict()))
+        checkpoint = entry.get("checkpoint")
+        if checkpoint and Path(checkpoint).exists():
+            Path(checkpoint).unlink()
+
+    checkpoints = [Path(m["checkpoint"]) if m.get("checkpoint") else None for m in members]
+    results = train_group(configs, progress=on_episode, checkpoint_paths=checkpoints,
+                          checkpoint_every=int(spec.get("checkpoint_every") or 0), on_result=on_result)
+    return [r.to_dict() for r in results]
 
 
 def main() -> int:

@@ -28,54 +28,6 @@ def mlp(sizes: Iterable[int], activation: type[nn.Module] = nn.ReLU) -> nn.Seque
     return nn.Sequential(*layers)
 
 
-class MLP(nn.Module):
-    """A ReLU MLP whose forward can run on other tensors than its own parameters
-    (the bf16 copies of :class:`ComputeCopy`)."""
-
-    def __init__(self, sizes: Iterable[int]):
-        super().__init__()
-        sizes = list(sizes)
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
-
-    def forward(self, x: Tensor, params: Optional[list[Tensor]] = None) -> Tensor:
-        if params is None:
-            params = [t for layer in self.layers for t in (layer.weight, layer.bias)]
-        last = len(params) // 2 - 1
-        for i in range(last + 1):
-            x = nn.functional.linear(x, params[2 * i], params[2 * i + 1])
-            if i < last:
-                x = torch.relu(x)
-        return x
-
-
-class EnsembleMLP(nn.Module):
-    """``n`` ReLU MLPs of one shape (the twin critics) run as one network: each layer is one
-    batched matrix product for all members."""
-
-    def __init__(self, n: int, sizes: Iterable[int]):
-        super().__init__()
-        sizes = list(sizes)
-        self.n = n
-        self.weights = nn.ParameterList()
-        for a, b in zip(sizes[:-1], sizes[1:]):
-            bound = 1.0 / math.sqrt(a)  # nn.Linear's init, member by member
-            self.weights.append(nn.Parameter(torch.empty(n, a, b).uniform_(-bound, bound)))
-            self.weights.append(nn.Parameter(torch.empty(n, 1, b).uniform_(-bound, bound)))
-
-    def forward(self, x: Tensor, params: Optional[list[Tensor]] = None) -> Tensor:
-        """x: (batch, in) shared by all members, or (n, batch, in) -> (n, batch, out)."""
-        if params is None:
-            params = list(self.weights)
-        if x.dim() == 2:
-            x = x.unsqueeze(0).expand(self.n, -1, -1)
-        last = len(params) // 2 - 1
-        for i in range(last + 1):
-            x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
-            if i < last:
-                x = torch.relu(x)
-        return x
-
-
 class NumpyMLP:
     """Batch-1 inference of an MLP in NumPy, on views of the module's own parameters.
 
@@ -96,42 +48,6 @@ class NumpyMLP:
             if i < last:
                 x = self.activation(x)
         return x
-
-
-class ComputeCopy:
-    """The tensors a network computes with: its own fp32 parameters, or bf16 copies of them.
-
-    With ``precision="bf16"`` matrix products run on bf16 weights (AMX units on recent x86
-    CPUs) while the fp32 parameters and the optimizer state stay the master copy: gradients
-    move onto the fp32 parameters before each optimizer step and the copies are refreshed
-    after it -- one cast per parameter per step, where torch.autocast casts at every use.
-    """
-
-    def __init__(self, module: nn.Module, precision: str):
-        self.master = list(module.parameters())
-        self.bf16 = precision == "bf16"
-        if self.bf16:
-            self.params = [p.detach().to(torch.bfloat16).requires_grad_(p.requires_grad) for p in self.master]
-        else:
-            self.params = self.master
-
-    def cast(self, x: Tensor) -> Tensor:
-        return x.to(torch.bfloat16) if self.bf16 else x
-
-    def refresh(self) -> None:
-        if self.bf16:
-            with torch.no_grad():
-                torch._foreach_copy_(self.params, self.master)
-
-    def grads_to_master(self) -> None:
-        if self.bf16:
-            for master, copy in zip(self.master, self.params):
-                master.grad = None if copy.grad is None else copy.grad.float()
-                copy.grad = None
-
-    def requires_grad_(self, flag: bool) -> None:
-        for p in self.params:
-            p.requires_grad_(flag)
 
 
 def tanh_log_det(u: Tensor) -> Tensor:

@@ -6,13 +6,18 @@ temperature. The state value the handler needs is V(s) = E_pi[min_i Q_i(s, a) - 
 pi(a|s)], estimated with one action sampled from the current policy and the target critics,
 for s (only where the handler reads it) and s'. The paper used the author's SAC variant
 with a truly-satisfied inequality constraint, which has no public code; this is plain SAC.
+
+One learner trains one or several seeds ("members") of one grid cell at once: their
+networks are stacked (:mod:`.stacked`) so that one batched matrix product serves every
+seed, while each seed keeps its own replay buffer, random streams, Adam state, reward range
+and schedule -- a seed's numbers do not depend on which other seeds share its process.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -20,18 +25,14 @@ from torch import Tensor, nn
 
 from ..handlers import get_handler, td_target
 from .common import (
-    MLP,
     PRECISIONS,
-    NumpyMLP,
-    ComputeCopy,
-    EnsembleMLP,
     RewardRange,
     check_divergence,
-    make_adam,
     numpy_rng_state,
     set_numpy_rng_state,
     tanh_log_det,
 )
+from .stacked import MemberAdam, StackedMLP
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
@@ -55,217 +56,259 @@ class SACConfig:
     divergence_factor: float = 100.0  # stop as diverged when |mean Q| exceeds this x the bounds
 
 
-class TanhGaussianActor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
-        super().__init__()
-        self.body = MLP([obs_dim, hidden, hidden, 2 * act_dim])
-        self.act_dim = act_dim
+class StackedReplay:
+    """Each member's preallocated ring of transitions, rows (obs, action, reward, next_obs,
+    terminated) in one (members, capacity, width) tensor; pages are touched as rows arrive."""
 
-    def forward(self, obs: Tensor, params: Optional[list[Tensor]] = None) -> tuple[Tensor, Tensor]:
-        mean, log_std = self.body(obs, params).float().split(self.act_dim, dim=-1)
-        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    def __init__(self, members: int, capacity: int, obs_dim: int, act_dim: int):
+        self.members, self.capacity = members, capacity
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.width = 2 * obs_dim + act_dim + 2
+        self.data = torch.empty(members, capacity, self.width)
+        self.data[:, 0] = 0.0  # what a member with no transitions yet "samples" (masked out)
+        self.flat = self.data.view(members * capacity, self.width)
+        self.pos = np.zeros(members, np.int64)
+        self.size = np.zeros(members, np.int64)
+        self._offsets = torch.arange(members).unsqueeze(1) * capacity
 
-    def sample(self, obs: Tensor, params: Optional[list[Tensor]] = None) -> tuple[Tensor, Tensor]:
-        """A reparameterized action in (-1, 1) and its log-probability (fp32)."""
-        mean, log_std = self(obs, params)
-        std = log_std.exp()
-        noise = torch.randn_like(mean)
-        u = mean + std * noise
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_prob = log_prob - tanh_log_det(u).sum(-1)
-        return torch.tanh(u), log_prob
+    def add(self, members: np.ndarray, rows: np.ndarray) -> None:
+        """rows: (len(members), width) for the members that stepped."""
+        pos = self.pos[members]
+        self.data[torch.from_numpy(members), torch.from_numpy(pos)] = torch.from_numpy(rows)
+        self.pos[members] = (pos + 1) % self.capacity
+        self.size[members] = np.minimum(self.size[members] + 1, self.capacity)
 
+    def sample(self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool]):
+        zeros = torch.zeros(batch_size, dtype=torch.int64)
+        idx = torch.stack([torch.randint(0, int(self.size[m]), (batch_size,), generator=g) if on else zeros
+                           for m, (g, on) in enumerate(zip(generators, mask))])
+        batch = self.flat.index_select(0, (idx + self._offsets).view(-1)).view(self.members, batch_size, -1)
+        o, a = self.obs_dim, self.act_dim
+        return (batch[..., :o], batch[..., o:o + a], batch[..., o + a], batch[..., o + a + 1:2 * o + a + 1],
+                batch[..., -1])
 
-class ReplayBuffer:
-    """Preallocated ring storage; pages are only touched as transitions arrive."""
+    def member_state(self, m: int) -> dict:
+        n = int(self.size[m])
+        return {"data": self.data[m, :n].clone(), "pos": int(self.pos[m]), "size": n}
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
-        self.capacity = capacity
-        self.obs = torch.empty(capacity, obs_dim)
-        self.next_obs = torch.empty(capacity, obs_dim)
-        self.action = torch.empty(capacity, act_dim)
-        self.reward = torch.empty(capacity)
-        self.terminated = torch.empty(capacity)
-        self.pos = 0
-        self.size = 0
-
-    def add(self, obs, action, reward, next_obs, terminated) -> None:
-        i = self.pos
-        self.obs[i] = torch.from_numpy(obs)
-        self.next_obs[i] = torch.from_numpy(next_obs)
-        self.action[i] = torch.from_numpy(action)
-        self.reward[i] = reward
-        self.terminated[i] = float(terminated)
-        self.pos = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
-
-    def sample(self, batch_size: int, generator: torch.Generator):
-        idx = torch.randint(0, self.size, (batch_size,), generator=generator)
-        return (self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx],
-                self.terminated[idx])
-
-    def state_dict(self) -> dict:
-        n = self.size
-        return {"obs": self.obs[:n].clone(), "next_obs": self.next_obs[:n].clone(),
-                "action": self.action[:n].clone(), "reward": self.reward[:n].clone(),
-                "terminated": self.terminated[:n].clone(), "pos": self.pos, "size": n}
-
-    def load_state_dict(self, state: dict) -> None:
+    def load_member(self, m: int, state: dict) -> None:
         n = state["size"]
-        for key in ("obs", "next_obs", "action", "reward", "terminated"):
-            getattr(self, key)[:n] = state[key]
-        self.pos, self.size = state["pos"], n
+        if n > self.capacity:
+            raise ValueError(f"checkpoint holds {n} transitions, more than this buffer's {self.capacity}")
+        self.data[m, :n] = state["data"]
+        self.pos[m], self.size[m] = state["pos"], n
+
+
+def _twice(x: Tensor) -> Tensor:
+    """(members, batch, in) -> (2 members, batch, in): each member's input for its twin critics."""
+    return x.repeat_interleave(2, dim=0)
 
 
 class SACLearner:
+    """SAC for one seed or several seeds of one cell (``seed`` an int or a list of ints).
+
+    Arrays passed to :meth:`act` and :meth:`observe` have a leading member axis; ``active``
+    marks the members that stepped (a member that finished its episodes steps no more).
+    """
+
     algo = "sac"
 
-    def __init__(self, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: int,
-                 config: SACConfig = SACConfig(), capacity_hint: Optional[int] = None):
+    def __init__(self, obs_dim: int, act_dim: int, *, handler: str, lam: float,
+                 seed: Union[int, Sequence[int]], config: SACConfig = SACConfig(),
+                 capacity_hint: Optional[int] = None):
         if config.precision not in PRECISIONS:
             raise ValueError(f"unknown precision {config.precision!r}; known: {', '.join(PRECISIONS)}")
+        self.seeds = [int(seed)] if isinstance(seed, (int, np.integer)) else [int(s) for s in seed]
+        if not self.seeds:
+            raise ValueError("a learner needs at least one seed")
+        self.n = n = len(self.seeds)
         self.config = c = config
         self.handler = handler
         self.uses_value = get_handler(handler).uses_value
         self.lam = lam
-        self.act_dim = act_dim
-        torch.manual_seed(seed)
-        self.rng = np.random.default_rng(seed)
-        self.generator = torch.Generator().manual_seed(seed + 1)
-        self.actor = TanhGaussianActor(obs_dim, act_dim, c.hidden)
-        self.critic = EnsembleMLP(2, [obs_dim + act_dim, c.hidden, c.hidden, 1])
-        self.critic_target = EnsembleMLP(2, [obs_dim + act_dim, c.hidden, c.hidden, 1])
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.critic_target.requires_grad_(False)
-        self.log_alpha = torch.tensor(math.log(c.init_alpha), requires_grad=True)
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        init = [torch.Generator().manual_seed(s) for s in self.seeds]
+        self.rngs = [np.random.default_rng(s) for s in self.seeds]
+        self.generators = [torch.Generator().manual_seed(s + 1) for s in self.seeds]
+        self.actor = StackedMLP(n, 1, [obs_dim, c.hidden, c.hidden, 2 * act_dim], generators=init,
+                                precision=c.precision)
+        critic_sizes = [obs_dim + act_dim, c.hidden, c.hidden, 1]
+        self.critic = StackedMLP(n, 2, critic_sizes, generators=init, precision=c.precision)
+        self.target = StackedMLP(n, 2, critic_sizes, generators=init, precision=c.precision,
+                                 trainable=False)
+        self.target.flat.copy_(self.critic.flat)
+        self.target.refresh()
+        self.log_alpha = torch.full((n,), math.log(c.init_alpha), requires_grad=True)
+        self.alpha_grad = torch.zeros(n)
         self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
-        self.actor_opt = make_adam(self.actor.parameters(), c.lr)
-        self.critic_opt = make_adam(self.critic.parameters(), c.lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.lr)
+        self.critic_opt = MemberAdam([self.critic], n, c.lr)
+        self.actor_opt = MemberAdam([self.actor], n, c.lr, extra=[(self.log_alpha, self.alpha_grad)])
         capacity = c.buffer_size if capacity_hint is None else max(1, min(c.buffer_size, capacity_hint))
-        self.buffer = ReplayBuffer(capacity, obs_dim, act_dim)
-        self.rewards = RewardRange()
-        self.env_steps = 0
-        self.updates = 0
-        # What the updates compute with: the fp32 parameters, or bf16 copies of them.
-        self._actor_np = NumpyMLP(self.actor.body, "relu")
-        self.actor_c = ComputeCopy(self.actor, c.precision)
-        self.critic_c = ComputeCopy(self.critic, c.precision)
-        self.target_c = ComputeCopy(self.critic_target, c.precision)
-        self._last_loss = torch.zeros(())
-        self._last_q = torch.zeros(())
+        self.buffer = StackedReplay(n, capacity, obs_dim, act_dim)
+        self.rewards = [RewardRange() for _ in range(n)]
+        self.env_steps = np.zeros(n, np.int64)
+        self.updates = np.zeros(n, np.int64)
+        self.active = np.ones(n, bool)
+        self._actor_np = [self.actor.numpy_layers(m) for m in range(n)]
+        self._stacked_np = [(w, b) for w, b in zip(
+            [blk.numpy() for blk in self.actor.master[0::2]], [blk.numpy() for blk in self.actor.master[1::2]])]
+        self._last_loss = torch.zeros(n)
+        self._last_q = torch.zeros(n)
 
     # -- acting --------------------------------------------------------------------------
-    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        if not deterministic and self.env_steps < self.config.learning_starts:
-            return self.rng.uniform(-1.0, 1.0, self.act_dim).astype(np.float32)
-        mean, log_std = np.split(self._actor_np(obs), 2)
-        if deterministic:
-            return np.tanh(mean)
+    def act(self, obs: np.ndarray, active: Optional[np.ndarray] = None) -> np.ndarray:
+        """Exploration actions (members, act_dim) for observations (members, obs_dim)."""
+        active = self.active if active is None else active
+        x = np.asarray(obs, np.float32)[:, None, :]
+        last = len(self._stacked_np) - 1
+        for i, (weight, bias) in enumerate(self._stacked_np):
+            x = np.matmul(x, weight) + bias
+            if i < last:
+                np.maximum(x, 0.0, out=x)
+        mean, log_std = np.split(x[:, 0, :], 2, axis=-1)
         std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
-        return np.tanh(mean + std * self.rng.standard_normal(self.act_dim).astype(np.float32))
+        actions = np.zeros((self.n, self.act_dim), np.float32)
+        for m in np.flatnonzero(active):
+            rng = self.rngs[m]
+            if self.env_steps[m] < self.config.learning_starts:
+                actions[m] = rng.uniform(-1.0, 1.0, self.act_dim)
+            else:
+                actions[m] = np.tanh(mean[m] + std[m] * rng.standard_normal(self.act_dim).astype(np.float32))
+        return actions
 
-    def observe(self, obs, action, reward, next_obs, terminated, truncated) -> None:
-        self.buffer.add(obs, action, reward, next_obs, terminated)
-        self.rewards.update(reward)
-        self.env_steps += 1
-        if self.env_steps >= self.config.learning_starts:
+    def act_member(self, m: int, obs: np.ndarray) -> np.ndarray:
+        """Member ``m``'s deterministic action (the tanh of the mean) for one observation."""
+        x = np.asarray(obs, np.float32)
+        layers = self._actor_np[m]
+        for i, (weight, bias) in enumerate(layers):
+            x = x @ weight + bias[0]
+            if i < len(layers) - 1:
+                np.maximum(x, 0.0, out=x)
+        return np.tanh(x[:self.act_dim])
+
+    def observe(self, obs, action, reward, next_obs, terminated, truncated=None, active=None) -> None:
+        """One env step of the ``active`` members (arrays with a leading member axis)."""
+        active = self.active if active is None else active
+        members = np.flatnonzero(active)
+        reward = np.asarray(reward, np.float32)
+        rows = np.concatenate([np.asarray(obs, np.float32)[members], np.asarray(action, np.float32)[members],
+                               reward[members, None], np.asarray(next_obs, np.float32)[members],
+                               np.asarray(terminated, np.float32)[members, None]], axis=1)
+        self.buffer.add(members, rows)
+        for m in members:
+            self.rewards[m].update(float(reward[m]))
+        self.env_steps[members] += 1
+        mask = np.zeros(self.n, bool)
+        mask[members] = self.env_steps[members] >= self.config.learning_starts
+        if mask.any():
             for _ in range(self.config.updates_per_step):
-                self.update()
+                self.update(mask)
+
+    def retire(self, m: int) -> None:
+        """Member ``m`` is done: it steps and learns no more."""
+        self.active[m] = False
 
     # -- learning ------------------------------------------------------------------------
-    def bounds(self) -> tuple[float, float]:
-        return self.rewards.bounds(self.config.gamma)
+    def bounds(self, m: int) -> tuple[float, float]:
+        return self.rewards[m].bounds(self.config.gamma)
 
-    def update(self) -> None:
-        c = self.config
-        actor_c, critic_c, target_c = self.actor_c, self.critic_c, self.target_c
-        obs, action, reward, next_obs, terminated = self.buffer.sample(c.batch_size, self.generator)
-        alpha = self.log_alpha.detach().exp()
+    def _noise(self, rows: int, mask: np.ndarray) -> Tensor:
+        zeros = torch.zeros(rows, self.act_dim)
+        return torch.stack([torch.randn(rows, self.act_dim, generator=g) if on else zeros
+                            for g, on in zip(self.generators, mask)])
+
+    def _sample(self, states: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
+        """Reparameterized actions in (-1, 1) and their log-probabilities (fp32)."""
+        mean, log_std = self.actor(states).float().split(self.act_dim, dim=-1)
+        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        u = mean + log_std.exp() * noise
+        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return torch.tanh(u), log_prob - tanh_log_det(u).sum(-1)
+
+    def update(self, mask: np.ndarray) -> None:
+        c, n, batch = self.config, self.n, self.config.batch_size
+        obs, action, reward, next_obs, terminated = self.buffer.sample(batch, self.generators, mask)
+        alpha = self.log_alpha.detach().exp().unsqueeze(1)
         with torch.no_grad():
             # One actor pass and one target-critic pass serve V(s) and V(s') together.
-            states = torch.cat([obs, next_obs]) if self.uses_value else next_obs
-            sampled, log_prob = self.actor.sample(actor_c.cast(states), actor_c.params)
-            q_target = self.critic_target(target_c.cast(torch.cat([states, sampled], -1)), target_c.params)
-            soft_value = q_target.float().amin(0).squeeze(-1) - alpha * log_prob
-            if self.uses_value:
-                value, next_value = soft_value.split(c.batch_size)
-            else:
-                value, next_value = soft_value, soft_value
-        target = td_target(reward, value, next_value, terminated, gamma=c.gamma,
-                           handler=self.handler, lam=self.lam,
-                           bounds=self.bounds() if c.value_bounds else None)
+            states = torch.cat([obs, next_obs], 1) if self.uses_value else next_obs
+            sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
+            q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
+            soft_value = q_target.amin(1) - alpha * log_prob
+            value, next_value = soft_value.split(batch, 1) if self.uses_value else (soft_value, soft_value)
+        bounds = None
+        if c.value_bounds:
+            lo, hi = zip(*(self.bounds(m) for m in range(n)))
+            bounds = (torch.tensor(lo).unsqueeze(1), torch.tensor(hi).unsqueeze(1))
+        target = td_target(reward, value, next_value, terminated, gamma=c.gamma, handler=self.handler,
+                           lam=self.lam, bounds=bounds)
 
-        obs_in = critic_c.cast(obs)
-        q = self.critic(torch.cat([obs_in, critic_c.cast(action)], -1), critic_c.params).float().squeeze(-1)
-        critic_loss = 0.5 * (q - target).pow(2).mean(-1).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_c.grads_to_master()
-        self.critic_opt.step()
-        critic_c.refresh()
+        q = self.critic(_twice(torch.cat([obs, action], -1))).float().view(n, 2, batch)
+        critic_loss = 0.5 * (q - target.unsqueeze(1)).pow(2).mean(-1).sum(1)
+        critic_loss.sum().backward()
+        self.critic.collect_grads()
+        self.critic_opt.step(mask)
+        self.critic.refresh()
 
-        critic_c.requires_grad_(False)
-        new_action, log_prob = self.actor.sample(actor_c.cast(obs), actor_c.params)
-        q_new = self.critic(torch.cat([obs_in, critic_c.cast(new_action)], -1), critic_c.params)
-        actor_loss = (alpha * log_prob - q_new.float().amin(0).squeeze(-1)).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        actor_c.grads_to_master()
-        self.actor_opt.step()
-        actor_c.refresh()
-        critic_c.requires_grad_(True)
-
-        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
-        self.alpha_opt.step()
+        self.critic.requires_grad_(False)
+        new_action, log_prob = self._sample(obs, self._noise(batch, mask))
+        q_new = self.critic(_twice(torch.cat([obs, new_action], -1))).float().view(n, 2, batch).amin(1)
+        actor_loss = (alpha * log_prob - q_new).mean(-1)
+        actor_loss.sum().backward()
+        self.critic.requires_grad_(True)
+        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy).mean(-1))
+        alpha_loss.sum().backward()
+        self.actor.collect_grads()
+        self.alpha_grad.copy_(self.log_alpha.grad)
+        self.log_alpha.grad = None
+        self.actor_opt.step(mask)
+        self.actor.refresh()
 
         with torch.no_grad():
-            torch._foreach_lerp_(target_c.master, critic_c.master, c.tau)
-        target_c.refresh()
-        self._last_loss = critic_loss.detach() + actor_loss.detach()
-        self._last_q = q.detach().mean()
-        self.updates += 1
+            self.target.flat.lerp_(self.critic.flat, c.tau)
+        self.target.refresh()
+        self._last_loss = torch.where(torch.from_numpy(mask), critic_loss.detach() + actor_loss.detach(),
+                                      self._last_loss)
+        self._last_q = torch.where(torch.from_numpy(mask), q.detach().mean((1, 2)), self._last_q)
+        self.updates += mask
 
-    def check_divergence(self) -> None:
-        if self.updates == 0:
+    def check_divergence(self, m: int) -> None:
+        if self.updates[m] == 0:
             return
         c = self.config
-        check_divergence("sac", float(self._last_loss), float(self._last_q), self.bounds(),
+        check_divergence("sac", float(self._last_loss[m]), float(self._last_q[m]), self.bounds(m),
                          c.divergence_factor, c.gamma)
 
-    def diagnostics(self) -> dict:
-        return {"q_mean": float(self._last_q), "loss": float(self._last_loss),
-                "alpha": float(self.log_alpha.exp()), "updates": self.updates}
+    def diagnostics(self, m: int = 0) -> dict:
+        return {"q_mean": float(self._last_q[m]), "loss": float(self._last_loss[m]),
+                "alpha": float(self.log_alpha.detach()[m].exp()), "updates": int(self.updates[m])}
 
-    # -- checkpoints ---------------------------------------------------------------------
-    def state_dict(self) -> dict:
+    # -- checkpoints (one member at a time) ------------------------------------------------
+    def member_state(self, m: int) -> dict:
         return {
-            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-            "critic_target": self.critic_target.state_dict(),
-            "log_alpha": self.log_alpha.detach().clone(),
-            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-            "alpha_opt": self.alpha_opt.state_dict(), "buffer": self.buffer.state_dict(),
-            "rewards": self.rewards.state_dict(), "env_steps": self.env_steps,
-            "updates": self.updates, "rng": numpy_rng_state(self.rng),
-            "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
+            "seed": self.seeds[m], "actor": self.actor.member_state(m),
+            "critic": self.critic.member_state(m), "target": self.target.member_state(m),
+            "log_alpha": float(self.log_alpha.detach()[m]), "actor_opt": self.actor_opt.member_state(m),
+            "critic_opt": self.critic_opt.member_state(m), "buffer": self.buffer.member_state(m),
+            "rewards": self.rewards[m].state_dict(), "env_steps": int(self.env_steps[m]),
+            "updates": int(self.updates[m]), "rng": numpy_rng_state(self.rngs[m]),
+            "generator": self.generators[m].get_state(),
+            "last": (float(self._last_loss[m]), float(self._last_q[m])),
         }
 
-    def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.critic_target.load_state_dict(state["critic_target"])
+    def load_member(self, m: int, state: dict) -> None:
+        if state["seed"] != self.seeds[m]:
+            raise ValueError(f"checkpoint of seed {state['seed']} given to the member of seed {self.seeds[m]}")
+        self.actor.load_member(m, state["actor"])
+        self.critic.load_member(m, state["critic"])
+        self.target.load_member(m, state["target"])
         with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.alpha_opt.load_state_dict(state["alpha_opt"])
-        self.buffer.load_state_dict(state["buffer"])
-        self.rewards.load_state_dict(state["rewards"])
-        self.env_steps, self.updates = state["env_steps"], state["updates"]
-        set_numpy_rng_state(self.rng, state["rng"])
-        self.generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        for copy in (self.actor_c, self.critic_c, self.target_c):
-            copy.refresh()
+            self.log_alpha[m] = state["log_alpha"]
+        self.actor_opt.load_member(m, state["actor_opt"])
+        self.critic_opt.load_member(m, state["critic_opt"])
+        self.buffer.load_member(m, state["buffer"])
+        self.rewards[m].load_state_dict(state["rewards"])
+        self.env_steps[m], self.updates[m] = state["env_steps"], state["updates"]
+        set_numpy_rng_state(self.rngs[m], state["rng"])
+        self.generators[m].set_state(state["generator"])
+        self._last_loss[m], self._last_q[m] = state["last"]

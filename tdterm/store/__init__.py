@@ -75,19 +75,34 @@ def _alembic_config(connection):
     return config
 
 
-def known_revisions() -> set[str]:
-    """The revisions of the migrations shipped with this code (read from their files)."""
+def _revisions() -> dict[str, Optional[str]]:
+    """revision -> down_revision of the migrations shipped with this code (read from their
+    files: read-only commands never import Alembic)."""
     import re
 
-    pattern = re.compile(r"^revision\s*=\s*['\"]([^'\"]+)['\"]", re.M)
-    return {m.group(1) for path in (MIGRATIONS / "versions").glob("*.py")
-            for m in [pattern.search(path.read_text())] if m}
+    rev = re.compile(r"^revision\s*=\s*['\"]([^'\"]+)['\"]", re.M)
+    down = re.compile(r"^down_revision\s*=\s*(?:['\"]([^'\"]+)['\"]|None)", re.M)
+    out: dict[str, Optional[str]] = {}
+    for path in (MIGRATIONS / "versions").glob("*.py"):
+        text = path.read_text()
+        r, d = rev.search(text), down.search(text)
+        if r:
+            out[r.group(1)] = d.group(1) if d else None
+    return out
+
+
+def known_revisions() -> set[str]:
+    """The revisions of the migrations shipped with this code."""
+    return set(_revisions())
 
 
 def head_revision() -> str:
-    from alembic.script import ScriptDirectory
-
-    return ScriptDirectory.from_config(_alembic_config(None)).get_current_head()
+    """The newest revision: the one no other migration builds on."""
+    graph = _revisions()
+    heads = set(graph) - {d for d in graph.values() if d}
+    if len(heads) != 1:
+        raise DatabaseError(f"the shipped migrations have {len(heads)} heads: {sorted(heads)}")
+    return heads.pop()
 
 
 class Store:
@@ -157,6 +172,9 @@ class Store:
                                 f"(which knows {', '.join(sorted(known))}): upgrade tdterm")
         if current is None and not allow_empty:
             raise DatabaseError(f"{self.display_url!r} holds no tdterm results (run 'tdterm db upgrade' or 'tdterm run')")
+        if current is not None and not allow_empty and current != head_revision():
+            raise DatabaseError(f"the database schema ({current}) is older than this tdterm's ({head_revision()}): "
+                                f"run 'tdterm db upgrade --db {self.display_url}' (keeps every result)")
         return current
 
     def upgrade(self) -> str:
@@ -230,6 +248,24 @@ class Store:
                     return None
             # Another driver took that run between the pick and the write: try the next one.
 
+    def claim_companions(self, run: Run, *, host: str, pid: int, max_attempts: int, limit: int) -> list[Run]:
+        """Take up to ``limit`` more pending runs of ``run``'s grid cell (same algorithm,
+        handler, task, sign and config hash; other seeds), to train with it in one process."""
+        if limit < 1:
+            return []
+        now = utcnow()
+        pick = (select(Run.id).where(
+            Run.status == "pending", Run.attempts < max_attempts, Run.algorithm == run.algorithm,
+            Run.handler == run.handler, Run.task == run.task, Run.reward_sign == run.reward_sign,
+            Run.config_hash == run.config_hash, Run.id != run.id).order_by(Run.id).limit(limit))
+        with self.writer() as s, s.begin():
+            ids = s.execute(
+                update(Run).where(Run.id.in_(pick.scalar_subquery()), Run.status == "pending")
+                .values(status="running", host=host, pid=pid, attempts=Run.attempts + 1,
+                        heartbeat_at=now, started_at=now, progress_episodes=0, error_tail=None)
+                .returning(Run.id)).scalars().all()
+            return [s.get(Run, i) for i in sorted(ids)]
+
     def finish(self, run_id: int, result: dict) -> bool:
         """Store a result; idempotent: a run that executed twice is stored once."""
         with self.writer() as s, s.begin():
@@ -242,8 +278,8 @@ class Store:
                     train_seconds=result["train_seconds"], progress_episodes=result["episodes"],
                     diverged_episode=result.get("diverged_episode"),
                     diverged_reason=result.get("diverged_reason"),
-                    resumed_from_episode=result.get("resumed_from_episode"), error_tail=None,
-                    pid=None)).rowcount
+                    resumed_from_episode=result.get("resumed_from_episode"),
+                    seed_group=result.get("seed_group"), error_tail=None, pid=None)).rowcount
             return done == 1
 
     def fail(self, run_id: int, error_tail: str, *, max_attempts: int) -> str:

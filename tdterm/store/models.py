@@ -88,5 +88,7 @@ class Run(Base):
     diverged_episode: Mapped[Optional[int]] = mapped_column(Integer)
     diverged_reason: Mapped[Optional[str]] = mapped_column(Text)
     resumed_from_episode: Mapped[Optional[int]] = mapped_column(Integer)
+    # The seeds it was trained with in one process (stacked SAC), None when it ran alone.
+    seed_group: Mapped[Optional[list]] = mapped_column(JSON(none_as_null=True))
 
     grids: Mapped[list[Grid]] = relationship(secondary="grid_runs", back_populates="runs")

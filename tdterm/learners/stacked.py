@@ -1,0 +1,191 @@
+"""Several networks of one shape -- the seeds of a grid cell, the twin critics -- as one.
+
+A :class:`StackedMLP` holds ``rows`` ReLU MLPs of one shape, layer by layer in one flat fp32
+buffer, so each layer of every row is one batched matrix product. Rows belong to
+*members* (``rows_per_member`` each: 1 for an actor, 2 for twin critics); a member is one
+seed's learner. Members never mix: each is initialised from its own generator, the batched
+products compute each row on its own, and each member has its own Adam state and step count
+(:class:`MemberAdam`), so a member's numbers do not depend on which other members share its
+process. A member's slice of everything can be taken out and put back (checkpoints per seed).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+
+class StackedMLP:
+    """``rows`` ReLU MLPs of the layer sizes ``sizes``; compute in fp32 or on bf16 copies."""
+
+    def __init__(self, members: int, rows_per_member: int, sizes: Sequence[int], *,
+                 generators: Sequence[torch.Generator], precision: str = "fp32",
+                 trainable: bool = True):
+        self.members, self.rows_per_member = members, rows_per_member
+        self.rows = rows = members * rows_per_member
+        self.sizes = list(sizes)
+        self.shapes = []
+        for a, b in zip(self.sizes[:-1], self.sizes[1:]):
+            self.shapes += [(a, b), (1, b)]
+        self.numel = sum(rows * a * b for a, b in self.shapes)
+        self.flat = torch.empty(self.numel)
+        self.master = self._views(self.flat)  # fp32 (rows, a, b) blocks, the optimizer's copy
+        with torch.no_grad():
+            for m, gen in enumerate(generators):  # nn.Linear's init, member by member
+                for j, block in enumerate(self.master):
+                    bound = 1.0 / math.sqrt(self.shapes[j - j % 2][0])  # the layer's fan-in
+                    block[self.member_rows(m)].uniform_(-bound, bound, generator=gen)
+        self.bf16 = precision == "bf16"
+        self.trainable = trainable
+        if self.bf16:
+            self.flat_c = self.flat.to(torch.bfloat16)
+            self.grad_c = torch.empty(self.numel, dtype=torch.bfloat16) if trainable else None
+        else:
+            self.flat_c = self.flat
+            self.grad_c = None
+        # The tensors the products run on: leaves of autograd that alias flat_c.
+        self.params = [v.detach().requires_grad_(trainable) for v in self._views(self.flat_c)]
+        self.grad = torch.zeros(self.numel) if trainable else None
+        self.grads = self._views(self.grad) if trainable else None
+
+    def _views(self, flat: Tensor) -> list[Tensor]:
+        out, offset = [], 0
+        for a, b in self.shapes:
+            n = self.rows * a * b
+            out.append(flat[offset:offset + n].view(self.rows, a, b))
+            offset += n
+        return out
+
+    def member_rows(self, m: int) -> slice:
+        return slice(m * self.rows_per_member, (m + 1) * self.rows_per_member)
+
+    def cast(self, x: Tensor) -> Tensor:
+        return x.to(torch.bfloat16) if self.bf16 else x
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """x: (rows, batch, in) -> (rows, batch, out), in the compute dtype."""
+        params = self.params
+        last = len(params) // 2 - 1
+        x = self.cast(x)
+        for i in range(last + 1):
+            x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
+            if i < last:
+                x = torch.relu_(x)  # in place: baddbmm's backward does not need its output
+        return x
+
+    def requires_grad_(self, flag: bool) -> None:
+        for p in self.params:
+            p.requires_grad_(flag)
+
+    def collect_grads(self) -> None:
+        """Move the leaves' gradients into the flat fp32 gradient (one cat, one cast)."""
+        grads = [p.grad.view(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=p.dtype)
+                 for p in self.params]
+        if self.bf16:
+            torch.cat(grads, out=self.grad_c)
+            self.grad.copy_(self.grad_c)
+        else:
+            torch.cat(grads, out=self.grad)
+        for p in self.params:
+            p.grad = None
+
+    def refresh(self) -> None:
+        """After the fp32 master changed: refresh the bf16 copies (one cast)."""
+        if self.bf16:
+            with torch.no_grad():
+                self.flat_c.copy_(self.flat)
+
+    def numpy_layers(self, m: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Member ``m``'s first row as NumPy views (in, out) / (1, out) of the fp32 master."""
+        row = m * self.rows_per_member
+        blocks = [block[row].numpy() for block in self.master]
+        return list(zip(blocks[0::2], blocks[1::2]))
+
+    def member_state(self, m: int) -> list[Tensor]:
+        rows = self.member_rows(m)
+        return [block[rows].clone() for block in self.master]
+
+    def load_member(self, m: int, state: Sequence[Tensor]) -> None:
+        rows = self.member_rows(m)
+        with torch.no_grad():
+            for block, saved in zip(self.master, state):
+                block[rows].copy_(saved)
+        self.refresh()
+
+
+class MemberAdam:
+    """Adam (Kingma & Ba; torch's fused kernel) over the members of some :class:`StackedMLP` s
+    and per-member scalars, each member with its own moments and step count.
+
+    Moments live in flat buffers laid out like the parameters. When every member steps and
+    all step counts agree (lockstep, the usual case) one kernel call updates everything; else
+    each stepping member's slices go to the kernel with that member's step count, and a
+    member left out (``mask``) keeps its weights, moments and step count unchanged.
+    """
+
+    def __init__(self, nets: Sequence[StackedMLP], members: int, lr: float, eps: float = 1e-8,
+                 extra: Optional[Sequence[tuple[Tensor, Tensor]]] = None,
+                 betas: tuple[float, float] = (0.9, 0.999)):
+        self.members, self.lr, self.eps, self.betas = members, lr, eps, betas
+        # (parameter, gradient) pairs of whole buffers, and each member's slices of them.
+        self.whole: list[tuple[Tensor, Tensor]] = []
+        self.per_member: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(members)]
+        for net in nets:
+            self.whole.append((net.flat, net.grad))
+            for m in range(members):
+                rows = net.member_rows(m)
+                self.per_member[m] += [(p[rows], g[rows]) for p, g in zip(net.master, net.grads)]
+        for value, grad in extra or ():  # per-member scalars: (members,) value and gradient
+            self.whole.append((value.detach(), grad))
+            for m in range(members):
+                self.per_member[m].append((value.detach()[m:m + 1], grad[m:m + 1]))
+        self.exp_avg = [torch.zeros_like(p) for p, _ in self.whole]
+        self.exp_avg_sq = [torch.zeros_like(p) for p, _ in self.whole]
+        self._moments_per_member = [[] for _ in range(members)]
+        for moments in (self.exp_avg, self.exp_avg_sq):
+            views = [[] for _ in range(members)]
+            for net_or_extra, buffer in zip(list(nets) + [None] * len(extra or ()), moments):
+                for m in range(members):
+                    if net_or_extra is None:
+                        views[m].append(buffer[m:m + 1])
+                    else:
+                        rows = net_or_extra.member_rows(m)
+                        views[m] += [v[rows] for v in net_or_extra._views(buffer)]
+            for m in range(members):
+                self._moments_per_member[m].append(views[m])
+        self.steps = np.zeros(members, np.int64)
+        self._step = torch.zeros(())
+
+    def _kernel(self, pairs, exp_avg, exp_avg_sq, step: int) -> None:
+        self._step.fill_(step)
+        params = [p for p, _ in pairs]
+        torch._fused_adam_(params, [g for _, g in pairs], exp_avg, exp_avg_sq, [], [self._step] * len(params),
+                           lr=self.lr, beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0,
+                           eps=self.eps, amsgrad=False, maximize=False)
+
+    @torch.no_grad()
+    def step(self, mask: Sequence[bool]) -> None:
+        mask = np.asarray(mask, bool)
+        if mask.all() and (self.steps == self.steps[0]).all():
+            self.steps += 1
+            self._kernel(self.whole, self.exp_avg, self.exp_avg_sq, int(self.steps[0]))
+            return
+        for m in np.flatnonzero(mask):
+            self.steps[m] += 1
+            exp_avg, exp_avg_sq = self._moments_per_member[m]
+            self._kernel(self.per_member[m], exp_avg, exp_avg_sq, int(self.steps[m]))
+
+    def member_state(self, m: int) -> dict:
+        exp_avg, exp_avg_sq = self._moments_per_member[m]
+        return {"step": int(self.steps[m]), "exp_avg": [t.clone() for t in exp_avg],
+                "exp_avg_sq": [t.clone() for t in exp_avg_sq]}
+
+    def load_member(self, m: int, state: dict) -> None:
+        exp_avg, exp_avg_sq = self._moments_per_member[m]
+        for dst, src in zip(exp_avg + exp_avg_sq, state["exp_avg"] + state["exp_avg_sq"]):
+            dst.copy_(src)
+        self.steps[m] = state["step"]

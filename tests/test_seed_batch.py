@@ -1,0 +1,198 @@
+"""Several seeds of one SAC grid cell trained together in one process (stacked networks)."""
+
+import sqlite3
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import kill, results, spawn_tdterm, tdterm, wait_for, worker_pids
+from tdterm.training import RunConfig, train, train_group
+
+SAC = {"hidden": 16, "batch_size": 16, "learning_starts": 30}
+
+
+def close(a, b):
+    """Equal up to float rounding: a batched matrix product may round differently from a lone
+    one (measured: relative 1e-10 after a dozen episodes); any mixing of seeds is far larger."""
+    return len(a) == len(b) and np.allclose(a, b, rtol=1e-6, atol=1e-6)
+
+
+def _configs(seeds, episodes=12, **overrides):
+    return [RunConfig("sac", "underest", "pendulum-mujoco", "negative", s, episodes, test_episodes=3,
+                      overrides={**SAC, **overrides}) for s in seeds]
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_seed_trained_with_others_gets_the_numbers_it_gets_alone(precision):
+    configs = _configs([0, 1, 2], precision=precision)
+    together = train_group(configs)
+    for config, run in zip(configs, together):
+        alone = train(config)
+        assert run.env_steps > SAC["learning_starts"]  # the updates ran
+        assert close(run.learning_curve, alone.learning_curve)
+        assert close(run.test_returns, alone.test_returns)
+        assert run.seed_group == [0, 1, 2] and alone.seed_group is None
+    # Different seeds did learn different things (the members are not copies of each other).
+    assert len({tuple(r.learning_curve) for r in together}) == 3
+
+
+def test_each_seed_is_handed_over_when_it_is_done():
+    handed = []
+    configs = _configs([3, 4], episodes=6)
+    out = train_group(configs, on_result=lambda m, r: handed.append((m, r.env_steps)))
+    assert sorted(m for m, _ in handed) == [0, 1]
+    # Members end at their own env step counts; the one with fewer steps is handed over first.
+    steps = [r.env_steps for r in out]
+    assert [s for _, s in handed] == sorted(steps)
+
+
+def test_seeds_resume_from_their_own_checkpoints_in_any_grouping(tmp_path):
+    configs = _configs([0, 1, 2], episodes=14)
+    paths = [tmp_path / f"seed{c.seed}.pt" for c in configs]
+
+    class Crash(Exception):
+        pass
+
+    def crash_late(member, episode, steps, ret):
+        if member == 2 and episode == 11:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train_group(configs, checkpoint_paths=paths, checkpoint_every=4, progress=crash_late)
+    saved = {p.name: torch.load(p, weights_only=False) for p in paths}
+    assert {len(s["curve"]) for s in saved.values()} <= {4, 8, 12}
+    copies = [tmp_path / f"copy-{p.name}" for p in paths]
+    for p, c in zip(paths, copies):
+        c.write_bytes(p.read_bytes())
+    # Seed 1 resumes alone, seeds 0 and 2 together: each ends where an unbroken run ends.
+    resumed = {1: train_group([configs[1]], checkpoint_paths=[paths[1]])[0]}
+    for c, r in zip([configs[0], configs[2]], train_group([configs[0], configs[2]],
+                                                          checkpoint_paths=[paths[0], paths[2]])):
+        resumed[c.seed] = r
+    for config in configs:
+        alone = train(config)
+        again = resumed[config.seed]
+        assert again.resumed_from_episode in (4, 8, 12)
+        assert close(again.learning_curve, alone.learning_curve)
+        assert close(again.test_returns, alone.test_returns)
+    # Resumed in the grouping it ran in, each seed gets exactly the unbroken group's numbers.
+    unbroken = train_group(configs)
+    for again, whole in zip(train_group(configs, checkpoint_paths=copies), unbroken):
+        assert again.resumed_from_episode is not None
+        assert again.learning_curve == whole.learning_curve
+        assert again.test_returns == whole.test_returns
+
+
+def test_only_seeds_of_one_cell_train_together():
+    a = _configs([0])[0]
+    b = RunConfig("sac", "zero", "pendulum-mujoco", "negative", 1, 12, test_episodes=3, overrides=SAC)
+    with pytest.raises(ValueError, match="differ only in their seed; these differ in handler"):
+        train_group([a, b])
+    with pytest.raises(ValueError, match="lists a seed twice"):
+        train_group([a, a])
+
+
+def test_member_adam_is_torch_adam_per_member_and_a_masked_member_stays_put():
+    from tdterm.learners.stacked import MemberAdam, StackedMLP
+
+    gens = [torch.Generator().manual_seed(s) for s in (0, 1)]
+    net = StackedMLP(2, 2, [3, 5, 1], generators=gens)
+    opt = MemberAdam([net], 2, lr=1e-2)
+    # The reference: member 0's slices as plain tensors under torch.optim.Adam.
+    ref = [b[0:2].clone().requires_grad_() for b in net.master]
+    ref_opt = torch.optim.Adam(ref, lr=1e-2, fused=True)
+    rng = torch.Generator().manual_seed(7)
+    frozen = [b[2:4].clone() for b in net.master]
+    for step in range(5):
+        grads = [torch.randn(g.shape, generator=rng) for g in net.grads]
+        for g, new in zip(net.grads, grads):
+            g.copy_(new)
+        for p, new in zip(ref, grads):
+            p.grad = new[0:2].clone()
+        opt.step([True, step < 2])  # member 1 steps twice, then is masked out
+        ref_opt.step()
+        if step == 1:
+            frozen = [b[2:4].clone() for b in net.master]
+            moments = opt.member_state(1)
+    for block, p in zip(net.master, ref):
+        assert torch.equal(block[0:2], p.detach())
+    assert all(torch.equal(b[2:4], f) for b, f in zip(net.master, frozen))
+    after = opt.member_state(1)
+    assert after["step"] == moments["step"] == 2 and opt.member_state(0)["step"] == 5
+    assert all(torch.equal(x, y) for x, y in zip(after["exp_avg"], moments["exp_avg"]))
+
+
+def test_members_start_from_their_own_seed():
+    from tdterm.learners import make_learner
+
+    pair = make_learner("sac", 4, 2, handler="zero", lam=0.5, seed=[5, 6], overrides=SAC, capacity_hint=50)
+    lone = make_learner("sac", 4, 2, handler="zero", lam=0.5, seed=6, overrides=SAC, capacity_hint=50)
+    for a, b in zip(pair.actor.master, lone.actor.master):
+        assert torch.equal(a[1], b[0]) and not torch.equal(a[0], a[1])
+    obs = np.ones(4, np.float32)
+    assert np.array_equal(pair.act_member(1, obs), lone.act_member(0, obs))
+
+
+def test_grid_with_seed_batch_matches_the_grid_without(smoke_db, tmp_path):
+    db = tmp_path / "batched.db"
+    tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--seed-batch", "2", check=True)
+    reference, batched = results(smoke_db), results(db)
+    assert batched.keys() == reference.keys()
+    for key, run in batched.items():
+        assert run["status"] == "done"
+        assert close([run["test_median"]], [reference[key]["test_median"]]), key
+        assert close(run["curve"], reference[key]["curve"]), key
+    groups = dict(sqlite3.connect(db).execute("select id, seed_group from runs where algorithm = 'sac'").fetchall())
+    assert set(groups.values()) == {"[0, 1]"}  # SAC's two seeds shared a process
+    ppo = sqlite3.connect(db).execute("select count(*) from runs where algorithm = 'ppo' and seed_group is null")
+    assert ppo.fetchone()[0] == 4  # PPO runs one seed per process
+
+
+def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
+    spec = tmp_path / "cell.toml"
+    spec.write_text('algorithms = ["sac"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
+                    'signs = ["negative"]\nseeds = [0, 1]\nepisodes = 600\ntest_episodes = 3\n'
+                    '[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 30\n')
+    db = tmp_path / "cell.db"
+    checkpoints = tmp_path / "ck"
+    driver = spawn_tdterm("run", spec, "--db", db, "--workers", "1", "--seed-batch", "2",
+                          "--checkpoint-every", "40", "--checkpoint-dir", checkpoints)
+    wait_for(lambda: len(list(checkpoints.glob("*.pt"))) == 2, what="both seeds' checkpoints")
+    (pid,) = wait_for(worker_pids, what="the worker")
+    kill(pid)
+    out, err = driver.communicate(timeout=600)
+    assert driver.returncode == 0, err
+    runs = results(db)
+    from tdterm.grid import load_spec
+
+    configs = load_spec(spec).runs()
+    unbroken = train_group(configs)  # the same grouping, never interrupted
+    for config, whole in zip(configs, unbroken):
+        (run,) = [r for k, r in runs.items() if k[4] == config.seed]
+        assert run["status"] == "done" and run["attempts"] == 2
+        assert run["resumed_from"] is not None and run["resumed_from"] % 40 == 0
+        assert run["curve"] == whole.learning_curve
+        assert run["test_returns"] == whole.test_returns
+    assert not list(checkpoints.glob("*.pt"))
+
+
+def test_bad_seed_batch_is_exit_2(smoke_db):
+    before = smoke_db.read_bytes()
+    proc = tdterm("resume", "--db", smoke_db, "--seed-batch", "0")
+    assert proc.returncode == 2 and "--seed-batch must be at least 1" in proc.stderr
+    assert smoke_db.read_bytes() == before
+
+
+def test_an_older_schema_is_upgraded_by_resume_and_named_by_reads(tmp_path):
+    db = tmp_path / "old.db"
+    tdterm("db", "upgrade", "--db", db, check=True)
+    con = sqlite3.connect(db)
+    con.execute("alter table runs drop column seed_group")
+    con.execute("update alembic_version set version_num = '0001'")
+    con.commit()
+    con.close()
+    proc = tdterm("status", "--db", db)
+    assert proc.returncode == 2 and "older than this tdterm" in proc.stderr and "tdterm db upgrade" in proc.stderr
+    tdterm("resume", "--db", db, check=True)
+    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0002",)
