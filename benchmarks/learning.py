@@ -12,7 +12,7 @@ pinned to one torch thread, and prints every run's test median and the pass/fail
   < 100, `underest` negative >= 5x zero's median on each seed.
 
 Usage: python benchmarks/learning.py [--seeds 0 1] [--workers 2] [--only sac|ppo]
-       [--set field=value ...] [--json-out FILE]
+       [--seed-batch N] [--set field=value ...] [--json-out FILE]
 """
 
 from __future__ import annotations
@@ -44,18 +44,20 @@ def _run(job):
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from tdterm.training import RunConfig, train
+    from tdterm.training import RunConfig, train_group
 
-    label, algo, handler, task, sign, steps, overrides, seed, extra = job
-    config = RunConfig(algo, handler, task, sign, seed, episodes=10**9, max_steps=steps,
-                       test_episodes=100, overrides={**overrides, **extra})
+    label, algo, handler, task, sign, steps, overrides, seeds, extra = job
+    configs = [RunConfig(algo, handler, task, sign, seed, episodes=10**9, max_steps=steps,
+                         test_episodes=100, overrides={**overrides, **extra}) for seed in seeds]
     started = time.time()
-    result = train(config)
-    return {"label": label, "seed": seed, "status": result.status,
-            "test_median": result.test_median, "env_steps": result.env_steps,
-            "episodes": result.episodes, "train_seconds": result.train_seconds,
-            "wall_seconds": round(time.time() - started, 1),
-            "diverged_episode": result.diverged_episode, "diverged_reason": result.diverged_reason}
+    out = []
+    for seed, result in zip(seeds, train_group(configs)):
+        out.append({"label": label, "seed": seed, "status": result.status,
+                    "test_median": result.test_median, "env_steps": result.env_steps,
+                    "episodes": result.episodes, "train_seconds": result.train_seconds,
+                    "wall_seconds": round(time.time() - started, 1), "seed_group": result.seed_group,
+                    "diverged_episode": result.diverged_episode, "diverged_reason": result.diverged_reason})
+    return out
 
 
 def main() -> int:
@@ -65,14 +67,21 @@ def main() -> int:
     parser.add_argument("--only", choices=["sac", "ppo"])
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         help="learner field=value applied to every run (e.g. precision=bf16)")
+    parser.add_argument("--seed-batch", type=int, default=1,
+                        help="SAC: train up to N seeds of a check together in one process (stacked)")
     parser.add_argument("--json-out", type=Path)
     args = parser.parse_args()
     extra = dict(kv.split("=", 1) for kv in args.overrides)
-    jobs = [(*check, seed, extra) for check in CHECKS for seed in args.seeds
-            if args.only is None or check[1] == args.only]
+    jobs = []
+    for check in CHECKS:
+        if args.only is not None and check[1] != args.only:
+            continue
+        size = args.seed_batch if check[1] == "sac" else 1
+        for i in range(0, len(args.seeds), size):
+            jobs.append((*check, tuple(args.seeds[i:i + size]), extra))
     results = []
     with mp.get_context("spawn").Pool(args.workers, maxtasksperchild=1) as pool:
-        for r in pool.imap_unordered(_run, jobs):
+        for r in (r for group in pool.imap_unordered(_run, jobs) for r in group):
             results.append(r)
             median = "—" if r["test_median"] is None else f"{r['test_median']:.1f}"
             print(f"{r['label']:28s} seed {r['seed']}: {r['status']:8s} test median {median:>8s} "

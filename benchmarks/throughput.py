@@ -6,11 +6,12 @@ optimizer, in its own process pinned to one torch thread, alternating A B A B ov
 repeats. Prints env-steps/s of each, the median ratio tdterm/SB3, peak memory, and the
 core-hours the paper presets need at each rate.
 
-SAC runs one seed per process and, stacked, ``--seed-batch`` seeds per process (the rate
-is then per seed: each seed's env steps over the process's wall time).
+SAC runs one seed per process and, stacked, several seeds per process (``--sac-variants``;
+the rate is then per seed: each seed's env steps over the process's wall time).
 
 Usage: python benchmarks/throughput.py [--repeats 3] [--sac-steps 3000] [--ppo-steps 20480]
-       [--seed-batch 4] [--dmc-task walker-walk] [--only sac|ppo] [--json-out FILE]
+       [--sac-variants fp32x1,bf16x1,fp32x4,bf16x4,bf16x8] [--dmc-task walker-walk]
+       [--only sac|ppo] [--json-out FILE]
 Needs the 'bench' extra (stable-baselines3), which tdterm itself never imports.
 """
 
@@ -90,8 +91,9 @@ def main() -> int:
     parser.add_argument("--task", default="pendulum-mujoco")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--precision", default="fp32")
-    parser.add_argument("--seed-batch", type=int, default=4,
-                        help="seeds trained together in one process (SAC's stacked variant)")
+    parser.add_argument("--seed-batch", type=int, default=1, help=argparse.SUPPRESS)  # child only
+    parser.add_argument("--sac-variants", default="fp32x1,bf16x1,fp32x4,bf16x4,bf16x8",
+                        help="SAC precisions x seeds per process to measure, e.g. fp32x1,bf16x8")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sac-steps", type=int, default=4000)
     parser.add_argument("--ppo-steps", type=int, default=20480)
@@ -110,8 +112,10 @@ def main() -> int:
                platform.processor())
     print(f"CPU: {cpu}; one torch thread per process; {args.repeats} repeats, alternating A B A B")
     cases = []
-    sac_variants = [("fp32", 1), ("bf16", 1), ("fp32", args.seed_batch), ("bf16", args.seed_batch)]
-    sac_variants = list(dict.fromkeys(sac_variants))
+    sac_variants = []
+    for item in args.sac_variants.split(","):
+        precision, _, k = item.strip().partition("x")
+        sac_variants.append((precision, int(k or 1)))
     for task in ("pendulum-mujoco", args.dmc_task):
         if args.only in (None, "sac"):
             cases.append(("sac", task, args.sac_steps, sac_variants))
