@@ -66,21 +66,52 @@ def holm(p_values: list[float]) -> list[float]:
     return adjusted
 
 
+def _incomplete_beta(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function I_x(a, b), by its continued fraction
+    (modified Lentz), on the side of x where it converges fast."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    if x > (a + 1.0) / (a + b + 2.0):
+        return 1.0 - _incomplete_beta(b, a, 1.0 - x)
+    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    tiny, eps = 1e-300, 1e-16
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    f = d
+    for m in range(1, 500):
+        for numerator in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+                          -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+            d = 1.0 + numerator * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + numerator / c
+            c = c if abs(c) > tiny else tiny
+            f *= c * d
+        if abs(c * d - 1.0) < eps:
+            break
+    return math.exp(log_front) * f / a
+
+
+def student_t_cdf(dof: float, t: float) -> float:
+    """P(T <= t) for Student's t with ``dof`` (real, > 0) degrees of freedom."""
+    tail = 0.5 * _incomplete_beta(dof / 2.0, 0.5, dof / (dof + t * t))
+    return tail if t < 0 else 1.0 - tail
+
+
 def _one_sided_welch(sample: np.ndarray, reference: np.ndarray) -> float:
     """p of Welch's t-test, alternative: mean(sample) < mean(reference).
 
     The same as scipy.stats.ttest_ind(sample, reference, equal_var=False, alternative="less")
-    (the tests check it), computed from scipy.special's Student-t CDF, which imports in a
-    fraction of the time scipy.stats takes, so that `tdterm report` starts fast."""
-    from scipy.special import stdtr
-
+    (the tests check it), with the t CDF computed here: importing SciPy would take a fifth of
+    `tdterm report`'s start-up."""
     var_s, var_r = np.var(sample, ddof=1), np.var(reference, ddof=1)
     if var_s == 0 and var_r == 0:
         return 0.0 if sample.mean() < reference.mean() else 1.0
     a, b = var_s / len(sample), var_r / len(reference)
     t = (sample.mean() - reference.mean()) / math.sqrt(a + b)
     dof = (a + b) ** 2 / (a ** 2 / (len(sample) - 1) + b ** 2 / (len(reference) - 1))
-    return float(stdtr(dof, t))
+    return student_t_cdf(float(dof), float(t))
 
 
 def summarize(df: pd.DataFrame, alpha: float = 0.05) -> pd.DataFrame:

@@ -201,3 +201,13 @@ def test_welch_matches_scipy_stats(seed):
     a, b = rng.normal(0, 1 + seed, 3 + seed), rng.normal(0.5, 1, 12)
     expected = stats.ttest_ind(a, b, equal_var=False, alternative="less").pvalue
     assert _one_sided_welch(a, b) == pytest.approx(expected, rel=1e-9)
+
+
+def test_student_t_cdf_matches_scipy():
+    from scipy.special import stdtr
+
+    from tdterm.report import student_t_cdf
+
+    for dof in (1.0, 1.3, 2.0, 5.5, 11.7, 30.0, 200.0):
+        for t in (-40.0, -8.0, -3.0, -1.0, -0.1, 0.0, 0.5, 2.0, 6.0, 25.0):
+            assert student_t_cdf(dof, t) == pytest.approx(float(stdtr(dof, t)), rel=1e-9, abs=1e-15), (dof, t)
