@@ -6,11 +6,15 @@ optimizer, in its own process pinned to one torch thread, alternating A B A B ov
 repeats. Prints env-steps/s of each, the median ratio tdterm/SB3, peak memory, and the
 core-hours the paper presets need at each rate.
 
+tdterm's learners run the ``zero`` handler -- the computation Stable-Baselines3's SAC and PPO
+do (targets from s' only) -- unless a variant names another (``underest`` also needs V(s):
+one more actor and target-critic pass per SAC update).
 SAC runs one seed per process and, stacked, several seeds per process (``--sac-variants``;
-the rate is then per seed: each seed's env steps over the process's wall time).
+the rate is then the env steps of all the process's seeds over its wall time: what one
+core does, against one SB3 run on one core).
 
 Usage: python benchmarks/throughput.py [--repeats 3] [--sac-steps 3000] [--ppo-steps 20480]
-       [--sac-variants fp32x1,bf16x1,fp32x4,bf16x4,bf16x8] [--dmc-task walker-walk]
+       [--sac-variants fp32x1,bf16x1,bf16x8,bf16x8:underest] [--dmc-task walker-walk]
        [--only sac|ppo] [--json-out FILE]
 Needs the 'bench' extra (stable-baselines3), which tdterm itself never imports.
 """
@@ -64,19 +68,21 @@ def child(args) -> None:
         overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
         if args.precision != "fp32":
             overrides["precision"] = args.precision
-        configs = [RunConfig(args.algo, "underest", args.task, "original", seed, episodes=10**9,
+        configs = [RunConfig(args.algo, args.handler, args.task, "original", seed, episodes=10**9,
                              max_steps=steps, test_episodes=1, truncation="bootstrap", overrides=overrides)
                    for seed in range(args.seed_batch)]
         results = train_group(configs)
-        # Per seed: each seed's steps over the wall time the group trained for.
-        seconds = max(r.train_seconds for r in results)
+        # All the process's seeds' env steps over the wall time the group trained for: the
+        # work one core does, comparable with one SB3 run on one core.
+        seconds = max(r.train_seconds for r in results) / len(results)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(json.dumps({"steps_per_s": steps / seconds, "seconds": seconds, "peak_mb": peak}))
 
 
-def measure(impl: str, algo: str, task: str, steps: int, precision: str = "fp32", seed_batch: int = 1) -> dict:
+def measure(impl: str, algo: str, task: str, steps: int, precision: str = "fp32", seed_batch: int = 1,
+            handler: str = "zero") -> dict:
     cmd = [sys.executable, __file__, "--child", impl, "--algo", algo, "--task", task, "--steps", str(steps),
-           "--precision", precision, "--seed-batch", str(seed_batch)]
+           "--precision", precision, "--seed-batch", str(seed_batch), "--handler", handler]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     if out.returncode != 0:
@@ -92,8 +98,10 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--precision", default="fp32")
     parser.add_argument("--seed-batch", type=int, default=1, help=argparse.SUPPRESS)  # child only
-    parser.add_argument("--sac-variants", default="fp32x1,bf16x1,fp32x4,bf16x4,bf16x8",
-                        help="SAC precisions x seeds per process to measure, e.g. fp32x1,bf16x8")
+    parser.add_argument("--handler", default="zero", help=argparse.SUPPRESS)  # child only
+    parser.add_argument("--sac-variants", default="fp32x1,bf16x1,bf16x8,bf16x8:underest",
+                        help="SAC precision x seeds per process [:handler] to measure (handler: zero, the "
+                             "computation SB3's SAC does, unless named), e.g. fp32x1,bf16x8,bf16x8:underest")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sac-steps", type=int, default=4000)
     parser.add_argument("--ppo-steps", type=int, default=20480)
@@ -114,33 +122,36 @@ def main() -> int:
     cases = []
     sac_variants = []
     for item in args.sac_variants.split(","):
-        precision, _, k = item.strip().partition("x")
-        sac_variants.append((precision, int(k or 1)))
+        item, _, handler = item.strip().partition(":")
+        precision, _, k = item.partition("x")
+        sac_variants.append((precision, int(k or 1), handler or "zero"))
     for task in ("pendulum-mujoco", args.dmc_task):
         if args.only in (None, "sac"):
             cases.append(("sac", task, args.sac_steps, sac_variants))
         if args.only in (None, "ppo"):
-            cases.append(("ppo", task, args.ppo_steps, [("fp32", 1)]))
+            cases.append(("ppo", task, args.ppo_steps, [("fp32", 1, "zero")]))
     table = []
     rates: dict[str, dict[str, float]] = {}
     for algo, task, steps, variants in cases:
-        runs = {("sb3", "fp32", 1): []} | {("tdterm", p, k): [] for p, k in variants}
+        runs = {("sb3", "fp32", 1, "zero"): []} | {("tdterm", p, k, h): [] for p, k, h in variants}
         for _ in range(args.repeats):
-            for impl, precision, k in runs:  # A B A B: one of each per repeat, in turn
-                runs[(impl, precision, k)].append(measure(impl, algo, task, steps, precision, k))
-        for (impl, precision, k), rs in runs.items():
+            for key in runs:  # A B A B: one of each per repeat, in turn
+                runs[key].append(measure(key[0], algo, task, steps, key[1], key[2], key[3]))
+        for (impl, precision, k, handler), rs in runs.items():
             rate = statistics.median(r["steps_per_s"] for r in rs)
-            ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, runs[("sb3", "fp32", 1)])]
+            ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, runs[("sb3", "fp32", 1, "zero")])]
             row = {"algo": algo, "task": task, "impl": impl, "precision": precision, "seed_batch": k,
+                   "handler": handler,
                    "steps": steps, "steps_per_s": rate,
                    "ratio_vs_sb3": statistics.median(ratios) if impl != "sb3" else 1.0,
                    "peak_mb": max(r["peak_mb"] for r in rs), "all": [round(r["steps_per_s"], 1) for r in rs]}
             table.append(row)
-            label = f"{impl}-{precision}-x{k}"
+            label = f"{impl}-{precision}-x{k}" + ("" if handler == "zero" else f"-{handler}")
             if task == "pendulum-mujoco":
                 rates.setdefault(label, {})[algo] = rate
             seeds = f"{k} seed{'s' if k > 1 else ''}/process"
-            print(f"{algo.upper():4s} {task:16s} {impl:7s} {precision:5s} {seeds:16s} {rate:8.1f} env-steps/s per seed  "
+            print(f"{algo.upper():4s} {task:16s} {impl:7s} {precision:5s} {seeds:16s} {handler:8s} "
+                  f"{rate:8.1f} env-steps/s per core  "
                   f"ratio tdterm/SB3 {row['ratio_vs_sb3']:.2f}  peak {row['peak_mb']:.0f} MB/process  "
                   f"runs {row['all']}", flush=True)
 
@@ -154,6 +165,8 @@ def main() -> int:
             # A variant measured for one algorithm only (SAC's bf16 and batches) borrows the
             # other algorithm's one-seed fp32 rate.
             by_algo = {**rates.get(label.split("-")[0] + "-fp32-x1", {}), **by_algo}
+            if label.startswith("sb3"):
+                label = "sb3"
             if not all(a in by_algo for a in grid.algorithms):
                 continue
             hours = 0.0

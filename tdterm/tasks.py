@@ -179,7 +179,9 @@ def make_env(task: str, sign: str, *, truncation: str = "terminal", **kwargs: An
         if spec.backend == "dmc":
             env = gym.wrappers.FlattenObservation(env)
         env = Float32Observation(env)
-        env = gym.wrappers.RescaleAction(env, np.float32(-1.0), np.float32(1.0))
+        space = env.action_space
+        if not (np.all(space.low == -1.0) and np.all(space.high == 1.0)):  # already [-1, 1]: skip
+            env = gym.wrappers.RescaleAction(env, np.float32(-1.0), np.float32(1.0))
     env = RewardOffset(env, offset)
     if truncation == "terminal":
         env = TimeLimitAsTermination(env)

@@ -179,17 +179,19 @@ class _Separate:
 
     def act(self, obs: np.ndarray, active: np.ndarray) -> np.ndarray:
         actions = np.zeros((self.n, self.act_dim), np.float32)
-        for m in map(int, np.flatnonzero(active)):
-            actions[m] = self.learners[m].act(obs[m])
+        for m in range(self.n):
+            if active[m]:
+                actions[m] = self.learners[m].act(obs[m])
         return actions
 
     def act_member(self, m: int, obs: np.ndarray) -> np.ndarray:
         return self.learners[m].act(obs, deterministic=True)
 
     def observe(self, obs, action, reward, next_obs, terminated, truncated, active) -> None:
-        for m in map(int, np.flatnonzero(active)):
-            self.learners[m].observe(obs[m], action[m], float(reward[m]), next_obs[m], bool(terminated[m]),
-                                     bool(truncated[m]))
+        for m in range(self.n):
+            if active[m]:
+                self.learners[m].observe(obs[m], action[m], float(reward[m]), next_obs[m],
+                                         bool(terminated[m]), bool(truncated[m]))
 
     def retire(self, m: int) -> None:
         pass
@@ -337,20 +339,19 @@ def train_group(
     rewards = np.zeros(n, np.float32)
     terminated = np.zeros(n, bool)
     truncated = np.zeros(n, bool)
-    while active.any():
+    live = [m for m in range(n) if active[m]]  # the members still training
+    while live:
         started = time.perf_counter()
-        for m in map(int, np.flatnonzero(active)):
+        for m in live:
             obs[m] = members[m].obs
         actions = learner.act(obs, active)
-        infos: dict[int, dict] = {}
-        for m in map(int, np.flatnonzero(active)):
-            member = members[m]
-            o, r, te, tr, info = member.env.step(actions[m])
+        infos: list = [None] * n
+        for m in live:
+            o, r, te, tr, infos[m] = members[m].env.step(actions[m])
             next_obs[m], rewards[m], terminated[m], truncated[m] = o, r, te, tr
-            infos[m] = info
-        learner.observe(obs, actions, rewards, next_obs, terminated, truncated, active.copy())
+        learner.observe(obs, actions, rewards, next_obs, terminated, truncated, active)
         elapsed = time.perf_counter() - started
-        for m in map(int, np.flatnonzero(active)):
+        for m in live:
             member = members[m]
             member.train_seconds += elapsed
             member.episode_return += infos[m]["original_reward"]
@@ -379,6 +380,8 @@ def train_group(
                     "train_seconds": member.train_seconds,
                 })
             member.reset()
+        if not active.all():
+            live = [m for m in live if active[m]]
     return results  # type: ignore[return-value]
 
 

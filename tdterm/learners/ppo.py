@@ -22,15 +22,12 @@ from torch import Tensor, nn
 from ..handlers import td_target
 from .common import (
     PRECISIONS,
-    NumpyMLP,
     RewardRange,
-    autocast,
     check_divergence,
-    make_adam,
-    mlp,
     numpy_rng_state,
     set_numpy_rng_state,
 )
+from .stacked import MemberAdam, StackedMLP
 
 
 @dataclass(frozen=True)
@@ -56,12 +53,20 @@ class PPOConfig:
     divergence_factor: float = 100.0  # stop as diverged when |mean V| exceeds this x the bounds
 
 
-def _orthogonal(module: nn.Sequential, out_gain: float) -> nn.Sequential:
-    linears = [m for m in module if isinstance(m, nn.Linear)]
-    for i, layer in enumerate(linears):
-        nn.init.orthogonal_(layer.weight, out_gain if i == len(linears) - 1 else math.sqrt(2))
-        nn.init.zeros_(layer.bias)
-    return module
+def _orthogonal(net: StackedMLP, out_gains: tuple[float, ...], generator: torch.Generator) -> None:
+    """Orthogonal weights (gain sqrt 2 in the hidden layers, ``out_gains[row]`` in the last),
+    zero biases: the initialisation of Stable-Baselines3's PPO."""
+    weights = net.master[0::2]
+    with torch.no_grad():
+        for j, block in enumerate(weights):
+            for row in range(net.rows):
+                gain = out_gains[row] if j == len(weights) - 1 else math.sqrt(2)
+                w = torch.empty(block.shape[2], block.shape[1])  # (out, in), as nn.Linear holds it
+                nn.init.orthogonal_(w, gain, generator=generator)
+                block[row].copy_(w.t())
+        for bias in net.master[1::2]:
+            bias.zero_()
+    net.refresh()
 
 
 class Rollout:
@@ -95,6 +100,10 @@ class Rollout:
 
 
 class PPOLearner:
+    """PPO for one seed. The policy and the value network have one shape (the value's one
+    output padded to the action width) and run as one stacked network: each layer of both is
+    one batched matrix product, and one Adam step and one gradient-norm clip cover both."""
+
     algo = "ppo"
 
     def __init__(self, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: int,
@@ -104,38 +113,50 @@ class PPOLearner:
         self.config = c = config
         self.handler = handler
         self.lam = lam
-        torch.manual_seed(seed)
+        self.act_dim = act_dim
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed + 1)
-        self.policy = _orthogonal(mlp([obs_dim, c.hidden, c.hidden, act_dim], nn.Tanh), 0.01)
-        self.value = _orthogonal(mlp([obs_dim, c.hidden, c.hidden, 1], nn.Tanh), 1.0)
-        self.log_std = nn.Parameter(torch.full((act_dim,), c.init_log_std))
-        self.params = [*self.policy.parameters(), *self.value.parameters(), self.log_std]
-        self._policy_np = NumpyMLP(self.policy, "tanh")
-        self._log_std_np = self.log_std.detach().numpy()
-        self.opt = make_adam(self.params, c.lr, c.adam_eps)
+        init = torch.Generator().manual_seed(seed)
+        # Row 0 the policy mean, row 1 the value (its output in column 0; the padding columns
+        # start at zero and get no gradient, so they stay zero).
+        self.net = StackedMLP(1, 2, [obs_dim, c.hidden, c.hidden, act_dim], generators=[init],
+                              precision=c.precision, activation="tanh")
+        _orthogonal(self.net, (0.01, 1.0), init)
+        with torch.no_grad():
+            self.net.master[-2][1, :, 1:] = 0.0
+        self.net.refresh()
+        self.log_std = torch.full((1, act_dim), c.init_log_std, requires_grad=True)
+        self.log_std_grad = torch.zeros(1, act_dim)
+        self.opt = MemberAdam([self.net], 1, c.lr, c.adam_eps, extra=[(self.log_std, self.log_std_grad)])
+        self._policy_np = self.net.numpy_layers(0)
+        self._log_std_np = self.log_std.detach().numpy()[0]
         self.rollout = Rollout(c.n_steps, obs_dim, act_dim)
         self.rewards = RewardRange()
         self.env_steps = 0
         self.updates = 0
-        self._pending: Optional[tuple[Tensor, Tensor]] = None
+        self._pending: Optional[tuple[np.ndarray, float]] = None
         self._last_loss = 0.0
         self._last_value = 0.0
 
+    def _policy_mean(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, np.float32)
+        last = len(self._policy_np) - 1
+        for i, (weight, bias) in enumerate(self._policy_np):
+            x = x @ weight + bias[0]
+            if i < last:
+                np.tanh(x, out=x)
+        return x
+
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        mean = self._policy_np(obs)
+        mean = self._policy_mean(obs)
         if deterministic:
-            return np.clip(mean, -1.0, 1.0)
+            return np.minimum(np.maximum(mean, -1.0), 1.0)
         noise = self.rng.standard_normal(mean.shape).astype(np.float32)
         action = mean + np.exp(self._log_std_np) * noise
         log_prob = float((-0.5 * noise * noise - self._log_std_np).sum() - 0.5 * math.log(2 * math.pi) * mean.size)
         self._pending = (action, log_prob)
         # The env sees the clipped action; the rollout keeps the sampled one for the ratio.
-        return np.clip(action, -1.0, 1.0)
-
-    def _log_prob(self, mean: Tensor, action: Tensor) -> Tensor:
-        return (-0.5 * ((action - mean) / self.log_std.exp()).pow(2) - self.log_std
-                - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return np.minimum(np.maximum(action, -1.0), 1.0)
 
     def observe(self, obs, action, reward, next_obs, terminated, truncated) -> None:
         assert self._pending is not None, "observe() must follow act()"
@@ -162,10 +183,11 @@ class PPOLearner:
     def update(self) -> None:
         c = self.config
         r = self.rollout.tensors()
-        n = self.rollout.n
+        n, act_dim = self.rollout.n, self.act_dim
         bounds = self.bounds() if c.value_bounds else None
-        with torch.no_grad(), autocast(c.precision):
-            values = self.value(torch.cat([r["obs"], r["next_obs"]])).float().squeeze(-1)
+        with torch.no_grad():
+            states = torch.cat([r["obs"], r["next_obs"]]).unsqueeze(0)
+            values = self.net(states, rows=slice(1, 2))[0, :, 0].float()
         value, next_value = values.split(n)
         target = td_target(r["reward"], value, next_value, r["terminated"], gamma=c.gamma,
                            handler=self.handler, lam=self.lam, bounds=bounds)
@@ -180,29 +202,44 @@ class PPOLearner:
         returns = advantage + value
         if bounds is not None:
             returns = returns.clamp(*bounds)
+        # Everything a minibatch reads, in one table: one gather per minibatch.
+        table = torch.cat([r["obs"], r["action"], r["log_prob"][:, None], advantage[:, None],
+                           returns[:, None]], 1)
+        obs_dim = r["obs"].shape[1]
+        params, log_std = self.net.params, self.log_std
+        log_2pi = 0.5 * math.log(2 * math.pi) * act_dim
 
         loss_sum, batches = 0.0, 0
         for _ in range(c.epochs):
             order = torch.randperm(n, generator=self.generator)
             for start in range(0, n, c.minibatch_size):
-                idx = order[start:start + c.minibatch_size]
-                adv = advantage[idx]
-                if c.normalize_advantage and len(idx) > 1:
+                mb = table.index_select(0, order[start:start + c.minibatch_size])
+                obs, action = mb[:, :obs_dim], mb[:, obs_dim:obs_dim + act_dim]
+                old_log_prob, adv, ret = mb[:, -3], mb[:, -2], mb[:, -1]
+                if c.normalize_advantage and len(mb) > 1:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                with autocast(c.precision):
-                    mean = self.policy(r["obs"][idx]).float()
-                    v = self.value(r["obs"][idx]).float().squeeze(-1)
-                log_prob = self._log_prob(mean, r["action"][idx])
-                ratio = (log_prob - r["log_prob"][idx]).exp()
+                out = self.net(obs.unsqueeze(0).expand(2, -1, -1)).float()
+                mean, v = out[0], out[1, :, 0]
+                z = (action - mean) * (-log_std).exp()
+                log_prob = -0.5 * z.pow(2).sum(-1) - log_std.sum() - log_2pi
+                ratio = (log_prob - old_log_prob).exp()
                 policy_loss = -torch.min(ratio * adv,
                                          ratio.clamp(1 - c.clip_range, 1 + c.clip_range) * adv).mean()
-                value_loss = (returns[idx] - v).pow(2).mean()
-                entropy = (0.5 + 0.5 * math.log(2 * math.pi) + self.log_std).sum()
-                loss = policy_loss + c.vf_coef * value_loss - c.ent_coef * entropy
-                self.opt.zero_grad(set_to_none=True)
+                value_loss = (ret - v).pow(2).mean()
+                loss = policy_loss + c.vf_coef * value_loss
+                if c.ent_coef:
+                    loss = loss - c.ent_coef * (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum()
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.params, c.max_grad_norm)
-                self.opt.step()
+                self.net.collect_grads()
+                self.log_std_grad.copy_(log_std.grad)
+                log_std.grad = None
+                # The global gradient-norm clip of both networks and log_std, as one.
+                norm = torch.sqrt(self.net.grad.pow(2).sum() + self.log_std_grad.pow(2).sum())
+                scale = (c.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
+                self.net.grad.mul_(scale)
+                self.log_std_grad.mul_(scale)
+                self.opt.step([True])
+                self.net.refresh()
                 loss_sum += loss.detach()
                 batches += 1
         self._last_loss = float(loss_sum) / max(batches, 1)
@@ -218,29 +255,25 @@ class PPOLearner:
 
     def diagnostics(self) -> dict:
         return {"v_mean": self._last_value, "loss": self._last_loss, "updates": self.updates,
-                "std": self.log_std.detach().exp().tolist()}
+                "std": self.log_std.detach().exp()[0].tolist()}
 
     def state_dict(self) -> dict:
         return {
-            "policy": self.policy.state_dict(), "value": self.value.state_dict(),
-            "log_std": self.log_std.detach().clone(), "opt": self.opt.state_dict(),
-            "rollout": self.rollout.state_dict(), "rewards": self.rewards.state_dict(),
-            "env_steps": self.env_steps, "updates": self.updates,
+            "net": self.net.member_state(0), "log_std": self.log_std.detach().clone(),
+            "opt": self.opt.member_state(0), "rollout": self.rollout.state_dict(),
+            "rewards": self.rewards.state_dict(), "env_steps": self.env_steps, "updates": self.updates,
             "last": (self._last_loss, self._last_value),
             "rng": numpy_rng_state(self.rng), "generator": self.generator.get_state(),
-            "torch_rng": torch.get_rng_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.value.load_state_dict(state["value"])
+        self.net.load_member(0, state["net"])
         with torch.no_grad():
             self.log_std.copy_(state["log_std"])
-        self.opt.load_state_dict(state["opt"])
+        self.opt.load_member(0, state["opt"])
         self.rollout.load_state_dict(state["rollout"])
         self.rewards.load_state_dict(state["rewards"])
         self.env_steps, self.updates = state["env_steps"], state["updates"]
         self._last_loss, self._last_value = state["last"]
         set_numpy_rng_state(self.rng, state["rng"])
         self.generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])

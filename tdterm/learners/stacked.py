@@ -24,7 +24,10 @@ class StackedMLP:
 
     def __init__(self, members: int, rows_per_member: int, sizes: Sequence[int], *,
                  generators: Sequence[torch.Generator], precision: str = "fp32",
-                 trainable: bool = True):
+                 trainable: bool = True, activation: str = "relu"):
+        if activation not in ("relu", "tanh"):
+            raise ValueError(f"unknown activation {activation!r}")
+        self.activation = activation
         self.members, self.rows_per_member = members, rows_per_member
         self.rows = rows = members * rows_per_member
         self.sizes = list(sizes)
@@ -66,15 +69,17 @@ class StackedMLP:
     def cast(self, x: Tensor) -> Tensor:
         return x.to(torch.bfloat16) if self.bf16 else x
 
-    def __call__(self, x: Tensor) -> Tensor:
-        """x: (rows, batch, in) -> (rows, batch, out), in the compute dtype."""
-        params = self.params
+    def __call__(self, x: Tensor, rows: Optional[slice] = None) -> Tensor:
+        """x: (rows, batch, in) -> (rows, batch, out), in the compute dtype; ``rows`` picks
+        a slice of the rows (x then has that many)."""
+        params = self.params if rows is None else [p[rows] for p in self.params]
         last = len(params) // 2 - 1
         x = self.cast(x)
+        act = torch.relu_ if self.activation == "relu" else torch.tanh
         for i in range(last + 1):
             x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
             if i < last:
-                x = torch.relu_(x)  # in place: baddbmm's backward does not need its output
+                x = act(x)  # relu in place: baddbmm's backward does not need its output
         return x
 
     def requires_grad_(self, flag: bool) -> None:
@@ -128,7 +133,7 @@ class MemberAdam:
     """
 
     def __init__(self, nets: Sequence[StackedMLP], members: int, lr: float, eps: float = 1e-8,
-                 extra: Optional[Sequence[tuple[Tensor, Tensor]]] = None,
+                 extra: Optional[Sequence[tuple[Tensor, Tensor]]] = None,  # (members, ...) tensors
                  betas: tuple[float, float] = (0.9, 0.999)):
         self.members, self.lr, self.eps, self.betas = members, lr, eps, betas
         # (parameter, gradient) pairs of whole buffers, and each member's slices of them.
@@ -139,7 +144,7 @@ class MemberAdam:
             for m in range(members):
                 rows = net.member_rows(m)
                 self.per_member[m] += [(p[rows], g[rows]) for p, g in zip(net.master, net.grads)]
-        for value, grad in extra or ():  # per-member scalars: (members,) value and gradient
+        for value, grad in extra or ():  # per-member tensors: (members, ...) value and gradient
             self.whole.append((value.detach(), grad))
             for m in range(members):
                 self.per_member[m].append((value.detach()[m:m + 1], grad[m:m + 1]))
