@@ -185,3 +185,69 @@ def test_time_limit_reaches_the_learner_as_set(truncation, flag, small, monkeypa
     ends = [i for i, (te, tr) in enumerate(seen) if te or tr]
     assert ends == [49, 99]
     assert all(seen[i] == ((True, False) if flag else (False, True)) for i in ends)
+
+
+def test_stacked_ppo_step_equals_separate_networks():
+    """One PPO minibatch step of the stacked policy/value network gives the weights the same
+    step gives two separate nn.Linear networks under torch's Adam and clip_grad_norm_."""
+    import numpy as np
+    import torch
+    from torch import nn
+
+    from tdterm.learners import make_learner
+
+    ppo = make_learner("ppo", 3, 2, handler="underest", lam=0.5, seed=0,
+                       overrides={"hidden": 8, "n_steps": 32, "minibatch_size": 32, "epochs": 1,
+                                  "max_grad_norm": 0.05})
+
+    def separate(row: int, out: int) -> nn.Sequential:
+        layers = []
+        weights, biases = ppo.net.master[0::2], ppo.net.master[1::2]
+        for j, (w, b) in enumerate(zip(weights, biases)):
+            lin = nn.Linear(w.shape[1], out if j == len(weights) - 1 else w.shape[2])
+            with torch.no_grad():
+                lin.weight.copy_(w[row].t()[:lin.out_features])
+                lin.bias.copy_(b[row, 0, :lin.out_features])
+            layers += [lin, nn.Tanh()]
+        return nn.Sequential(*layers[:-1])
+
+    policy, value = separate(0, 2), separate(1, 1)
+    log_std = nn.Parameter(ppo.log_std.detach()[0].clone())
+    params = [*policy.parameters(), *value.parameters(), log_std]
+    opt = torch.optim.Adam(params, lr=ppo.config.lr, eps=ppo.config.adam_eps)
+    rng = np.random.default_rng(1)
+    for _ in range(32):
+        obs = rng.standard_normal(3).astype(np.float32)
+        action = ppo.act(obs)
+        ppo.observe(obs, action, float(rng.standard_normal()), rng.standard_normal(3).astype(np.float32),
+                    bool(rng.random() < 0.1), False)
+    # The rollout ppo just learned from, replayed through the separate networks.
+    r, c = ppo.rollout.tensors(), ppo.config
+    from tdterm.handlers import td_target
+
+    with torch.no_grad():
+        v_all = value(torch.cat([r["obs"], r["next_obs"]])).squeeze(-1)
+    v, v_next = v_all.split(32)
+    target = td_target(r["reward"], v, v_next, r["terminated"], gamma=c.gamma, handler="underest",
+                       lam=0.5, bounds=ppo.bounds())
+    delta, not_done, adv, running = (target - v).tolist(), (1 - r["done"]).tolist(), [0.0] * 32, 0.0
+    for t in range(31, -1, -1):
+        running = delta[t] + c.gamma * c.gae_lambda * not_done[t] * running
+        adv[t] = running
+    adv = torch.tensor(adv)
+    returns = (adv + v).clamp(*ppo.bounds())
+    order = torch.randperm(32, generator=torch.Generator().manual_seed(0 + 1))
+    a = adv[order]
+    a = (a - a.mean()) / (a.std() + 1e-8)
+    mean, val = policy(r["obs"][order]), value(r["obs"][order]).squeeze(-1)
+    log_prob = (-0.5 * ((r["action"][order] - mean) / log_std.exp()).pow(2) - log_std
+                - 0.5 * np.log(2 * np.pi)).sum(-1)
+    ratio = (log_prob - r["log_prob"][order]).exp()
+    loss = -torch.min(ratio * a, ratio.clamp(0.8, 1.2) * a).mean() + 0.5 * (returns[order] - val).pow(2).mean()
+    loss.backward()
+    nn.utils.clip_grad_norm_(params, 0.05)
+    opt.step()
+    got = separate(0, 2), separate(1, 1)
+    for mine, ref in zip([*got[0].parameters(), *got[1].parameters()], [*policy.parameters(), *value.parameters()]):
+        torch.testing.assert_close(mine, ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(ppo.log_std.detach()[0], log_std.detach(), rtol=1e-5, atol=1e-6)
