@@ -289,6 +289,9 @@ def train_group(
         config.validate()
     tune_malloc()
     torch.set_num_threads(1)
+    # Subnormal floats (Adam's second moments of tiny gradients) cost x86 cores a microcode
+    # assist per operation: measured, fused Adam took 4x longer on a SAC run. Flush them to 0.
+    torch.set_flush_denormal(True)
     torch.manual_seed(configs[0].seed)
     n = len(configs)
     paths = list(checkpoint_paths) if checkpoint_paths is not None else [None] * n

@@ -1,0 +1,77 @@
+"""Where one SAC update spends its time: torch.profiler over stacked updates.
+
+Builds a SACLearner of ``--seeds`` stacked seeds (the default networks: 256x256, batch 256),
+fills its buffers with random transitions, times updates (min and median of 6 blocks) and
+prints the operators by self time, grouped into matrix products, elementwise work, copies
+and the optimizer.
+
+Usage: python benchmarks/profile_sac.py [--seeds 8] [--precision bf16] [--handler zero]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seeds", type=int, default=8)
+    parser.add_argument("--precision", default="bf16")
+    parser.add_argument("--handler", default="zero")
+    parser.add_argument("--obs-dim", type=int, default=11)  # pendulum-mujoco's
+    args = parser.parse_args()
+
+    import numpy as np
+    import torch
+    from torch.profiler import profile
+
+    from tdterm.learners import make_learner
+    from tdterm.training import tune_malloc
+
+    tune_malloc()
+    torch.set_num_threads(1)
+    k, od = args.seeds, args.obs_dim
+    learner = make_learner("sac", od, 1, handler=args.handler, lam=0.5, seed=list(range(k)),
+                           overrides={"precision": args.precision, "learning_starts": 300}, capacity_hint=5000)
+    rng = np.random.default_rng(0)
+    everyone = np.ones(k, bool)
+
+    def step():
+        learner.observe(rng.standard_normal((k, od)).astype(np.float32), rng.uniform(-1, 1, (k, 1)).astype(np.float32),
+                        -np.ones(k, np.float32), rng.standard_normal((k, od)).astype(np.float32),
+                        rng.random(k) < 0.1, np.zeros(k, bool), everyone)
+
+    for _ in range(320):
+        step()
+    blocks = []
+    for _ in range(6):
+        start = time.perf_counter()
+        for _ in range(20):
+            step()
+        blocks.append((time.perf_counter() - start) / 20 * 1e3)
+    blocks.sort()
+    print(f"{k} seeds, {args.precision}, handler {args.handler}: one update {blocks[0]:.2f} ms (min), "
+          f"{blocks[3]:.2f} ms (median) -> {blocks[0] / k:.2f} ms per seed")
+    with profile() as prof:
+        for _ in range(10):
+            step()
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    groups = {"matrix products": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
+              "ReLU forward and backward": ("aten::clamp_min_", "aten::relu_", "aten::threshold_backward"),
+              "copies and casts": ("aten::copy_", "aten::_to_copy", "aten::cat", "aten::index_select"),
+              "Adam and target update": ("aten::_fused_adam_", "aten::lerp_")}
+    for name, ops in groups.items():
+        share = sum(e.self_cpu_time_total for e in events if e.key in ops) / total
+        print(f"  {name:28s} {100 * share:5.1f}% of the update")
+    print(events.table(sort_by="self_cpu_time_total", row_limit=12))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
