@@ -118,8 +118,8 @@ class GridSpec:
 
 
 # Env steps per second of one run on one core, as benchmarks/throughput.py measured them on
-# pendulum-mujoco (fp32, 2-core Xeon with AMX; see the README).
-RATES = {"sac": 119.0, "ppo": 3770.0}
+# pendulum-mujoco (fp32, one seed a process, 2-core Xeon with AMX; see the README).
+RATES = {"sac": 175.3, "ppo": 5217.8}
 
 
 def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
