@@ -324,8 +324,7 @@ def train_group(
         member = members[m]
         member.done = True
         active[m] = False
-        if hasattr(learner, "retire"):
-            learner.retire(m)
+        learner.retire(m)
         member.env.close()
         results[m] = _result(member, lambda o: learner.act_member(m, o), [c.seed for c in configs])
         if on_result is not None:

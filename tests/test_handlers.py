@@ -102,8 +102,11 @@ def test_target_carries_no_gradient():
 
 
 def test_unknown_handler_lists_known_ones():
-    with pytest.raises(ValueError, match="unknown handler 'bogus'.*ignore, underest, zero"):
+    # Other tests may register handlers of their own: the three built-in ones must be listed.
+    with pytest.raises(ValueError, match="unknown handler 'bogus'; known handlers: ") as info:
         target(1.0, 1.0, 1.0, "bogus", 0.9)
+    known = str(info.value).split("known handlers: ")[1].split(", ")
+    assert {"zero", "ignore", "underest"} <= set(known) and known == sorted(known)
 
 
 def test_registered_handler_is_usable_by_name():

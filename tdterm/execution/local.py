@@ -107,7 +107,7 @@ class LocalHandle:
                 settled.append((run_id, outcome))
                 self.open.discard(run_id)
         code = self.proc.poll()
-        if code is None or not self.open and self._fd < 0:
+        if code is None or (not self.open and self._fd < 0):  # still running, or already settled
             return settled
         self._read_progress()
         self._close_fd()

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
-from typing import Any, Iterable, Mapping, Optional, Tuple
+from typing import Any, Mapping, Optional, Tuple
 
 import numpy as np
-import torch
 from torch import Tensor, nn
 
 PRECISIONS = ("fp32", "bf16")
@@ -18,56 +16,9 @@ class Diverged(RuntimeError):
     """Losses or values became non-finite or left the value bounds by far."""
 
 
-def mlp(sizes: Iterable[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
-    sizes = list(sizes)
-    layers: list[nn.Module] = []
-    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(nn.Linear(n_in, n_out))
-        if i < len(sizes) - 2:
-            layers.append(activation())
-    return nn.Sequential(*layers)
-
-
-class NumpyMLP:
-    """Batch-1 inference of an MLP in NumPy, on views of the module's own parameters.
-
-    Selecting one action costs a few microseconds per layer in NumPy against tens in torch's
-    dispatcher; the views share memory with the fp32 parameters, which the optimizers update
-    in place, so they never need refreshing.
-    """
-
-    def __init__(self, module: nn.Module, activation: str):
-        linears = [m for m in module.modules() if isinstance(m, nn.Linear)]
-        self.layers = [(m.weight.detach().numpy(), m.bias.detach().numpy()) for m in linears]
-        self.activation = {"relu": lambda x: np.maximum(x, 0.0, out=x), "tanh": lambda x: np.tanh(x, out=x)}[activation]
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        last = len(self.layers) - 1
-        for i, (weight, bias) in enumerate(self.layers):
-            x = weight @ x + bias
-            if i < last:
-                x = self.activation(x)
-        return x
-
-
 def tanh_log_det(u: Tensor) -> Tensor:
     """log(1 - tanh(u)^2) in the stable form 2 (log 2 - u - softplus(-2u))."""
     return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
-
-
-def autocast(precision: str):
-    """bf16 matrix products with fp32 weights and optimizer state, or plain fp32."""
-    if precision == "bf16":
-        return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
-def make_adam(params, lr: float, eps: float = 1e-8) -> torch.optim.Optimizer:
-    # One fused kernel per step instead of several ops per parameter tensor.
-    try:
-        return torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
-    except (RuntimeError, TypeError):  # pragma: no cover - older torch without CPU fusion
-        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)
 
 
 class RewardRange:

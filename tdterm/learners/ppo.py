@@ -206,7 +206,7 @@ class PPOLearner:
         table = torch.cat([r["obs"], r["action"], r["log_prob"][:, None], advantage[:, None],
                            returns[:, None]], 1)
         obs_dim = r["obs"].shape[1]
-        params, log_std = self.net.params, self.log_std
+        log_std = self.log_std
         log_2pi = 0.5 * math.log(2 * math.pi) * act_dim
 
         loss_sum, batches = 0.0, 0

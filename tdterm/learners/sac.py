@@ -21,7 +21,7 @@ from typing import Optional, Sequence, Union
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from ..handlers import get_handler, td_target
 from .common import (
