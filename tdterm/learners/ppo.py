@@ -139,13 +139,7 @@ class PPOLearner:
         self._last_value = 0.0
 
     def _policy_mean(self, obs: np.ndarray) -> np.ndarray:
-        x = np.asarray(obs, np.float32)
-        last = len(self._policy_np) - 1
-        for i, (weight, bias) in enumerate(self._policy_np):
-            x = x @ weight + bias[0]
-            if i < last:
-                np.tanh(x, out=x)
-        return x
+        return self.net.numpy_forward(self._policy_np, obs)[0]
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
         mean = self._policy_mean(obs)

@@ -150,8 +150,7 @@ class SACLearner:
         self.updates = np.zeros(n, np.int64)
         self.active = np.ones(n, bool)
         self._actor_np = [self.actor.numpy_layers(m) for m in range(n)]
-        self._stacked_np = [(w, b) for w, b in zip(
-            [blk.numpy() for blk in self.actor.master[0::2]], [blk.numpy() for blk in self.actor.master[1::2]])]
+        self._stacked_np = self.actor.numpy_layers()
         self._last_loss = torch.zeros(n)
         self._last_q = torch.zeros(n)
 
@@ -159,12 +158,7 @@ class SACLearner:
     def act(self, obs: np.ndarray, active: Optional[np.ndarray] = None) -> np.ndarray:
         """Exploration actions (members, act_dim) for observations (members, obs_dim)."""
         active = self.active if active is None else active
-        x = np.asarray(obs, np.float32)[:, None, :]
-        last = len(self._stacked_np) - 1
-        for i, (weight, bias) in enumerate(self._stacked_np):
-            x = np.matmul(x, weight) + bias
-            if i < last:
-                np.maximum(x, 0.0, out=x)
+        x = self.actor.numpy_forward(self._stacked_np, np.asarray(obs, np.float32)[:, None, :])
         mean, log_std = np.split(x[:, 0, :], 2, axis=-1)
         std = np.exp(np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
         actions = np.zeros((self.n, self.act_dim), np.float32)
@@ -178,13 +172,8 @@ class SACLearner:
 
     def act_member(self, m: int, obs: np.ndarray) -> np.ndarray:
         """Member ``m``'s deterministic action (the tanh of the mean) for one observation."""
-        x = np.asarray(obs, np.float32)
-        layers = self._actor_np[m]
-        for i, (weight, bias) in enumerate(layers):
-            x = x @ weight + bias[0]
-            if i < len(layers) - 1:
-                np.maximum(x, 0.0, out=x)
-        return np.tanh(x[:self.act_dim])
+        x = self.actor.numpy_forward(self._actor_np[m], obs)
+        return np.tanh(x[0, :self.act_dim])
 
     def observe(self, obs, action, reward, next_obs, terminated, truncated=None, active=None) -> None:
         """One env step of the ``active`` members (arrays with a leading member axis)."""

@@ -104,11 +104,29 @@ class StackedMLP:
             with torch.no_grad():
                 self.flat_c.copy_(self.flat)
 
-    def numpy_layers(self, m: int) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Member ``m``'s first row as NumPy views (in, out) / (1, out) of the fp32 master."""
-        row = m * self.rows_per_member
-        blocks = [block[row].numpy() for block in self.master]
+    def numpy_layers(self, m: Optional[int] = None) -> list[tuple[np.ndarray, np.ndarray]]:
+        """NumPy views (in, out) / (1, out) of the fp32 master: member ``m``'s first row, or
+        every row stacked ((rows, in, out) / (rows, 1, out)) when ``m`` is None."""
+        if m is None:
+            blocks = [block.numpy() for block in self.master]
+        else:
+            blocks = [block[m * self.rows_per_member].numpy() for block in self.master]
         return list(zip(blocks[0::2], blocks[1::2]))
+
+    def numpy_forward(self, layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+        """Inference on :meth:`numpy_layers` (a few microseconds a layer, against tens in torch's
+        dispatcher); the views share memory with the master, so they never need refreshing."""
+        x = np.asarray(x, np.float32)
+        act = np.maximum if self.activation == "relu" else None
+        last = len(layers) - 1
+        for i, (weight, bias) in enumerate(layers):
+            x = x @ weight + bias
+            if i < last:
+                if act is not None:
+                    act(x, 0.0, out=x)
+                else:
+                    np.tanh(x, out=x)
+        return x
 
     def member_state(self, m: int) -> list[Tensor]:
         rows = self.member_rows(m)
