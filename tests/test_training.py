@@ -135,10 +135,13 @@ def test_cli_bad_input_is_one_line_and_exit_2(args, message):
     assert "Traceback" not in proc.stderr
 
 
-def test_precision_bf16_trains(small):
-    result = train(RunConfig("sac", "underest", "pendulum-mujoco", "negative", 0, 5, test_episodes=2,
-                             overrides={**small["sac"], "precision": "bf16"}))
+@pytest.mark.parametrize("algo", ["sac", "ppo"])
+def test_precision_bf16_trains(algo, small):
+    result = train(RunConfig(algo, "underest", "reacher-mujoco", "negative", 0, 3, test_episodes=2,
+                             overrides={**small[algo], "precision": "bf16"}))
     assert result.status == "done"
+    if algo == "ppo":
+        assert result.env_steps >= small["ppo"]["n_steps"]  # at least one update ran
     with pytest.raises(ValueError, match="unknown precision"):
         train(RunConfig("sac", "zero", "pendulum-mujoco", "negative", 0, 1,
                         overrides={**small["sac"], "precision": "fp8"}))
@@ -251,3 +254,42 @@ def test_stacked_ppo_step_equals_separate_networks():
     for mine, ref in zip([*got[0].parameters(), *got[1].parameters()], [*policy.parameters(), *value.parameters()]):
         torch.testing.assert_close(mine, ref, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(ppo.log_std.detach()[0], log_std.detach(), rtol=1e-5, atol=1e-6)
+
+
+def test_ppo_numpy_gradient_equals_autograd():
+    """The hand-written fp32 minibatch gradient equals autograd's, on a minibatch where some
+    ratios are clipped on either side, advantages have both signs and the entropy bonus is on."""
+    import numpy as np
+    import torch
+
+    from tdterm.learners import make_learner
+
+    ppo = make_learner("ppo", 4, 3, handler="zero", lam=0.5, seed=0,
+                       overrides={"hidden": 16, "ent_coef": 0.01})
+    with torch.no_grad():  # move the policy away from its near-zero start
+        for block in ppo.net.master:
+            block.add_(0.3 * torch.randn(block.shape, generator=torch.Generator().manual_seed(2)))
+        ppo.net.master[-2][1, :, 1:] = 0.0
+        ppo.log_std.fill_(-0.4)
+    rng = np.random.default_rng(3)
+    batch = 48
+    mb = np.concatenate([rng.standard_normal((batch, 4)), rng.uniform(-1.5, 1.5, (batch, 3)),
+                         rng.normal(-2.5, 1.5, (batch, 1)), rng.standard_normal((batch, 1)),
+                         rng.standard_normal((batch, 1))], 1).astype(np.float32)
+    obs, action, old = (torch.from_numpy(x) for x in (mb[:, :4], mb[:, 4:7], mb[:, 7]))
+    mean = ppo.net(obs.unsqueeze(0).expand(2, -1, -1))[0]
+    log_prob = (-0.5 * ((action - mean) / ppo.log_std.exp()).pow(2) - ppo.log_std).sum(-1)
+    ratio = (log_prob - 0.5 * np.log(2 * np.pi) * 3 - old).exp().detach()
+    adv = torch.from_numpy(mb[:, 8])
+    clipped = ((ratio > 1.2) & (adv > 0)) | ((ratio < 0.8) & (adv < 0))
+    assert 3 <= int(clipped.sum()) <= batch - 3  # the case under test: both branches taken
+    got_loss = ppo._numpy_gradient(mb)
+    got = ppo.net.grad.clone(), ppo.log_std_grad.clone()
+    ppo.net.grad.zero_()
+    for p in ppo.net.params:
+        p.grad = None
+    want_loss = ppo._autograd_gradient(mb)
+    assert got_loss == pytest.approx(want_loss, rel=1e-5)
+    assert got[0].abs().max() > 0.01
+    torch.testing.assert_close(got[0], ppo.net.grad, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(got[1], ppo.log_std_grad, rtol=1e-4, atol=1e-6)

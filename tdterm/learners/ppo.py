@@ -129,7 +129,11 @@ class PPOLearner:
         self.log_std_grad = torch.zeros(1, act_dim)
         self.opt = MemberAdam([self.net], 1, c.lr, c.adam_eps, extra=[(self.log_std, self.log_std_grad)])
         self._policy_np = self.net.numpy_layers(0)
+        self._layers_np = self.net.numpy_layers()  # (2, in, out) / (2, 1, out) views
+        self._grads_np = list(zip(*[iter([g.numpy() for g in self.net.grads])] * 2))
+        self._log_2pi = 0.5 * math.log(2 * math.pi) * act_dim
         self._log_std_np = self.log_std.detach().numpy()[0]
+        self._log_std_grad_np = self.log_std_grad.numpy()[0]
         self.rollout = Rollout(c.n_steps, obs_dim, act_dim)
         self.rewards = RewardRange()
         self.env_steps = 0
@@ -177,7 +181,7 @@ class PPOLearner:
     def update(self) -> None:
         c = self.config
         r = self.rollout.tensors()
-        n, act_dim = self.rollout.n, self.act_dim
+        n = self.rollout.n
         bounds = self.bounds() if c.value_bounds else None
         with torch.no_grad():
             states = torch.cat([r["obs"], r["next_obs"]]).unsqueeze(0)
@@ -198,47 +202,100 @@ class PPOLearner:
             returns = returns.clamp(*bounds)
         # Everything a minibatch reads, in one table: one gather per minibatch.
         table = torch.cat([r["obs"], r["action"], r["log_prob"][:, None], advantage[:, None],
-                           returns[:, None]], 1)
-        obs_dim = r["obs"].shape[1]
-        log_std = self.log_std
-        log_2pi = 0.5 * math.log(2 * math.pi) * act_dim
-
+                           returns[:, None]], 1).numpy()
+        # fp32: forward and backward by hand in NumPy (a minibatch is ~40 small operations,
+        # each a few microseconds, against ~4x that through autograd); bf16 needs torch.
+        gradient = self._autograd_gradient if self.net.bf16 else self._numpy_gradient
+        flat_grad, log_std_grad = self.net.grad.numpy(), self._log_std_grad_np
         loss_sum, batches = 0.0, 0
         for _ in range(c.epochs):
-            order = torch.randperm(n, generator=self.generator)
+            order = torch.randperm(n, generator=self.generator).numpy()
             for start in range(0, n, c.minibatch_size):
-                mb = table.index_select(0, order[start:start + c.minibatch_size])
-                obs, action = mb[:, :obs_dim], mb[:, obs_dim:obs_dim + act_dim]
-                old_log_prob, adv, ret = mb[:, -3], mb[:, -2], mb[:, -1]
-                if c.normalize_advantage and len(mb) > 1:
-                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                out = self.net(obs.unsqueeze(0).expand(2, -1, -1)).float()
-                mean, v = out[0], out[1, :, 0]
-                z = (action - mean) * (-log_std).exp()
-                log_prob = -0.5 * z.pow(2).sum(-1) - log_std.sum() - log_2pi
-                ratio = (log_prob - old_log_prob).exp()
-                policy_loss = -torch.min(ratio * adv,
-                                         ratio.clamp(1 - c.clip_range, 1 + c.clip_range) * adv).mean()
-                value_loss = (ret - v).pow(2).mean()
-                loss = policy_loss + c.vf_coef * value_loss
-                if c.ent_coef:
-                    loss = loss - c.ent_coef * (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum()
-                loss.backward()
-                self.net.collect_grads()
-                self.log_std_grad.copy_(log_std.grad)
-                log_std.grad = None
+                loss_sum += gradient(table[order[start:start + c.minibatch_size]])
                 # The global gradient-norm clip of both networks and log_std, as one.
-                norm = torch.sqrt(self.net.grad.pow(2).sum() + self.log_std_grad.pow(2).sum())
-                scale = (c.max_grad_norm / (norm + 1e-6)).clamp(max=1.0)
-                self.net.grad.mul_(scale)
-                self.log_std_grad.mul_(scale)
+                norm = math.sqrt(float(flat_grad @ flat_grad) + float(log_std_grad @ log_std_grad))
+                scale = c.max_grad_norm / (norm + 1e-6)
+                if scale < 1.0:
+                    flat_grad *= scale
+                    log_std_grad *= scale
                 self.opt.step([True])
                 self.net.refresh()
-                loss_sum += loss.detach()
                 batches += 1
-        self._last_loss = float(loss_sum) / max(batches, 1)
+        self._last_loss = loss_sum / max(batches, 1)
         self._last_value = float(value.mean())
         self.updates += 1
+
+    def _split(self, mb: np.ndarray):
+        """A minibatch's columns: obs, action, old log-prob, (normalized) advantage, return."""
+        obs_dim, act_dim = mb.shape[1] - self.act_dim - 3, self.act_dim
+        adv = mb[:, -2]
+        if self.config.normalize_advantage and len(mb) > 1:
+            adv = (adv - adv.mean()) / (adv.std(ddof=1) + 1e-8)
+        return mb[:, :obs_dim], mb[:, obs_dim:obs_dim + act_dim], mb[:, -3], adv, mb[:, -1]
+
+    def _numpy_gradient(self, mb: np.ndarray) -> float:
+        """The PPO loss of one minibatch, its gradient written to ``net.grad`` and
+        ``log_std_grad``: both tanh networks forward and backward by hand (fp32)."""
+        c = self.config
+        obs, action, old_log_prob, adv, ret = self._split(mb)
+        batch = len(mb)
+        (w1, b1), (w2, b2), (w3, b3) = self._layers_np
+        h1 = np.tanh(obs @ w1 + b1)  # (2, batch, hidden): row 0 the policy, row 1 the value
+        h2 = np.tanh(h1 @ w2 + b2)
+        out = h2 @ w3 + b3
+        mean, v = out[0], out[1, :, 0]
+        log_std = self._log_std_np
+        inv_std = np.exp(-log_std)
+        z = (action - mean) * inv_std
+        log_prob = -0.5 * (z * z).sum(1) - log_std.sum() - self._log_2pi
+        ratio = np.exp(log_prob - old_log_prob)
+        unclipped, clipped = ratio * adv, np.clip(ratio, 1 - c.clip_range, 1 + c.clip_range) * adv
+        err = ret - v
+        loss = -np.minimum(unclipped, clipped).mean() + c.vf_coef * (err * err).mean()
+        # d loss / d log_prob: through the unclipped term where it is the smaller (at a tie the
+        # ratio lies inside the clip range, where the clipped term has the same gradient).
+        g_log_prob = np.where(unclipped <= clipped, ratio * adv * (-1.0 / batch), 0.0)
+        g_out = np.zeros_like(out)
+        g_z = g_log_prob[:, None] * z
+        g_out[0] = g_z * inv_std
+        g_out[1, :, 0] = err * (-2.0 * c.vf_coef / batch)
+        g_log_std = (g_z * z).sum(0) - g_log_prob.sum()
+        if c.ent_coef:
+            g_log_std -= c.ent_coef
+            loss -= c.ent_coef * float((0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum())
+        self._log_std_grad_np[:] = g_log_std
+        (gw1, gb1), (gw2, gb2), (gw3, gb3) = self._grads_np
+        np.matmul(h2.transpose(0, 2, 1), g_out, out=gw3)
+        g_out.sum(1, keepdims=True, out=gb3)
+        g = g_out @ w3.transpose(0, 2, 1)
+        g *= 1.0 - h2 * h2
+        np.matmul(h1.transpose(0, 2, 1), g, out=gw2)
+        g.sum(1, keepdims=True, out=gb2)
+        g = g @ w2.transpose(0, 2, 1)
+        g *= 1.0 - h1 * h1
+        np.matmul(obs.T, g, out=gw1)
+        g.sum(1, keepdims=True, out=gb1)
+        return float(loss)
+
+    def _autograd_gradient(self, mb: np.ndarray) -> float:
+        """The same loss and gradient through torch's autograd (bf16 products)."""
+        c = self.config
+        obs, action, old_log_prob, adv, ret = (torch.from_numpy(np.ascontiguousarray(x)) for x in self._split(mb))
+        log_std = self.log_std
+        out = self.net(obs.unsqueeze(0).expand(2, -1, -1)).float()
+        mean, v = out[0], out[1, :, 0]
+        z = (action - mean) * (-log_std).exp()
+        log_prob = -0.5 * z.pow(2).sum(-1) - log_std.sum() - self._log_2pi
+        ratio = (log_prob - old_log_prob).exp()
+        policy_loss = -torch.min(ratio * adv, ratio.clamp(1 - c.clip_range, 1 + c.clip_range) * adv).mean()
+        loss = policy_loss + c.vf_coef * (ret - v).pow(2).mean()
+        if c.ent_coef:
+            loss = loss - c.ent_coef * (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum()
+        loss.backward()
+        self.net.collect_grads()
+        self.log_std_grad.copy_(log_std.grad)
+        log_std.grad = None
+        return float(loss.detach())
 
     def check_divergence(self) -> None:
         if self.updates == 0:
