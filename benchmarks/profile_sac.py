@@ -6,6 +6,7 @@ prints the operators by self time, grouped into matrix products, elementwise wor
 and the optimizer.
 
 Usage: python benchmarks/profile_sac.py [--seeds 8] [--precision bf16] [--handler zero]
+       [--obs-dim 11 --act-dim 1]
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=8)
     parser.add_argument("--precision", default="bf16")
     parser.add_argument("--handler", default="zero")
-    parser.add_argument("--obs-dim", type=int, default=11)  # pendulum-mujoco's
+    parser.add_argument("--obs-dim", type=int, default=11)  # pendulum-mujoco's (walker-walk: 24)
+    parser.add_argument("--act-dim", type=int, default=1)  # pendulum-mujoco's (walker-walk: 6)
     args = parser.parse_args()
 
     import numpy as np
@@ -35,14 +37,15 @@ def main() -> int:
 
     tune_malloc()
     torch.set_num_threads(1)
-    k, od = args.seeds, args.obs_dim
-    learner = make_learner("sac", od, 1, handler=args.handler, lam=0.5, seed=list(range(k)),
+    torch.set_flush_denormal(True)  # as training does
+    k, od, ad = args.seeds, args.obs_dim, args.act_dim
+    learner = make_learner("sac", od, ad, handler=args.handler, lam=0.5, seed=list(range(k)),
                            overrides={"precision": args.precision, "learning_starts": 300}, capacity_hint=5000)
     rng = np.random.default_rng(0)
     everyone = np.ones(k, bool)
 
     def step():
-        learner.observe(rng.standard_normal((k, od)).astype(np.float32), rng.uniform(-1, 1, (k, 1)).astype(np.float32),
+        learner.observe(rng.standard_normal((k, od)).astype(np.float32), rng.uniform(-1, 1, (k, ad)).astype(np.float32),
                         -np.ones(k, np.float32), rng.standard_normal((k, od)).astype(np.float32),
                         rng.random(k) < 0.1, np.zeros(k, bool), everyone)
 

@@ -280,6 +280,7 @@ def train_group(
     handed to ``on_result`` while the others go on.
     """
     import torch
+    from threadpoolctl import threadpool_limits
 
     from .learners import Diverged
     from .tasks import make_env
@@ -289,6 +290,10 @@ def train_group(
         config.validate()
     tune_malloc()
     torch.set_num_threads(1)
+    # NumPy's BLAS (acting, PPO's minibatches) too: by default it keeps a thread per core.
+    # (Start the process with OMP_NUM_THREADS=1 as well, as the CLI and the grid's workers
+    # do: a SAC update ran 8-12% slower without it, even with both limits set here.)
+    threadpool_limits(1, user_api="blas")
     # Subnormal floats (Adam's second moments of tiny gradients) cost x86 cores a microcode
     # assist per operation: measured, fused Adam took 4x longer on a SAC run. Flush them to 0.
     torch.set_flush_denormal(True)

@@ -72,6 +72,8 @@ def train(
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a summary."),
 ) -> None:
     """Train one run, test its deterministic policy and print the result."""
+    # One thread per process, as grid workers run: set before torch's OpenMP starts.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     from tdterm.tasks import MissingExtraError
     from tdterm.training import RunConfig
 

@@ -214,17 +214,20 @@ class SACLearner:
         log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         return torch.tanh(u), log_prob - tanh_log_det(u).sum(-1)
 
+    @torch.no_grad()
     def update(self, mask: np.ndarray) -> None:
-        c, n, batch = self.config, self.n, self.config.batch_size
+        """One gradient step of every member in ``mask``: critics, then actor and
+        temperature, then the targets. Gradients are taken by hand
+        (:meth:`StackedMLP.backward`), not by autograd; a test checks them against it."""
+        c, n, batch, ad = self.config, self.n, self.config.batch_size, self.act_dim
         obs, action, reward, next_obs, terminated = self.buffer.sample(batch, self.generators, mask)
         alpha = self.log_alpha.detach().exp().unsqueeze(1)
-        with torch.no_grad():
-            # One actor pass and one target-critic pass serve V(s) and V(s') together.
-            states = torch.cat([obs, next_obs], 1) if self.uses_value else next_obs
-            sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
-            q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
-            soft_value = q_target.amin(1) - alpha * log_prob
-            value, next_value = soft_value.split(batch, 1) if self.uses_value else (soft_value, soft_value)
+        # One actor pass and one target-critic pass serve V(s) and V(s') together.
+        states = torch.cat([obs, next_obs], 1) if self.uses_value else next_obs
+        sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
+        q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
+        soft_value = q_target.amin(1) - alpha * log_prob
+        value, next_value = soft_value.split(batch, 1) if self.uses_value else (soft_value, soft_value)
         bounds = None
         if c.value_bounds:
             lo, hi = zip(*(self.bounds(m) for m in range(n)))
@@ -232,33 +235,48 @@ class SACLearner:
         target = td_target(reward, value, next_value, terminated, gamma=c.gamma, handler=self.handler,
                            lam=self.lam, bounds=bounds)
 
-        q = self.critic(_twice(torch.cat([obs, action], -1))).float().view(n, 2, batch)
-        critic_loss = 0.5 * (q - target.unsqueeze(1)).pow(2).mean(-1).sum(1)
-        critic_loss.sum().backward()
-        self.critic.collect_grads()
+        # Critics: loss 0.5 mean (q - y)^2 per critic, summed over the twins.
+        q, cache = self.critic.forward_cached(_twice(torch.cat([obs, action], -1)))
+        error = q.float().view(n, 2, batch) - target.unsqueeze(1)
+        critic_loss = 0.5 * error.pow(2).mean(-1).sum(1)
+        self.critic.backward(cache, (error / batch).view(2 * n, batch, 1))
         self.critic_opt.step(mask)
         self.critic.refresh()
 
-        self.critic.requires_grad_(False)
-        new_action, log_prob = self._sample(obs, self._noise(batch, mask))
-        q_new = self.critic(_twice(torch.cat([obs, new_action], -1))).float().view(n, 2, batch).amin(1)
-        actor_loss = (alpha * log_prob - q_new).mean(-1)
-        actor_loss.sum().backward()
-        self.critic.requires_grad_(True)
-        alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy).mean(-1))
-        alpha_loss.sum().backward()
-        self.actor.collect_grads()
-        self.alpha_grad.copy_(self.log_alpha.grad)
-        self.log_alpha.grad = None
+        # Actor: loss mean(alpha log pi(a|s) - min_i Q_i(s, a)), a = tanh(mean + std noise).
+        noise = self._noise(batch, mask)
+        out, actor_cache = self.actor.forward_cached(obs)
+        mean, raw_log_std = out.float().split(ad, dim=-1)
+        log_std = raw_log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+        std = log_std.exp()
+        u = mean + std * noise
+        new_action = torch.tanh(u)
+        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1) - tanh_log_det(u).sum(-1)
+        q_new, critic_cache = self.critic.forward_cached(_twice(torch.cat([obs, new_action], -1)))
+        q_new = q_new.float().view(n, 2, batch)
+        actor_loss = (alpha * log_prob - q_new.amin(1)).mean(-1)
+        # d loss / d Q_i: -1/batch to the smaller twin (half each at a tie, as amin's gradient).
+        first = (q_new[:, 0] < q_new[:, 1]).float() + 0.5 * (q_new[:, 0] == q_new[:, 1]).float()
+        g_q = torch.stack([first, 1.0 - first], 1) * (-1.0 / batch)
+        g_input = self.critic.backward(critic_cache, g_q.view(2 * n, batch, 1), weights=False,
+                                       input_grad=slice(self.obs_dim, None))  # the action's columns
+        g_action = g_input.float().view(n, 2, batch, ad).sum(1)
+        # Through a = tanh(u) and log pi = N(noise) - log_std - log(1 - tanh(u)^2):
+        # d log pi / d u = 2 tanh(u), d u / d mean = 1, d u / d log_std = std noise.
+        g_log_prob = (alpha / batch).unsqueeze(-1)
+        g_u = g_action * (1.0 - new_action.pow(2)) + g_log_prob * 2.0 * new_action
+        in_range = (raw_log_std >= LOG_STD_MIN) & (raw_log_std <= LOG_STD_MAX)  # clamp's gradient
+        g_log_std = (g_u * std * noise - g_log_prob) * in_range
+        self.actor.backward(actor_cache, torch.cat([g_u, g_log_std], -1))
+        # Temperature: loss -log_alpha mean(log pi + target entropy).
+        self.alpha_grad.copy_(-(log_prob + self.target_entropy).mean(-1))
         self.actor_opt.step(mask)
         self.actor.refresh()
 
-        with torch.no_grad():
-            self.target.flat.lerp_(self.critic.flat, c.tau)
+        self.target.flat.lerp_(self.critic.flat, c.tau)
         self.target.refresh()
-        self._last_loss = torch.where(torch.from_numpy(mask), critic_loss.detach() + actor_loss.detach(),
-                                      self._last_loss)
-        self._last_q = torch.where(torch.from_numpy(mask), q.detach().mean((1, 2)), self._last_q)
+        self._last_loss = torch.where(torch.from_numpy(mask), critic_loss + actor_loss, self._last_loss)
+        self._last_q = torch.where(torch.from_numpy(mask), q.float().view(n, 2, batch).mean((1, 2)), self._last_q)
         self.updates += mask
 
     def check_divergence(self, m: int) -> None:

@@ -54,6 +54,7 @@ class StackedMLP:
         self.params = [v.detach().requires_grad_(trainable) for v in self._views(self.flat_c)]
         self.grad = torch.zeros(self.numel) if trainable else None
         self.grads = self._views(self.grad) if trainable else None
+        self.grads_c = self._views(self.grad_c) if self.bf16 and trainable else None
 
     def _views(self, flat: Tensor) -> list[Tensor]:
         out, offset = [], 0
@@ -81,6 +82,55 @@ class StackedMLP:
             if i < last:
                 x = act(x)  # relu in place: baddbmm's backward does not need its output
         return x
+
+    @torch.no_grad()
+    def forward_cached(self, x: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """The forward pass without autograd, and every layer's input for :meth:`backward`."""
+        x = self.cast(x)
+        inputs = []
+        last = len(self.params) // 2 - 1
+        for i in range(last + 1):
+            inputs.append(x)
+            x = torch.baddbmm(self.params[2 * i + 1], x, self.params[2 * i])
+            if i < last:
+                x = torch.relu_(x) if self.activation == "relu" else torch.tanh_(x)
+        return x, inputs
+
+    @torch.no_grad()
+    def backward(self, inputs: Sequence[Tensor], grad: Tensor, *, weights: bool = True,
+                 input_grad: Optional[slice] = None) -> Optional[Tensor]:
+        """Backpropagate ``grad`` (d loss / d output) through the layers of a
+        :meth:`forward_cached` pass, by hand: the weights' gradient goes straight into the
+        flat fp32 gradient (``weights``); the gradient of the input's columns
+        ``input_grad`` (a slice) is returned.
+
+        Fewer, plainer operations than autograd's graph: measured, a SAC update lost about
+        a fifth of its time to autograd's bookkeeping and to the strides it hands batched
+        products, which make them copy their operands."""
+        g = self.cast(grad).contiguous()
+        grads = self.grads_c if self.bf16 else self.grads
+        for i in range(len(inputs) - 1, -1, -1):
+            h, w = inputs[i], self.params[2 * i]
+            one_out = w.shape[2] == 1  # the critics' last layer: products of a vector
+            if weights:
+                if one_out:
+                    grads[2 * i].copy_(torch.bmm(g.transpose(1, 2), h).transpose(1, 2))
+                else:
+                    torch.bmm(h.transpose(1, 2), g, out=grads[2 * i])
+                torch.sum(g, 1, keepdim=True, out=grads[2 * i + 1])
+            if i == 0:
+                if input_grad is None:
+                    break
+                w = w[:, input_grad]
+            g = g * w.transpose(1, 2) if one_out else torch.bmm(g, w.transpose(1, 2))
+            if i > 0:
+                if self.activation == "relu":
+                    g = torch.ops.aten.threshold_backward(g, h, 0.0)
+                else:
+                    g = torch.ops.aten.tanh_backward(g, h)
+        if weights and self.bf16:
+            self.grad.copy_(self.grad_c)
+        return g if input_grad is not None else None
 
     def requires_grad_(self, flag: bool) -> None:
         for p in self.params:

@@ -1,0 +1,107 @@
+"""The hand-written backward passes against autograd on the same computation."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from tdterm.handlers import td_target
+from tdterm.learners import make_learner
+from tdterm.learners.sac import _twice
+from tdterm.learners.stacked import StackedMLP
+
+
+@pytest.mark.parametrize("activation,out", [("relu", 1), ("relu", 5), ("tanh", 3)])
+def test_stacked_backward_equals_autograd(activation, out):
+    net = StackedMLP(2, 2, [7, 16, 16, out], generators=[torch.Generator().manual_seed(s) for s in (0, 1)],
+                     activation=activation)
+    x = torch.randn(4, 9, 7, requires_grad=True)
+    weight = torch.randn(4, 9, out)
+    (net(x) * weight).sum().backward()  # autograd through the same layers
+    want = [p.grad.clone() for p in net.params]
+    y, cache = net.forward_cached(x.detach())
+    torch.testing.assert_close(y, net(x).detach())
+    net.grad.zero_()
+    got_x = net.backward(cache, weight, input_grad=slice(3, None))
+    for got, ref in zip(net.grads, want):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got_x, x.grad[..., 3:], rtol=1e-5, atol=1e-6)
+    # weights=False leaves the gradient buffer alone and still gives the input's.
+    net.grad.fill_(7.0)
+    got_x = net.backward(cache, weight, weights=False, input_grad=slice(None))
+    assert bool((net.grad == 7.0).all())
+    torch.testing.assert_close(got_x, x.grad, rtol=1e-5, atol=1e-6)
+
+
+def _autograd_update(self, mask):
+    """SAC's update written with autograd (the learner's own update takes its gradients by
+    hand): the reference the test compares against."""
+    c, n, batch = self.config, self.n, self.config.batch_size
+    obs, action, reward, next_obs, terminated = self.buffer.sample(batch, self.generators, mask)
+    alpha = self.log_alpha.detach().exp().unsqueeze(1)
+    with torch.no_grad():
+        states = torch.cat([obs, next_obs], 1) if self.uses_value else next_obs
+        sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
+        q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
+        soft_value = q_target.amin(1) - alpha * log_prob
+        value, next_value = soft_value.split(batch, 1) if self.uses_value else (soft_value, soft_value)
+    lo, hi = zip(*(self.bounds(m) for m in range(n)))
+    bounds = (torch.tensor(lo).unsqueeze(1), torch.tensor(hi).unsqueeze(1))
+    target = td_target(reward, value, next_value, terminated, gamma=c.gamma, handler=self.handler,
+                       lam=self.lam, bounds=bounds)
+    q = self.critic(_twice(torch.cat([obs, action], -1))).float().view(n, 2, batch)
+    (0.5 * (q - target.unsqueeze(1)).pow(2).mean(-1).sum(1)).sum().backward()
+    self.critic.collect_grads()
+    self.critic_opt.step(mask)
+    self.critic.refresh()
+    self.critic.requires_grad_(False)
+    new_action, log_prob = self._sample(obs, self._noise(batch, mask))
+    q_new = self.critic(_twice(torch.cat([obs, new_action], -1))).float().view(n, 2, batch).amin(1)
+    (alpha * log_prob - q_new).mean(-1).sum().backward()
+    self.critic.requires_grad_(True)
+    (-(self.log_alpha * (log_prob.detach() + self.target_entropy).mean(-1))).sum().backward()
+    self.actor.collect_grads()
+    self.alpha_grad.copy_(self.log_alpha.grad)
+    self.log_alpha.grad = None
+    self.actor_opt.step(mask)
+    self.actor.refresh()
+    with torch.no_grad():
+        self.target.flat.lerp_(self.critic.flat, c.tau)
+    self.target.refresh()
+
+
+def _record_gradients(learner):
+    """Each optimizer step's gradient, as the learner hands it over."""
+    seen = []
+    for opt in (learner.critic_opt, learner.actor_opt):
+        step = opt.step
+
+        def recording(mask, opt=opt, step=step):
+            seen.append([g.clone() for _, g in opt.whole])
+            step(mask)
+        opt.step = recording
+    return seen
+
+
+@pytest.mark.parametrize("handler,precision", [("zero", "fp32"), ("underest", "fp32"), ("underest", "bf16")])
+def test_sac_gradients_equal_autograd(handler, precision):
+    learner = make_learner("sac", 5, 2, handler=handler, lam=0.5, seed=[0, 1], capacity_hint=200,
+                           overrides={"learning_starts": 10**9, "hidden": 16, "batch_size": 32,
+                                      "precision": precision, "init_alpha": 0.3})
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        learner.observe(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
+                        rng.standard_normal(2).astype(np.float32), rng.standard_normal((2, 5)).astype(np.float32),
+                        rng.random(2) < 0.2, np.zeros(2, bool), np.ones(2, bool))
+    reference = copy.deepcopy(learner)
+    got, want = _record_gradients(learner), _record_gradients(reference)
+    for _ in range(3):
+        learner.update(np.ones(2, bool))
+        _autograd_update(reference, np.ones(2, bool))
+    assert len(got) == len(want) == 6  # critic, actor (with the temperature) per update
+    tol = {"rtol": 1e-4, "atol": 1e-6} if precision == "fp32" else {"rtol": 2e-2, "atol": 1e-3}
+    for mine, ref in zip(got, want):
+        for g, r in zip(mine, ref):
+            assert r.abs().max() > 1e-4  # a gradient that is there
+            torch.testing.assert_close(g, r, **tol)
