@@ -348,6 +348,8 @@ def train_group(
     truncated = np.zeros(n, bool)
     live = [m for m in range(n) if active[m]]  # the members still training
     while live:
+        # Training time: a member's clock runs through every step of the lockstep loop and
+        # the episode ends' bookkeeping and env resets; checkpoints and tests stop it.
         started = time.perf_counter()
         for m in live:
             obs[m] = members[m].obs
@@ -357,37 +359,47 @@ def train_group(
             o, r, te, tr, infos[m] = members[m].env.step(actions[m])
             next_obs[m], rewards[m], terminated[m], truncated[m] = o, r, te, tr
         learner.observe(obs, actions, rewards, next_obs, terminated, truncated, active)
-        elapsed = time.perf_counter() - started
+        untimed = 0.0
+        ending = []
         for m in live:
             member = members[m]
-            member.train_seconds += elapsed
             member.episode_return += infos[m]["original_reward"]
             member.env_steps += 1
             member.obs = next_obs[m].copy()
-            if not (terminated[m] or truncated[m] or not member.budget_left()):
-                continue
+            if terminated[m] or truncated[m] or not member.budget_left():
+                ending.append(m)
+        finishing = []
+        for m in ending:
+            member = members[m]
             member.curve.append(member.episode_return)
             episode = len(member.curve)
             try:
                 learner.check_divergence(m)
             except Diverged as exc:
                 member.diverged = (episode, str(exc))
-                finish(m)
+                finishing.append(m)
                 continue
             if progress is not None:
                 progress(m, episode, member.env_steps, member.episode_return)
             if episode >= member.config.episodes or not member.budget_left():
-                finish(m)
+                finishing.append(m)
                 continue
             path = paths[m]
             if path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0:
+                saving = time.perf_counter()
                 _save_checkpoint(path, {
                     "config": member.config.to_dict(), "learner": learner.member_state(m),
                     "curve": member.curve, "env_steps": member.env_steps,
                     "train_seconds": member.train_seconds,
                 })
+                untimed += time.perf_counter() - saving
             member.reset()
-        if not active.all():
+        elapsed = time.perf_counter() - started - untimed
+        for m in live:
+            members[m].train_seconds += elapsed
+        for m in finishing:
+            finish(m)
+        if finishing:
             live = [m for m in live if active[m]]
     return results  # type: ignore[return-value]
 

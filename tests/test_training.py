@@ -35,6 +35,20 @@ def test_returns_are_reported_on_the_original_reward(small):
     assert all(r < 0 for r in result.learning_curve + result.test_returns)
 
 
+def test_training_time_counts_env_resets_but_not_the_test(small, monkeypatch):
+    import time
+
+    from tdterm import training
+
+    reset, evaluate = training._Member.reset, training.evaluate
+    monkeypatch.setattr(training._Member, "reset", lambda self: (time.sleep(0.05), reset(self)))
+    monkeypatch.setattr(training, "evaluate", lambda policy, config: (time.sleep(1.0), evaluate(policy, config))[1])
+    result = train(RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 5, test_episodes=1,
+                             overrides=small["ppo"]))
+    assert result.episodes == 5
+    assert 4 * 0.05 <= result.train_seconds < 1.0  # the 4 resets between episodes, no test
+
+
 def _cli_json(*args):
     out = subprocess.run([sys.executable, "-m", "tdterm_cli", "train", *args, "--json"],
                          capture_output=True, text=True, check=True)
