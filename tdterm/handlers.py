@@ -18,10 +18,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Optional, Tuple, Union
+from typing import TYPE_CHECKING, Callable, Optional, Tuple, Union
 
-import torch
-from torch import Tensor
+if TYPE_CHECKING:  # torch loads with the learners: checking a grid's handler names needs none of it
+    from torch import Tensor
 
 __all__ = [
     "HANDLERS",
@@ -34,7 +34,7 @@ __all__ = [
 ]
 
 # A terminal rule maps (reward, V(s), V(s'), gamma, lam) to the target at a terminal transition.
-TerminalRule = Callable[[Tensor, Tensor, Tensor, float, float], Tensor]
+TerminalRule = Callable[["Tensor", "Tensor", "Tensor", float, float], "Tensor"]
 
 
 @dataclass(frozen=True)
@@ -132,9 +132,11 @@ def td_target(
     ``terminated`` marks transitions whose next state is terminal; there the handler's
     rule applies, elsewhere y = r + gamma V(s'). With ``bounds=(lo, hi)`` V(s) and V(s') are
     clamped into [lo, hi] before the rule and y after it, for every transition (lo and hi
-may be tensors that broadcast against the batch: one range per seed); with
+    may be tensors that broadcast against the batch: one range per seed); with
     ``bounds=None`` the paper's formula stands as written. The result carries no gradient.
     """
+    import torch
+
     rule = get_handler(handler).rule
     if not 0.0 <= lam <= 1.0:
         raise ValueError(f"lam must lie in [0, 1], got {lam}")

@@ -44,3 +44,18 @@ def test_read_only_commands_import_no_torch_or_simulator(smoke_db, args):
     heavy, proc = loaded_heavy_modules(args)
     assert heavy == [], f"{args} imported {heavy}"
     assert "Traceback" not in proc.stderr
+
+
+def test_checking_a_grid_loads_no_torch():
+    """The grid's driver validates every run's configuration (hyperparameter overrides
+    included) without the learners' torch: workers load it, the driver does not."""
+    probe = """
+import sys
+from tdterm.grid import preset
+from tdterm.training import RunConfig
+preset("paper-table1")
+RunConfig("sac", "underest", "walker-walk", "original", 0, 5, overrides={"hidden": "32", "precision": "bf16"}).validate()
+print(sorted(m for m in ("torch", "mujoco", "dm_control", "pybullet") if m in sys.modules))
+"""
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]"

@@ -1,4 +1,4 @@
-"""What the SAC- and PPO-based learners share: networks, the bounds, overrides, divergence."""
+"""What the SAC- and PPO-based learners share: the bounds, divergence, RNG state."""
 
 from __future__ import annotations
 
@@ -9,12 +9,7 @@ from typing import Any, Mapping, Optional, Tuple
 import numpy as np
 from torch import Tensor, nn
 
-PRECISIONS = ("fp32", "bf16")
-
-
-class Diverged(RuntimeError):
-    """Losses or values became non-finite or left the value bounds by far."""
-
+from .configs import Diverged  # noqa: F401  (raised here, defined where torch is not needed)
 
 def tanh_log_det(u: Tensor) -> Tensor:
     """log(1 - tanh(u)^2) in the stable form 2 (log 2 - u - softplus(-2u))."""
@@ -65,50 +60,6 @@ def check_divergence(
             f"{name}: mean value {value_mean:.4g} left the bounds "
             f"[{bounds[0]:.4g}, {bounds[1]:.4g}] by more than {factor:g}x"
         )
-
-
-def apply_overrides(config: Any, overrides: Optional[Mapping[str, Any]]) -> Any:
-    """A copy of a hyperparameter dataclass with fields replaced; strings are parsed by type."""
-    if not overrides:
-        return config
-    fields = {f.name: f for f in dataclasses.fields(config)}
-    changes: dict[str, Any] = {}
-    for key, raw in overrides.items():
-        if key not in fields:
-            raise ValueError(
-                f"unknown {type(config).__name__} field {key!r}; known fields: {', '.join(fields)}"
-            )
-        current = getattr(config, key)
-        changes[key] = _coerce(key, raw, current, fields[key].type)
-    return dataclasses.replace(config, **changes)
-
-
-def _coerce(key: str, raw: Any, current: Any, annotation: Any) -> Any:
-    text = str(annotation)
-    if not isinstance(raw, str):
-        if isinstance(current, bool) and not isinstance(raw, bool):
-            raise ValueError(f"{key} must be true or false, got {raw!r}")
-        if isinstance(current, float) and isinstance(raw, int) and not isinstance(raw, bool):
-            return float(raw)
-        return raw
-    value = raw.strip()
-    try:
-        if isinstance(current, bool) or text == "bool":
-            lowered = value.lower()
-            if lowered in ("true", "1", "yes", "on"):
-                return True
-            if lowered in ("false", "0", "no", "off"):
-                return False
-            raise ValueError
-        if value.lower() in ("none", "null") and ("None" in text or "Optional" in text):
-            return None
-        if isinstance(current, int) or text == "int":
-            return int(float(value)) if float(value).is_integer() else int(value)
-        if isinstance(current, float) or "float" in text:
-            return float(value)
-    except ValueError:
-        raise ValueError(f"bad value {raw!r} for {key} (expected {text})") from None
-    return value
 
 
 def numpy_rng_state(rng: np.random.Generator) -> dict:

@@ -21,36 +21,13 @@ from torch import Tensor, nn
 
 from ..handlers import td_target
 from .common import (
-    PRECISIONS,
     RewardRange,
     check_divergence,
     numpy_rng_state,
     set_numpy_rng_state,
 )
+from .configs import PRECISIONS, PPOConfig
 from .stacked import MemberAdam, StackedMLP
-
-
-@dataclass(frozen=True)
-class PPOConfig:
-    """PPO hyperparameters: one set of defaults for every task, handler and sign."""
-
-    gamma: float = 0.99  # discount factor
-    gae_lambda: float = 0.95  # GAE's trace decay
-    hidden: int = 64  # width of the two tanh hidden layers of the policy and the value net
-    n_steps: int = 2048  # env steps per rollout (one update per rollout)
-    epochs: int = 10  # passes over each rollout
-    minibatch_size: int = 64  # transitions per gradient step
-    lr: float = 3e-4  # Adam step size
-    adam_eps: float = 1e-5  # Adam's epsilon (Stable-Baselines3's PPO value)
-    clip_range: float = 0.2  # PPO's ratio clip
-    ent_coef: float = 0.0  # entropy bonus weight
-    vf_coef: float = 0.5  # value loss weight
-    max_grad_norm: float = 0.5  # global gradient-norm clip
-    init_log_std: float = 0.0  # initial log standard deviation of the Gaussian policy
-    normalize_advantage: bool = True  # per minibatch
-    value_bounds: bool = True  # clamp V, V' and targets to the reward-derived range (README)
-    precision: str = "fp32"  # "bf16": bf16 matrix products, fp32 weights and optimizer state
-    divergence_factor: float = 100.0  # stop as diverged when |mean V| exceeds this x the bounds
 
 
 def _orthogonal(net: StackedMLP, out_gains: tuple[float, ...], generator: torch.Generator) -> None:

@@ -25,35 +25,16 @@ from torch import Tensor
 
 from ..handlers import get_handler, td_target
 from .common import (
-    PRECISIONS,
     RewardRange,
     check_divergence,
     numpy_rng_state,
     set_numpy_rng_state,
     tanh_log_det,
 )
+from .configs import PRECISIONS, SACConfig
 from .stacked import MemberAdam, StackedMLP
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
-
-
-@dataclass(frozen=True)
-class SACConfig:
-    """SAC hyperparameters: one set of defaults for every task, handler and sign."""
-
-    gamma: float = 0.99  # discount factor
-    hidden: int = 256  # width of the two hidden layers of the actor and of each critic
-    lr: float = 3e-4  # Adam step size for actor, critics and temperature
-    batch_size: int = 256  # transitions per gradient step
-    buffer_size: int = 1_000_000  # replay capacity (a ring: oldest transitions leave first)
-    learning_starts: int = 5_000  # env steps of uniform random actions before any update
-    updates_per_step: int = 1  # gradient steps per env step once learning has started
-    tau: float = 0.005  # Polyak factor of the target critics
-    init_alpha: float = 1.0  # initial entropy temperature
-    target_entropy: Optional[float] = None  # None: -(action dimension)
-    value_bounds: bool = True  # clamp V, V' and targets to the reward-derived range (README)
-    precision: str = "fp32"  # "bf16": bf16 matrix products, fp32 weights and optimizer state
-    divergence_factor: float = 100.0  # stop as diverged when |mean Q| exceeds this x the bounds
 
 
 class StackedReplay:

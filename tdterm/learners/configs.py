@@ -1,0 +1,112 @@
+"""The learners' hyperparameters, and what reads them without training: torch-free, so
+that the grid's driver and the read-only commands can check a grid without importing it."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping, Optional
+
+PRECISIONS = ("fp32", "bf16")
+
+
+class Diverged(RuntimeError):
+    """Losses or values became non-finite or left the value bounds by far."""
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters: one set of defaults for every task, handler and sign."""
+
+    gamma: float = 0.99  # discount factor
+    hidden: int = 256  # width of the two hidden layers of the actor and of each critic
+    lr: float = 3e-4  # Adam step size for actor, critics and temperature
+    batch_size: int = 256  # transitions per gradient step
+    buffer_size: int = 1_000_000  # replay capacity (a ring: oldest transitions leave first)
+    learning_starts: int = 5_000  # env steps of uniform random actions before any update
+    updates_per_step: int = 1  # gradient steps per env step once learning has started
+    tau: float = 0.005  # Polyak factor of the target critics
+    init_alpha: float = 1.0  # initial entropy temperature
+    target_entropy: Optional[float] = None  # None: -(action dimension)
+    value_bounds: bool = True  # clamp V, V' and targets to the reward-derived range (README)
+    precision: str = "fp32"  # "bf16": bf16 matrix products, fp32 weights and optimizer state
+    divergence_factor: float = 100.0  # stop as diverged when |mean Q| exceeds this x the bounds
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters: one set of defaults for every task, handler and sign."""
+
+    gamma: float = 0.99  # discount factor
+    gae_lambda: float = 0.95  # GAE's trace decay
+    hidden: int = 64  # width of the two tanh hidden layers of the policy and the value net
+    n_steps: int = 2048  # env steps per rollout (one update per rollout)
+    epochs: int = 10  # passes over each rollout
+    minibatch_size: int = 64  # transitions per gradient step
+    lr: float = 3e-4  # Adam step size
+    adam_eps: float = 1e-5  # Adam's epsilon (Stable-Baselines3's PPO value)
+    clip_range: float = 0.2  # PPO's ratio clip
+    ent_coef: float = 0.0  # entropy bonus weight
+    vf_coef: float = 0.5  # value loss weight
+    max_grad_norm: float = 0.5  # global gradient-norm clip
+    init_log_std: float = 0.0  # initial log standard deviation of the Gaussian policy
+    normalize_advantage: bool = True  # per minibatch
+    value_bounds: bool = True  # clamp V, V' and targets to the reward-derived range (README)
+    precision: str = "fp32"  # "bf16": bf16 matrix products, fp32 weights and optimizer state
+    divergence_factor: float = 100.0  # stop as diverged when |mean V| exceeds this x the bounds
+
+
+CONFIGS = {"sac": SACConfig, "ppo": PPOConfig}
+
+
+def learner_config(algo: str, overrides: Optional[Mapping[str, Any]] = None):
+    """The algorithm's default hyperparameters with ``overrides`` applied."""
+    try:
+        config_cls = CONFIGS[algo]
+    except KeyError:
+        raise ValueError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(CONFIGS)}") from None
+    return apply_overrides(config_cls(), overrides)
+
+
+def apply_overrides(config: Any, overrides: Optional[Mapping[str, Any]]) -> Any:
+    """A copy of a hyperparameter dataclass with fields replaced; strings are parsed by type."""
+    if not overrides:
+        return config
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    changes: dict[str, Any] = {}
+    for key, raw in overrides.items():
+        if key not in fields:
+            raise ValueError(
+                f"unknown {type(config).__name__} field {key!r}; known fields: {', '.join(fields)}"
+            )
+        current = getattr(config, key)
+        changes[key] = _coerce(key, raw, current, fields[key].type)
+    return dataclasses.replace(config, **changes)
+
+
+def _coerce(key: str, raw: Any, current: Any, annotation: Any) -> Any:
+    text = str(annotation)
+    if not isinstance(raw, str):
+        if isinstance(current, bool) and not isinstance(raw, bool):
+            raise ValueError(f"{key} must be true or false, got {raw!r}")
+        if isinstance(current, float) and isinstance(raw, int) and not isinstance(raw, bool):
+            return float(raw)
+        return raw
+    value = raw.strip()
+    try:
+        if isinstance(current, bool) or text == "bool":
+            lowered = value.lower()
+            if lowered in ("true", "1", "yes", "on"):
+                return True
+            if lowered in ("false", "0", "no", "off"):
+                return False
+            raise ValueError
+        if value.lower() in ("none", "null") and ("None" in text or "Optional" in text):
+            return None
+        if isinstance(current, int) or text == "int":
+            return int(float(value)) if float(value).is_integer() else int(value)
+        if isinstance(current, float) or "float" in text:
+            return float(value)
+    except ValueError:
+        raise ValueError(f"bad value {raw!r} for {key} (expected {text})") from None
+    return value
