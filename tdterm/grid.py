@@ -119,7 +119,7 @@ class GridSpec:
 
 # Env steps per second of one run on one core, as benchmarks/throughput.py measured them on
 # pendulum-mujoco (fp32, one seed a process, 2-core Xeon with AMX; see the README).
-RATES = {"sac": 175.3, "ppo": 5217.8}
+RATES = {"sac": 165.9, "ppo": 8590.6}
 
 
 def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
