@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import Any, Mapping, Optional, Tuple
+from typing import Mapping, Tuple
 
 import numpy as np
 from torch import Tensor, nn

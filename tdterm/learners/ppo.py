@@ -12,7 +12,6 @@ this is standard PPO.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np

@@ -16,7 +16,6 @@ and schedule -- a seed's numbers do not depend on which other seeds share its pr
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Optional, Sequence, Union
 
 import numpy as np
