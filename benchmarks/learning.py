@@ -12,7 +12,7 @@ pinned to one torch thread, and prints every run's test median and the pass/fail
   < 100, `underest` negative >= 5x zero's median on each seed.
 
 Usage: python benchmarks/learning.py [--seeds 0 1] [--workers 2] [--only sac|ppo]
-       [--seed-batch N] [--set field=value ...] [--json-out FILE]
+       [--checks LABEL ...] [--seed-batch N] [--set field=value ...] [--json-out FILE]
 """
 
 from __future__ import annotations
@@ -65,6 +65,8 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--only", choices=["sac", "ppo"])
+    parser.add_argument("--checks", nargs="+", metavar="LABEL",
+                        help="run only these checks, by label: " + ", ".join(c[0] for c in CHECKS))
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         help="learner field=value applied to every run (e.g. precision=bf16)")
     parser.add_argument("--seed-batch", type=int, default=1,
@@ -72,9 +74,14 @@ def main() -> int:
     parser.add_argument("--json-out", type=Path)
     args = parser.parse_args()
     extra = dict(kv.split("=", 1) for kv in args.overrides)
+    unknown = set(args.checks or ()) - {c[0] for c in CHECKS}
+    if unknown:
+        parser.error(f"unknown check(s) {', '.join(sorted(unknown))}; known: {', '.join(c[0] for c in CHECKS)}")
     jobs = []
     for check in CHECKS:
         if args.only is not None and check[1] != args.only:
+            continue
+        if args.checks and check[0] not in args.checks:
             continue
         size = args.seed_batch if check[1] == "sac" else 1
         for i in range(0, len(args.seeds), size):
@@ -96,34 +103,44 @@ def main() -> int:
 
     verdicts = []
 
-    def verdict(name, ok):
-        verdicts.append((name, ok))
+    ran = {job[0] for job in jobs}
+
+    def verdict(name, ok, *labels):
+        if ran.issuperset(labels):  # a check left out by --checks gets no verdict
+            verdicts.append((name, ok))
+            rates.setdefault(name.split(" (seed")[0], []).append(ok)
+
+    rates: dict[str, list[bool]] = {}
 
     for s in args.seeds:
         if args.only in (None, "sac"):
             m = med("sac-ignore-orig", s)
-            verdict(f"SAC ignore original >= 9000 (seed {s}): {m}", m is not None and m >= 9000)
+            verdict(f"SAC ignore original >= 9000 (seed {s}): {m}", m is not None and m >= 9000,
+                    "sac-ignore-orig")
             z, u = med("sac-zero-neg", s), med("sac-underest-neg", s)
-            verdict(f"SAC zero negative < 100 (seed {s}): {z}", z is not None and z < 100)
+            verdict(f"SAC zero negative < 100 (seed {s}): {z}", z is not None and z < 100, "sac-zero-neg")
             verdict(f"SAC underest negative >= 5x zero (seed {s}): {u} vs {z}",
-                    u is not None and z is not None and u >= 5 * z)
+                    u is not None and z is not None and u >= 5 * z, "sac-zero-neg", "sac-underest-neg")
             ub = by.get(("sac-underest-neg-unbounded", s))
             if ub:
                 print(f"SAC underest negative, value_bounds=false (seed {s}): {ub['status']}, "
                       f"test median {ub['test_median']}")
         if args.only in (None, "ppo"):
             m = med("ppo-zero-reacher", s)
-            verdict(f"PPO zero reacher-mujoco >= -8 (seed {s}): {m}", m is not None and m >= -8)
+            verdict(f"PPO zero reacher-mujoco >= -8 (seed {s}): {m}", m is not None and m >= -8, "ppo-zero-reacher")
             m = med("ppo-zero-orig", s)
-            verdict(f"PPO zero pendulum original >= 9000 (seed {s}): {m}", m is not None and m >= 9000)
+            verdict(f"PPO zero pendulum original >= 9000 (seed {s}): {m}", m is not None and m >= 9000,
+                    "ppo-zero-orig")
             z, u = med("ppo-zero-neg", s), med("ppo-underest-neg", s)
-            verdict(f"PPO zero pendulum negative < 100 (seed {s}): {z}", z is not None and z < 100)
+            verdict(f"PPO zero pendulum negative < 100 (seed {s}): {z}", z is not None and z < 100, "ppo-zero-neg")
             verdict(f"PPO underest negative >= 5x zero (seed {s}): {u} vs {z}",
-                    u is not None and z is not None and u >= 5 * z)
+                    u is not None and z is not None and u >= 5 * z, "ppo-zero-neg", "ppo-underest-neg")
     print()
     for name, ok in verdicts:
         print(("PASS " if ok else "FAIL ") + name)
     print(f"{sum(ok for _, ok in verdicts)} of {len(verdicts)} checks passed")
+    for name, oks in rates.items():
+        print(f"  {name}: {sum(oks)} of {len(oks)} seeds")
     if args.json_out:
         args.json_out.write_text(json.dumps({"runs": results, "verdicts": verdicts}, indent=1))
     return 0
