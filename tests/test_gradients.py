@@ -34,6 +34,23 @@ def test_stacked_backward_equals_autograd(activation, out):
     torch.testing.assert_close(got_x, x.grad, rtol=1e-5, atol=1e-6)
 
 
+def test_bf16_outputs_keep_fp32_resolution():
+    """A value near 500 has a bf16 spacing of 2 (8-bit significand); the output layer runs
+    in fp32, so bf16 outputs stay within the hidden layers' rounding of the fp32 ones."""
+    gens = lambda: [torch.Generator().manual_seed(s) for s in (0, 1)]  # noqa: E731
+    nets = {p: StackedMLP(2, 2, [7, 64, 64, 1], generators=gens(), precision=p) for p in ("fp32", "bf16")}
+    for net in nets.values():
+        net.master[-1].fill_(500.0)  # the output bias
+        net.refresh()
+    x = torch.randn(4, 256, 7)
+    want = nets["fp32"](x)
+    for got in (nets["bf16"](x), nets["bf16"].forward_cached(x)[0]):
+        assert got.dtype == torch.float32
+        error = (got - want).abs()
+        assert error.max() < 0.05, error.max()
+        assert (got != got.to(torch.bfloat16).float()).float().mean() > 0.9  # not on bf16's grid
+
+
 def _autograd_update(self, mask):
     """SAC's update written with autograd (the learner's own update takes its gradients by
     hand): the reference the test compares against."""

@@ -177,7 +177,10 @@ def test_bf16_compute_copies_follow_the_fp32_master(small):
     assert (learner.updates > 0).all()
     for net in (learner.actor, learner.critic, learner.target):
         assert net.flat.dtype == torch.float32 and net.flat_c.dtype == torch.bfloat16
-        assert torch.equal(net.flat_c, net.flat.to(torch.bfloat16))
+        assert torch.equal(net.flat_c, net.flat[:net.split].to(torch.bfloat16))
+        # The output layer computes on the fp32 master itself.
+        assert all(p.dtype == torch.float32 and p.data_ptr() == m.data_ptr()
+                   for p, m in zip(net.params[-2:], net.master[-2:]))
     for opt in (learner.actor_opt, learner.critic_opt):
         assert all(t.dtype == torch.float32 for t in opt.exp_avg + opt.exp_avg_sq)
 

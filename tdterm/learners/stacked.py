@@ -44,21 +44,33 @@ class StackedMLP:
                     block[self.member_rows(m)].uniform_(-bound, bound, generator=gen)
         self.bf16 = precision == "bf16"
         self.trainable = trainable
+        # bf16 runs every layer's product on a bf16 copy but the last: the output layer is
+        # small (one column for a critic) and stays fp32, weights and product, so that the
+        # outputs -- values whose differences TD targets and the handlers read -- keep fp32's
+        # resolution instead of bf16's 8-bit significand. ``split`` ends the bf16 part.
+        self.split = self.numel - sum(self.rows * a * b for a, b in self.shapes[-2:])
         if self.bf16:
-            self.flat_c = self.flat.to(torch.bfloat16)
-            self.grad_c = torch.empty(self.numel, dtype=torch.bfloat16) if trainable else None
+            self.flat_c = self.flat[:self.split].to(torch.bfloat16)
+            self.grad_c = torch.empty(self.split, dtype=torch.bfloat16) if trainable else None
         else:
             self.flat_c = self.flat
             self.grad_c = None
-        # The tensors the products run on: leaves of autograd that alias flat_c.
-        self.params = [v.detach().requires_grad_(trainable) for v in self._views(self.flat_c)]
+        # The tensors the products run on: leaves of autograd that alias flat_c (or flat).
+        self.params = [v.detach().requires_grad_(trainable) for v in self._compute_views(self.flat_c, self.flat)]
         self.grad = torch.zeros(self.numel) if trainable else None
         self.grads = self._views(self.grad) if trainable else None
-        self.grads_c = self._views(self.grad_c) if self.bf16 and trainable else None
+        self.grads_c = self._compute_views(self.grad_c, self.grad) if self.bf16 and trainable else None
 
-    def _views(self, flat: Tensor) -> list[Tensor]:
+    def _compute_views(self, low: Tensor, master: Tensor) -> list[Tensor]:
+        """The blocks the products use: views of ``low`` (the bf16 copy, or the fp32 buffer
+        itself) for every layer but the output layer, whose blocks are views of ``master``."""
+        if low is master:
+            return self._views(master)
+        return self._views(low, self.shapes[:-2]) + self._views(master[self.split:], self.shapes[-2:])
+
+    def _views(self, flat: Tensor, shapes: Optional[Sequence[tuple[int, int]]] = None) -> list[Tensor]:
         out, offset = [], 0
-        for a, b in self.shapes:
+        for a, b in self.shapes if shapes is None else shapes:
             n = self.rows * a * b
             out.append(flat[offset:offset + n].view(self.rows, a, b))
             offset += n
@@ -71,13 +83,15 @@ class StackedMLP:
         return x.to(torch.bfloat16) if self.bf16 else x
 
     def __call__(self, x: Tensor, rows: Optional[slice] = None) -> Tensor:
-        """x: (rows, batch, in) -> (rows, batch, out), in the compute dtype; ``rows`` picks
-        a slice of the rows (x then has that many)."""
+        """x: (rows, batch, in) -> (rows, batch, out) in fp32; ``rows`` picks a slice of the
+        rows (x then has that many)."""
         params = self.params if rows is None else [p[rows] for p in self.params]
         last = len(params) // 2 - 1
         x = self.cast(x)
         act = torch.relu_ if self.activation == "relu" else torch.tanh
         for i in range(last + 1):
+            if i == last and self.bf16:
+                x = x.float()  # the output layer runs in fp32
             x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
             if i < last:
                 x = act(x)  # relu in place: baddbmm's backward does not need its output
@@ -90,6 +104,8 @@ class StackedMLP:
         inputs = []
         last = len(self.params) // 2 - 1
         for i in range(last + 1):
+            if i == last and self.bf16:
+                x = x.float()
             inputs.append(x)
             x = torch.baddbmm(self.params[2 * i + 1], x, self.params[2 * i])
             if i < last:
@@ -107,10 +123,12 @@ class StackedMLP:
         Fewer, plainer operations than autograd's graph: measured, a SAC update lost about
         a fifth of its time to autograd's bookkeeping and to the strides it hands batched
         products, which make them copy their operands."""
-        g = self.cast(grad).contiguous()
+        g = grad.float().contiguous()
         grads = self.grads_c if self.bf16 else self.grads
         for i in range(len(inputs) - 1, -1, -1):
             h, w = inputs[i], self.params[2 * i]
+            if self.bf16:
+                g = g.to(w.dtype)  # fp32 through the output layer, then bf16
             one_out = w.shape[2] == 1  # the critics' last layer: products of a vector
             if weights:
                 if one_out:
@@ -129,7 +147,7 @@ class StackedMLP:
                 else:
                     g = torch.ops.aten.tanh_backward(g, h)
         if weights and self.bf16:
-            self.grad.copy_(self.grad_c)
+            self.grad[:self.split].copy_(self.grad_c)
         return g if input_grad is not None else None
 
     def requires_grad_(self, flag: bool) -> None:
@@ -141,8 +159,9 @@ class StackedMLP:
         grads = [p.grad.view(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=p.dtype)
                  for p in self.params]
         if self.bf16:
-            torch.cat(grads, out=self.grad_c)
-            self.grad.copy_(self.grad_c)
+            torch.cat(grads[:-2], out=self.grad_c)
+            self.grad[:self.split].copy_(self.grad_c)
+            torch.cat(grads[-2:], out=self.grad[self.split:])
         else:
             torch.cat(grads, out=self.grad)
         for p in self.params:
@@ -152,7 +171,7 @@ class StackedMLP:
         """After the fp32 master changed: refresh the bf16 copies (one cast)."""
         if self.bf16:
             with torch.no_grad():
-                self.flat_c.copy_(self.flat)
+                self.flat_c.copy_(self.flat[:self.split])
 
     def numpy_layers(self, m: Optional[int] = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """NumPy views (in, out) / (1, out) of the fp32 master: member ``m``'s first row, or
