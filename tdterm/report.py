@@ -11,13 +11,17 @@ as p = 1.
 
 from __future__ import annotations
 
+import csv
+import io
 import math
+import statistics
 from dataclasses import dataclass
 from importlib import resources
-from typing import Optional
+from typing import Any, Iterable, Mapping, Optional, Sequence
 
-import numpy as np
-import pandas as pd
+# Plain Python throughout -- no pandas, no NumPy: `tdterm report` starts in a fraction of the
+# time those imports take (pandas alone was most of its start-up).
+Record = Mapping[str, Any]
 
 __all__ = ["TABLES", "UNDERLINE_RULE", "holm", "load_published", "render", "summarize", "table_cells"]
 
@@ -99,60 +103,70 @@ def student_t_cdf(dof: float, t: float) -> float:
     return tail if t < 0 else 1.0 - tail
 
 
-def _one_sided_welch(sample: np.ndarray, reference: np.ndarray) -> float:
+def _one_sided_welch(sample: Sequence[float], reference: Sequence[float]) -> float:
     """p of Welch's t-test, alternative: mean(sample) < mean(reference).
 
     The same as scipy.stats.ttest_ind(sample, reference, equal_var=False, alternative="less")
     (the tests check it), with the t CDF computed here: importing SciPy would take a fifth of
     `tdterm report`'s start-up."""
-    var_s, var_r = np.var(sample, ddof=1), np.var(reference, ddof=1)
+    sample, reference = [float(x) for x in sample], [float(x) for x in reference]
+    mean_s, mean_r = statistics.fmean(sample), statistics.fmean(reference)
+    var_s, var_r = statistics.variance(sample, mean_s), statistics.variance(reference, mean_r)
     if var_s == 0 and var_r == 0:
-        return 0.0 if sample.mean() < reference.mean() else 1.0
+        return 0.0 if mean_s < mean_r else 1.0
     a, b = var_s / len(sample), var_r / len(reference)
-    t = (sample.mean() - reference.mean()) / math.sqrt(a + b)
+    t = (mean_s - mean_r) / math.sqrt(a + b)
     dof = (a + b) ** 2 / (a ** 2 / (len(sample) - 1) + b ** 2 / (len(reference) - 1))
     return student_t_cdf(float(dof), float(t))
 
 
-def summarize(df: pd.DataFrame, alpha: float = 0.05) -> pd.DataFrame:
-    """One row per (algorithm, handler, task, reward_sign): n, mean, sd, underline, p_value.
+def _missing(value: Any) -> bool:
+    return value is None or (isinstance(value, float) and math.isnan(value))
 
-    ``df`` has one row per run with the columns algorithm, handler, task, reward_sign, seed,
-    test_median (rows without a test median are left out).
+
+def summarize(runs: Iterable[Record], alpha: float = 0.05) -> list[dict]:
+    """One record per (algorithm, handler, task, reward_sign), in first-seen order: the cell's
+    keys and n, mean, sd, underline, p_value.
+
+    ``runs`` holds one mapping per run with the keys algorithm, handler, task, reward_sign,
+    seed, test_median (runs without a test median are left out).
     """
-    missing = set(CELL + ["seed", "test_median"]) - set(df.columns)
-    if missing:
-        raise ValueError(f"summarize needs the columns {sorted(missing)}")
-    df = df.dropna(subset=["test_median"])
-    rows = []
-    for key, cell in df.groupby(CELL, sort=False):
-        values = cell["test_median"].to_numpy(dtype=float)
-        rows.append({**dict(zip(CELL, key)), "n": len(values), "mean": float(values.mean()),
-                     "sd": float(values.std(ddof=1)) if len(values) > 1 else math.nan,
-                     "values": values})
-    out = pd.DataFrame(rows, columns=CELL + ["n", "mean", "sd", "values"])
-    out["underline"] = False
-    out["p_value"] = math.nan
-    for _, group in out.groupby(GROUP, sort=False):
-        if len(group) < 2 or (group["n"] < 2).any():
+    values: dict[tuple, list[float]] = {}
+    for run in runs:
+        missing = set(CELL + ["seed", "test_median"]) - set(run)
+        if missing:
+            raise ValueError(f"summarize needs the keys {sorted(missing)}")
+        if not _missing(run["test_median"]):
+            values.setdefault(tuple(run[c] for c in CELL), []).append(float(run["test_median"]))
+    out = [{**dict(zip(CELL, key)), "n": len(v), "mean": statistics.fmean(v),
+            "sd": statistics.stdev(v) if len(v) > 1 else math.nan, "underline": False, "p_value": math.nan}
+           for key, v in values.items()]
+    groups: dict[tuple, list[int]] = {}
+    for i, cell in enumerate(out):
+        groups.setdefault(tuple(cell[c] for c in GROUP), []).append(i)
+    for members in groups.values():
+        if len(members) < 2 or any(out[i]["n"] < 2 for i in members):
             continue
-        reference = group["mean"].idxmax()
-        others = [i for i in group.index if i != reference]
-        raw = [_one_sided_welch(out.at[i, "values"], out.at[reference, "values"]) for i in others]
+        reference = max(members, key=lambda i: out[i]["mean"])  # the first of equal means
+        others = [i for i in members if i != reference]
+        ref_values = values[tuple(out[reference][c] for c in CELL)]
+        raw = [_one_sided_welch(values[tuple(out[i][c] for c in CELL)], ref_values) for i in others]
         for i, p in zip(others, holm(raw)):
-            out.at[i, "p_value"] = p
-            out.at[i, "underline"] = bool(p < alpha)
-    return out.drop(columns="values").reset_index(drop=True)
+            out[i]["p_value"] = p
+            out[i]["underline"] = bool(p < alpha)
+    return out
 
 
-def load_published() -> pd.DataFrame:
-    """The paper's published Tables I and II (72 cells)."""
+def load_published() -> list[dict]:
+    """The paper's published Tables I and II (72 cells): algorithm, handler, task,
+    reward_sign, mean, sd, underlined."""
     text = resources.files("tdterm").joinpath("data/published_tables.csv").read_text()
-    from io import StringIO
-
-    df = pd.read_csv(StringIO(text))
-    df["underlined"] = df["underlined"].astype(bool)
-    return df
+    rows = []
+    for row in csv.DictReader(io.StringIO(text)):
+        row["mean"], row["sd"] = float(row["mean"]), float(row["sd"])
+        row["underlined"] = row["underlined"].strip().lower() in ("1", "true")
+        rows.append(row)
+    return rows
 
 
 @dataclass
@@ -175,51 +189,58 @@ class Cell:
         return self.n == 0
 
 
-def table_cells(runs: pd.DataFrame, table: int, *, alpha: float = 0.05, paper: bool = False):
-    """(rows, cells, budget) for a table: rows are (algorithm, handler) pairs."""
+def table_cells(runs: Iterable[Record], table: int, *, alpha: float = 0.05, paper: bool = False):
+    """(rows, cells, budget) for a table from one mapping per run (the keys of
+    :meth:`tdterm.store.Store.run_records`); rows are (algorithm, handler) pairs."""
     if table not in TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
     columns = TABLES[table]
     wanted = {(c.task, c.sign) for c in columns}
-    mask = [(t, s) in wanted for t, s in zip(runs["task"], runs["reward_sign"])]
-    runs = runs[mask]
-    if runs.empty:
+    runs = [r for r in runs if (r["task"], r["reward_sign"]) in wanted]
+    if not runs:
         raise LookupError(f"the database holds no runs for Table {table}")
-    done = runs[(runs["status"] == "done") & runs["test_median"].notna()]
-    summary = summarize(done, alpha) if not done.empty else pd.DataFrame(columns=CELL)
-    planned = runs.groupby(CELL).size().to_dict()
-    published = load_published() if paper else None
-    algorithms = [a for a in ("ppo", "sac") if a in set(runs["algorithm"])] + \
-        sorted(set(runs["algorithm"]) - {"ppo", "sac"})
-    handlers = [h for h in HANDLER_ORDER if h in set(runs["handler"])] + \
-        sorted(set(runs["handler"]) - set(HANDLER_ORDER))
-    index = {tuple(r[c] for c in CELL): r for _, r in summary.iterrows()}
+    done = [r for r in runs if r["status"] == "done" and not _missing(r["test_median"])]
+    index = {tuple(r[c] for c in CELL): r for r in summarize(done, alpha)}
+    planned: dict[tuple, int] = {}
+    for r in runs:
+        key = tuple(r[c] for c in CELL)
+        planned[key] = planned.get(key, 0) + 1
+    published = {}
+    if paper:
+        published = {(p["algorithm"], p["handler"], p["task"], p["reward_sign"]): p for p in load_published()}
+    present = {r["algorithm"] for r in runs}
+    algorithms = [a for a in ("ppo", "sac") if a in present] + sorted(present - {"ppo", "sac"})
+    present = {r["handler"] for r in runs}
+    handlers = [h for h in HANDLER_ORDER if h in present] + sorted(present - set(HANDLER_ORDER))
     cells: dict[tuple[str, str, int], Cell] = {}
     for algorithm in algorithms:
         for handler in handlers:
             for j, column in enumerate(columns):
-                cell = Cell(algorithm, handler, column,
-                            planned=int(planned.get((algorithm, handler, column.task, column.sign), 0)))
-                row = index.get((algorithm, handler, column.task, column.sign))
+                key = (algorithm, handler, column.task, column.sign)
+                cell = Cell(algorithm, handler, column, planned=planned.get(key, 0))
+                row = index.get(key)
                 if row is not None:
-                    cell.n, cell.mean, cell.sd = int(row["n"]), float(row["mean"]), float(row["sd"])
-                    cell.underline, cell.p_value = bool(row["underline"]), float(row["p_value"])
-                if published is not None:
-                    match = published[(published.algorithm == algorithm) & (published.handler == handler)
-                                      & (published.task == column.task)
-                                      & (published.reward_sign == column.sign)]
-                    if len(match):
-                        p = match.iloc[0]
-                        cell.paper_mean, cell.paper_sd = float(p["mean"]), float(p["sd"])
-                        cell.paper_underline = bool(p["underlined"])
+                    cell.n, cell.mean, cell.sd = row["n"], row["mean"], row["sd"]
+                    cell.underline, cell.p_value = row["underline"], row["p_value"]
+                p = published.get(key)
+                if p is not None:
+                    cell.paper_mean, cell.paper_sd, cell.paper_underline = p["mean"], p["sd"], p["underlined"]
                 cells[(algorithm, handler, j)] = cell
+
+    def median(key: str) -> Optional[float]:
+        values = [r[key] for r in done if not _missing(r.get(key))]
+        return float(statistics.median(values)) if values else None
+
+    def distinct(key: str) -> list[int]:
+        return sorted({int(r[key]) for r in runs if not _missing(r.get(key))})
+
     budget = {
-        "trained_episodes": float(done["episodes"].median()) if len(done) and "episodes" in done else None,
-        "trained_steps": float(done["env_steps"].median()) if len(done) and "env_steps" in done else None,
-        "episodes": sorted({int(x) for x in runs["episodes_budget"].dropna()}),
-        "max_steps": sorted({int(x) for x in runs["max_steps"].dropna()}),
-        "test_episodes": sorted({int(x) for x in runs["test_episodes"].dropna()}),
-        "seeds": int(runs["seed"].nunique()),
+        "trained_episodes": median("episodes"),
+        "trained_steps": median("env_steps"),
+        "episodes": distinct("episodes_budget"),
+        "max_steps": distinct("max_steps"),
+        "test_episodes": distinct("test_episodes"),
+        "seeds": len({r["seed"] for r in runs}),
     }
     return [(a, h) for a in algorithms for h in handlers], cells, budget
 
@@ -234,7 +255,7 @@ def budget_line(table: int, budget: dict, alpha: float) -> str:
 
     steps = f" or {join(budget['max_steps'])} env steps, whichever came first" if budget["max_steps"] else ""
     trained = ""
-    if budget.get("trained_steps") is not None:
+    if budget.get("trained_steps") is not None and budget.get("trained_episodes") is not None:
         trained = (f" (median run: {budget['trained_episodes']:.0f} episodes, "
                    f"{budget['trained_steps']:.0f} env steps)")
     return (f"Table {table}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
@@ -242,7 +263,7 @@ def budget_line(table: int, budget: dict, alpha: float) -> str:
             f"(the paper: 2000 episodes, 12 seeds, 100 test episodes).")
 
 
-def render(runs: pd.DataFrame, table: int, fmt: str = "markdown", *, alpha: float = 0.05,
+def render(runs: Iterable[Record], table: int, fmt: str = "markdown", *, alpha: float = 0.05,
            paper: bool = False) -> str:
     """The table as text in ``fmt`` (markdown, latex, csv); ``rich`` returns a markdown fallback
     here (the CLI renders Rich tables itself via :func:`table_cells`)."""
@@ -261,7 +282,11 @@ def render(runs: pd.DataFrame, table: int, fmt: str = "markdown", *, alpha: floa
                 if paper:
                     rec.update(paper_mean=c.paper_mean, paper_sd=c.paper_sd, paper_underline=c.paper_underline)
                 records.append(rec)
-        return pd.DataFrame(records).to_csv(index=False)
+        buffer = io.StringIO()
+        writer = csv.DictWriter(buffer, fieldnames=list(records[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows({k: "" if _missing(v) else v for k, v in rec.items()} for rec in records)
+        return buffer.getvalue()
 
     def cell_text(c: Cell, under) -> str:
         if c.empty:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -236,23 +237,26 @@ def export(
     if fmt == "parquet" and out is None:
         raise fail("--format parquet needs --out FILE")
     store = _open_store(db, must_exist=True, allow_empty=False)
-    frame = store.runs_frame()
-    columns = ["algorithm", "handler", "task", "reward_sign", "seed", "status", "test_median", "episodes",
-               "env_steps", "train_seconds", "attempts", "episodes_budget", "max_steps", "test_episodes",
-               "config_hash", "code_version", "diverged_episode"]
-    frame = frame[columns]
-    if fmt == "csv":
-        if out is None:
-            frame.to_csv(sys.stdout, index=False)
-        else:
-            frame.to_csv(out, index=False)
+    from tdterm.store import RECORD_COLUMNS
+
+    columns = [c for c in RECORD_COLUMNS if c != "id"]
+    records = store.run_records()
+    if fmt == "csv":  # the csv module: pandas would be most of this command's start-up
+        import csv
+
+        with (open(out, "w", newline="") if out is not None else contextlib.nullcontext(sys.stdout)) as stream:
+            writer = csv.writer(stream, lineterminator="\n")
+            writer.writerow(columns)
+            writer.writerows([("" if r[c] is None else r[c]) for c in columns] for r in records)
     else:
         try:
-            frame.to_parquet(out, index=False)
+            import pandas as pd
+
+            pd.DataFrame(records, columns=RECORD_COLUMNS)[columns].to_parquet(out, index=False)
         except ImportError as exc:
             raise fail(f"--format parquet needs the 'parquet' extra: pip install 'tdterm[parquet]' ({exc})")
     if out is not None:
-        typer.echo(f"wrote {len(frame)} runs to {out}", err=True)
+        typer.echo(f"wrote {len(records)} runs to {out}", err=True)
 
 
 @db_app.command("upgrade")

@@ -32,8 +32,8 @@ def report(
     if not 0 < alpha < 1:
         raise fail(f"--alpha must lie in (0, 1), got {alpha}")
     store = _open_store(db, must_exist=True, allow_empty=False)
-    runs = store.runs_frame()
-    if runs.empty:
+    runs = store.run_records()
+    if not runs:
         raise fail(f"the database {store.display_url} holds no runs")
     from tdterm.report import render
 

@@ -1,4 +1,4 @@
-"""The read-only commands answer without loading torch or any simulator."""
+"""The read-only commands answer without loading torch, any simulator or pandas."""
 
 import json
 import subprocess
@@ -7,7 +7,8 @@ import sys
 import pytest
 
 HEAVY = ["torch", "mujoco", "pybullet", "pybullet_envs_gymnasium", "dm_control", "shimmy", "gymnasium",
-         "stable_baselines3", "distributed"]
+         "stable_baselines3", "distributed",
+         "pandas", "numpy", "scipy", "matplotlib"]  # and no data-frame stack: report and export are plain Python
 
 PROBE = """
 import json, sys

@@ -11,17 +11,21 @@ from tdterm.report import holm, load_published, summarize
 
 
 def frame(cells):
-    """cells: {(algorithm, handler, task, sign): [test medians]} -> one row per seed."""
+    """cells: {(algorithm, handler, task, sign): [test medians]} -> one record per seed."""
     rows = []
     for (a, h, t, s), values in cells.items():
         for seed, v in enumerate(values):
             rows.append({"algorithm": a, "handler": h, "task": t, "reward_sign": s, "seed": seed, "test_median": v})
-    return pd.DataFrame(rows)
+    return rows
 
 
 def row(summary, handler):
-    (r,) = summary[summary.handler == handler].to_dict("records")
+    (r,) = [r for r in summary if r["handler"] == handler]
     return r
+
+
+def underlined(summary):
+    return [r["handler"] for r in summary if r["underline"]]
 
 
 CELL = ("sac", "{}", "pendulum-mujoco", "negative")
@@ -42,7 +46,7 @@ def test_clear_loser_is_underlined_and_the_reference_never():
 
 def test_near_tie_is_not_underlined():
     s = summarize(cells(zero=[100.0, 120.0, 90.0], ignore=[101.0, 119.0, 92.0]))
-    assert not s.underline.any()
+    assert len(s) == 2 and underlined(s) == []
 
 
 def test_holm_changes_a_verdict():
@@ -59,7 +63,7 @@ def test_holm_changes_a_verdict():
     assert row(summarize(cells(underest=ref, zero=zero)), "zero")["underline"]
     assert row(summarize(cells(underest=ref, ignore=ignore)), "ignore")["underline"]
     together = summarize(cells(underest=ref, zero=zero, ignore=ignore))
-    assert not together.underline.any()
+    assert underlined(together) == []
     assert row(together, "ignore")["p_value"] == pytest.approx(2 * p_ignore)
     assert row(together, "zero")["p_value"] == pytest.approx(2 * p_ignore)  # Holm keeps order
 
@@ -73,13 +77,13 @@ def test_zero_variance_cases():
     s = summarize(cells(zero=[35.5, 35.5, 35.5], underest=[40.0, 40.0, 40.0]))
     assert row(s, "zero")["underline"] and row(s, "zero")["p_value"] == 0.0
     s = summarize(cells(zero=[40.0, 40.0], underest=[40.0, 40.0]))
-    assert not s.underline.any()
-    assert sorted(s.p_value.fillna(-1)) == [-1, 1.0]
+    assert underlined(s) == []
+    assert sorted(-1 if math.isnan(r["p_value"]) else r["p_value"] for r in s) == [-1, 1.0]
 
 
 def test_a_handler_with_fewer_than_two_seeds_leaves_the_group_untested():
     s = summarize(cells(zero=[1.0], underest=[9000.0, 9100.0]))
-    assert not s.underline.any() and s.p_value.isna().all()
+    assert underlined(s) == [] and all(math.isnan(r["p_value"]) for r in s)
     assert math.isnan(row(s, "zero")["sd"])
 
 
@@ -89,14 +93,25 @@ def test_groups_are_separate_per_algorithm_task_and_sign():
                 ("ppo", "zero", "pendulum-mujoco", "negative"): [50.0, 51.0, 49.0],
                 ("ppo", "underest", "pendulum-mujoco", "negative"): [1.0, 1.1, 0.9]})
     s = summarize(df)
-    assert set(s[s.underline].apply(lambda r: (r.algorithm, r.handler), axis=1)) == {("sac", "zero"), ("ppo", "underest")}
+    assert {(r["algorithm"], r["handler"]) for r in s if r["underline"]} == {("sac", "zero"), ("ppo", "underest")}
+
+
+def test_runs_without_a_test_median_are_left_out_and_bad_input_is_named():
+    rows = cells(zero=[35.0, 36.0, 35.2], underest=[9000.0, 9100.0, 8900.0])
+    rows += [{**rows[0], "seed": 7, "test_median": None}, {**rows[0], "seed": 8, "test_median": float("nan")}]
+    s = summarize(rows)
+    assert row(s, "zero")["n"] == 3 and row(s, "zero")["underline"]
+    with pytest.raises(ValueError, match="test_median"):
+        summarize([{"algorithm": "sac", "handler": "zero", "task": "t", "reward_sign": "original", "seed": 0}])
 
 
 def test_published_tables_ship_with_the_package():
     p = load_published()
     assert len(p) == 72
-    cell = p[(p.algorithm == "ppo") & (p.handler == "zero") & (p.task == "pendulum-mujoco") & (p.reward_sign == "negative")]
-    assert cell.iloc[0]["mean"] == 35.6 and bool(cell.iloc[0]["underlined"])
+    (cell,) = [r for r in p if (r["algorithm"], r["handler"], r["task"], r["reward_sign"])
+               == ("ppo", "zero", "pendulum-mujoco", "negative")]
+    assert cell["mean"] == 35.6 and cell["underlined"] is True
+    assert sum(r["underlined"] for r in p) not in (0, 72)
 
 
 @pytest.mark.parametrize("fmt", ["rich", "markdown", "latex", "csv"])

@@ -19,11 +19,15 @@ from sqlalchemy.orm import Session
 
 from .models import STATUSES, Base, Grid, GridRun, Run
 
-__all__ = ["Base", "DatabaseError", "Grid", "GridRun", "Run", "STATUSES", "Store", "database_url",
-           "utcnow"]
+__all__ = ["Base", "DatabaseError", "Grid", "GridRun", "RECORD_COLUMNS", "Run", "STATUSES", "Store",
+           "database_url", "utcnow"]
 
 MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"
 SQLITE_HEADER = b"SQLite format 3\x00"
+# What `report` and `export` read of each run.
+RECORD_COLUMNS = ["id", "algorithm", "handler", "task", "reward_sign", "seed", "status", "test_median",
+                  "episodes", "env_steps", "train_seconds", "attempts", "episodes_budget", "max_steps",
+                  "test_episodes", "config_hash", "code_version", "diverged_episode"]
 
 
 class DatabaseError(RuntimeError):
@@ -353,16 +357,17 @@ class Store:
         with self.session() as s:
             return list(s.scalars(select(Run).order_by(Run.id)))
 
+    def run_records(self) -> list[dict]:
+        """One dict per run (the keys of :data:`RECORD_COLUMNS`), in id order."""
+        with self.session() as s:
+            rows = s.execute(select(*[getattr(Run, c) for c in RECORD_COLUMNS]).order_by(Run.id)).all()
+        return [dict(zip(RECORD_COLUMNS, row)) for row in rows]
+
     def runs_frame(self):
-        """One row per run, as a pandas DataFrame."""
+        """One row per run, as a pandas DataFrame (pandas is imported here only)."""
         import pandas as pd
 
-        columns = ["id", "algorithm", "handler", "task", "reward_sign", "seed", "status", "test_median",
-                   "episodes", "env_steps", "train_seconds", "attempts", "episodes_budget", "max_steps",
-                   "test_episodes", "config_hash", "code_version", "diverged_episode"]
-        with self.session() as s:
-            rows = s.execute(select(*[getattr(Run, c) for c in columns]).order_by(Run.id)).all()
-        return pd.DataFrame(rows, columns=columns)
+        return pd.DataFrame(self.run_records(), columns=RECORD_COLUMNS)
 
 
     def curves_frame(self):
