@@ -30,6 +30,23 @@ def status_when_ready(db):
     return json.loads(proc.stdout) if proc.returncode == 0 else None
 
 
+def counts_now(db):
+    """Run counts by status, read straight from the SQLite file (milliseconds, where `tdterm
+    status` takes a process start): None while the file or its schema is not there yet."""
+    import sqlite3
+
+    if not Path(db).exists():
+        return None
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5)
+    try:
+        rows = dict(con.execute("select status, count(*) from runs group by status").fetchall())
+    except sqlite3.OperationalError:
+        return None
+    finally:
+        con.close()
+    return {s: rows.get(s, 0) for s in ("pending", "running", "done", "failed")}
+
+
 def wait_for(predicate, timeout=300, interval=0.2, what="condition"):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:

@@ -6,7 +6,7 @@ import sqlite3
 
 import pytest
 
-from helpers import kill, results, spawn_tdterm, status, status_when_ready, tdterm, wait_for, worker_pids
+from helpers import counts_now, kill, results, spawn_tdterm, status, status_when_ready, tdterm, wait_for, worker_pids
 from tdterm.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
 
 
@@ -41,8 +41,10 @@ def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp
     db = tmp_path / "killed.db"
     driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2",
                           "--checkpoint-every", "2")
-    wait_for(lambda: (lambda c: c["done"] >= 2 and c["running"] >= 1)(status_when_ready(db) or {"done": 0, "running": 0}),
-             what="two runs done and one running")
+    # Polled in-process and killed at once: a `tdterm status` per poll took up to a second on
+    # a loaded machine, long enough for the running runs to finish before the kill landed.
+    wait_for(lambda: (lambda c: c is not None and c["done"] >= 2 and c["running"] >= 1)(counts_now(db)),
+             interval=0.02, what="two runs done and one running")
     kill(driver.pid)
     driver.wait()
     wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
