@@ -77,9 +77,16 @@ class GridSpec:
                 raise SpecError(f"'{axis}' must list at least one value")
             if len(set(values)) != len(values):
                 raise SpecError(f"'{axis}' lists a value twice: {list(values)}")
+        from .store.models import MAX_GRID_NAME, MAX_SEED
+
         for seed in self.seeds:
-            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-                raise SpecError(f"seeds must be non-negative integers, got {seed!r}")
+            if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+                raise SpecError(f"seeds must be integers in [0, {MAX_SEED}] (2**31 - 1, what every results "
+                                f"database stores), got {seed!r}")
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise SpecError(f"'name' must be a non-empty string, got {self.name!r}")
+        if len(self.name) > MAX_GRID_NAME:
+            raise SpecError(f"'name' must be at most {MAX_GRID_NAME} characters, got {len(self.name)}")
         for task in self.tasks:
             offered = get_task(task).signs
             for sign in self.signs:
@@ -133,6 +140,11 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
     for axis in AXES:
         if not isinstance(data[axis], list):
             raise SpecError(f"{origin}: '{axis}' must be a list, got {data[axis]!r}")
+        kind = int if axis == "seeds" else str
+        for value in data[axis]:
+            if not isinstance(value, kind) or isinstance(value, bool):
+                raise SpecError(f"{origin}: '{axis}' must list {'integers' if kind is int else 'names'}, "
+                                f"got {value!r}")
     for table in TABLES:
         if table in data and not isinstance(data[table], dict):
             raise SpecError(f"{origin}: '{table}' must be a table of hyperparameters")
@@ -142,16 +154,35 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
     return GridSpec(**kwargs).validate()
 
 
+# A spec is a page of TOML; anything larger is not one (and a device could stream forever).
+MAX_SPEC_BYTES = 1 << 20
+
+
 def load_spec(path: Path | str) -> GridSpec:
+    import stat
+
     path = Path(path)
     try:
-        text = path.read_text()
+        info = path.stat()
+        if stat.S_ISDIR(info.st_mode):
+            raise SpecError(f"grid spec {str(path)!r} is a folder, not a TOML file")
+        if not stat.S_ISREG(info.st_mode):  # a FIFO would block the read forever
+            raise SpecError(f"grid spec {str(path)!r} is not a regular file")
+        if info.st_size > MAX_SPEC_BYTES:
+            raise SpecError(f"grid spec {str(path)!r} is {info.st_size} bytes; a spec is at most {MAX_SPEC_BYTES}")
+        raw = path.read_bytes()
     except OSError as exc:
         raise SpecError(f"cannot read grid spec {str(path)!r}: {exc.strerror}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SpecError(f"grid spec {str(path)!r} is not UTF-8 text (byte {exc.start}); TOML files are UTF-8") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"malformed TOML in {str(path)!r}: {exc}") from None
+    except RecursionError:
+        raise SpecError(f"malformed TOML in {str(path)!r}: nested too deeply") from None
     data.setdefault("name", path.stem)
     return _from_mapping(data, str(path))
 

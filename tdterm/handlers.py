@@ -57,6 +57,8 @@ def register_handler(
     """Add a handler to the registry so that every learner can use it by name."""
     if name in HANDLERS:
         raise ValueError(f"handler {name!r} is already registered")
+    if not isinstance(name, str) or not name or len(name) > 50:  # runs.handler holds 50 characters
+        raise ValueError(f"a handler's name must be 1 to 50 characters, got {name!r}")
     handler = TerminalHandler(name, rule, uses_value, description)
     HANDLERS[name] = handler
     return handler

@@ -197,8 +197,8 @@ def table_cells(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
     columns = TABLES[table]
     wanted = {(c.task, c.sign) for c in columns}
     runs = [r for r in runs if (r["task"], r["reward_sign"]) in wanted]
-    if not runs:
-        raise LookupError(f"the database holds no runs for Table {table}")
+    if not runs and not paper:
+        raise LookupError(f"the database holds no runs for {table_name(table)} (--paper shows the published table)")
     done = [r for r in runs if r["status"] == "done" and not _missing(r["test_median"])]
     index = {tuple(r[c] for c in CELL): r for r in summarize(done, alpha)}
     planned: dict[tuple, int] = {}
@@ -208,9 +208,10 @@ def table_cells(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
     published = {}
     if paper:
         published = {(p["algorithm"], p["handler"], p["task"], p["reward_sign"]): p for p in load_published()}
-    present = {r["algorithm"] for r in runs}
+    # With no runs at all (and --paper), the rows are the paper's.
+    present = {r["algorithm"] for r in runs} or {"ppo", "sac"}
     algorithms = [a for a in ("ppo", "sac") if a in present] + sorted(present - {"ppo", "sac"})
-    present = {r["handler"] for r in runs}
+    present = {r["handler"] for r in runs} or set(HANDLER_ORDER)
     handlers = [h for h in HANDLER_ORDER if h in present] + sorted(present - set(HANDLER_ORDER))
     cells: dict[tuple[str, str, int], Cell] = {}
     for algorithm in algorithms:
@@ -245,6 +246,11 @@ def table_cells(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
     return [(a, h) for a in algorithms for h in handlers], cells, budget
 
 
+def table_name(table: int) -> str:
+    """The paper's name of a table, the same in every title, header and message."""
+    return f"Table {'I' * table}" if table in (1, 2) else f"Table {table}"
+
+
 def _fmt(x: float) -> str:
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
 
@@ -258,7 +264,7 @@ def budget_line(table: int, budget: dict, alpha: float) -> str:
     if budget.get("trained_steps") is not None and budget.get("trained_episodes") is not None:
         trained = (f" (median run: {budget['trained_episodes']:.0f} episodes, "
                    f"{budget['trained_steps']:.0f} env steps)")
-    return (f"Table {table}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
+    return (f"{table_name(table)}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
             f"episodes{steps}{trained}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
             f"(the paper: 2000 episodes, 12 seeds, 100 test episodes).")
 

@@ -8,6 +8,9 @@ Actions are rescaled to [-1, 1] and observations are flat float32 vectors.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -141,13 +144,58 @@ class Float32Observation(gym.ObservationWrapper):
         return np.asarray(observation, dtype=np.float32)
 
 
+@contextlib.contextmanager
+def _quiet_fds(*fds: int):
+    """Send file descriptors to /dev/null for a while: pybullet's C library prints
+    "pybullet build time ..." (fd 2) when it loads and "argv[0]=" (fd 1) on every connect,
+    below Python, where redirecting sys.stdout cannot reach."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, ValueError, OSError):
+            pass
+    saved = []
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+    except OSError:
+        yield
+        return
+    try:
+        for fd in fds:
+            try:
+                saved.append((fd, os.dup(fd)))
+                os.dup2(devnull, fd)
+            except OSError:
+                pass
+        yield
+    finally:
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+        os.close(devnull)
+
+
+class QuietBullet(gym.Wrapper):
+    """A Bullet env whose resets (where it connects to its physics server) print nothing."""
+
+    def reset(self, **kwargs):
+        with _quiet_fds(1):
+            return self.env.reset(**kwargs)
+
+
 def _register_backend(spec: TaskSpec) -> None:
     try:
         if spec.backend == "mujoco":
             import mujoco  # noqa: F401
         elif spec.backend == "bullet":
-            import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet envs)
+            with _quiet_fds(1, 2):
+                import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet envs)
         elif spec.backend == "dmc":
+            # No screen: no OpenGL backend is needed to simulate, and without this dm_control
+            # probes GLFW and warns "GLFWError ... DISPLAY" in every process. (Set MUJOCO_GL,
+            # e.g. to egl, to render.)
+            if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+                os.environ["MUJOCO_GL"] = "disable"
             import shimmy  # noqa: F401
             import dm_control  # noqa: F401
 
@@ -175,7 +223,10 @@ def make_env(task: str, sign: str, *, truncation: str = "terminal", **kwargs: An
     with warnings.catch_warnings():
         # The v4 MuJoCo envs warn that they are deprecated; float64 spaces warn when cast.
         warnings.simplefilter("ignore")
-        env = gym.make(spec.env_id, max_episode_steps=spec.max_steps, disable_env_checker=True, **kwargs)
+        with _quiet_fds(1, 2) if spec.backend == "bullet" else contextlib.nullcontext():
+            env = gym.make(spec.env_id, max_episode_steps=spec.max_steps, disable_env_checker=True, **kwargs)
+        if spec.backend == "bullet":
+            env = QuietBullet(env)
         if spec.backend == "dmc":
             env = gym.wrappers.FlattenObservation(env)
         env = Float32Observation(env)

@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import statistics
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,10 +23,12 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from . import __version__
+from .files import atomic_write, remove_stale_temps
 from .handlers import get_handler
 from .tasks import TRUNCATION_MODES, get_task, reward_offset
 
-__all__ = ["RunConfig", "RunResult", "check_group", "code_version", "train", "train_group"]
+__all__ = ["RunConfig", "RunResult", "budget_warnings", "check_group", "code_version", "load_checkpoint", "train",
+           "train_group"]
 
 
 @dataclass(frozen=True)
@@ -46,7 +49,19 @@ class RunConfig:
 
     def validate(self) -> None:
         from .learners import learner_config
+        from .store.models import MAX_SEED
 
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
+            raise ValueError(f"seed must be an integer in [0, {MAX_SEED}] (2**31 - 1, what every results "
+                             f"database stores), got {self.seed!r}")
+        for key in ("episodes", "test_episodes"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{key} must be an integer, got {value!r}")
+        if self.max_steps is not None and (isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int)):
+            raise ValueError(f"max_steps must be an integer, got {self.max_steps!r}")
+        if isinstance(self.lam, bool) or not isinstance(self.lam, (int, float)) or self.lam != self.lam:
+            raise ValueError(f"lam must be a number in [0, 1], got {self.lam!r}")
         get_handler(self.handler)
         get_task(self.task)
         reward_offset(self.task, self.sign)
@@ -120,6 +135,34 @@ def code_version() -> str:
     if not commit:
         return __version__
     return f"{__version__}+{commit}" + (".dirty" if dirty else "")
+
+
+def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] = None) -> list[str]:
+    """One line per distinct budget too small for the learner to update even once (the run
+    would end as the untrained initial policy): PPO's first update waits for ``n_steps``
+    env steps, SAC's for ``learning_starts``. Before a run the budget's most steps are
+    checked; with ``result`` (one run), the steps it took."""
+    from .learners import learner_config
+
+    lines, seen = [], set()
+    for c in configs:
+        spec = get_task(c.task)
+        hp = learner_config(c.algorithm, c.overrides)
+        needed, name = (hp.n_steps, "n_steps") if c.algorithm == "ppo" else (max(hp.learning_starts, 1), "learning_starts")
+        if result is not None:
+            if result.env_steps < needed:
+                lines.append(f"the run ended after {result.env_steps} env steps ({result.episodes} episodes), before "
+                             f"the {needed} its first update needs ({name}): it tested an untrained policy")
+            continue
+        most = c.episodes * spec.max_steps if c.max_steps is None else min(c.max_steps, c.episodes * spec.max_steps)
+        key = (c.algorithm, c.task, c.episodes, c.max_steps, needed)
+        if most < needed and key not in seen:
+            seen.add(key)
+            lines.append(f"{c.algorithm} on {c.task}: {c.episodes} episodes"
+                         + (f" / {c.max_steps} steps" if c.max_steps else "")
+                         + f" give at most {most} env steps, fewer than the {needed} its first update needs "
+                         f"({name}): the run tests an untrained policy")
+    return lines
 
 
 def _seed(*parts: int) -> int:
@@ -313,10 +356,8 @@ def train_group(
     learner = _make_members(configs, obs_dim, act_dim, capacity_hint)
 
     for m, (member, path) in enumerate(zip(members, paths)):
-        if path is not None and Path(path).exists():
-            state = torch.load(path, weights_only=False)
-            if state["config"] != member.config.to_dict():
-                raise ValueError(f"checkpoint {path} belongs to another run")
+        state = load_checkpoint(path, member.config) if path is not None else None
+        if state is not None:
             learner.load_member(m, state["learner"])
             member.curve = list(state["curve"])
             member.env_steps, member.train_seconds = state["env_steps"], state["train_seconds"]
@@ -449,11 +490,45 @@ def _save_checkpoint(path: Path, state: dict) -> None:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)  # a kill mid-write leaves the previous checkpoint intact
+    # A kill mid-write leaves the previous checkpoint intact (and a temporary file that the
+    # next load clears).
+    atomic_write(path, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(path: Path, config: RunConfig) -> Optional[dict]:
+    """The state saved at ``path`` for ``config``, or None: no checkpoint there, or one that is
+    refused, with one line on stderr (the run then starts from scratch, which gives the result
+    of an uninterrupted run).
+
+    Checkpoints are loaded with ``weights_only=True``: tensors, numbers, strings and plain
+    containers only, so a crafted file in a shared checkpoint folder cannot run code. A refused
+    file is renamed to ``NAME.refused`` for inspection, so it is read once, not every attempt.
+    """
+    import torch
+
+    path = Path(path)
+    remove_stale_temps(path)
+    if not path.exists():
+        return None
+    reason = None
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:  # an UnpicklingError for anything but plain data, or a corrupt file
+        reason = f"not a tdterm checkpoint that loads without running code ({type(exc).__name__})"
+    else:
+        if not isinstance(state, dict) or state.get("config") != config.to_dict():
+            reason = "it belongs to another run"
+    if reason is None:
+        return state
+    refused = path.with_name(path.name + ".refused")
+    try:
+        os.replace(path, refused)
+    except OSError:
+        refused = path
+    sys.stderr.write(f"tdterm: refused checkpoint {path}: {reason}; moved to {refused.name}, "
+                     "starting from scratch\n")
+    sys.stderr.flush()
+    return None
 
 
 def config_hash(config: Mapping[str, Any]) -> str:

@@ -16,6 +16,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Click's plain help: Typer's rich help shows every flag as "--json <bool>", which reads
+    # as if it took a value (it does not: "--json true" is refused).
+    rich_markup_mode=None,
 )
 
 
@@ -31,6 +34,20 @@ class UsageError(Exception):
 def fail(message: str) -> "typer.Exit":
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
+
+
+def check_out(path):
+    """An --out file that can be written: not a folder, in a folder that exists."""
+    if path is None:
+        return None
+    if path.is_dir():
+        raise fail(f"--out {str(path)!r} is a folder; give a file name")
+    parent = path.parent
+    if not parent.is_dir():
+        raise fail(f"--out {str(path)!r}: the folder {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise fail(f"--out {str(path)!r} cannot be written (permission denied)")
+    return path
 
 
 def parse_sets(pairs: Optional[List[str]]) -> dict:
@@ -69,7 +86,7 @@ def train(
                                    help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation."),
     lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
     sets: Optional[List[str]] = typer.Option(None, "--set", help="Learner hyperparameter field=value (repeatable)."),
-    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a summary."),
+    as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
 ) -> None:
     """Train one run, test its deterministic policy and print the result."""
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
@@ -77,19 +94,25 @@ def train(
     from tdterm.tasks import MissingExtraError
     from tdterm.training import RunConfig
 
-    out = _stdout_for_results() if as_json else sys.stdout
     try:
         config = RunConfig(algo, handler, task, sign, seed, episodes, max_steps, test_episodes,
                            truncation, lam, parse_sets(sets))
         config.validate()
     except (ValueError, UsageError) as exc:
         raise fail(str(exc))
+    from tdterm.training import budget_warnings
+
+    for line in budget_warnings([config]):
+        typer.echo(f"warning: {line}", err=True)
+    out = _stdout_for_results() if as_json else sys.stdout
     from tdterm_cli.progress import train_with_progress
 
     try:
         result = train_with_progress(config)
     except MissingExtraError as exc:
         raise fail(str(exc))
+    for line in budget_warnings([config], result):
+        typer.echo(f"warning: {line}", err=True)
     if as_json:
         keys = ("test_median", "test_returns", "episodes", "env_steps", "train_seconds",
                 "learning_curve", "status", "diverged_episode", "diverged_reason",

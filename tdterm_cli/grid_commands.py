@@ -11,29 +11,57 @@ from typing import Annotated, Optional
 
 import typer
 
-from tdterm_cli.app import app, fail
+from tdterm_cli.app import app, check_out, fail
 
 db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
 
-DB_HELP = "Results database: a path (SQLite) or an SQLAlchemy URL."
+DB_HELP = ("Results database: a path (SQLite) or an SQLAlchemy URL. Keep a PostgreSQL password "
+           "out of it (and out of shell history) with PGPASSWORD or ~/.pgpass.")
 
 
-def _open_store(db: str, *, must_exist: bool, allow_empty: bool = True, upgrade: bool = False):
+def _store_errors(db: str):
+    """DatabaseError and the driver's own errors (OperationalError ...) as one line, exit 2,
+    never with a password."""
+    from tdterm.store import DatabaseError, redact
+
+    @contextlib.contextmanager
+    def guard():
+        try:
+            yield
+        except DatabaseError as exc:
+            raise fail(redact(str(exc), db))
+        except typer.Exit:
+            raise
+        except Exception as exc:
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            raise fail(redact(f"cannot use the database {db!r}: {type(exc).__name__}: {first}", db))
+
+    return guard()
+
+
+def _open_store(db: str, *, must_exist: bool, allow_empty: bool = True, upgrade: bool = False,
+                writable: bool = False):
     """Open a results database; with ``upgrade``, one of an older schema is migrated first."""
-    from tdterm.store import DatabaseError, Store
+    from tdterm.store import Store
 
-    try:
-        store = Store(db, must_exist=must_exist)
-        current = store.check_schema(allow_empty=allow_empty or upgrade)
+    with _store_errors(db):
+        store = Store(db, must_exist=must_exist, writable=writable or upgrade)
+        store.check_schema(allow_empty=allow_empty or upgrade)
         if upgrade:
-            if current is None and not allow_empty:
-                store.check_schema(allow_empty=False)
-            store.upgrade()
+            _upgrade(store, db, allow_empty=allow_empty)
         store.check_schema(allow_empty=allow_empty)
-    except DatabaseError as exc:
-        raise fail(str(exc))
     return store
+
+
+def _upgrade(store, db: str, *, allow_empty: bool = True) -> None:
+    """Bring the schema to this code's (the first write of ``run`` and ``resume``)."""
+    with _store_errors(db):
+        if not allow_empty:
+            current = store.check_schema(allow_empty=True)
+            if current is None:
+                store.check_schema(allow_empty=False)
+        store.upgrade()
 
 
 def _default_checkpoint_dir(store) -> Path:
@@ -42,8 +70,17 @@ def _default_checkpoint_dir(store) -> Path:
     return Path("tdterm-checkpoints")
 
 
+# More processes than this per core only thrash: each run holds one core (torch, one thread).
+WORKERS_PER_CORE = 4
+
+
 def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_every: int,
-                          seed_batch: int = 1) -> Optional[int]:
+                          seed_batch: int = 1, stale_after: float = 300.0, executor: str = "local",
+                          scheduler: Optional[str] = None, local_cluster: Optional[int] = None) -> Optional[int]:
+    """Every launch option checked before the database is touched; returns the worker count
+    (capped for the local executor)."""
+    import math
+
     if seed_batch < 1:
         raise fail(f"--seed-batch must be at least 1, got {seed_batch}")
     if workers is not None and workers < 1:
@@ -52,41 +89,93 @@ def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_
         raise fail(f"--max-attempts must be at least 1, got {max_attempts}")
     if checkpoint_every < 0:
         raise fail(f"--checkpoint-every must be 0 (never) or more, got {checkpoint_every}")
+    if not (math.isfinite(stale_after) and stale_after > 0):
+        raise fail(f"--stale-after must be a positive number of seconds, got {stale_after}")
+    if executor not in ("local", "dask"):
+        raise fail(f"unknown executor {executor!r}; known: local, dask")
+    if executor == "dask":
+        if (scheduler is None) == (local_cluster is None):
+            raise fail("--executor dask needs exactly one of --scheduler tcp://HOST:PORT or --local-cluster N")
+        if local_cluster is not None and local_cluster < 1:
+            raise fail(f"--local-cluster must be at least 1, got {local_cluster}")
+    elif scheduler is not None or local_cluster is not None:
+        raise fail("--scheduler and --local-cluster need --executor dask")
+    if executor == "local" and workers is not None:
+        cap = WORKERS_PER_CORE * (os.cpu_count() or 1)
+        if workers > cap:
+            typer.echo(f"--workers {workers} capped at {cap} ({WORKERS_PER_CORE} per core: each run "
+                       "holds a core)", err=True)
+            workers = cap
     return workers
 
 
-def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[Path],
-            checkpoint_every: int, executor: str, scheduler: Optional[str],
-            local_cluster: Optional[int], stale_after: float, seed_batch: int = 1) -> None:
-    from tdterm.execution.driver import drive
-    from tdterm_cli.progress import GridReporter
+def _check_checkpoint_dir(path: Path) -> Path:
+    """The checkpoint folder exists (or can be made) and takes files, checked before any run
+    is claimed: a run must never be left 'running' because its folder was unusable."""
+    import tempfile
 
-    checkpoint_dir = checkpoint_dir or _default_checkpoint_dir(store)
+    if path.exists() and not path.is_dir():
+        raise fail(f"--checkpoint-dir {str(path)!r} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise fail(f"cannot write checkpoints to {str(path)!r}: {exc.strerror or exc}")
+    return path
+
+
+def _make_executor(store, *, checkpoint_dir: Optional[Path], checkpoint_every: int, executor: str,
+                   scheduler: Optional[str], local_cluster: Optional[int]):
+    checkpoint_dir = _check_checkpoint_dir(checkpoint_dir or _default_checkpoint_dir(store))
     if executor == "local":
         from tdterm.execution.local import LocalExecutor
 
-        ex = LocalExecutor(checkpoint_dir, checkpoint_every)
-        workers = workers or os.cpu_count() or 1
-    elif executor == "dask":
-        try:
-            from tdterm.execution.dask import DaskExecutor
-        except ImportError as exc:
-            raise fail(f"--executor dask needs the 'dist' extra: pip install 'tdterm[dist]' ({exc})")
-        if (scheduler is None) == (local_cluster is None):
-            raise fail("--executor dask needs exactly one of --scheduler tcp://HOST:PORT or --local-cluster N")
-        try:
-            ex = DaskExecutor(checkpoint_dir, checkpoint_every, scheduler=scheduler,
-                              local_cluster=local_cluster)
-        except ValueError as exc:
-            raise fail(str(exc))
-        except (OSError, TimeoutError) as exc:
-            raise fail(f"cannot reach the Dask scheduler {scheduler}: {exc}")
-        workers = ex.slots(workers)
-    else:
-        raise fail(f"unknown executor {executor!r}; known: local, dask")
-    with GridReporter(store) as reporter:
-        summary = drive(store, ex, workers=workers, max_attempts=max_attempts,
-                        stale_after=stale_after, reporter=reporter, seed_batch=seed_batch)
+        return LocalExecutor(checkpoint_dir, checkpoint_every)
+    try:
+        from tdterm.execution.dask import DaskExecutor
+    except ImportError as exc:
+        raise fail(f"--executor dask needs the 'dist' extra: pip install 'tdterm[dist]' ({exc})")
+    try:
+        return DaskExecutor(checkpoint_dir, checkpoint_every, scheduler=scheduler, local_cluster=local_cluster)
+    except ValueError as exc:
+        raise fail(str(exc))
+    except Exception as exc:  # OSError, TimeoutError, distributed's CommClosedError ...
+        where = scheduler if scheduler is not None else "a local cluster"
+        raise fail(f"cannot reach the Dask scheduler {where}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+
+
+def _resume_hint(store) -> str:
+    import shlex
+
+    hint = f"tdterm resume --db {shlex.quote(store.hint_url)}"
+    if store.hint_needs_password:
+        hint += "  (the password is left out: set PGPASSWORD or use ~/.pgpass)"
+    return hint
+
+
+def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after: float,
+            seed_batch: int = 1) -> None:
+    from tdterm.execution.driver import drive
+    from tdterm.store import redact
+    from tdterm_cli.progress import GridReporter
+
+    if workers is None:
+        workers = ex.slots(None) if hasattr(ex, "slots") else (os.cpu_count() or 1)
+    try:
+        with GridReporter(store) as reporter:
+            summary = drive(store, ex, workers=workers, max_attempts=max_attempts,
+                            stale_after=stale_after, reporter=reporter, seed_batch=seed_batch)
+    except Exception as exc:
+        from sqlalchemy.exc import SQLAlchemyError
+
+        if not isinstance(exc, (SQLAlchemyError, OSError)):
+            raise
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        typer.echo(redact(f"error: the grid stopped: {type(exc).__name__}: {first}"), err=True)
+        typer.echo("finished results stay in the checkpoint folder until the database holds them; "
+                   f"continue with: {_resume_hint(store)}", err=True)
+        raise typer.Exit(1)
     if summary.recovered:
         typer.echo(f"{len(summary.recovered)} interrupted runs (driver gone or heartbeat stale) went back "
                    "to pending and ran again", err=True)
@@ -95,14 +184,19 @@ def _launch(store, *, workers: int, max_attempts: int, checkpoint_dir: Optional[
                f"{counts['failed']} failed", err=True)
     if summary.interrupted:
         typer.echo(f"interrupted: {len(summary.released)} running runs went back to pending; "
-                   f"continue with: tdterm resume --db {store.display_url}", err=True)
+                   f"continue with: {_resume_hint(store)}", err=True)
         raise typer.Exit(130)
+    stranded = store.stranded(max_attempts=max_attempts)
+    if stranded:
+        typer.echo(f"{stranded} pending runs will not run: they have used their {max_attempts} attempts; "
+                   f"give them more with --max-attempts N (N > {max_attempts})", err=True)
+        raise typer.Exit(1)
     if counts["failed"]:
         raise typer.Exit(1)
 
 
 # The launching options shared by `run` and `resume`.
-Db = Annotated[str, typer.Option("--db", help=DB_HELP)]
+Db = Annotated[str, typer.Option("--db", envvar="TDTERM_DB", help=DB_HELP)]
 Workers = Annotated[Optional[int], typer.Option("--workers", help="Runs at once (default: the core count).")]
 MaxAttempts = Annotated[int, typer.Option("--max-attempts", help="Attempts per run before it stays failed.")]
 CheckpointDir = Annotated[Optional[Path], typer.Option(
@@ -152,26 +246,28 @@ def run(
         Console().print(table)
         typer.echo("core-hours: every episode at its time limit, at one core's measured rate per algorithm")
         return
-    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch)
+    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch, stale_after,
+                                    executor, scheduler, local_cluster)
     if spec is not None and preset is not None:
         raise fail("give a spec file or --preset, not both")
     try:
         grid = load_spec(spec) if spec is not None else get_preset(preset or "quick")
     except SpecError as exc:
         raise fail(str(exc))
-    store = _open_store(db, must_exist=False)
-    from tdterm.store import DatabaseError
-    from tdterm.training import code_version
+    from tdterm.training import budget_warnings, code_version
 
-    try:
-        store.upgrade()
-    except DatabaseError as exc:
-        raise fail(str(exc))
-    grid_id, new = store.add_grid(grid, code_version=code_version())
+    for line in budget_warnings(grid.runs()):
+        typer.echo(f"warning: {line}", err=True)
+    store = _open_store(db, must_exist=False, writable=True)
+    ex = _make_executor(store, checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every,
+                        executor=executor, scheduler=scheduler, local_cluster=local_cluster)
+    # Nothing was written before this point: every bad input above leaves the database as it was.
+    _upgrade(store, db)
+    with _store_errors(db):
+        grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
-    _launch(store, workers=workers, max_attempts=max_attempts, checkpoint_dir=checkpoint_dir,
-            checkpoint_every=checkpoint_every, executor=executor, scheduler=scheduler,
-            local_cluster=local_cluster, stale_after=stale_after, seed_batch=seed_batch)
+    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after,
+            seed_batch=seed_batch)
 
 
 @app.command()
@@ -188,13 +284,19 @@ def resume(
     seed_batch: SeedBatch = 1,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
-    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch)
-    store = _open_store(db, must_exist=True, allow_empty=False, upgrade=True)
+    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch, stale_after,
+                                    executor, scheduler, local_cluster)
+    store = _open_store(db, must_exist=True, allow_empty=True, writable=True)
+    with _store_errors(db):
+        if store.current_revision() is None:
+            store.check_schema(allow_empty=False)
+    ex = _make_executor(store, checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every,
+                        executor=executor, scheduler=scheduler, local_cluster=local_cluster)
+    _upgrade(store, db, allow_empty=False)
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
-    _launch(store, workers=workers, max_attempts=max_attempts, checkpoint_dir=checkpoint_dir,
-            checkpoint_every=checkpoint_every, executor=executor, scheduler=scheduler,
-            local_cluster=local_cluster, stale_after=stale_after, seed_batch=seed_batch)
+    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after,
+            seed_batch=seed_batch)
 
 
 @app.command()
@@ -236,6 +338,7 @@ def export(
         raise fail(f"unknown format {fmt!r}; known: csv, parquet")
     if fmt == "parquet" and out is None:
         raise fail("--format parquet needs --out FILE")
+    check_out(out)
     store = _open_store(db, must_exist=True, allow_empty=False)
     from tdterm.store import RECORD_COLUMNS
 
@@ -262,13 +365,9 @@ def export(
 @db_app.command("upgrade")
 def db_upgrade(db: Db = "experiments.db") -> None:
     """Create the results database or bring its schema to this tdterm's version."""
-    from tdterm.store import DatabaseError
-
-    store = _open_store(db, must_exist=False)
-    try:
+    store = _open_store(db, must_exist=False, writable=True)
+    with _store_errors(db):
         before = store.current_revision()
         head = store.upgrade()
-    except DatabaseError as exc:
-        raise fail(str(exc))
     typer.echo(f"database {store.display_url}: schema {before or 'empty'} -> {head}"
                if before != head else f"database {store.display_url}: schema already at {head}")

@@ -2,33 +2,79 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 err_console = Console(stderr=True)
 
 
+def progress_columns() -> list:
+    """Bars that never cut a number: the text columns wrap onto a second line when the
+    terminal is narrow (80 columns), the counts and clocks keep their full width."""
+    from rich.table import Column
+
+    def wrapping(ratio: int) -> Column:
+        return Column(ratio=ratio, overflow="fold", no_wrap=False)
+
+    def whole(width: int) -> Column:
+        return Column(no_wrap=True, min_width=width)
+
+    return [TextColumn("[bold]{task.description}", table_column=wrapping(3)),
+            BarColumn(bar_width=10, table_column=whole(10)),
+            TextColumn("{task.fields[count]}", table_column=whole(4)),
+            TextColumn("{task.fields[info]}", table_column=wrapping(4)),
+            TimeElapsedColumn(table_column=whole(7)), TimeRemainingColumn(table_column=whole(7))]
+
+
 def train_with_progress(config):
+    """Train one run with a bar that counts whichever budget binds (episodes or env steps)."""
     from tdterm.training import train
 
-    columns = [TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("episodes · {task.fields[steps]} steps · last return {task.fields[ret]}"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
-    label = f"{config.algorithm}/{config.handler} {config.task} {config.sign} seed {config.seed}"
+    columns = progress_columns()
+    sign = {"positive": "pos", "negative": "neg", "original": "orig"}.get(config.sign, config.sign)
+    label = f"{config.algorithm}/{config.handler} {config.task} {sign} s{config.seed}"
+    scale = GridReporter.SCALE
     with Progress(*columns, console=err_console, transient=False) as progress:
-        bar = progress.add_task(label, total=config.episodes, steps=0, ret="—")
+        bar = progress.add_task(label, total=scale, count="0%", info="")
 
         def on_episode(episode: int, steps: int, ret: float) -> None:
-            progress.update(bar, completed=episode, steps=steps, ret=f"{ret:.1f}")
+            fraction = episode / config.episodes
+            info = f"ep {_short(episode)}/{_short(config.episodes)}"
+            if config.max_steps:
+                fraction = max(fraction, steps / config.max_steps)
+                info += f" · {_short(steps)}/{_short(config.max_steps)} steps"
+            else:
+                info += f" · {_short(steps)} steps"
+            fraction = min(fraction, 1.0)
+            progress.update(bar, completed=fraction * scale, count=f"{fraction * 100:.0f}%",
+                            info=f"{info} · last {ret:.1f}")
 
         return train(config, progress=on_episode)
+
+
+def summarize_returns(returns) -> str:
+    """min, quartiles and max of the test returns (all of them are in --json)."""
+    import statistics
+
+    xs = sorted(returns)
+    if len(xs) == 1:
+        return f"{xs[0]:.1f} (one episode)"
+    q1, q2, q3 = statistics.quantiles(xs, n=4, method="inclusive")
+    return f"min {xs[0]:.1f} · quartiles {q1:.1f} / {q2:.1f} / {q3:.1f} · max {xs[-1]:.1f} ({len(xs)} episodes)"
+
+
+def seconds(value: float) -> str:
+    """Seconds with three significant digits (a two-episode run trains in milliseconds)."""
+    return f"{value:.3g}" if value < 100 else f"{value:.0f}"
 
 
 def print_result(result) -> None:
     from rich.table import Table
 
     console = Console()
-    table = Table(title="tdterm run", show_header=False)
+    table = Table(title="tdterm train", show_header=False)
     c = result.config
     table.add_row("run", f"{c['algorithm']} / {c['handler']} / {c['task']} / {c['sign']} / seed {c['seed']}")
     table.add_row("status", result.status)
@@ -37,10 +83,10 @@ def print_result(result) -> None:
     median = "—" if result.test_median is None else f"{result.test_median:.2f}"
     table.add_row("test median", f"{median} over {len(result.test_returns)} test episodes")
     if result.test_returns:
-        table.add_row("test returns", ", ".join(f"{r:.1f}" for r in result.test_returns))
+        table.add_row("test returns", summarize_returns(result.test_returns))
     table.add_row("episodes", str(result.episodes))
     table.add_row("env steps", str(result.env_steps))
-    table.add_row("train seconds", f"{result.train_seconds:.1f}")
+    table.add_row("train seconds", seconds(result.train_seconds))
     curve = result.learning_curve
     tail = curve[-10:]
     table.add_row(f"training returns (last {len(tail)} of {len(curve)})", ", ".join(f"{r:.1f}" for r in tail))
@@ -48,22 +94,34 @@ def print_result(result) -> None:
     console.print(table)
 
 
+def _short(n: int) -> str:
+    """12345 -> '12.3k', 200000 -> '200k': budgets stay short enough for 80 columns."""
+    if n < 10_000:
+        return str(n)
+    if n < 1_000_000:
+        return f"{n / 1000:.3g}k" if n < 100_000 else f"{n // 1000}k"
+    return f"{n / 1e6:.3g}M"
+
+
 class GridReporter:
-    """Live grid progress: the grid (done/running/failed, ETA) and each running run's episodes."""
+    """Live grid progress: the grid (done/running/failed, ETA) and each running run's progress.
+
+    A run ends at its episode budget or its env-step budget, whichever comes first, so its bar
+    shows the larger of the two fractions (the one that binds), with both counts beside it."""
+
+    SCALE = 1000  # a run's bar counts thousandths of its budget
 
     def __init__(self, store):
         self.store = store
-        self.bars = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-            console=err_console, transient=False, refresh_per_second=4)
+        self.bars = Progress(*progress_columns(), console=err_console, transient=False, refresh_per_second=4)
         self.grid_task = None
         self.run_tasks: dict[int, int] = {}
+        self.budgets: dict[int, tuple[int, Optional[int], int]] = {}  # episodes, max steps, attempt
 
     def __enter__(self):
         self.bars.__enter__()
         counts = self.store.counts()
-        self.grid_task = self.bars.add_task("grid", total=sum(counts.values()), info="")
+        self.grid_task = self.bars.add_task("grid", total=sum(counts.values()), info="", count="")
         self.counts(counts)
         return self
 
@@ -71,25 +129,41 @@ class GridReporter:
         self.bars.__exit__(*exc)
 
     def started(self, run) -> None:
-        label = f"  run {run.id} {run.algorithm}/{run.handler} {run.task} {run.reward_sign} s{run.seed}"
-        self.run_tasks[run.id] = self.bars.add_task(label, total=run.episodes_budget,
-                                                        info=f"attempt {run.attempts}")
+        sign = {"positive": "pos", "negative": "neg", "original": "orig"}.get(run.reward_sign, run.reward_sign)
+        label = f"  run {run.id} {run.algorithm}/{run.handler} {run.task} {sign} s{run.seed}"
+        self.budgets[run.id] = (run.episodes_budget, run.max_steps, run.attempts)
+        self.run_tasks[run.id] = self.bars.add_task(label, total=self.SCALE, count="0%", info="")
+        self.progress(run.id, 0, 0)
 
-    def progress(self, run_id: int, episodes: int) -> None:
-        if run_id in self.run_tasks:
-            self.bars.update(self.run_tasks[run_id], completed=episodes)
+    def progress(self, run_id: int, episodes: int, steps: int = 0) -> None:
+        if run_id not in self.run_tasks:
+            return
+        budget, max_steps, attempt = self.budgets[run_id]
+        fraction = episodes / budget if budget else 0.0
+        info = f"ep {_short(episodes)}/{_short(budget)}"
+        if max_steps:
+            fraction = max(fraction, steps / max_steps)
+            info += f" · {_short(steps)}/{_short(max_steps)} steps"
+        if attempt > 1:
+            info += f" · attempt {attempt}"
+        fraction = min(fraction, 1.0)
+        self.bars.update(self.run_tasks[run_id], completed=fraction * self.SCALE,
+                         count=f"{fraction * 100:.0f}%", info=info)
 
-    def finished(self, run_id: int, status: str) -> None:
+    def finished(self, run_id: int, status: str, detail: str = "") -> None:
         task = self.run_tasks.pop(run_id, None)
+        self.budgets.pop(run_id, None)
         if task is not None:
             self.bars.remove_task(task)
         if status != "done":
-            err_console.print(f"run {run_id}: {status}")
+            err_console.print(f"run {run_id}: {status}" + (f" ({detail})" if detail else ""),
+                              markup=False, highlight=False)
 
     def counts(self, counts: dict) -> None:
         if self.grid_task is None:
             return
         total = sum(counts.values())
-        self.bars.update(self.grid_task, total=total, completed=counts["done"] + counts["failed"],
-                             info=f"done {counts['done']} · running {counts['running']} · "
-                                  f"pending {counts['pending']} · failed {counts['failed']}")
+        finished = counts["done"] + counts["failed"]
+        self.bars.update(self.grid_task, total=total, completed=finished, count=f"{finished}/{total}",
+                         info=f"done {counts['done']} · running {counts['running']} · "
+                              f"pending {counts['pending']} · failed {counts['failed']}")

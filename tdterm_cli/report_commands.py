@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from tdterm_cli.app import app, fail
+from tdterm_cli.app import app, check_out, fail
 from tdterm_cli.grid_commands import Db, _open_store
 
 FORMATS = ("rich", "markdown", "latex", "csv")
@@ -31,6 +31,7 @@ def report(
         raise fail(f"unknown format {fmt!r}; known formats: {', '.join(FORMATS)}")
     if not 0 < alpha < 1:
         raise fail(f"--alpha must lie in (0, 1), got {alpha}")
+    check_out(out)
     store = _open_store(db, must_exist=True, allow_empty=False)
     runs = store.run_records()
     if not runs:
@@ -51,52 +52,95 @@ def report(
         typer.echo(f"wrote Table {table} to {out}", err=True)
 
 
+UNDERLINE_MARK = "_"  # _26.9_: underlined, visible without a terminal's styles (a pipe, a log)
+
+
 def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
+    """The table for a terminal. Columns where nothing ran are hidden (listed below it); a
+    number is never cut: when the columns do not fit the width, the table is printed in
+    blocks of columns, each with its method and handler."""
+    import os
+    import sys
+
     from rich.console import Console
     from rich.table import Table
     from rich.text import Text
 
-    from tdterm.report import ALGORITHM_LABELS, TABLES, UNDERLINE_RULE, _fmt, agreement_line, budget_line, table_cells
+    from tdterm.report import (ALGORITHM_LABELS, TABLES, UNDERLINE_RULE, _fmt, agreement_line, budget_line,
+                               table_cells, table_name)
 
     rows, cells, budget = table_cells(runs, table, alpha=alpha, paper=paper)
-    import sys
+    columns = TABLES[table]
+    width = int(os.environ["COLUMNS"]) if os.environ.get("COLUMNS", "").isdigit() else None
+    console = Console(width=width) if sys.stdout.isatty() or width else Console(width=120)
 
-    # A pipe gets the full table; a terminal gets its own width.
-    console = Console() if sys.stdout.isatty() else Console(width=200)
-    t = Table(title=f"Table {'I' if table == 1 else 'II'}: mean of test medians (SD)",
-              caption=budget_line(table, budget, alpha))
-    t.add_column("method")
-    t.add_column("handler")
-    for col in TABLES[table]:
-        t.add_column(col.label.replace(" ", "\n"), justify="right")
-    previous = None
-    for (a, h) in rows:
-        texts = []
-        for j in range(len(TABLES[table])):
-            c = cells[(a, h, j)]
-            text = Text()
-            if c.empty:
-                text.append("—")
+    def marked(value: str, underline: bool) -> str:
+        return f"{UNDERLINE_MARK}{value}{UNDERLINE_MARK}" if underline else value
+
+    def cell_text(c) -> Text:
+        text = Text()
+        if c.empty:
+            text.append("—")
+        else:
+            text.append(marked(_fmt(c.mean), c.underline), style="underline bold red" if c.underline else "")
+            text.append(f"\n({_fmt(c.sd)})")
+            if c.n < c.planned:
+                text.append(f" n={c.n}", style="yellow")
+        if paper:
+            text.append("\npaper ", style="dim")
+            if c.paper_mean is None:
+                text.append("—", style="dim")
             else:
-                text.append(_fmt(c.mean), style="underline bold red" if c.underline else "")
-                text.append(f"\n({_fmt(c.sd)})")
-                if c.n < c.planned:
-                    text.append(f" n={c.n}", style="yellow")
-            if paper:
-                text.append("\npaper ", style="dim")
-                if c.paper_mean is None:
-                    text.append("—", style="dim")
-                else:
-                    text.append(_fmt(c.paper_mean), style="dim underline" if c.paper_underline else "dim")
-                    text.append(f" ({_fmt(c.paper_sd)})", style="dim")
-            texts.append(text)
-        t.add_row(ALGORITHM_LABELS.get(a, a) if a != previous else "", h, *texts,
-                  end_section=(rows.index((a, h)) + 1 < len(rows) and rows[rows.index((a, h)) + 1][0] != a))
-        previous = a
-    console.print(t)
-    console.print(UNDERLINE_RULE.format(alpha=alpha), style="dim")
-    if paper:
-        console.print(agreement_line(cells))
+                text.append(marked(_fmt(c.paper_mean), bool(c.paper_underline)),
+                            style="dim underline" if c.paper_underline else "dim")
+                text.append(f"\n({_fmt(c.paper_sd)})", style="dim")
+        return text
+
+    measured = [j for j in range(len(columns)) if any(not cells[(a, h, j)].empty for (a, h) in rows)]
+    shown = measured or list(range(len(columns)))  # nothing ran: the published table alone (--paper)
+    texts = {(a, h, j): cell_text(cells[(a, h, j)]) for (a, h) in rows for j in shown}
+
+    def need(j: int) -> int:  # the widest line of the column (numbers are never cut) + padding
+        lines = [line for (a, h) in rows for line in texts[(a, h, j)].plain.split("\n")]
+        label = max(len(w) for w in columns[j].label.split())
+        return max([label] + [len(x) for x in lines]) + 3
+
+    fixed = max(len(ALGORITHM_LABELS.get(a, a)) for a, _ in rows) + max(len(h) for _, h in rows) + 8
+    blocks, block, used = [], [], fixed
+    for j in shown:
+        if block and used + need(j) > console.width:
+            blocks.append(block)
+            block, used = [], fixed
+        block.append(j)
+        used += need(j)
+    blocks.append(block)
+    name = table_name(table)
+    for k, block in enumerate(blocks):
+        part = f" ({k + 1} of {len(blocks)})" if len(blocks) > 1 else ""
+        t = Table(title=f"{name}: mean of test medians (SD){part}")
+        t.add_column("method", no_wrap=True)
+        t.add_column("handler", no_wrap=True)
+        for j in block:
+            t.add_column(columns[j].label.replace(" ", "\n"), justify="right", no_wrap=True, min_width=need(j) - 3)
+        previous = None
+        for i, (a, h) in enumerate(rows):
+            last_of_algorithm = i + 1 < len(rows) and rows[i + 1][0] != a
+            t.add_row(ALGORITHM_LABELS.get(a, a) if a != previous else "", h, *[texts[(a, h, j)] for j in block],
+                      end_section=last_of_algorithm)
+            previous = a
+        console.print(t)
+    if measured:
+        console.print(budget_line(table, budget, alpha), highlight=False)
+    hidden = [columns[j].label for j in range(len(columns)) if j not in shown]
+    if hidden:
+        console.print(f"Not shown, no runs: {', '.join(hidden)}.", style="dim", highlight=False)
+    if not measured:
+        console.print(f"The database holds no runs for {name}: the paper's published values only.",
+                      style="dim", highlight=False)
+    console.print(UNDERLINE_RULE.format(alpha=alpha) + f" An underlined value is also marked "
+                  f"{UNDERLINE_MARK}like this{UNDERLINE_MARK}.", style="dim", highlight=False)
+    if paper and measured:
+        console.print(agreement_line(cells), highlight=False)
 
 
 @app.command()
@@ -115,6 +159,7 @@ def plot(
         raise fail(f"--out must end in .png or .svg, got {out.name!r}")
     if smooth < 1:
         raise fail(f"--smooth must be at least 1, got {smooth}")
+    check_out(out)
     store = _open_store(db, must_exist=True, allow_empty=False)
     from tdterm.plot import plot_learning_curves
 

@@ -46,3 +46,25 @@ def fresh_copy(tmp_path):
         return target
 
     return copy
+
+
+@pytest.fixture
+def pg_url():
+    """A fresh database on the PostgreSQL server named by TDTERM_TEST_POSTGRES_URL (.ci/run
+    starts Debian's postgresql on loopback and sets it)."""
+    admin_url = os.environ.get("TDTERM_TEST_POSTGRES_URL")
+    if not admin_url:
+        pytest.skip("TDTERM_TEST_POSTGRES_URL is not set (.ci/run starts a server and sets it)")
+    import uuid
+
+    import sqlalchemy as sa
+
+    name = f"tdterm_test_{uuid.uuid4().hex[:10]}"
+    admin = sa.create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
+    url = sa.engine.make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+    yield url
+    with admin.connect() as conn:
+        conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()

@@ -153,9 +153,9 @@ def test_db_upgrade_on_an_empty_file_and_again(tmp_path):
     db = tmp_path / "empty.db"
     db.touch()
     first = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "empty -> 0002" in first.stdout
+    assert "empty -> 0003" in first.stdout
     again = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "already at 0002" in again.stdout
+    assert "already at 0003" in again.stdout
     assert status(db) == {"pending": 0, "running": 0, "done": 0, "failed": 0}
 
 

@@ -125,7 +125,10 @@ def test_each_format_renders_the_smoke_database(smoke_db, fmt):
         assert len(table) == 4 * 8 and {"underline", "p_value", "mean", "sd"} <= set(table.columns)
         return
     assert "20 episodes" in out and "2 seeds" in out and "3 test episodes" in out
-    assert "—" in out or "---" in out  # cells nothing ran in
+    if fmt == "rich":  # columns where nothing ran are hidden, and named
+        assert "Not shown, no runs: Pendulum Mujoco Positive" in out
+    else:
+        assert "—" in out or "---" in out  # cells nothing ran in
     if fmt == "markdown":
         assert "| PPO-based | zero |" in out and "Holm" in out
     if fmt == "latex":

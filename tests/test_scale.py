@@ -1,8 +1,5 @@
 """Scale-out: the Dask executor on a real LocalCluster, and PostgreSQL as the results database."""
 
-import os
-import uuid
-
 import pytest
 
 from helpers import kill, results, spawn_tdterm, status, status_when_ready, tdterm, wait_for, worker_pids
@@ -48,28 +45,6 @@ def test_dask_needs_a_scheduler_or_a_local_cluster(tmp_path):
 
 # -- PostgreSQL -----------------------------------------------------------------------------
 
-ADMIN_URL = os.environ.get("TDTERM_TEST_POSTGRES_URL")
-
-
-@pytest.fixture
-def pg_url():
-    """A fresh database on the PostgreSQL server named by TDTERM_TEST_POSTGRES_URL (.ci/run
-    starts Debian's postgresql on loopback and sets it)."""
-    if not ADMIN_URL:
-        pytest.skip("TDTERM_TEST_POSTGRES_URL is not set (.ci/run starts a server and sets it)")
-    import sqlalchemy as sa
-
-    name = f"tdterm_test_{uuid.uuid4().hex[:10]}"
-    admin = sa.create_engine(ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
-    url = sa.engine.make_url(ADMIN_URL).set(database=name).render_as_string(hide_password=False)
-    yield url
-    with admin.connect() as conn:
-        conn.execute(sa.text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
-
-
 def _pg_results(url):
     from tdterm.store import Store
 
@@ -81,8 +56,8 @@ def _pg_results(url):
 
 
 def test_postgres_migrations(pg_url):
-    assert "empty -> 0002" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
-    assert "already at 0002" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
+    assert "empty -> 0003" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
+    assert "already at 0003" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
     assert ":***@" in tdterm("db", "upgrade", "--db", pg_url).stdout  # the password is never shown
 
 

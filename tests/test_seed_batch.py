@@ -60,7 +60,7 @@ def test_seeds_resume_from_their_own_checkpoints_in_any_grouping(tmp_path):
 
     with pytest.raises(Crash):
         train_group(configs, checkpoint_paths=paths, checkpoint_every=4, progress=crash_late)
-    saved = {p.name: torch.load(p, weights_only=False) for p in paths}
+    saved = {p.name: torch.load(p, weights_only=True) for p in paths}
     assert {len(s["curve"]) for s in saved.values()} <= {4, 8, 12}
     copies = [tmp_path / f"copy-{p.name}" for p in paths]
     for p, c in zip(paths, copies):
@@ -189,10 +189,11 @@ def test_an_older_schema_is_upgraded_by_resume_and_named_by_reads(tmp_path):
     tdterm("db", "upgrade", "--db", db, check=True)
     con = sqlite3.connect(db)
     con.execute("alter table runs drop column seed_group")
+    con.execute("alter table runs drop column claim_token")
     con.execute("update alembic_version set version_num = '0001'")
     con.commit()
     con.close()
     proc = tdterm("status", "--db", db)
     assert proc.returncode == 2 and "older than this tdterm" in proc.stderr and "tdterm db upgrade" in proc.stderr
     tdterm("resume", "--db", db, check=True)
-    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0002",)
+    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0003",)

@@ -156,7 +156,7 @@ def test_precision_bf16_trains(algo, small):
     assert result.status == "done"
     if algo == "ppo":
         assert result.env_steps >= small["ppo"]["n_steps"]  # at least one update ran
-    with pytest.raises(ValueError, match="unknown precision"):
+    with pytest.raises(ValueError, match="precision must be one of"):
         train(RunConfig("sac", "zero", "pendulum-mujoco", "negative", 0, 1,
                         overrides={**small["sac"], "precision": "fp8"}))
 

@@ -8,43 +8,66 @@ scheduler reschedules the task elsewhere, or the driver retries the run up to
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import time
+import uuid
 from pathlib import Path
 from typing import Optional
 
 from distributed import Client, LocalCluster
 
-from .local import LocalExecutor, Outcome
+from .local import LocalExecutor, LocalHandle, Outcome
 
 __all__ = ["DaskExecutor", "run_on_worker"]
 
 
-class RunFailed(RuntimeError):
-    pass
+def _cancel_event(key: str):
+    from distributed import Event
+
+    return Event(f"{key}-cancel")
 
 
-def run_on_worker(runs: list, checkpoint_dir: str, checkpoint_every: int) -> list[dict]:
-    """The Dask task: one run (or seeds of one cell) as a subprocess of this worker; the
-    results come back together when the process ends."""
+def run_on_worker(runs: list, checkpoint_dir: str, checkpoint_every: int, key: Optional[str] = None) -> list[dict]:
+    """The Dask task: one run (or seeds of one cell) as a subprocess of this worker. Returns
+    one outcome per run (``ok``, ``result``, ``error``, ``retryable``), settled per run as the
+    local executor settles them. The driver cancels by setting the task's cancel event: the
+    subprocess is then stopped here (``Future.cancel`` alone does not reach a running task)."""
     handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every).submit([tuple(r) for r in runs])
     outcomes: dict[int, Outcome] = {}
+    event = _cancel_event(key) if key else None
     try:
         while not handle.done:
             outcomes.update(handle.poll())
+            if event is not None and event.is_set():
+                handle.cancel()
+                raise RunCancelled(f"{key} cancelled by its driver")
             time.sleep(0.2)
         outcomes.update(handle.poll())
     finally:
         handle.cancel()
-    failed = [o.error for o in outcomes.values() if not o.ok]
-    if failed:
-        raise RunFailed(failed[0])
-    return [outcomes[r[0]].result for r in runs]
+    return [dataclasses.asdict(outcomes[r[0]]) for r in runs]
+
+
+class RunCancelled(RuntimeError):
+    pass
+
+
+def settle_on_worker(paths: list[tuple[int, str]], checkpoint_dir: str) -> None:
+    """Remove committed runs' result and checkpoint files (the checkpoint folder is shared)."""
+    executor = LocalExecutor(Path(checkpoint_dir), 0)
+    for run_id, digest in paths:
+        p = executor.paths(run_id, digest)
+        LocalHandle([run_id], None, -1, [p], [{}], p["log"], p["spec"]).settle(run_id)
 
 
 class DaskHandle:
-    def __init__(self, run_ids: list[int], future):
-        self.run_ids = list(run_ids)
+    def __init__(self, runs: list, future, client, checkpoint_dir: str):
+        self.run_ids = [r[0] for r in runs]
+        self._digests = {r[0]: r[1] for r in runs}
         self.future = future
+        self.client = client
+        self.checkpoint_dir = checkpoint_dir
         self.episodes: dict[int, int] = {}  # per-episode progress stays on the worker
         self.open = set(self.run_ids)
 
@@ -57,7 +80,7 @@ class DaskHandle:
             return []
         self.open.clear()
         if self.future.status == "finished":
-            return [(rid, Outcome(True, result)) for rid, result in zip(self.run_ids, self.future.result())]
+            return [(rid, Outcome(**o)) for rid, o in zip(self.run_ids, self.future.result())]
         try:
             exc = self.future.exception()
         except Exception as e:  # cancelled, or the scheduler went away
@@ -65,7 +88,20 @@ class DaskHandle:
         return [(rid, Outcome(False, error=f"dask task failed: {type(exc).__name__}: {exc}"))
                 for rid in self.run_ids]
 
+    def settle(self, run_id: int) -> None:
+        """The result is committed: its files go (on a worker: the folder is shared)."""
+        try:
+            self.client.submit(settle_on_worker, [(run_id, self._digests[run_id])], self.checkpoint_dir,
+                               pure=False)
+        except Exception:
+            pass  # a leftover result file is harmless: the run is done in the database
+
     def cancel(self) -> None:
+        if self.open and not self.future.done():
+            try:
+                _cancel_event(self.future.key).set()
+            except Exception:
+                pass
         self.future.cancel()
 
 
@@ -83,7 +119,7 @@ class DaskExecutor:
                                         dashboard_address=None, host="127.0.0.1")
             self.client = Client(self.cluster)
         else:
-            self.client = Client(scheduler, timeout=30)
+            self.client = Client(scheduler, timeout=float(os.environ.get("TDTERM_DASK_TIMEOUT", "30")))
         self.attempt = 0
 
     def slots(self, requested: Optional[int]) -> int:
@@ -92,10 +128,10 @@ class DaskExecutor:
 
     def submit(self, runs: list[tuple[int, str, dict]]) -> DaskHandle:
         self.attempt += 1
+        key = f"tdterm-run-{runs[0][0]}-{uuid.uuid4().hex[:12]}"
         future = self.client.submit(run_on_worker, [list(r) for r in runs], str(self.checkpoint_dir),
-                                    self.checkpoint_every, key=f"tdterm-run-{runs[0][0]}-{self.attempt}",
-                                    pure=False)
-        return DaskHandle([r[0] for r in runs], future)
+                                    self.checkpoint_every, key, key=key, pure=False)
+        return DaskHandle(runs, future, self.client, str(self.checkpoint_dir))
 
     def close(self) -> None:
         self.client.close()

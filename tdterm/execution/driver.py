@@ -16,15 +16,15 @@ __all__ = ["DriveSummary", "Reporter", "drive"]
 
 class Reporter(Protocol):
     def started(self, run: Any) -> None: ...
-    def progress(self, run_id: int, episodes: int) -> None: ...
-    def finished(self, run_id: int, status: str) -> None: ...
+    def progress(self, run_id: int, episodes: int, steps: int = 0) -> None: ...
+    def finished(self, run_id: int, status: str, detail: str = "") -> None: ...
     def counts(self, counts: dict[str, int]) -> None: ...
 
 
 class _Quiet:
     def started(self, run): pass
-    def progress(self, run_id, episodes): pass
-    def finished(self, run_id, status): pass
+    def progress(self, run_id, episodes, steps=0): pass
+    def finished(self, run_id, status, detail=""): pass
     def counts(self, counts): pass
 
 
@@ -58,6 +58,7 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
     host, pid = socket.gethostname(), os.getpid()
     summary = DriveSummary()
     running: list[Any] = []  # handles, each with run_ids, open (runs still without outcome), done
+    tokens: dict[int, Optional[str]] = {}  # run id -> the claim this driver holds on it
     stop = {"flag": False}
 
     def on_signal(signum, frame):
@@ -65,10 +66,12 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     last_beat = 0.0
+    unwinding = True  # until the loop ends normally: an error is on its way out
     try:
         summary.recovered = store.recover_stale(stale_after=stale_after)
         reporter.counts(store.counts())
         while not stop["flag"]:
+            launched = False
             while len(running) < workers and not stop["flag"] \
                     and store.claim_possible(max_attempts=max_attempts):
                 run = store.claim(host=host, pid=pid, max_attempts=max_attempts)
@@ -78,23 +81,41 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
                 if seed_batch > 1 and run.algorithm in STACKED:
                     group += store.claim_companions(run, host=host, pid=pid, max_attempts=max_attempts,
                                                     limit=seed_batch - 1)
-                running.append(executor.submit([(r.id, r.config_hash, r.config) for r in group]))
+                try:
+                    handle = executor.submit([(r.id, r.config_hash, r.config) for r in group])
+                except BaseException:
+                    # Not launched: the claim goes back untouched (no attempt counted).
+                    store.release([(r.id, r.claim_token) for r in group])
+                    raise
+                tokens.update({r.id: r.claim_token for r in group})
+                running.append(handle)
+                launched = True
                 for r in group:
                     reporter.started(r)
+            if launched:
+                reporter.counts(store.counts())
             for handle in list(running):
                 settled = handle.poll()
                 for run_id in handle.open:
-                    reporter.progress(run_id, handle.episodes.get(run_id, 0))
+                    reporter.progress(run_id, handle.episodes.get(run_id, 0),
+                                      getattr(handle, "steps", {}).get(run_id, 0))
                 for run_id, outcome in settled:
                     if outcome.ok:
                         store.finish(run_id, outcome.result)
+                        # Only now, with the result committed, may its files go.
+                        getattr(handle, "settle", lambda _rid: None)(run_id)
                         summary.completed += 1
                         reporter.finished(run_id, "done")
                     else:
-                        status = store.fail(run_id, outcome.error, max_attempts=max_attempts)
+                        retryable = getattr(outcome, "retryable", True)
+                        status = store.fail(run_id, outcome.error, max_attempts=max_attempts,
+                                            token=tokens.get(run_id), retryable=retryable)
                         summary.retried += status == "pending"
                         summary.failed += status == "failed"
-                        reporter.finished(run_id, "failed" if status == "failed" else "retry")
+                        detail = "" if retryable else "not retried, the same error would recur: " + \
+                            _cause(outcome.error)
+                        reporter.finished(run_id, "failed" if status == "failed" else "retry", detail)
+                    tokens.pop(run_id, None)
                 if settled:
                     reporter.counts(store.counts())
                 if handle.done:
@@ -103,20 +124,37 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
                 break
             now = time.monotonic()
             if now - last_beat >= heartbeat_every:
-                store.heartbeat({rid: h.episodes.get(rid, 0) for h in running for rid in h.open})
+                store.heartbeat({rid: h.episodes.get(rid, 0) for h in running for rid in h.open},
+                                {rid: tokens.get(rid) for h in running for rid in h.open if tokens.get(rid)})
                 last_beat = now
             time.sleep(poll_interval)
         if stop["flag"]:
             summary.interrupted = True
+        unwinding = False
     finally:
         unfinished = [rid for h in running for rid in h.open]
         for handle in running:
             handle.cancel()
         if unfinished:
-            store.release(unfinished)
-            summary.released = unfinished
+            try:
+                store.release([(rid, tokens.get(rid)) for rid in unfinished])
+                summary.released = unfinished
+            except Exception:
+                # The database itself failed (the reason we are here, likely): the rows stay
+                # running, and the next driver takes them back as interrupted.
+                if not unwinding:
+                    raise
         for s, handler in previous.items():
             signal.signal(s, handler)
         executor.close()
     reporter.counts(store.counts())
     return summary
+
+
+def _cause(error: str) -> str:
+    """The line of a worker's error that names the exception."""
+    lines = [line.strip() for line in error.splitlines() if line.strip()]
+    for line in reversed(lines):
+        if "Error" in line.split(":")[0] or "Exception" in line.split(":")[0]:
+            return line[:300]
+    return (lines[0] if lines else error)[:300]

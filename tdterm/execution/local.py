@@ -12,7 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-__all__ = ["LocalExecutor", "Outcome", "LocalHandle"]
+from ..files import atomic_write_text, fsync_dir, remove_stale_temps
+
+__all__ = ["LocalExecutor", "Outcome", "LocalHandle", "read_result"]
 
 
 @dataclass
@@ -20,6 +22,7 @@ class Outcome:
     ok: bool
     result: Optional[dict] = None
     error: str = ""
+    retryable: bool = True  # False: the same error would come back on every attempt
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
@@ -43,26 +46,53 @@ def _tail(path: Path, limit: int = 4000) -> str:
         return ""
 
 
+def read_result(path: Path, config: dict) -> Optional[dict]:
+    """The result stored at ``path`` if it is a complete result of ``config`` (a run that
+    finished but whose result never reached the database), else None."""
+    try:
+        result = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None  # results are written atomically, so only a missing or foreign file lands here
+    if not isinstance(result, dict) or result.get("config") != config or "test_median" not in result:
+        return None
+    return result
+
+
+def worker_command() -> list[str]:
+    """The worker's command line. ``-P`` (Python 3.11+) keeps the working folder off
+    ``sys.path``, so a ``tdterm/`` folder there (a checkout) cannot shadow the installed
+    package; the worker also starts in its checkpoint folder, for Python 3.10."""
+    safe = ["-P"] if sys.version_info >= (3, 11) else []
+    return [sys.executable, *safe, "-m", "tdterm.execution.worker"]
+
+
 class LocalHandle:
     """One worker process training one run or several seeds of one cell.
 
     :meth:`poll` hands back each run's outcome once: a run's result file appears the moment
-    that run is done, while the others may still train."""
+    that run is done, while the others may still train. A result handed back stays on disk
+    until :meth:`settle` -- called once the database holds it."""
 
-    def __init__(self, run_ids: list[int], proc: subprocess.Popen, progress_fd: int,
-                 paths: list[dict[str, Path]], log: Path, spec: Path):
+    def __init__(self, run_ids: list[int], proc: Optional[subprocess.Popen], progress_fd: int,
+                 paths: list[dict[str, Path]], configs: list[dict], log: Path, spec: Path,
+                 ready: Optional[dict[int, dict]] = None):
         self.run_ids = list(run_ids)
+        self._members = list(run_ids)  # the worker's member index -> run id (progress lines)
         self.proc = proc
         self.episodes = {rid: 0 for rid in self.run_ids}
+        self.steps = {rid: 0 for rid in self.run_ids}
         self.open = set(self.run_ids)  # runs without an outcome yet
         self._fd = progress_fd
         self._buffer = b""
         self._paths = dict(zip(self.run_ids, paths))
+        self._configs = dict(zip(self.run_ids, configs))
         self._log, self._spec = log, spec
+        self._ready = dict(ready or {})  # results found on disk at submit: no training needed
+        self._error: Optional[dict] = None  # the failure the worker reported, if any
 
     @property
-    def pid(self) -> int:
-        return self.proc.pid
+    def pid(self) -> Optional[int]:
+        return None if self.proc is None else self.proc.pid
 
     @property
     def done(self) -> bool:
@@ -70,6 +100,8 @@ class LocalHandle:
         return self._fd < 0 and not self.open
 
     def _read_progress(self) -> None:
+        if self._fd < 0:
+            return
         while True:
             try:
                 chunk = os.read(self._fd, 65536)
@@ -82,20 +114,20 @@ class LocalHandle:
             for line in lines:
                 try:
                     msg = json.loads(line)
-                    self.episodes[self.run_ids[int(msg.get("member", 0))]] = int(msg["episode"])
-                except (ValueError, KeyError, IndexError):
+                    if "error" in msg:
+                        self._error = msg
+                        continue
+                    rid = self._members[int(msg.get("member", 0))]
+                    self.episodes[rid] = int(msg["episode"])
+                    self.steps[rid] = int(msg.get("steps", 0))
+                except (ValueError, KeyError, IndexError, TypeError, AttributeError):
                     pass
 
     def _take_result(self, run_id: int) -> Optional[Outcome]:
-        path = self._paths[run_id]["result"]
-        if not path.exists():
-            return None
-        try:
-            result = json.loads(path.read_text())
-        except (OSError, ValueError):
-            return None  # written atomically, so only a vanished file lands here
-        path.unlink(missing_ok=True)
-        return Outcome(True, result)
+        if run_id in self._ready:
+            return Outcome(True, self._ready.pop(run_id))
+        result = read_result(self._paths[run_id]["result"], self._configs[run_id])
+        return None if result is None else Outcome(True, result)
 
     def poll(self) -> list[tuple[int, Outcome]]:
         """Outcomes that arrived since the last poll; ``self.open`` is empty once all did."""
@@ -106,21 +138,35 @@ class LocalHandle:
             if outcome is not None:
                 settled.append((run_id, outcome))
                 self.open.discard(run_id)
-        code = self.proc.poll()
+        code = 0 if self.proc is None else self.proc.poll()
         if code is None or (not self.open and self._fd < 0):  # still running, or already settled
             return settled
         self._read_progress()
         self._close_fd()
         how = "exit code 0 without a result" if code == 0 else (
             f"killed by signal {-code}" if code < 0 else f"exit code {code}")
+        retryable = True if self._error is None else bool(self._error.get("retryable", True))
+        cause = "" if self._error is None else f"{self._error['error']}\n"
         for run_id in sorted(self.open):
-            outcome = self._take_result(run_id) or Outcome(False, error=f"worker {how}\n{_tail(self._log)}")
+            outcome = self._take_result(run_id) or Outcome(
+                False, error=f"worker {how}: {cause}{_tail(self._log)}", retryable=retryable)
             settled.append((run_id, outcome))
         self.open.clear()
         if all(o.ok for _, o in settled) and code == 0:
             for path in (self._log, self._spec):
                 path.unlink(missing_ok=True)
         return settled
+
+    def settle(self, run_id: int) -> None:
+        """The database holds this run's result now: remove its result file and checkpoint."""
+        paths = self._paths.get(run_id)
+        if paths is None:
+            return
+        for key in ("result", "checkpoint"):
+            paths[key].unlink(missing_ok=True)
+        for key in ("checkpoint", "result"):
+            remove_stale_temps(paths[key])
+        fsync_dir(paths["result"].parent)
 
     def _close_fd(self) -> None:
         if self._fd >= 0:
@@ -131,7 +177,7 @@ class LocalHandle:
             self._fd = -1
 
     def cancel(self) -> None:
-        if self.proc.poll() is None:
+        if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
             try:
                 self.proc.wait(timeout=10)
@@ -142,11 +188,12 @@ class LocalHandle:
 
 
 class LocalExecutor:
-    """Launches ``python -m tdterm.execution.worker`` per run (or per group of seeds of one
+    """Launches ``python -P -m tdterm.execution.worker`` per run (or per group of seeds of one
     cell), each run with its own checkpoint and result file."""
 
     def __init__(self, checkpoint_dir: Path, checkpoint_every: int):
-        self.checkpoint_dir = Path(checkpoint_dir)
+        # Absolute: workers start in this folder, and the paths in their specs must not move.
+        self.checkpoint_dir = Path(checkpoint_dir).absolute()
         self.checkpoint_every = checkpoint_every
 
     def paths(self, run_id: int, config_hash: str) -> dict[str, Path]:
@@ -155,28 +202,56 @@ class LocalExecutor:
                 "log": stem.with_suffix(".log"), "spec": stem.with_suffix(".spec.json")}
 
     def submit(self, runs: list[tuple[int, str, dict]]) -> LocalHandle:
-        """runs: (run id, config hash, config) of one run, or of seeds of one grid cell."""
+        """runs: (run id, config hash, config) of one run, or of seeds of one grid cell.
+
+        A run whose complete result is already on disk (it finished, but the database never
+        got it: a failed commit, a driver killed in between) is handed back from that file,
+        not trained again."""
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
         paths = [self.paths(run_id, digest) for run_id, digest, _ in runs]
-        for p in paths:
-            p["result"].unlink(missing_ok=True)
+        configs = [config for _, _, config in runs]
+        ready = {}
+        for (run_id, _, config), p in zip(runs, paths):
+            for key in ("checkpoint", "result", "spec"):
+                remove_stale_temps(p[key])  # left by a killed writer
+            result = read_result(p["result"], config)
+            if result is not None:
+                ready[run_id] = result
+        training = [(r, p) for r, p in zip(runs, paths) if r[0] not in ready]
         first = paths[0]  # the group's log and spec are named after its first run
-        first["spec"].write_text(json.dumps({
+        if not training:
+            return LocalHandle([r[0] for r in runs], None, -1, paths, configs, first["log"], first["spec"], ready)
+        first = training[0][1]
+        atomic_write_text(first["spec"], json.dumps({
             "runs": [{"config": config, "result": str(p["result"]), "checkpoint": str(p["checkpoint"])}
-                     for (_, _, config), p in zip(runs, paths)],
+                     for (_, _, config), p in training],
             "checkpoint_every": self.checkpoint_every}))
         read_fd, write_fd = os.pipe()
         os.set_blocking(read_fd, False)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         env.setdefault("MUJOCO_GL", "disable")
-        with open(first["log"], "ab") as log:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "tdterm.execution.worker", str(first["spec"]),
-                 "--progress-fd", str(write_fd)],
-                stdin=subprocess.DEVNULL, stdout=log, stderr=log, pass_fds=(write_fd,), env=env,
-                preexec_fn=_die_with_parent)
-        os.close(write_fd)
-        return LocalHandle([r[0] for r in runs], proc, read_fd, paths, first["log"], first["spec"])
+        try:
+            with open(first["log"], "ab") as log:
+                proc = subprocess.Popen(
+                    [*worker_command(), str(first["spec"]), "--progress-fd", str(write_fd)],
+                    stdin=subprocess.DEVNULL, stdout=log, stderr=log, pass_fds=(write_fd,), env=env,
+                    cwd=self.checkpoint_dir, preexec_fn=_die_with_parent)
+        except BaseException:
+            os.close(read_fd)
+            raise
+        finally:
+            os.close(write_fd)
+        handle = LocalHandle([r[0] for r, _ in training], proc, read_fd, [p for _, p in training],
+                             [r[2] for r, _ in training], first["log"], first["spec"])
+        if ready:  # some seeds of the group were already done: hand them back with the rest
+            handle.run_ids = [r[0] for r in runs]
+            handle.open |= set(ready)
+            handle.episodes.update({rid: 0 for rid in ready})
+            handle.steps.update({rid: 0 for rid in ready})
+            handle._paths.update({r[0]: p for r, p in zip(runs, paths)})
+            handle._configs.update({r[0]: r[2] for r in runs})
+            handle._ready.update(ready)
+        return handle
 
     def close(self) -> None:
         pass

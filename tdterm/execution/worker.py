@@ -1,11 +1,16 @@
-"""Runs in their own process: ``python -m tdterm.execution.worker SPEC.json``.
+"""Runs in their own process: ``python -P -m tdterm.execution.worker SPEC.json``.
 
 SPEC.json holds ``runs`` -- one entry per run, each with ``config`` (a RunConfig as a dict),
 ``result`` (where to write its result) and ``checkpoint`` -- and ``checkpoint_every``.
 Several runs in one spec are seeds of one grid cell, trained together (stacked SAC).
-Progress goes as JSON lines to the file descriptor named by ``--progress-fd``; stdout is
+Progress goes as JSON lines to the file descriptor named by ``--progress-fd``, and so does a
+failure (``{"error": ..., "retryable": ...}``) before the process exits non-zero; stdout is
 sent to stderr at once, because pybullet's C library writes to file descriptor 1 when it
 loads.
+
+The worker writes each run's result file (atomically) and never deletes anything: the
+driver removes a run's result and checkpoint only once the result is committed to the
+database, so no crash between the two loses a finished run.
 """
 
 from __future__ import annotations
@@ -14,25 +19,40 @@ import argparse
 import json
 import os
 import sys
+import traceback
 from pathlib import Path
 
+# Errors that fail the same way on every attempt: retrying them only repeats the cause.
+NOT_RETRYABLE = (ImportError, SyntaxError)
 
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+
+class ConfigError(ValueError):
+    """A run's configuration cannot be trained (the spec check should have caught it)."""
+
+
+def is_retryable(exc: BaseException) -> bool:
+    if isinstance(exc, NOT_RETRYABLE + (ConfigError,)):
+        return False
+    try:
+        from tdterm.tasks import MissingExtraError
+    except Exception:
+        return True
+    return not isinstance(exc, MissingExtraError)
 
 
 def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
     """Train the spec's runs -- one, or several seeds of one cell together -- writing each
     run's result file the moment that run is done."""
+    from tdterm.files import atomic_write_text
     from tdterm.training import RunConfig, train_group
 
     members = spec["runs"]
-    configs = [RunConfig.from_dict(m["config"]) for m in members]
+    try:
+        configs = [RunConfig.from_dict(m["config"]) for m in members]
+        for config in configs:
+            config.validate()
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(str(exc)) from exc
     parent = os.getppid()
     progress_file = os.fdopen(progress_fd, "w", buffering=1) if progress_fd is not None else None
 
@@ -45,10 +65,7 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
     def on_result(member: int, result) -> None:
         entry = members[member]
         if entry.get("result"):
-            _write_atomic(Path(entry["result"]), json.dumps(result.to_dict()))
-        checkpoint = entry.get("checkpoint")
-        if checkpoint and Path(checkpoint).exists():
-            Path(checkpoint).unlink()
+            atomic_write_text(Path(entry["result"]), json.dumps(result.to_dict()))
 
     checkpoints = [Path(m["checkpoint"]) if m.get("checkpoint") else None for m in members]
     results = train_group(configs, progress=on_episode, checkpoint_paths=checkpoints,
@@ -64,7 +81,19 @@ def main() -> int:
     sys.stdout.flush()
     os.dup2(2, 1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    run_spec(json.loads(args.spec.read_text()), args.progress_fd)
+    try:
+        run_spec(json.loads(args.spec.read_text()), args.progress_fd)
+    except SystemExit:
+        raise
+    except BaseException as exc:
+        traceback.print_exc()
+        if args.progress_fd is not None:
+            message = {"error": f"{type(exc).__name__}: {exc}", "retryable": is_retryable(exc)}
+            try:
+                os.write(args.progress_fd, ("\n" + json.dumps(message) + "\n").encode())
+            except OSError:
+                pass
+        return 1
     return 0
 
 

@@ -4,6 +4,7 @@ that the grid's driver and the read-only commands can check a grid without impor
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Optional
 
@@ -59,13 +60,87 @@ class PPOConfig:
 CONFIGS = {"sac": SACConfig, "ppo": PPOConfig}
 
 
+# The values each field may take, checked when a grid or run is checked -- so that a bad
+# value is one line at spec time, never a failure in every worker attempt or a run that
+# trains nothing and is stored as a result. (kind, low, high, how low and high may be met):
+# "[" / "]" inclusive, "(" / ")" exclusive, None: unbounded.
+_DOMAINS: dict[str, tuple] = {
+    "gamma": ("float", 0.0, 1.0, "()"),  # 1 would make the value bounds r / (1 - gamma) infinite
+    "gae_lambda": ("float", 0.0, 1.0, "[]"),
+    "hidden": ("int", 1, None, "[]"),
+    "lr": ("float", 0.0, None, "()"),
+    "batch_size": ("int", 1, None, "[]"),
+    "buffer_size": ("int", 1, None, "[]"),
+    "learning_starts": ("int", 0, None, "[]"),
+    "updates_per_step": ("int", 1, None, "[]"),
+    "tau": ("float", 0.0, 1.0, "(]"),
+    "init_alpha": ("float", 0.0, None, "()"),
+    "target_entropy": ("float?", None, None, "()"),
+    "n_steps": ("int", 1, None, "[]"),
+    "epochs": ("int", 1, None, "[]"),
+    "minibatch_size": ("int", 1, None, "[]"),
+    "adam_eps": ("float", 0.0, None, "()"),
+    "clip_range": ("float", 0.0, None, "()"),
+    "ent_coef": ("float", 0.0, None, "[)"),
+    "vf_coef": ("float", 0.0, None, "[)"),
+    "max_grad_norm": ("float", 0.0, None, "()"),
+    "init_log_std": ("float", None, None, "()"),
+    "normalize_advantage": ("bool", None, None, ""),
+    "value_bounds": ("bool", None, None, ""),
+    "precision": ("choice", PRECISIONS, None, ""),
+    "divergence_factor": ("float", 0.0, None, "()"),
+}
+
+
+def _describe(kind: str, low: Any, high: Any, ends: str) -> str:
+    if kind == "bool":
+        return "true or false"
+    if kind == "choice":
+        return "one of " + ", ".join(repr(c) for c in low)
+    noun = "an integer" if kind == "int" else "a finite number"
+    if low is None and high is None:
+        return noun + (" or none" if kind.endswith("?") else "")
+    left = "" if low is None else f"{ends[0]}{low}, "
+    right = "inf)" if high is None else f"{high}{ends[1]}"
+    return f"{noun} in {left or '(-inf, '}{right}"
+
+
+def check_config(config: Any) -> Any:
+    """Raise ValueError naming the field and its allowed range for any field out of it."""
+    for f in dataclasses.fields(config):
+        if f.name not in _DOMAINS:
+            continue
+        kind, low, high, ends = _DOMAINS[f.name]
+        value = getattr(config, f.name)
+        name = f"{type(config).__name__}.{f.name}"
+        ok = True
+        if kind == "bool":
+            ok = isinstance(value, bool)
+        elif kind == "choice":
+            ok = value in low
+        elif kind == "float?" and value is None:
+            ok = True
+        else:
+            if kind == "int":
+                ok = isinstance(value, int) and not isinstance(value, bool)
+            else:
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            if ok and low is not None:
+                ok = value >= low if ends[0] == "[" else value > low
+            if ok and high is not None:
+                ok = value <= high if ends[1] == "]" else value < high
+        if not ok:
+            raise ValueError(f"{name} must be {_describe(kind, low, high, ends)}, got {value!r}")
+    return config
+
+
 def learner_config(algo: str, overrides: Optional[Mapping[str, Any]] = None):
-    """The algorithm's default hyperparameters with ``overrides`` applied."""
+    """The algorithm's default hyperparameters with ``overrides`` applied, every field checked."""
     try:
         config_cls = CONFIGS[algo]
     except KeyError:
         raise ValueError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(CONFIGS)}") from None
-    return apply_overrides(config_cls(), overrides)
+    return check_config(apply_overrides(config_cls(), overrides))
 
 
 def apply_overrides(config: Any, overrides: Optional[Mapping[str, Any]]) -> Any:

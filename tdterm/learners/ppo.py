@@ -66,12 +66,13 @@ class Rollout:
 
     def state_dict(self) -> dict:
         n = self.size
-        return {"size": n, **{k: getattr(self, k)[:n].copy() for k in self.KEYS}}
+        # Tensors, not NumPy arrays: checkpoints load with weights_only=True.
+        return {"size": n, **{k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self.KEYS}}
 
     def load_state_dict(self, state: dict) -> None:
         n = state["size"]
         for k in self.KEYS:
-            getattr(self, k)[:n] = np.asarray(state[k])
+            getattr(self, k)[:n] = state[k].numpy() if isinstance(state[k], Tensor) else np.asarray(state[k])
         self.size = n
 
 
@@ -289,7 +290,7 @@ class PPOLearner:
             "net": self.net.member_state(0), "log_std": self.log_std.detach().clone(),
             "opt": self.opt.member_state(0), "rollout": self.rollout.state_dict(),
             "rewards": self.rewards.state_dict(), "env_steps": self.env_steps, "updates": self.updates,
-            "last": (self._last_loss, self._last_value),
+            "last": (float(self._last_loss), float(self._last_value)),
             "rng": numpy_rng_state(self.rng), "generator": self.generator.get_state(),
         }
 

@@ -20,6 +20,12 @@ NAMING_CONVENTION = {
 
 STATUSES = ("pending", "running", "done", "failed")
 
+# Limits every backend enforces alike (SQLite would store more; PostgreSQL would refuse):
+# checked when a grid or run is checked, so no run fails on one backend only.
+MAX_SEED = 2**31 - 1  # runs.seed is a 32-bit INTEGER on PostgreSQL
+MAX_GRID_NAME = 200  # grids.name
+MAX_NAME = 50  # runs.handler, runs.task
+
 
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING_CONVENTION)
@@ -31,7 +37,7 @@ class Grid(Base):
     __tablename__ = "grids"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    name: Mapped[str] = mapped_column(String(200))
+    name: Mapped[str] = mapped_column(String(MAX_GRID_NAME))
     spec: Mapped[dict] = mapped_column(JSON)
     code_version: Mapped[str] = mapped_column(String(100))
     created_at: Mapped[datetime] = mapped_column(DateTime)
@@ -56,8 +62,8 @@ class Run(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     algorithm: Mapped[str] = mapped_column(String(20))
-    handler: Mapped[str] = mapped_column(String(50))
-    task: Mapped[str] = mapped_column(String(50))
+    handler: Mapped[str] = mapped_column(String(MAX_NAME))
+    task: Mapped[str] = mapped_column(String(MAX_NAME))
     reward_sign: Mapped[str] = mapped_column(String(20))
     seed: Mapped[int] = mapped_column(Integer)
     config_hash: Mapped[str] = mapped_column(String(32))
@@ -72,6 +78,9 @@ class Run(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     host: Mapped[Optional[str]] = mapped_column(String(255))
     pid: Mapped[Optional[int]] = mapped_column(Integer)
+    # A new token per claim: a driver changes a running row only while it holds that claim,
+    # so a driver whose run was taken back (stale heartbeat) cannot overwrite the new claim.
+    claim_token: Mapped[Optional[str]] = mapped_column(String(32))
     heartbeat_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
     started_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
     finished_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
