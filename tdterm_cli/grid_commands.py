@@ -160,8 +160,7 @@ def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after
     from tdterm.store import redact
     from tdterm_cli.progress import GridReporter
 
-    if workers is None:
-        workers = ex.slots(None) if hasattr(ex, "slots") else (os.cpu_count() or 1)
+    workers = ex.slots(workers)
     try:
         with GridReporter(store) as reporter:
             summary = drive(store, ex, workers=workers, max_attempts=max_attempts,

@@ -100,11 +100,11 @@ def test_a_crafted_checkpoint_in_a_grids_folder_never_runs(tmp_path):
 
 def test_every_checkpoint_tdterm_writes_loads_with_weights_only(tmp_path):
     for algo, overrides in (("ppo", SMALL_PPO), ("sac", {"hidden": 16, "batch_size": 16, "learning_starts": 20})):
-        config = RunConfig(algo, "underest", "pendulum-mujoco", "negative", 0, 3, test_episodes=1,
+        config = RunConfig(algo, "underest", "pendulum-mujoco", "negative", 0, 2, test_episodes=1,
                            overrides=overrides)
         path = tmp_path / f"{algo}.pt"
         # Two episodes, a checkpoint after each but the last: the file holds episode 1.
-        train(RunConfig(**{**config.to_dict(), "episodes": 2}), checkpoint_path=path, checkpoint_every=1)
+        train(config, checkpoint_path=path, checkpoint_every=1)
         state = torch.load(path, weights_only=True)
         assert state["config"]["algorithm"] == algo and len(state["curve"]) == 1
 

@@ -69,6 +69,7 @@ class DaskHandle:
         self.client = client
         self.checkpoint_dir = checkpoint_dir
         self.episodes: dict[int, int] = {}  # per-episode progress stays on the worker
+        self.steps: dict[int, int] = {}
         self.open = set(self.run_ids)
 
     @property

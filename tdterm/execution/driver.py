@@ -97,22 +97,20 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
             for handle in list(running):
                 settled = handle.poll()
                 for run_id in handle.open:
-                    reporter.progress(run_id, handle.episodes.get(run_id, 0),
-                                      getattr(handle, "steps", {}).get(run_id, 0))
+                    reporter.progress(run_id, handle.episodes.get(run_id, 0), handle.steps.get(run_id, 0))
                 for run_id, outcome in settled:
                     if outcome.ok:
                         store.finish(run_id, outcome.result)
                         # Only now, with the result committed, may its files go.
-                        getattr(handle, "settle", lambda _rid: None)(run_id)
+                        handle.settle(run_id)
                         summary.completed += 1
                         reporter.finished(run_id, "done")
                     else:
-                        retryable = getattr(outcome, "retryable", True)
                         status = store.fail(run_id, outcome.error, max_attempts=max_attempts,
-                                            token=tokens.get(run_id), retryable=retryable)
+                                            token=tokens.get(run_id), retryable=outcome.retryable)
                         summary.retried += status == "pending"
                         summary.failed += status == "failed"
-                        detail = "" if retryable else "not retried, the same error would recur: " + \
+                        detail = "" if outcome.retryable else "not retried, the same error would recur: " + \
                             _cause(outcome.error)
                         reporter.finished(run_id, "failed" if status == "failed" else "retry", detail)
                     tokens.pop(run_id, None)

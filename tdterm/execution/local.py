@@ -77,7 +77,8 @@ class LocalHandle:
                  paths: list[dict[str, Path]], configs: list[dict], log: Path, spec: Path,
                  ready: Optional[dict[int, dict]] = None):
         self.run_ids = list(run_ids)
-        self._members = list(run_ids)  # the worker's member index -> run id (progress lines)
+        # The worker's member index -> run id (progress lines): the runs it trains, in order.
+        self._members = [rid for rid in self.run_ids if rid not in (ready or {})]
         self.proc = proc
         self.episodes = {rid: 0 for rid in self.run_ids}
         self.steps = {rid: 0 for rid in self.run_ids}
@@ -218,10 +219,11 @@ class LocalExecutor:
             if result is not None:
                 ready[run_id] = result
         training = [(r, p) for r, p in zip(runs, paths) if r[0] not in ready]
-        first = paths[0]  # the group's log and spec are named after its first run
+        run_ids = [r[0] for r in runs]
         if not training:
-            return LocalHandle([r[0] for r in runs], None, -1, paths, configs, first["log"], first["spec"], ready)
-        first = training[0][1]
+            first = paths[0]
+            return LocalHandle(run_ids, None, -1, paths, configs, first["log"], first["spec"], ready)
+        first = training[0][1]  # the group's log and spec are named after its first run trained
         atomic_write_text(first["spec"], json.dumps({
             "runs": [{"config": config, "result": str(p["result"]), "checkpoint": str(p["checkpoint"])}
                      for (_, _, config), p in training],
@@ -241,17 +243,10 @@ class LocalExecutor:
             raise
         finally:
             os.close(write_fd)
-        handle = LocalHandle([r[0] for r, _ in training], proc, read_fd, [p for _, p in training],
-                             [r[2] for r, _ in training], first["log"], first["spec"])
-        if ready:  # some seeds of the group were already done: hand them back with the rest
-            handle.run_ids = [r[0] for r in runs]
-            handle.open |= set(ready)
-            handle.episodes.update({rid: 0 for rid in ready})
-            handle.steps.update({rid: 0 for rid in ready})
-            handle._paths.update({r[0]: p for r, p in zip(runs, paths)})
-            handle._configs.update({r[0]: r[2] for r in runs})
-            handle._ready.update(ready)
-        return handle
+        return LocalHandle(run_ids, proc, read_fd, paths, configs, first["log"], first["spec"], ready)
+
+    def slots(self, requested: Optional[int]) -> int:
+        return requested if requested is not None else (os.cpu_count() or 1)
 
     def close(self) -> None:
         pass
