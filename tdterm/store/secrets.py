@@ -65,7 +65,3 @@ def strip_password(url: str) -> str:
         kept = [(k, v) for k, v in parse_qsl(query, keep_blank_values=True) if k.lower() not in _SECRET_KEYS]
         rest = path + ("?" + "&".join(f"{k}={v}" for k, v in kept) if kept else "")
     return f"{m.group('scheme')}://{netloc}{rest}"
-
-
-def has_password(url: str) -> bool:
-    return bool(secrets_of(url))
