@@ -146,6 +146,11 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
 
     lines, seen = [], set()
     for c in configs:
+        # One check per distinct budget and learner (a grid repeats them over seeds and handlers).
+        key = (c.algorithm, c.task, c.episodes, c.max_steps, json.dumps(dict(c.overrides), sort_keys=True, default=str))
+        if result is None and key in seen:
+            continue
+        seen.add(key)
         spec = get_task(c.task)
         hp = learner_config(c.algorithm, c.overrides)
         needed, name = (hp.n_steps, "n_steps") if c.algorithm == "ppo" else (max(hp.learning_starts, 1), "learning_starts")
@@ -155,9 +160,7 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
                              f"the {needed} its first update needs ({name}): it tested an untrained policy")
             continue
         most = c.episodes * spec.max_steps if c.max_steps is None else min(c.max_steps, c.episodes * spec.max_steps)
-        key = (c.algorithm, c.task, c.episodes, c.max_steps, needed)
-        if most < needed and key not in seen:
-            seen.add(key)
+        if most < needed:
             lines.append(f"{c.algorithm} on {c.task}: {c.episodes} episodes"
                          + (f" / {c.max_steps} steps" if c.max_steps else "")
                          + f" give at most {most} env steps, fewer than the {needed} its first update needs "

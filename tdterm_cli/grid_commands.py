@@ -20,47 +20,39 @@ DB_HELP = ("Results database: a path (SQLite) or an SQLAlchemy URL. Keep a Postg
            "out of it (and out of shell history) with PGPASSWORD or ~/.pgpass.")
 
 
+@contextlib.contextmanager
 def _store_errors(db: str):
     """DatabaseError and the driver's own errors (OperationalError ...) as one line, exit 2,
     never with a password."""
     from tdterm.store import DatabaseError, redact
 
-    @contextlib.contextmanager
-    def guard():
-        try:
-            yield
-        except DatabaseError as exc:
-            raise fail(redact(str(exc), db))
-        except typer.Exit:
-            raise
-        except Exception as exc:
-            first = str(exc).splitlines()[0] if str(exc) else ""
-            raise fail(redact(f"cannot use the database {db!r}: {type(exc).__name__}: {first}", db))
-
-    return guard()
+    try:
+        yield
+    except DatabaseError as exc:
+        raise fail(redact(str(exc), db))
+    except typer.Exit:
+        raise
+    except Exception as exc:
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise fail(redact(f"cannot use the database {db!r}: {type(exc).__name__}: {first}", db))
 
 
-def _open_store(db: str, *, must_exist: bool, allow_empty: bool = True, upgrade: bool = False,
-                writable: bool = False):
-    """Open a results database; with ``upgrade``, one of an older schema is migrated first."""
+def _open_store(db: str, *, must_exist: bool, allow_empty: bool = True, writable: bool = False):
+    """Open a results database and check its schema; nothing is written."""
     from tdterm.store import Store
 
     with _store_errors(db):
-        store = Store(db, must_exist=must_exist, writable=writable or upgrade)
-        store.check_schema(allow_empty=allow_empty or upgrade)
-        if upgrade:
-            _upgrade(store, db, allow_empty=allow_empty)
-        store.check_schema(allow_empty=allow_empty)
+        store = Store(db, must_exist=must_exist, writable=writable)
+        # A writing command migrates an older schema (later, in _upgrade); reads refuse it.
+        current = store.check_schema(allow_empty=writable or allow_empty)
+        if writable and not allow_empty and current is None:
+            store.check_schema(allow_empty=False)
     return store
 
 
-def _upgrade(store, db: str, *, allow_empty: bool = True) -> None:
+def _upgrade(store, db: str) -> None:
     """Bring the schema to this code's (the first write of ``run`` and ``resume``)."""
     with _store_errors(db):
-        if not allow_empty:
-            current = store.check_schema(allow_empty=True)
-            if current is None:
-                store.check_schema(allow_empty=False)
         store.upgrade()
 
 
@@ -285,13 +277,10 @@ def resume(
     """Continue the grid stored in the database after a crash; done runs are never run again."""
     workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch, stale_after,
                                     executor, scheduler, local_cluster)
-    store = _open_store(db, must_exist=True, allow_empty=True, writable=True)
-    with _store_errors(db):
-        if store.current_revision() is None:
-            store.check_schema(allow_empty=False)
+    store = _open_store(db, must_exist=True, allow_empty=False, writable=True)
     ex = _make_executor(store, checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every,
                         executor=executor, scheduler=scheduler, local_cluster=local_cluster)
-    _upgrade(store, db, allow_empty=False)
+    _upgrade(store, db)
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
     _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after,

@@ -63,8 +63,6 @@ def database_url(db: str) -> str:
     """A path or an SQLAlchemy URL -> an SQLAlchemy URL."""
     if not isinstance(db, str) or not db.strip():
         raise DatabaseError("--db is empty: give a file path or an SQLAlchemy URL")
-    if db.strip() == ":memory:" or db.rstrip("/").endswith(":memory:") or "mode=memory" in db:
-        raise DatabaseError("an in-memory database would lose every result when tdterm exits: give a file path")
     return db if "://" in db else f"sqlite:///{db}"
 
 
