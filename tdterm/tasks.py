@@ -176,11 +176,17 @@ def _quiet_fds(*fds: int):
 
 
 class QuietBullet(gym.Wrapper):
-    """A Bullet env whose resets (where it connects to its physics server) print nothing."""
+    """A Bullet env whose first reset (where it connects to its physics server) prints nothing."""
+
+    _connected = False
 
     def reset(self, **kwargs):
-        with _quiet_fds(1):
+        if self._connected:
             return self.env.reset(**kwargs)
+        with _quiet_fds(1):
+            out = self.env.reset(**kwargs)
+        self._connected = True
+        return out
 
 
 def _register_backend(spec: TaskSpec) -> None:

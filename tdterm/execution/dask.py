@@ -17,7 +17,7 @@ from typing import Optional
 
 from distributed import Client, LocalCluster
 
-from .local import LocalExecutor, LocalHandle, Outcome
+from .local import LocalExecutor, Outcome, remove_run_files
 
 __all__ = ["DaskExecutor", "run_on_worker"]
 
@@ -57,8 +57,7 @@ def settle_on_worker(paths: list[tuple[int, str]], checkpoint_dir: str) -> None:
     """Remove committed runs' result and checkpoint files (the checkpoint folder is shared)."""
     executor = LocalExecutor(Path(checkpoint_dir), 0)
     for run_id, digest in paths:
-        p = executor.paths(run_id, digest)
-        LocalHandle([run_id], None, -1, [p], [{}], p["log"], p["spec"]).settle(run_id)
+        remove_run_files(executor.paths(run_id, digest))
 
 
 class DaskHandle:
@@ -121,14 +120,12 @@ class DaskExecutor:
             self.client = Client(self.cluster)
         else:
             self.client = Client(scheduler, timeout=float(os.environ.get("TDTERM_DASK_TIMEOUT", "30")))
-        self.attempt = 0
 
     def slots(self, requested: Optional[int]) -> int:
         threads = sum(self.client.nthreads().values()) or 1
         return requested if requested is not None else threads
 
     def submit(self, runs: list[tuple[int, str, dict]]) -> DaskHandle:
-        self.attempt += 1
         key = f"tdterm-run-{runs[0][0]}-{uuid.uuid4().hex[:12]}"
         future = self.client.submit(run_on_worker, [list(r) for r in runs], str(self.checkpoint_dir),
                                     self.checkpoint_every, key, key=key, pure=False)

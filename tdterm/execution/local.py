@@ -14,7 +14,7 @@ from typing import Optional
 
 from ..files import atomic_write_text, fsync_dir, remove_stale_temps
 
-__all__ = ["LocalExecutor", "Outcome", "LocalHandle", "read_result"]
+__all__ = ["LocalExecutor", "Outcome", "LocalHandle", "read_result", "remove_run_files"]
 
 
 @dataclass
@@ -56,6 +56,14 @@ def read_result(path: Path, config: dict) -> Optional[dict]:
     if not isinstance(result, dict) or result.get("config") != config or "test_median" not in result:
         return None
     return result
+
+
+def remove_run_files(paths: dict[str, Path]) -> None:
+    """A committed run's result file and checkpoint (and their temporary files), durably."""
+    for key in ("result", "checkpoint"):
+        paths[key].unlink(missing_ok=True)
+        remove_stale_temps(paths[key])
+    fsync_dir(paths["result"].parent)
 
 
 def worker_command() -> list[str]:
@@ -160,14 +168,8 @@ class LocalHandle:
 
     def settle(self, run_id: int) -> None:
         """The database holds this run's result now: remove its result file and checkpoint."""
-        paths = self._paths.get(run_id)
-        if paths is None:
-            return
-        for key in ("result", "checkpoint"):
-            paths[key].unlink(missing_ok=True)
-        for key in ("checkpoint", "result"):
-            remove_stale_temps(paths[key])
-        fsync_dir(paths["result"].parent)
+        if run_id in self._paths:
+            remove_run_files(self._paths[run_id])
 
     def _close_fd(self) -> None:
         if self._fd >= 0:
