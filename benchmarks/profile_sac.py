@@ -33,6 +33,7 @@ def main() -> int:
     from torch.profiler import profile
 
     from tdterm.learners import make_learner
+    from tdterm.learners.base import Transitions
     from tdterm.training import tune_malloc
 
     tune_malloc()
@@ -45,9 +46,9 @@ def main() -> int:
     everyone = np.ones(k, bool)
 
     def step():
-        learner.observe(rng.standard_normal((k, od)).astype(np.float32), rng.uniform(-1, 1, (k, ad)).astype(np.float32),
+        learner.observe(Transitions(rng.standard_normal((k, od)).astype(np.float32), rng.uniform(-1, 1, (k, ad)).astype(np.float32),
                         -np.ones(k, np.float32), rng.standard_normal((k, od)).astype(np.float32),
-                        rng.random(k) < 0.1, np.zeros(k, bool), everyone)
+                        rng.random(k) < 0.1, np.zeros(k, bool)), everyone)
 
     for _ in range(320):
         step()

@@ -15,8 +15,12 @@ core does, against one SB3 run on one core).
 
 Usage: python benchmarks/throughput.py [--repeats 3] [--sac-steps 3000] [--ppo-steps 20480]
        [--sac-variants fp32x1,bf16x1,bf16x8,bf16x8:underest] [--dmc-task walker-walk]
-       [--only sac|ppo] [--json-out FILE]
+       [--only sac|ppo] [--json-out FILE] [--against DIR]
 Needs the 'bench' extra (stable-baselines3), which tdterm itself never imports.
+
+With ``--against DIR`` (another checkout of tdterm, e.g. ``git worktree add DIR COMMIT``)
+the yardstick is that code instead of SB3: each tdterm variant runs from this tree and from
+DIR, alternating, and the ratio is this tree's rate over DIR's (a refactor's "same speed").
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -39,6 +44,8 @@ SAC_WARMUP = 1000  # random-action steps before updates (both sides)
 
 def child(args) -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
+    if args.code:
+        sys.path.insert(0, str(Path(args.code).resolve()))  # the tdterm to measure
     import resource
 
     import torch
@@ -80,9 +87,10 @@ def child(args) -> None:
 
 
 def measure(impl: str, algo: str, task: str, steps: int, precision: str = "fp32", seed_batch: int = 1,
-            handler: str = "zero") -> dict:
+            handler: str = "zero", code_dir: Optional[Path] = None) -> dict:
+    code = [] if code_dir is None else ["--code", str(code_dir)]
     cmd = [sys.executable, __file__, "--child", impl, "--algo", algo, "--task", task, "--steps", str(steps),
-           "--precision", precision, "--seed-batch", str(seed_batch), "--handler", handler]
+           "--precision", precision, "--seed-batch", str(seed_batch), "--handler", handler, *code]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     if out.returncode != 0:
@@ -108,6 +116,8 @@ def main() -> int:
     parser.add_argument("--dmc-task", default="walker-walk")
     parser.add_argument("--only", choices=["sac", "ppo"])
     parser.add_argument("--json-out", type=Path)
+    parser.add_argument("--against", type=Path, help="another tdterm checkout as the yardstick instead of SB3")
+    parser.add_argument("--code", help=argparse.SUPPRESS)  # child only: the tdterm tree to import
     args = parser.parse_args()
     if args.child:
         args.impl = args.child
@@ -119,6 +129,9 @@ def main() -> int:
     cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
                platform.processor())
     print(f"CPU: {cpu}; one torch thread per process; {args.repeats} repeats, alternating A B A B")
+    yardstick = "SB3" if args.against is None else f"tdterm at {args.against}"
+    if args.against is not None:
+        print(f"yardstick: each variant from {args.against}, run alternately with this tree's")
     cases = []
     sac_variants = []
     for item in args.sac_variants.split(","):
@@ -133,31 +146,47 @@ def main() -> int:
     table = []
     rates: dict[str, dict[str, float]] = {}
     for algo, task, steps, variants in cases:
-        runs = {("sb3", "fp32", 1, "zero"): []} | {("tdterm", p, k, h): [] for p, k, h in variants}
+        # (impl, precision, seeds, handler, code): code None is this tree. The yardstick of a
+        # row: SB3's one-seed run, or with --against the same variant from the other tree.
+        if args.against is None:
+            keys = [("sb3", "fp32", 1, "zero", None)] + [("tdterm", p, k, h, None) for p, k, h in variants]
+        else:
+            keys = [("tdterm", p, k, h, code) for p, k, h in variants for code in (args.against, None)]
+        runs: dict[tuple, list] = {key: [] for key in keys}
         for _ in range(args.repeats):
             for key in runs:  # A B A B: one of each per repeat, in turn
-                runs[key].append(measure(key[0], algo, task, steps, key[1], key[2], key[3]))
-        for (impl, precision, k, handler), rs in runs.items():
+                runs[key].append(measure(key[0], algo, task, steps, key[1], key[2], key[3], key[4]))
+        for (impl, precision, k, handler, code), rs in runs.items():
+            base = runs[("sb3", "fp32", 1, "zero", None)] if args.against is None else \
+                runs[(impl, precision, k, handler, args.against)]
             rate = statistics.median(r["steps_per_s"] for r in rs)
-            ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, runs[("sb3", "fp32", 1, "zero")])]
-            row = {"algo": algo, "task": task, "impl": impl, "precision": precision, "seed_batch": k,
-                   "handler": handler,
+            ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, base)]
+            yard = impl == "sb3" or code is not None
+            row = {"algo": algo, "task": task, "impl": impl if code is None else f"tdterm@{code}",
+                   "precision": precision, "seed_batch": k, "handler": handler,
                    "steps": steps, "steps_per_s": rate,
-                   "ratio_vs_sb3": statistics.median(ratios) if impl != "sb3" else 1.0,
+                   "ratio_vs_sb3" if args.against is None else "ratio_vs_against":
+                       1.0 if yard else statistics.median(ratios),
                    "peak_mb": max(r["peak_mb"] for r in rs), "all": [round(r["steps_per_s"], 1) for r in rs]}
             table.append(row)
             label = f"{impl}-{precision}-x{k}" + ("" if handler == "zero" else f"-{handler}")
-            if task == "pendulum-mujoco":
+            if task == "pendulum-mujoco" and code is None:
                 rates.setdefault(label, {})[algo] = rate
             seeds = f"{k} seed{'s' if k > 1 else ''}/process"
-            print(f"{algo.upper():4s} {task:16s} {impl:7s} {precision:5s} {seeds:16s} {handler:8s} "
-                  f"{rate:8.1f} env-steps/s per core  "
-                  f"ratio tdterm/SB3 {row['ratio_vs_sb3']:.2f}  peak {row['peak_mb']:.0f} MB/process  "
+            who = "this tree" if impl == "tdterm" and code is None else ("SB3" if impl == "sb3" else "against")
+            ratio = "" if yard else f"ratio over {yardstick} {statistics.median(ratios):.3f} " \
+                f"(paired: {', '.join(f'{x:.3f}' for x in ratios)})  "
+            print(f"{algo.upper():4s} {task:16s} {who:9s} {precision:5s} {seeds:16s} {handler:8s} "
+                  f"{rate:8.1f} env-steps/s per core  {ratio}peak {row['peak_mb']:.0f} MB/process  "
                   f"runs {row['all']}", flush=True)
 
     from tdterm.grid import preset
     from tdterm.tasks import get_task
 
+    if args.against is not None:
+        if args.json_out:
+            args.json_out.write_text(json.dumps({"cpu": cpu, "rows": table}, indent=1))
+        return 0
     print("\nCore-hours for the paper presets (upper bound: every episode at its time limit):")
     for name in ("paper-table1", "paper-table2"):
         grid = preset(name)

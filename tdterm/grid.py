@@ -2,8 +2,9 @@
 
 A spec's top-level keys are the axes ``algorithms``, ``handlers``, ``tasks``, ``signs``,
 ``seeds`` (lists) and the budget ``episodes``, ``max_steps`` (optional), ``test_episodes``,
-plus optional ``lam``, ``truncation`` and tables ``[sac]`` / ``[ppo]`` overriding learner
-hyperparameters. Unknown keys and values are errors, never ignored.
+plus optional ``lam``, ``truncation`` and one table per algorithm (``[sac]``, ``[ppo]``: the
+names of :data:`tdterm.learners.registry.ALGORITHMS`) overriding learner hyperparameters.
+Unknown keys and values are errors, never ignored.
 """
 
 from __future__ import annotations
@@ -15,13 +16,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
+from .learners.registry import ALGORITHMS
 from .training import RunConfig, config_hash
 
 __all__ = ["GridSpec", "PRESETS", "SpecError", "load_spec", "preset", "run_key"]
 
 AXES = ("algorithms", "handlers", "tasks", "signs", "seeds")
 SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name")
-TABLES = ("sac", "ppo")
+LEARNER_TABLES = tuple(ALGORITHMS)  # [sac], [ppo]: one table of hyperparameters per algorithm
 
 
 class SpecError(ValueError):
@@ -40,9 +42,12 @@ class GridSpec:
     test_episodes: int = 100
     lam: float = 0.5
     truncation: str = "terminal"
-    sac: Mapping[str, Any] = field(default_factory=dict)
-    ppo: Mapping[str, Any] = field(default_factory=dict)
+    learners: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # algorithm -> overrides
     name: str = "custom"
+
+    def overrides(self, algorithm: str) -> dict:
+        """The spec's hyperparameters for ``algorithm`` (its ``[algorithm]`` table)."""
+        return dict(self.learners.get(algorithm, {}))
 
     def runs(self) -> list[RunConfig]:
         """Every grid point, in a stable order (seeds outermost, so early results span cells)."""
@@ -50,21 +55,21 @@ class GridSpec:
         for seed, algo, task, sign, handler in itertools.product(
                 self.seeds, self.algorithms, self.tasks, self.signs, self.handlers):
             out.append(RunConfig(algo, handler, task, sign, int(seed), self.episodes, self.max_steps,
-                                 self.test_episodes, self.truncation, self.lam,
-                                 dict(getattr(self, algo))))
+                                 self.test_episodes, self.truncation, self.lam, self.overrides(algo)))
         return out
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         for k in AXES:
             d[k] = list(d[k])
-        d["sac"], d["ppo"] = dict(self.sac), dict(self.ppo)
+        del d["learners"]
+        d.update({algo: self.overrides(algo) for algo in LEARNER_TABLES})  # as a spec file writes them
         return d
 
     def validate(self) -> "GridSpec":
         from .handlers import HANDLERS
-        from .learners import ALGORITHMS, learner_config
-        from .tasks import TASKS, TRUNCATION_MODES, get_task
+        from .learners import learner_config
+        from .task_table import TASKS, TRUNCATION_MODES, get_task
 
         known = {"algorithms": ALGORITHMS, "handlers": HANDLERS, "tasks": TASKS}
         for axis, registry in known.items():
@@ -103,16 +108,17 @@ class GridSpec:
             raise SpecError(f"'lam' must lie in [0, 1], got {self.lam!r}")
         if self.truncation not in TRUNCATION_MODES:
             raise SpecError(f"unknown truncation {self.truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
-        for algo in TABLES:
+        for algo in LEARNER_TABLES:
             try:
-                learner_config(algo, getattr(self, algo))
+                learner_config(algo, self.overrides(algo))
             except ValueError as exc:
                 raise SpecError(f"[{algo}]: {exc}") from None
         return self
 
     def core_hours(self) -> float:
-        """A rough upper estimate: every episode at its time limit, at the rates in RATES."""
-        from .tasks import get_task
+        """A rough upper estimate: every episode at its time limit, at each algorithm's
+        measured rate (:attr:`tdterm.learners.registry.Algorithm.rate`)."""
+        from .task_table import get_task
 
         total = 0.0
         for algo, task in itertools.product(self.algorithms, self.tasks):
@@ -120,20 +126,15 @@ class GridSpec:
             if self.max_steps is not None:
                 steps = min(steps, self.max_steps)
             runs = len(self.handlers) * len(self.signs) * len(self.seeds)
-            total += runs * steps / RATES[algo]
+            total += runs * steps / ALGORITHMS[algo].rate
         return total / 3600.0
 
 
-# Env steps per second of one run on one core, as benchmarks/throughput.py measured them on
-# pendulum-mujoco (fp32, one seed a process, 2-core Xeon with AMX; see the README).
-RATES = {"sac": 165.9, "ppo": 8590.6}
-
-
 def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
-    unknown = sorted(set(data) - set(AXES) - set(SCALARS) - set(TABLES))
+    unknown = sorted(set(data) - set(AXES) - set(SCALARS) - set(LEARNER_TABLES))
     if unknown:
         raise SpecError(f"{origin}: unknown key {unknown[0]!r}; known keys: "
-                        f"{', '.join(AXES + SCALARS + TABLES)}")
+                        f"{', '.join(AXES + SCALARS + LEARNER_TABLES)}")
     missing = [k for k in AXES + ("episodes",) if k not in data]
     if missing:
         raise SpecError(f"{origin}: missing key {missing[0]!r}")
@@ -145,12 +146,12 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
             if not isinstance(value, kind) or isinstance(value, bool):
                 raise SpecError(f"{origin}: '{axis}' must list {'integers' if kind is int else 'names'}, "
                                 f"got {value!r}")
-    for table in TABLES:
+    for table in LEARNER_TABLES:
         if table in data and not isinstance(data[table], dict):
             raise SpecError(f"{origin}: '{table}' must be a table of hyperparameters")
     kwargs = {k: tuple(data[k]) for k in AXES}
     kwargs.update({k: data[k] for k in SCALARS if k in data})
-    kwargs.update({k: dict(data.get(k, {})) for k in TABLES})
+    kwargs["learners"] = {k: dict(data[k]) for k in LEARNER_TABLES if k in data}
     return GridSpec(**kwargs).validate()
 
 

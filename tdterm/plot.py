@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .report import ALGORITHM_LABELS, HANDLER_ORDER, TABLES
+from .learners.registry import ALGORITHMS
+from .report import HANDLER_ORDER, PAPER_TABLES, algorithm_label
 
 
 def _smooth(curve: np.ndarray, window: int) -> np.ndarray:
@@ -25,11 +26,11 @@ def plot_learning_curves(runs: pd.DataFrame, out: Path, *, table: int = 1, smoot
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if table not in TABLES:
+    if table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
-    columns = TABLES[table]
+    columns = PAPER_TABLES[table]
     runs = runs[runs["learning_curve"].notna()]
-    algorithms = [a for a in ("ppo", "sac") if a in set(runs["algorithm"])]
+    algorithms = [a for a in ALGORITHMS if a in set(runs["algorithm"])]
     if not algorithms:
         raise LookupError(f"the database holds no learning curves for Table {table}")
     # Columns nothing ran in are left out (all of them shown when none has runs).
@@ -54,7 +55,7 @@ def plot_learning_curves(runs: pd.DataFrame, out: Path, *, table: int = 1, smoot
                 sd = np.nanstd(stacked, axis=0)
                 ax.plot(episodes, mean, color=colors.get(handler), label=f"{handler} (n={len(curves)})", lw=1.2)
                 ax.fill_between(episodes, mean - sd, mean + sd, color=colors.get(handler), alpha=0.2, lw=0)
-            ax.set_title(f"{ALGORITHM_LABELS.get(algorithm, algorithm)}: {column.label}", fontsize=8)
+            ax.set_title(f"{algorithm_label(algorithm)}: {column.label}", fontsize=8)
             ax.tick_params(labelsize=7)
             if i == len(algorithms) - 1:
                 ax.set_xlabel("episode", fontsize=8)

@@ -23,7 +23,8 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 # time those imports take (pandas alone was most of its start-up).
 Record = Mapping[str, Any]
 
-__all__ = ["TABLES", "UNDERLINE_RULE", "holm", "load_published", "render", "summarize", "table_cells"]
+__all__ = ["PAPER_TABLES", "Cell", "CellText", "Column", "PaperTable", "UNDERLINE_RULE", "build_table", "format_cell",
+           "holm", "load_published", "render", "summarize"]
 
 UNDERLINE_RULE = (
     "Underlined: within each algorithm, task and reward sign, the handler with the highest mean is "
@@ -32,8 +33,15 @@ UNDERLINE_RULE = (
     "Groups where a handler has fewer than 2 seeds are not tested."
 )
 
-ALGORITHM_LABELS = {"ppo": "PPO-based", "sac": "SAC-based"}
 HANDLER_ORDER = ["zero", "ignore", "underest"]
+
+
+def algorithm_label(algorithm: str) -> str:
+    """The paper's row label of an algorithm ("PPO-based"), from the algorithm registry."""
+    from .learners.registry import ALGORITHMS
+
+    entry = ALGORITHMS.get(algorithm)
+    return entry.label if entry is not None else algorithm
 
 
 @dataclass(frozen=True)
@@ -43,16 +51,19 @@ class Column:
     label: str
 
 
-TABLES: dict[int, list[Column]] = {
-    1: [Column(task, sign, f"{label} {sign.capitalize()}")
-        for task, label in [("pendulum-mujoco", "Pendulum Mujoco"), ("pendulum-bullet", "Pendulum Pybullet"),
-                            ("reacher-mujoco", "Reacher Mujoco"), ("reacher-bullet", "Reacher Pybullet")]
-        for sign in ("positive", "negative")],
-    2: [Column("cartpole-sparse", "original", "CartPole (sparse)"),
-        Column("finger-spin", "original", "FingerSpin (sparse)"),
-        Column("cheetah-run", "original", "Cheetah"),
-        Column("walker-walk", "original", "Walker")],
-}
+def _paper_columns(table: int) -> list[Column]:
+    """A paper table's columns, from the task table: Table I a column per task and sign
+    (positive, negative), Table II one per task (original reward)."""
+    from .task_table import tasks_of_table
+
+    if table == 1:
+        return [Column(t.name, sign, f"{t.column} {sign.capitalize()}")
+                for t in tasks_of_table(1) for sign in ("positive", "negative")]
+    return [Column(t.name, "original", t.column) for t in tasks_of_table(table)]
+
+
+# The paper's tables: number -> columns.
+PAPER_TABLES: dict[int, list[Column]] = {n: _paper_columns(n) for n in (1, 2)}
 
 GROUP = ["algorithm", "task", "reward_sign"]
 CELL = ["algorithm", "handler", "task", "reward_sign"]
@@ -189,12 +200,33 @@ class Cell:
         return self.n == 0
 
 
-def table_cells(runs: Iterable[Record], table: int, *, alpha: float = 0.05, paper: bool = False):
-    """(rows, cells, budget) for a table from one mapping per run (the keys of
-    :meth:`tdterm.store.Store.run_records`); rows are (algorithm, handler) pairs."""
-    if table not in TABLES:
+@dataclass
+class PaperTable:
+    """One of the paper's tables filled from runs: rows are (algorithm, handler) pairs, one
+    :class:`Cell` per row and column; ``budget`` the runs' budget, ``paper`` whether the
+    published values are shown beside the measured ones."""
+
+    number: int
+    columns: list[Column]
+    rows: list[tuple[str, str]]
+    cells: dict[tuple[str, str, int], Cell]
+    budget: dict
+    paper: bool = False
+
+    @property
+    def name(self) -> str:
+        return table_name(self.number)
+
+    def cell(self, algorithm: str, handler: str, j: int) -> Cell:
+        return self.cells[(algorithm, handler, j)]
+
+
+def build_table(runs: Iterable[Record], table: int, *, alpha: float = 0.05, paper: bool = False) -> PaperTable:
+    """Table ``table`` from one mapping per run (the keys of
+    :meth:`tdterm.store.Store.run_records`)."""
+    if table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
-    columns = TABLES[table]
+    columns = PAPER_TABLES[table]
     wanted = {(c.task, c.sign) for c in columns}
     runs = [r for r in runs if (r["task"], r["reward_sign"]) in wanted]
     if not runs and not paper:
@@ -208,9 +240,11 @@ def table_cells(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
     published = {}
     if paper:
         published = {(p["algorithm"], p["handler"], p["task"], p["reward_sign"]): p for p in load_published()}
+    from .learners.registry import ALGORITHMS
+
     # With no runs at all (and --paper), the rows are the paper's.
-    present = {r["algorithm"] for r in runs} or {"ppo", "sac"}
-    algorithms = [a for a in ("ppo", "sac") if a in present] + sorted(present - {"ppo", "sac"})
+    present = {r["algorithm"] for r in runs} or set(ALGORITHMS)
+    algorithms = [a for a in ALGORITHMS if a in present] + sorted(present - set(ALGORITHMS))
     present = {r["handler"] for r in runs} or set(HANDLER_ORDER)
     handlers = [h for h in HANDLER_ORDER if h in present] + sorted(present - set(HANDLER_ORDER))
     cells: dict[tuple[str, str, int], Cell] = {}
@@ -243,7 +277,7 @@ def table_cells(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
         "test_episodes": distinct("test_episodes"),
         "seeds": len({r["seed"] for r in runs}),
     }
-    return [(a, h) for a in algorithms for h in handlers], cells, budget
+    return PaperTable(table, columns, [(a, h) for a in algorithms for h in handlers], cells, budget, paper)
 
 
 def table_name(table: int) -> str:
@@ -251,11 +285,66 @@ def table_name(table: int) -> str:
     return f"Table {'I' * table}" if table in (1, 2) else f"Table {table}"
 
 
-def _fmt(x: float) -> str:
+def format_number(x: Optional[float]) -> str:
+    """A table's number: one decimal, "—" where there is none."""
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
 
 
-def budget_line(table: int, budget: dict, alpha: float) -> str:
+@dataclass(frozen=True)
+class CellText:
+    """A cell's pieces, each formatted once; :func:`format_cell` (and the CLI's terminal
+    table) lay them out and mark the underlines in their own markup."""
+
+    mean: str  # "26.9", or "—" for a cell without runs
+    underline: bool
+    sd: Optional[str]  # "(0.1)", None for a cell without runs
+    short: Optional[str]  # "n=2" where fewer seeds finished than were planned
+    paper: Optional[tuple[str, bool, Optional[str]]]  # (mean, underlined, "(sd)"); ("—", False, None): not published
+
+
+def cell_text(cell: Cell, paper: bool = False) -> CellText:
+    published = None
+    if paper:
+        published = ("—", False, None) if cell.paper_mean is None else (
+            format_number(cell.paper_mean), bool(cell.paper_underline), f"({format_number(cell.paper_sd)})")
+    if cell.empty:
+        return CellText("—", False, None, None, published)
+    return CellText(format_number(cell.mean), cell.underline, f"({format_number(cell.sd)})",
+                    f"n={cell.n}" if cell.n < cell.planned else None, published)
+
+
+# style -> (underline markup, empty cell, seeds-short markup)
+_STYLES = {
+    "markdown": ("<u>{}</u>", "—", "{}"),
+    "latex": ("\\underline{{{}}}", "---", "${}$"),
+    "plain": ("_{}_", "—", "{}"),
+}
+
+
+def format_cell(cell: Cell, style: str, *, paper: bool = False) -> str:
+    """One cell as text: ``markdown`` (``<u>`` underlines), ``latex`` (``\\underline``) or
+    ``plain`` (``_26.9_``); with ``paper``, the published value follows."""
+    try:
+        under, empty, short = _STYLES[style]
+    except KeyError:
+        raise ValueError(f"unknown cell style {style!r}; known: {', '.join(_STYLES)}") from None
+    t = cell_text(cell, paper)
+    mark = lambda text, on: under.format(text) if on else text  # noqa: E731
+    text = empty if t.sd is None else f"{mark(t.mean, t.underline)} {t.sd}"
+    if t.short:
+        text += " " + short.format(t.short)
+    if t.paper is not None:
+        mean, underlined, sd = t.paper
+        if style == "latex":  # the paper's layout: the published mean in brackets
+            text += "" if sd is None else f" [paper {mark(mean, underlined)}]"
+        else:
+            text += f" · paper {mark(mean, underlined)}" + ("" if sd is None else f" {sd}")
+    return text
+
+
+def budget_line(table: PaperTable) -> str:
+    budget = table.budget
+
     def join(values):
         return "/".join(str(v) for v in values) if values else "—"
 
@@ -264,7 +353,7 @@ def budget_line(table: int, budget: dict, alpha: float) -> str:
     if budget.get("trained_steps") is not None and budget.get("trained_episodes") is not None:
         trained = (f" (median run: {budget['trained_episodes']:.0f} episodes, "
                    f"{budget['trained_steps']:.0f} env steps)")
-    return (f"{table_name(table)}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
+    return (f"{table.name}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
             f"episodes{steps}{trained}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
             f"(the paper: 2000 episodes, 12 seeds, 100 test episodes).")
 
@@ -272,101 +361,61 @@ def budget_line(table: int, budget: dict, alpha: float) -> str:
 def render(runs: Iterable[Record], table: int, fmt: str = "markdown", *, alpha: float = 0.05,
            paper: bool = False) -> str:
     """The table as text in ``fmt`` (markdown, latex, csv); ``rich`` returns a markdown fallback
-    here (the CLI renders Rich tables itself via :func:`table_cells`)."""
+    here (the CLI renders Rich tables itself via :func:`build_table`)."""
     if fmt not in ("markdown", "latex", "csv", "rich"):
         raise ValueError(f"unknown format {fmt!r}; known formats: rich, markdown, latex, csv")
-    rows, cells, budget = table_cells(runs, table, alpha=alpha, paper=paper)
-    columns = TABLES[table]
+    t = build_table(runs, table, alpha=alpha, paper=paper)
     if fmt == "csv":
-        records = []
-        for (a, h) in rows:
-            for j, col in enumerate(columns):
-                c = cells[(a, h, j)]
-                rec = {"table": table, "algorithm": a, "handler": h, "task": col.task, "reward_sign": col.sign,
-                       "n": c.n, "planned": c.planned, "mean": c.mean, "sd": c.sd,
-                       "underline": c.underline, "p_value": c.p_value}
-                if paper:
-                    rec.update(paper_mean=c.paper_mean, paper_sd=c.paper_sd, paper_underline=c.paper_underline)
-                records.append(rec)
-        buffer = io.StringIO()
-        writer = csv.DictWriter(buffer, fieldnames=list(records[0]), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows({k: "" if _missing(v) else v for k, v in rec.items()} for rec in records)
-        return buffer.getvalue()
-
-    def cell_text(c: Cell, under) -> str:
-        if c.empty:
-            text = "—"
-        else:
-            text = f"{under(_fmt(c.mean))} ({_fmt(c.sd)})"
-            if c.n < c.planned:
-                text += f" n={c.n}"
-        if paper:
-            if c.paper_mean is None:
-                text += " · paper —"
-            else:
-                text += f" · paper {under(_fmt(c.paper_mean)) if c.paper_underline else _fmt(c.paper_mean)} ({_fmt(c.paper_sd)})"
-        return text
-
+        return _csv(t)
+    head, rule = budget_line(t), UNDERLINE_RULE.format(alpha=alpha)
     lines = []
-    head = budget_line(table, budget, alpha)
-    rule = UNDERLINE_RULE.format(alpha=alpha)
     if fmt in ("markdown", "rich"):
-        lines.append(head)
-        lines.append("")
-        lines.append("| method | handler | " + " | ".join(c.label for c in columns) + " |")
-        lines.append("| --- | --- | " + " | ".join("---" for _ in columns) + " |")
-        for (a, h) in rows:
-            texts = []
-            for j in range(len(columns)):
-                c = cells[(a, h, j)]
-                texts.append(cell_text(c, lambda s, c=c: f"<u>{s}</u>" if c.underline else s)
-                             if not paper else _paper_markdown(c))
-            lines.append(f"| {ALGORITHM_LABELS.get(a, a)} | {h} | " + " | ".join(texts) + " |")
-        lines.append("")
-        lines.append(rule)
+        lines += [head, ""]
+        lines.append("| method | handler | " + " | ".join(c.label for c in t.columns) + " |")
+        lines.append("| --- | --- | " + " | ".join("---" for _ in t.columns) + " |")
+        for (a, h) in t.rows:
+            texts = [format_cell(t.cell(a, h, j), "markdown", paper=paper) for j in range(len(t.columns))]
+            lines.append(f"| {algorithm_label(a)} | {h} | " + " | ".join(texts) + " |")
+        lines += ["", rule]
         if paper:
-            lines.append(agreement_line(cells))
+            lines.append(agreement_line(t.cells))
         return "\n".join(lines) + "\n"
     # LaTeX, in the paper's layout
-    def tex_under(c: Cell):
-        return lambda s: f"\\underline{{{s}}}" if c.underline else s
-
     lines.append(f"% {head}")
-    lines.append("\\begin{tabular}{l l | " + " ".join("c" for _ in columns) + "}")
+    lines.append("\\begin{tabular}{l l | " + " ".join("c" for _ in t.columns) + "}")
     lines.append("\\hline\\hline")
-    lines.append("Method & & " + " & ".join(c.label for c in columns) + " \\\\")
+    lines.append("Method & & " + " & ".join(c.label for c in t.columns) + " \\\\")
     lines.append("\\hline")
-    for i, (a, h) in enumerate(rows):
-        label = ALGORITHM_LABELS.get(a, a) if i == 0 or rows[i - 1][0] != a else ""
-        texts = []
-        for j in range(len(columns)):
-            c = cells[(a, h, j)]
-            t = "---" if c.empty else f"{tex_under(c)(_fmt(c.mean))} ({_fmt(c.sd)})" + \
-                (f" $n={c.n}$" if c.n < c.planned else "")
-            if paper and c.paper_mean is not None:
-                pm = _fmt(c.paper_mean)
-                pm = "\\underline{" + pm + "}" if c.paper_underline else pm
-                t += f" [paper {pm}]"
-            texts.append(t)
+    for i, (a, h) in enumerate(t.rows):
+        label = algorithm_label(a) if i == 0 or t.rows[i - 1][0] != a else ""
+        texts = [format_cell(t.cell(a, h, j), "latex", paper=paper) for j in range(len(t.columns))]
         lines.append(f"{label} & \\textit{{{h}}} & " + " & ".join(texts) + " \\\\")
-        if i + 1 == len(rows) or rows[i + 1][0] != a:
+        if i + 1 == len(t.rows) or t.rows[i + 1][0] != a:
             lines.append("\\hline")
     lines.append("\\hline")
     lines.append("\\end{tabular}")
     lines.append(f"% {rule}")
     if paper:
-        lines.append(f"% {agreement_line(cells)}")
+        lines.append(f"% {agreement_line(t.cells)}")
     return "\n".join(lines) + "\n"
 
 
-def _paper_markdown(c: Cell) -> str:
-    measured = "—" if c.empty else (f"<u>{_fmt(c.mean)}</u>" if c.underline else _fmt(c.mean)) + \
-        f" ({_fmt(c.sd)})" + (f" n={c.n}" if c.n < c.planned else "")
-    if c.paper_mean is None:
-        return f"{measured} · paper —"
-    pm = f"<u>{_fmt(c.paper_mean)}</u>" if c.paper_underline else _fmt(c.paper_mean)
-    return f"{measured} · paper {pm} ({_fmt(c.paper_sd)})"
+def _csv(t: PaperTable) -> str:
+    records = []
+    for (a, h) in t.rows:
+        for j, col in enumerate(t.columns):
+            c = t.cell(a, h, j)
+            rec = {"table": t.number, "algorithm": a, "handler": h, "task": col.task, "reward_sign": col.sign,
+                   "n": c.n, "planned": c.planned, "mean": c.mean, "sd": c.sd,
+                   "underline": c.underline, "p_value": c.p_value}
+            if t.paper:
+                rec.update(paper_mean=c.paper_mean, paper_sd=c.paper_sd, paper_underline=c.paper_underline)
+            records.append(rec)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(records[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows({k: "" if _missing(v) else v for k, v in rec.items()} for rec in records)
+    return buffer.getvalue()
 
 
 def agreement(cells: dict) -> tuple[int, int]:

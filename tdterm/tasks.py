@@ -1,6 +1,7 @@
-"""The paper's eight tasks, their reward offsets and the time-limit policy.
+"""The paper's eight tasks as environments: reward offsets and the time-limit policy.
 
-One registry (:data:`TASKS`) names every task. ``make_env`` returns a Gymnasium env whose
+One registry (:data:`TASKS`, in the torch- and Gymnasium-free :mod:`tdterm.task_table`)
+names every task. ``make_env`` returns a Gymnasium env whose
 reward is the task's reward plus the offset of the chosen sign (paper, appendix "offset");
 ``info["original_reward"]`` keeps the task's own reward, on which every return is reported.
 Actions are rescaled to [-1, 1] and observations are flat float32 vectors.
@@ -12,11 +13,21 @@ import contextlib
 import os
 import sys
 import warnings
-from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
+from .task_table import (  # noqa: F401  (the task table, re-exported)
+    _EXTRA,
+    SIGNS,
+    TASKS,
+    TRUNCATION_MODES,
+    MissingExtraError,
+    TaskSpec,
+    get_task,
+    reward_offset,
+)
 
 __all__ = [
     "MissingExtraError",
@@ -28,79 +39,6 @@ __all__ = [
     "make_env",
     "reward_offset",
 ]
-
-SIGNS = ("positive", "negative", "original")
-TRUNCATION_MODES = ("terminal", "bootstrap")
-
-
-class MissingExtraError(RuntimeError):
-    """A task's simulator is not installed; the message names the extra to install."""
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str
-    table: int  # the paper's table the task belongs to (1 or 2)
-    backend: str  # "mujoco" (Gymnasium), "bullet" (pybullet-envs-gymnasium) or "dmc" (shimmy)
-    env_id: str
-    max_steps: int
-    # Offsets per sign; "original" (offset 0) is allowed for every task.
-    offsets: Mapping[str, float] = field(default_factory=dict)
-    column: str = ""  # the paper's column heading
-
-    @property
-    def signs(self) -> tuple[str, ...]:
-        return tuple(self.offsets) + ("original",)
-
-
-_TABLE1_OFFSETS = {
-    # Appendix: Pendulum is positive already; 10 (its maximum reward) is subtracted for negative.
-    "pendulum": {"positive": 0.0, "negative": -10.0},
-    # Reacher-Mujoco is negative already; 10 is added for positive.
-    "reacher-mujoco": {"positive": 10.0, "negative": 0.0},
-    # Reacher-Pybullet has both signs; 10 is added / subtracted.
-    "reacher-bullet": {"positive": 10.0, "negative": -10.0},
-}
-
-TASKS: dict[str, TaskSpec] = {
-    t.name: t
-    for t in [
-        TaskSpec("pendulum-mujoco", 1, "mujoco", "InvertedDoublePendulum-v4", 1000,
-                 _TABLE1_OFFSETS["pendulum"], "Pendulum Mujoco"),
-        TaskSpec("pendulum-bullet", 1, "bullet", "InvertedDoublePendulumBulletEnv-v0", 1000,
-                 _TABLE1_OFFSETS["pendulum"], "Pendulum Pybullet"),
-        TaskSpec("reacher-mujoco", 1, "mujoco", "Reacher-v4", 50,
-                 _TABLE1_OFFSETS["reacher-mujoco"], "Reacher Mujoco"),
-        TaskSpec("reacher-bullet", 1, "bullet", "ReacherBulletEnv-v0", 150,
-                 _TABLE1_OFFSETS["reacher-bullet"], "Reacher Pybullet"),
-        TaskSpec("cartpole-sparse", 2, "dmc", "dm_control/cartpole-swingup_sparse-v0", 1000, {},
-                 "CartPole (sparse)"),
-        TaskSpec("finger-spin", 2, "dmc", "dm_control/finger-spin-v0", 1000, {}, "FingerSpin (sparse)"),
-        TaskSpec("cheetah-run", 2, "dmc", "dm_control/cheetah-run-v0", 1000, {}, "Cheetah"),
-        TaskSpec("walker-walk", 2, "dmc", "dm_control/walker-walk-v0", 1000, {}, "Walker"),
-    ]
-}
-
-_EXTRA = {"mujoco": "mujoco", "bullet": "bullet", "dmc": "dmc"}
-
-
-def get_task(name: str) -> TaskSpec:
-    try:
-        return TASKS[name]
-    except KeyError:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
-
-
-def reward_offset(task: str, sign: str) -> float:
-    """The offset added to the task's reward for this sign (0 for ``original``)."""
-    spec = get_task(task)
-    if sign == "original":
-        return 0.0
-    if sign not in SIGNS:
-        raise ValueError(f"unknown sign {sign!r}; known signs: {', '.join(SIGNS)}")
-    if sign not in spec.offsets:
-        raise ValueError(f"task {task!r} offers the signs {', '.join(spec.signs)}, not {sign!r}")
-    return float(spec.offsets[sign])
 
 
 class RewardOffset(gym.Wrapper):

@@ -25,7 +25,7 @@ import numpy as np
 from . import __version__
 from .files import atomic_write, remove_stale_temps
 from .handlers import get_handler
-from .tasks import TRUNCATION_MODES, get_task, reward_offset
+from .task_table import TRUNCATION_MODES, get_task, reward_offset
 
 __all__ = ["RunConfig", "RunResult", "budget_warnings", "check_group", "code_version", "load_checkpoint", "train",
            "train_group"]
@@ -142,7 +142,7 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
     would end as the untrained initial policy): PPO's first update waits for ``n_steps``
     env steps, SAC's for ``learning_starts``. Before a run the budget's most steps are
     checked; with ``result`` (one run), the steps it took."""
-    from .learners import learner_config
+    from .learners import get_algorithm, learner_config
 
     lines, seen = [], set()
     for c in configs:
@@ -153,7 +153,8 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
         seen.add(key)
         spec = get_task(c.task)
         hp = learner_config(c.algorithm, c.overrides)
-        needed, name = (hp.n_steps, "n_steps") if c.algorithm == "ppo" else (max(hp.learning_starts, 1), "learning_starts")
+        name = get_algorithm(c.algorithm).first_update
+        needed = max(getattr(hp, name), 1)
         if result is not None:
             if result.env_steps < needed:
                 lines.append(f"the run ended after {result.env_steps} env steps ({result.episodes} episodes), before "
@@ -214,44 +215,6 @@ def check_group(configs: Sequence[RunConfig]) -> None:
         raise ValueError(f"a group lists a seed twice: {seeds}")
 
 
-class _Separate:
-    """Lone learners side by side behind the members interface of the stacked SAC (PPO has
-    no stacked version: its seeds in one process simply take turns)."""
-
-    def __init__(self, learners: list, act_dim: int):
-        self.learners = learners
-        self.n = len(learners)
-        self.act_dim = act_dim
-
-    def act(self, obs: np.ndarray, active: np.ndarray) -> np.ndarray:
-        actions = np.zeros((self.n, self.act_dim), np.float32)
-        for m in range(self.n):
-            if active[m]:
-                actions[m] = self.learners[m].act(obs[m])
-        return actions
-
-    def act_member(self, m: int, obs: np.ndarray) -> np.ndarray:
-        return self.learners[m].act(obs, deterministic=True)
-
-    def observe(self, obs, action, reward, next_obs, terminated, truncated, active) -> None:
-        for m in range(self.n):
-            if active[m]:
-                self.learners[m].observe(obs[m], action[m], float(reward[m]), next_obs[m],
-                                         bool(terminated[m]), bool(truncated[m]))
-
-    def retire(self, m: int) -> None:
-        pass
-
-    def check_divergence(self, m: int) -> None:
-        self.learners[m].check_divergence()
-
-    def member_state(self, m: int) -> dict:
-        return self.learners[m].state_dict()
-
-    def load_member(self, m: int, state: dict) -> None:
-        self.learners[m].load_state_dict(state)
-
-
 _MALLOC_TUNED = False
 
 
@@ -274,19 +237,6 @@ def tune_malloc() -> None:
         libc.mallopt(-2, 64 << 20)  # M_TOP_PAD
     except (OSError, AttributeError):
         pass
-
-
-def _make_members(configs: Sequence[RunConfig], obs_dim: int, act_dim: int, capacity_hint: int):
-    from .learners import make_learner
-
-    c = configs[0]
-    if c.algorithm == "sac":
-        return make_learner("sac", obs_dim, act_dim, handler=c.handler, lam=c.lam,
-                            seed=[x.seed for x in configs], overrides=c.overrides,
-                            capacity_hint=capacity_hint)
-    return _Separate([make_learner(c.algorithm, obs_dim, act_dim, handler=c.handler, lam=c.lam,
-                                   seed=x.seed, overrides=c.overrides, capacity_hint=capacity_hint)
-                      for x in configs], act_dim)
 
 
 class _Member:
@@ -328,7 +278,8 @@ def train_group(
     import torch
     from threadpoolctl import threadpool_limits
 
-    from .learners import Diverged
+    from .learners import Diverged, make_members
+    from .learners.base import Transitions
     from .tasks import make_env
 
     check_group(configs)
@@ -355,8 +306,9 @@ def train_group(
     space = members[0].env
     obs_dim = int(np.prod(space.observation_space.shape))
     act_dim = int(np.prod(space.action_space.shape))
-    capacity_hint = c0.max_steps or c0.episodes * spec.max_steps
-    learner = _make_members(configs, obs_dim, act_dim, capacity_hint)
+    learner = make_members(c0.algorithm, obs_dim, act_dim, handler=c0.handler, lam=c0.lam,
+                           seeds=[c.seed for c in configs], overrides=c0.overrides,
+                           budget_steps=c0.max_steps or c0.episodes * spec.max_steps)
 
     for m, (member, path) in enumerate(zip(members, paths)):
         state = load_checkpoint(path, member.config) if path is not None else None
@@ -402,7 +354,7 @@ def train_group(
         for m in live:
             o, r, te, tr, infos[m] = members[m].env.step(actions[m])
             next_obs[m], rewards[m], terminated[m], truncated[m] = o, r, te, tr
-        learner.observe(obs, actions, rewards, next_obs, terminated, truncated, active)
+        learner.observe(Transitions(obs, actions, rewards, next_obs, terminated, truncated), active)
         untimed = 0.0
         ending = []
         for m in live:

@@ -11,50 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from tdterm_cli.app import app, check_out, fail
-
-db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
-app.add_typer(db_app, name="db")
-
-DB_HELP = ("Results database: a path (SQLite) or an SQLAlchemy URL. Keep a PostgreSQL password "
-           "out of it (and out of shell history) with PGPASSWORD or ~/.pgpass.")
-
-
-@contextlib.contextmanager
-def _store_errors(db: str):
-    """DatabaseError and the driver's own errors (OperationalError ...) as one line, exit 2,
-    never with a password."""
-    from tdterm.store import DatabaseError, redact
-
-    try:
-        yield
-    except DatabaseError as exc:
-        raise fail(redact(str(exc), db))
-    except typer.Exit:
-        raise
-    except Exception as exc:
-        first = str(exc).splitlines()[0] if str(exc) else ""
-        raise fail(redact(f"cannot use the database {db!r}: {type(exc).__name__}: {first}", db))
-
-
-def _open_store(db: str, *, must_exist: bool, allow_empty: bool = True, writable: bool = False):
-    """Open a results database and check its schema; nothing is written."""
-    from tdterm.store import Store
-
-    with _store_errors(db):
-        store = Store(db, must_exist=must_exist, writable=writable)
-        # A writing command migrates an older schema (later, in _upgrade); reads refuse it.
-        current = store.check_schema(allow_empty=writable or allow_empty)
-        if writable and not allow_empty and current is None:
-            store.check_schema(allow_empty=False)
-    return store
-
-
-def _upgrade(store, db: str) -> None:
-    """Bring the schema to this code's (the first write of ``run`` and ``resume``)."""
-    with _store_errors(db):
-        store.upgrade()
-
+from tdterm_cli.common import Db, check_out, fail, open_store, store_errors, upgrade_store
 
 def _default_checkpoint_dir(store) -> Path:
     if store.path is not None:
@@ -83,8 +40,10 @@ def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_
         raise fail(f"--checkpoint-every must be 0 (never) or more, got {checkpoint_every}")
     if not (math.isfinite(stale_after) and stale_after > 0):
         raise fail(f"--stale-after must be a positive number of seconds, got {stale_after}")
-    if executor not in ("local", "dask"):
-        raise fail(f"unknown executor {executor!r}; known: local, dask")
+    from tdterm.execution.base import EXECUTORS
+
+    if executor not in EXECUTORS:
+        raise fail(f"unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
     if executor == "dask":
         if (scheduler is None) == (local_cluster is None):
             raise fail("--executor dask needs exactly one of --scheduler tcp://HOST:PORT or --local-cluster N")
@@ -117,20 +76,20 @@ def _check_checkpoint_dir(path: Path) -> Path:
     return path
 
 
+def _executor_options(executor: str, scheduler: Optional[str], local_cluster: Optional[int]) -> dict:
+    """The command-line options an executor takes (checked in _check_launch_options)."""
+    return {"scheduler": scheduler, "local_cluster": local_cluster} if executor == "dask" else {}
+
+
 def _make_executor(store, *, checkpoint_dir: Optional[Path], checkpoint_every: int, executor: str,
                    scheduler: Optional[str], local_cluster: Optional[int]):
-    checkpoint_dir = _check_checkpoint_dir(checkpoint_dir or _default_checkpoint_dir(store))
-    if executor == "local":
-        from tdterm.execution.local import LocalExecutor
+    from tdterm.execution.base import load_executor
 
-        return LocalExecutor(checkpoint_dir, checkpoint_every)
+    checkpoint_dir = _check_checkpoint_dir(checkpoint_dir or _default_checkpoint_dir(store))
     try:
-        from tdterm.execution.dask import DaskExecutor
-    except ImportError as exc:
-        raise fail(f"--executor dask needs the 'dist' extra: pip install 'tdterm[dist]' ({exc})")
-    try:
-        return DaskExecutor(checkpoint_dir, checkpoint_every, scheduler=scheduler, local_cluster=local_cluster)
-    except ValueError as exc:
+        return load_executor(executor, checkpoint_dir, checkpoint_every,
+                             **_executor_options(executor, scheduler, local_cluster))
+    except (ImportError, ValueError) as exc:
         raise fail(str(exc))
     except Exception as exc:  # OSError, TimeoutError, distributed's CommClosedError ...
         where = scheduler if scheduler is not None else "a local cluster"
@@ -187,13 +146,12 @@ def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after
 
 
 # The launching options shared by `run` and `resume`.
-Db = Annotated[str, typer.Option("--db", envvar="TDTERM_DB", help=DB_HELP)]
 Workers = Annotated[Optional[int], typer.Option("--workers", help="Runs at once (default: the core count).")]
 MaxAttempts = Annotated[int, typer.Option("--max-attempts", help="Attempts per run before it stays failed.")]
 CheckpointDir = Annotated[Optional[Path], typer.Option(
     "--checkpoint-dir", help="Where runs checkpoint (default: beside the database).")]
 CheckpointEvery = Annotated[int, typer.Option("--checkpoint-every", help="Checkpoint every K episodes (0: never).")]
-Executor = Annotated[str, typer.Option("--executor", help="local (subprocesses on this machine) or dask.")]
+Executor = Annotated[str, typer.Option("--executor", help="local (subprocesses on this machine) or dask (a Dask cluster).")]
 Scheduler = Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT.")]
 LocalCluster = Annotated[Optional[int], typer.Option("--local-cluster", help="Start a Dask LocalCluster of N workers.")]
 StaleAfter = Annotated[float, typer.Option(
@@ -203,7 +161,6 @@ SeedBatch = Annotated[int, typer.Option(
     "networks: faster per seed, most with precision=bf16; each seed's numbers are unchanged).")]
 
 
-@app.command()
 def run(
     spec: Optional[Path] = typer.Argument(None, help="Grid spec (TOML); default: the quick preset."),
     preset: Optional[str] = typer.Option(None, "--preset", help="A preset grid by name (see --list-presets)."),
@@ -249,19 +206,18 @@ def run(
 
     for line in budget_warnings(grid.runs()):
         typer.echo(f"warning: {line}", err=True)
-    store = _open_store(db, must_exist=False, writable=True)
+    store = open_store(db, must_exist=False, writable=True)
     ex = _make_executor(store, checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every,
                         executor=executor, scheduler=scheduler, local_cluster=local_cluster)
     # Nothing was written before this point: every bad input above leaves the database as it was.
-    _upgrade(store, db)
-    with _store_errors(db):
+    upgrade_store(store, db)
+    with store_errors(db):
         grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
     _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after,
             seed_batch=seed_batch)
 
 
-@app.command()
 def resume(
     db: Db = "experiments.db",
     workers: Workers = None,
@@ -277,23 +233,22 @@ def resume(
     """Continue the grid stored in the database after a crash; done runs are never run again."""
     workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch, stale_after,
                                     executor, scheduler, local_cluster)
-    store = _open_store(db, must_exist=True, allow_empty=False, writable=True)
+    store = open_store(db, must_exist=True, allow_empty=False, writable=True)
     ex = _make_executor(store, checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every,
                         executor=executor, scheduler=scheduler, local_cluster=local_cluster)
-    _upgrade(store, db)
+    upgrade_store(store, db)
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
     _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after,
             seed_batch=seed_batch)
 
 
-@app.command()
 def status(
     db: Db = "experiments.db",
     as_json: bool = typer.Option(False, "--json", help='Print {"pending": n, "running": n, "done": n, "failed": n}.'),
 ) -> None:
     """Counts of runs by status, and the failures with their error tails."""
-    store = _open_store(db, must_exist=True, allow_empty=False)
+    store = open_store(db, must_exist=True, allow_empty=False)
     counts = store.counts()
     if as_json:
         typer.echo(json.dumps(counts))
@@ -315,7 +270,6 @@ def status(
             console.print("    " + line, markup=False, highlight=False)
 
 
-@app.command()
 def export(
     db: Db = "experiments.db",
     fmt: str = typer.Option("csv", "--format", help="csv or parquet."),
@@ -327,7 +281,7 @@ def export(
     if fmt == "parquet" and out is None:
         raise fail("--format parquet needs --out FILE")
     check_out(out)
-    store = _open_store(db, must_exist=True, allow_empty=False)
+    store = open_store(db, must_exist=True, allow_empty=False)
     from tdterm.store import RECORD_COLUMNS
 
     columns = [c for c in RECORD_COLUMNS if c != "id"]
@@ -350,11 +304,10 @@ def export(
         typer.echo(f"wrote {len(records)} runs to {out}", err=True)
 
 
-@db_app.command("upgrade")
 def db_upgrade(db: Db = "experiments.db") -> None:
     """Create the results database or bring its schema to this tdterm's version."""
-    store = _open_store(db, must_exist=False, writable=True)
-    with _store_errors(db):
+    store = open_store(db, must_exist=False, writable=True)
+    with store_errors(db):
         before = store.current_revision()
         head = store.upgrade()
     typer.echo(f"database {store.display_url}: schema {before or 'empty'} -> {head}"

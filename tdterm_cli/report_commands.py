@@ -7,13 +7,11 @@ from typing import Optional
 
 import typer
 
-from tdterm_cli.app import app, check_out, fail
-from tdterm_cli.grid_commands import Db, _open_store
+from tdterm_cli.common import Db, check_out, fail, open_store
 
 FORMATS = ("rich", "markdown", "latex", "csv")
 
 
-@app.command()
 def report(
     db: Db = "experiments.db",
     table: int = typer.Option(1, "--table", help="1 (positive/negative rewards) or 2 (sparse/complex tasks)."),
@@ -23,16 +21,16 @@ def report(
     out: Optional[Path] = typer.Option(None, "--out", help="Write to this file instead of stdout."),
 ) -> None:
     """Render Table I or II: mean (SD) of per-seed test medians, clearly worse handlers underlined."""
-    from tdterm.report import TABLES
+    from tdterm.report import PAPER_TABLES
 
-    if table not in TABLES:
+    if table not in PAPER_TABLES:
         raise fail(f"unknown table {table}; known tables: 1, 2")
     if fmt not in FORMATS:
         raise fail(f"unknown format {fmt!r}; known formats: {', '.join(FORMATS)}")
     if not 0 < alpha < 1:
         raise fail(f"--alpha must lie in (0, 1), got {alpha}")
     check_out(out)
-    store = _open_store(db, must_exist=True, allow_empty=False)
+    store = open_store(db, must_exist=True, allow_empty=False)
     runs = store.run_records()
     if not runs:
         raise fail(f"the database {store.display_url} holds no runs")
@@ -66,46 +64,42 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
     from rich.table import Table
     from rich.text import Text
 
-    from tdterm.report import (ALGORITHM_LABELS, TABLES, UNDERLINE_RULE, _fmt, agreement_line, budget_line,
-                               table_cells, table_name)
+    from tdterm.report import UNDERLINE_RULE, agreement_line, algorithm_label, budget_line, build_table, cell_text
 
-    rows, cells, budget = table_cells(runs, table, alpha=alpha, paper=paper)
-    columns = TABLES[table]
+    paper_table = build_table(runs, table, alpha=alpha, paper=paper)
+    rows, cells, columns = paper_table.rows, paper_table.cells, paper_table.columns
     width = int(os.environ["COLUMNS"]) if os.environ.get("COLUMNS", "").isdigit() else None
     console = Console(width=width) if sys.stdout.isatty() or width else Console(width=120)
 
     def marked(value: str, underline: bool) -> str:
         return f"{UNDERLINE_MARK}{value}{UNDERLINE_MARK}" if underline else value
 
-    def cell_text(c) -> Text:
+    def styled(c) -> Text:
+        t = cell_text(c, paper)
         text = Text()
-        if c.empty:
-            text.append("—")
-        else:
-            text.append(marked(_fmt(c.mean), c.underline), style="underline bold red" if c.underline else "")
-            text.append(f"\n({_fmt(c.sd)})")
-            if c.n < c.planned:
-                text.append(f" n={c.n}", style="yellow")
-        if paper:
+        text.append(marked(t.mean, t.underline), style="underline bold red" if t.underline else "")
+        if t.sd is not None:
+            text.append(f"\n{t.sd}")
+        if t.short:
+            text.append(f" {t.short}", style="yellow")
+        if t.paper is not None:
+            mean, underlined, sd = t.paper
             text.append("\npaper ", style="dim")
-            if c.paper_mean is None:
-                text.append("—", style="dim")
-            else:
-                text.append(marked(_fmt(c.paper_mean), bool(c.paper_underline)),
-                            style="dim underline" if c.paper_underline else "dim")
-                text.append(f"\n({_fmt(c.paper_sd)})", style="dim")
+            text.append(marked(mean, underlined), style="dim underline" if underlined else "dim")
+            if sd is not None:
+                text.append(f"\n{sd}", style="dim")
         return text
 
     measured = [j for j in range(len(columns)) if any(not cells[(a, h, j)].empty for (a, h) in rows)]
     shown = measured or list(range(len(columns)))  # nothing ran: the published table alone (--paper)
-    texts = {(a, h, j): cell_text(cells[(a, h, j)]) for (a, h) in rows for j in shown}
+    texts = {(a, h, j): styled(cells[(a, h, j)]) for (a, h) in rows for j in shown}
 
     def need(j: int) -> int:  # the widest line of the column (numbers are never cut) + padding
         lines = [line for (a, h) in rows for line in texts[(a, h, j)].plain.split("\n")]
         label = max(len(w) for w in columns[j].label.split())
         return max([label] + [len(x) for x in lines]) + 3
 
-    fixed = max(len(ALGORITHM_LABELS.get(a, a)) for a, _ in rows) + max(len(h) for _, h in rows) + 8
+    fixed = max(len(algorithm_label(a)) for a, _ in rows) + max(len(h) for _, h in rows) + 8
     blocks, block, used = [], [], fixed
     for j in shown:
         if block and used + need(j) > console.width:
@@ -114,7 +108,7 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
         block.append(j)
         used += need(j)
     blocks.append(block)
-    name = table_name(table)
+    name = paper_table.name
     for k, block in enumerate(blocks):
         part = f" ({k + 1} of {len(blocks)})" if len(blocks) > 1 else ""
         t = Table(title=f"{name}: mean of test medians (SD){part}")
@@ -125,12 +119,12 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
         previous = None
         for i, (a, h) in enumerate(rows):
             last_of_algorithm = i + 1 < len(rows) and rows[i + 1][0] != a
-            t.add_row(ALGORITHM_LABELS.get(a, a) if a != previous else "", h, *[texts[(a, h, j)] for j in block],
+            t.add_row(algorithm_label(a) if a != previous else "", h, *[texts[(a, h, j)] for j in block],
                       end_section=last_of_algorithm)
             previous = a
         console.print(t)
     if measured:
-        console.print(budget_line(table, budget, alpha), highlight=False)
+        console.print(budget_line(paper_table), highlight=False)
     hidden = [columns[j].label for j in range(len(columns)) if j not in shown]
     if hidden:
         console.print(f"Not shown, no runs: {', '.join(hidden)}.", style="dim", highlight=False)
@@ -143,7 +137,6 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
         console.print(agreement_line(cells), highlight=False)
 
 
-@app.command()
 def plot(
     db: Db = "experiments.db",
     out: Path = typer.Option(..., "--out", help="Image file: .png or .svg."),
@@ -151,16 +144,16 @@ def plot(
     smooth: int = typer.Option(20, "--smooth", help="Moving-average window in episodes."),
 ) -> None:
     """Learning curves: one panel per table column and algorithm, one line per handler."""
-    from tdterm.report import TABLES
+    from tdterm.report import PAPER_TABLES
 
-    if table not in TABLES:
+    if table not in PAPER_TABLES:
         raise fail(f"unknown table {table}; known tables: 1, 2")
     if out.suffix.lower() not in (".png", ".svg"):
         raise fail(f"--out must end in .png or .svg, got {out.name!r}")
     if smooth < 1:
         raise fail(f"--smooth must be at least 1, got {smooth}")
     check_out(out)
-    store = _open_store(db, must_exist=True, allow_empty=False)
+    store = open_store(db, must_exist=True, allow_empty=False)
     from tdterm.plot import plot_learning_curves
 
     try:

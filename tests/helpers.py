@@ -7,12 +7,53 @@ import time
 from pathlib import Path
 
 
-def tdterm(*args, check=False, timeout=600, **kwargs):
-    proc = subprocess.run([sys.executable, "-m", "tdterm_cli", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout, **kwargs)
+# Commands a test runs in this process (Typer's CliRunner) unless it needs a process of its
+# own: an environment or working folder of its own (env=, cwd=), or `train`, whose --json
+# moves file descriptor 1. A process start costs about a second of imports; most tests run
+# several commands.
+SUBPROCESS_ONLY = {"train"}
+
+
+def tdterm(*args, check=False, timeout=600, subprocess_=False, **kwargs):
+    """Run ``tdterm ARGS``: a CompletedProcess-like object with returncode, stdout, stderr."""
+    args = [str(a) for a in args]
+    if subprocess_ or kwargs or (args and args[0] in SUBPROCESS_ONLY):
+        proc = subprocess.run([sys.executable, "-m", "tdterm_cli", *args], capture_output=True,
+                              text=True, timeout=timeout, **kwargs)
+    else:
+        proc = _in_process(args)
     if check and proc.returncode != 0:
-        raise AssertionError(f"tdterm {' '.join(map(str, args))} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+        raise AssertionError(f"tdterm {' '.join(args)} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
     return proc
+
+
+def _in_process(args):
+    import traceback
+
+    from typer.testing import CliRunner
+
+    from tdterm.store.engine import Database
+    from tdterm_cli.app import app
+
+    opened = []
+    init = Database.__init__
+
+    def tracking(self, *a, **k):
+        opened.append(self)
+        init(self, *a, **k)
+
+    Database.__init__ = tracking
+    try:
+        result = CliRunner().invoke(app, args, prog_name="tdterm")
+    finally:
+        Database.__init__ = init
+        for store in opened:  # as a process exit would: SQLite checkpoints its WAL on the last close
+            if hasattr(store, "engine"):
+                store.dispose()
+    stderr = result.stderr
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        stderr += "".join(traceback.format_exception(result.exception))  # as Python prints it
+    return subprocess.CompletedProcess(["tdterm", *args], result.exit_code, result.stdout, stderr)
 
 
 def spawn_tdterm(*args):

@@ -6,9 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from tdterm.handlers import td_target
 from tdterm.learners import make_learner
-from tdterm.learners.sac import _twice
+from tdterm.learners.base import Transitions
 from tdterm.learners.stacked import StackedMLP
 
 
@@ -51,43 +50,6 @@ def test_bf16_outputs_keep_fp32_resolution():
         assert (got != got.to(torch.bfloat16).float()).float().mean() > 0.9  # not on bf16's grid
 
 
-def _autograd_update(self, mask):
-    """SAC's update written with autograd (the learner's own update takes its gradients by
-    hand): the reference the test compares against."""
-    c, n, batch = self.config, self.n, self.config.batch_size
-    obs, action, reward, next_obs, terminated = self.buffer.sample(batch, self.generators, mask)
-    alpha = self.log_alpha.detach().exp().unsqueeze(1)
-    with torch.no_grad():
-        states = torch.cat([obs, next_obs], 1) if self.uses_value else next_obs
-        sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
-        q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
-        soft_value = q_target.amin(1) - alpha * log_prob
-        value, next_value = soft_value.split(batch, 1) if self.uses_value else (soft_value, soft_value)
-    lo, hi = zip(*(self.bounds(m) for m in range(n)))
-    bounds = (torch.tensor(lo).unsqueeze(1), torch.tensor(hi).unsqueeze(1))
-    target = td_target(reward, value, next_value, terminated, gamma=c.gamma, handler=self.handler,
-                       lam=self.lam, bounds=bounds)
-    q = self.critic(_twice(torch.cat([obs, action], -1))).float().view(n, 2, batch)
-    (0.5 * (q - target.unsqueeze(1)).pow(2).mean(-1).sum(1)).sum().backward()
-    self.critic.collect_grads()
-    self.critic_opt.step(mask)
-    self.critic.refresh()
-    self.critic.requires_grad_(False)
-    new_action, log_prob = self._sample(obs, self._noise(batch, mask))
-    q_new = self.critic(_twice(torch.cat([obs, new_action], -1))).float().view(n, 2, batch).amin(1)
-    (alpha * log_prob - q_new).mean(-1).sum().backward()
-    self.critic.requires_grad_(True)
-    (-(self.log_alpha * (log_prob.detach() + self.target_entropy).mean(-1))).sum().backward()
-    self.actor.collect_grads()
-    self.alpha_grad.copy_(self.log_alpha.grad)
-    self.log_alpha.grad = None
-    self.actor_opt.step(mask)
-    self.actor.refresh()
-    with torch.no_grad():
-        self.target.flat.lerp_(self.critic.flat, c.tau)
-    self.target.refresh()
-
-
 def _record_gradients(learner):
     """Each optimizer step's gradient, as the learner hands it over."""
     seen = []
@@ -108,17 +70,37 @@ def test_sac_gradients_equal_autograd(handler, precision):
                                       "precision": precision, "init_alpha": 0.3})
     rng = np.random.default_rng(0)
     for _ in range(100):
-        learner.observe(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
+        learner.observe(Transitions(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
                         rng.standard_normal(2).astype(np.float32), rng.standard_normal((2, 5)).astype(np.float32),
-                        rng.random(2) < 0.2, np.zeros(2, bool), np.ones(2, bool))
+                        rng.random(2) < 0.2, np.zeros(2, bool)), np.ones(2, bool))
     reference = copy.deepcopy(learner)
     got, want = _record_gradients(learner), _record_gradients(reference)
     for _ in range(3):
         learner.update(np.ones(2, bool))
-        _autograd_update(reference, np.ones(2, bool))
+        reference.reference_update(np.ones(2, bool))
     assert len(got) == len(want) == 6  # critic, actor (with the temperature) per update
     tol = {"rtol": 1e-4, "atol": 1e-6} if precision == "fp32" else {"rtol": 2e-2, "atol": 1e-3}
     for mine, ref in zip(got, want):
         for g, r in zip(mine, ref):
             assert r.abs().max() > 1e-4  # a gradient that is there
             torch.testing.assert_close(g, r, **tol)
+
+
+@pytest.mark.parametrize("activation,depth", [("tanh", 3), ("tanh", 5), ("relu", 4)])
+def test_numpy_backward_equals_autograd_at_any_depth(activation, depth):
+    sizes = [6] + [12] * (depth - 1) + [3]
+    net = StackedMLP(1, 2, sizes, generators=[torch.Generator().manual_seed(0)], activation=activation)
+    obs = np.random.default_rng(0).standard_normal((9, 6)).astype(np.float32)
+    weight = torch.randn(2, 9, 3)
+    x = torch.from_numpy(obs).unsqueeze(0).expand(2, -1, -1)
+    (net(x) * weight).sum().backward()
+    want = [p.grad.clone() for p in net.params]
+    cache: list = []
+    out = net.numpy_forward(net.numpy_layers(), obs, cache=cache)
+    assert len(cache) == depth
+    np.testing.assert_allclose(out, net(x).detach().numpy(), rtol=1e-5, atol=1e-6)
+    net.grad.fill_(7.0)
+    grads = list(zip(*[iter([g.numpy() for g in net.grads])] * 2))
+    net.numpy_backward(net.numpy_layers(), cache, weight.numpy(), grads)
+    for got, ref in zip(net.grads, want):
+        torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)

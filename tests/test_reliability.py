@@ -17,7 +17,8 @@ import torch
 
 from helpers import counts_now, results, spawn_tdterm, status, tdterm, wait_for, worker_pids
 from tdterm.execution.driver import drive
-from tdterm.execution.local import LocalExecutor, Outcome
+from tdterm.execution.base import Outcome
+from tdterm.execution.local import LocalExecutor
 from tdterm.grid import run_key, spec_from_dict
 from tdterm.store import Store
 from tdterm.training import RunConfig, train
@@ -232,7 +233,7 @@ def test_a_writer_holding_the_lock_past_the_busy_timeout_does_not_kill_the_drive
 def test_a_large_grid_is_added_in_short_transactions_and_again_adds_nothing(tmp_path):
     from sqlalchemy import event
 
-    import tdterm.store as store_module
+    import tdterm.store.queue as store_module
 
     db = tmp_path / "big.db"
     tdterm("db", "upgrade", "--db", db, check=True)
@@ -280,7 +281,7 @@ def test_two_drivers_adding_overlapping_grids_at_once(any_db):
 
 
 def test_taking_back_a_stale_run_never_overwrites_a_concurrent_finish(any_db, monkeypatch):
-    import tdterm.store as store_module
+    import tdterm.store.queue as store_module
 
     store = Store(any_db)
     store.add_grid(spec_from_dict(ONE_RUN), code_version="t")
@@ -510,9 +511,10 @@ def test_a_bad_hyperparameter_is_refused_at_spec_time(smoke_db, tmp_path, table,
 def test_every_hyperparameter_has_a_checked_range():
     import dataclasses
 
-    from tdterm.learners.configs import _DOMAINS, CONFIGS
+    from tdterm.learners.configs import _DOMAINS
+    from tdterm.learners.registry import ALGORITHMS
 
-    for cls in CONFIGS.values():
+    for cls in (a.config for a in ALGORITHMS.values()):
         assert {f.name for f in dataclasses.fields(cls)} <= set(_DOMAINS), cls
 
 

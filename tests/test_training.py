@@ -166,14 +166,15 @@ def test_bf16_compute_copies_follow_the_fp32_master(small):
     import torch
 
     from tdterm.learners import make_learner
+    from tdterm.learners.base import Transitions
 
     learner = make_learner("sac", 5, 2, handler="underest", lam=0.5, seed=[0, 1], capacity_hint=100,
                            overrides={**small["sac"], "precision": "bf16"})
     rng = np.random.default_rng(0)
     for _ in range(40):
-        learner.observe(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
+        learner.observe(Transitions(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
                         -np.ones(2, np.float32), rng.standard_normal((2, 5)).astype(np.float32),
-                        rng.random(2) < 0.2, np.zeros(2, bool), np.ones(2, bool))
+                        rng.random(2) < 0.2, np.zeros(2, bool)), np.ones(2, bool))
     assert (learner.updates > 0).all()
     for net in (learner.actor, learner.critic, learner.target):
         assert net.flat.dtype == torch.float32 and net.flat_c.dtype == torch.bfloat16
@@ -194,9 +195,9 @@ def test_time_limit_reaches_the_learner_as_set(truncation, flag, small, monkeypa
     seen = []
     original = SACLearner.observe
 
-    def spy(self, obs, action, reward, next_obs, terminated, truncated, active):
-        seen.append((bool(terminated[0]), bool(truncated[0])))
-        original(self, obs, action, reward, next_obs, terminated, truncated, active)
+    def spy(self, step, active):
+        seen.append((bool(step.terminated[0]), bool(step.truncated[0])))
+        original(self, step, active)
 
     monkeypatch.setattr(SACLearner, "observe", spy)
     train(RunConfig("sac", "zero", "reacher-mujoco", "negative", 0, 2, test_episodes=1,

@@ -17,7 +17,8 @@ from typing import Optional
 
 from distributed import Client, LocalCluster
 
-from .local import LocalExecutor, Outcome, remove_run_files
+from .base import Outcome, RunSpec
+from .local import LocalExecutor, remove_run_files
 
 __all__ = ["DaskExecutor", "run_on_worker"]
 
@@ -125,7 +126,7 @@ class DaskExecutor:
         threads = sum(self.client.nthreads().values()) or 1
         return requested if requested is not None else threads
 
-    def submit(self, runs: list[tuple[int, str, dict]]) -> DaskHandle:
+    def submit(self, runs: list[RunSpec]) -> DaskHandle:
         key = f"tdterm-run-{runs[0][0]}-{uuid.uuid4().hex[:12]}"
         future = self.client.submit(run_on_worker, [list(r) for r in runs], str(self.checkpoint_dir),
                                     self.checkpoint_every, key, key=key, pure=False)

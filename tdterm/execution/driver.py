@@ -9,6 +9,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Optional, Protocol
 
+from ..learners.registry import ALGORITHMS
 from ..store import Store
 
 __all__ = ["DriveSummary", "Reporter", "drive"]
@@ -36,10 +37,6 @@ class DriveSummary:
     interrupted: bool = False
     recovered: list[int] = field(default_factory=list)  # stale running rows sent back to pending
     released: list[int] = field(default_factory=list)
-
-
-# Algorithms whose seeds of one cell can train together in one process (stacked networks).
-STACKED = ("sac",)
 
 
 def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
@@ -78,7 +75,7 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
                 if run is None:
                     break
                 group = [run]
-                if seed_batch > 1 and run.algorithm in STACKED:
+                if seed_batch > 1 and stacks_seeds(run.algorithm):
                     group += store.claim_companions(run, host=host, pid=pid, max_attempts=max_attempts,
                                                     limit=seed_batch - 1)
                 try:
@@ -147,6 +144,12 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
         executor.close()
     reporter.counts(store.counts())
     return summary
+
+
+def stacks_seeds(algorithm: str) -> bool:
+    """Whether seeds of one cell of ``algorithm`` can train together in one process."""
+    entry = ALGORITHMS.get(algorithm)
+    return entry is not None and entry.stacks_seeds
 
 
 def _cause(error: str) -> str:

@@ -8,21 +8,13 @@ import os
 import signal
 import subprocess
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 from ..files import atomic_write_text, fsync_dir, remove_stale_temps
+from .base import Outcome, RunSpec
 
 __all__ = ["LocalExecutor", "Outcome", "LocalHandle", "read_result", "remove_run_files"]
-
-
-@dataclass
-class Outcome:
-    ok: bool
-    result: Optional[dict] = None
-    error: str = ""
-    retryable: bool = True  # False: the same error would come back on every attempt
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child before exec
@@ -204,7 +196,7 @@ class LocalExecutor:
         return {"checkpoint": stem.with_suffix(".pt"), "result": stem.with_suffix(".result.json"),
                 "log": stem.with_suffix(".log"), "spec": stem.with_suffix(".spec.json")}
 
-    def submit(self, runs: list[tuple[int, str, dict]]) -> LocalHandle:
+    def submit(self, runs: list[RunSpec]) -> LocalHandle:
         """runs: (run id, config hash, config) of one run, or of seeds of one grid cell.
 
         A run whose complete result is already on disk (it finished, but the database never

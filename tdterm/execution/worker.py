@@ -34,7 +34,7 @@ def is_retryable(exc: BaseException) -> bool:
     if isinstance(exc, NOT_RETRYABLE + (ConfigError,)):
         return False
     try:
-        from tdterm.tasks import MissingExtraError
+        from tdterm.task_table import MissingExtraError
     except Exception:
         return True
     return not isinstance(exc, MissingExtraError)

@@ -1,18 +1,19 @@
 """Learners: a SAC-based and a PPO-based one, each with the terminal handler as plug-in point.
 
-The hyperparameters (:mod:`.configs`) import without torch; the learners load on first use.
+:mod:`.registry` lists the algorithms (one entry each), :mod:`.base` the interface the
+training loop drives, :mod:`.configs` the hyperparameters. These import without torch; the
+learners themselves load on first use.
 """
 
 from __future__ import annotations
 
 from typing import Any, Mapping, Optional
 
-from .configs import CONFIGS, Diverged, PPOConfig, SACConfig, apply_overrides, learner_config
+from .configs import Diverged, PPOConfig, SACConfig, apply_overrides, learner_config
+from .registry import ALGORITHMS, Algorithm, get_algorithm
 
-ALGORITHMS = CONFIGS  # algorithm name -> its hyperparameter dataclass
-
-__all__ = ["ALGORITHMS", "Diverged", "PPOConfig", "PPOLearner", "SACConfig", "SACLearner",
-           "apply_overrides", "learner_config", "make_learner"]
+__all__ = ["ALGORITHMS", "Algorithm", "Diverged", "PPOConfig", "PPOLearner", "SACConfig", "SACLearner",
+           "apply_overrides", "get_algorithm", "learner_config", "make_learner", "make_members"]
 
 
 def __getattr__(name: str):
@@ -26,14 +27,23 @@ def __getattr__(name: str):
 
 
 def make_learner(algo: str, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: Any,
-                 overrides: Optional[Mapping[str, Any]] = None, capacity_hint: Optional[int] = None):
+                 overrides: Optional[Mapping[str, Any]] = None, **kwargs: Any):
+    """The algorithm's own learner class with its defaults and ``overrides`` (``kwargs`` go to
+    its constructor: e.g. SAC's ``capacity_hint``)."""
     from ..handlers import get_handler
 
     get_handler(handler)  # fail early with the list of known handlers
     config = learner_config(algo, overrides)
-    if algo == "sac":
-        from .sac import SACLearner as learner_cls
-    else:
-        from .ppo import PPOLearner as learner_cls
-    return learner_cls(obs_dim, act_dim, handler=handler, lam=lam, seed=seed, config=config,
-                       capacity_hint=capacity_hint)
+    return get_algorithm(algo).load_learner()(obs_dim, act_dim, handler=handler, lam=lam, seed=seed,
+                                              config=config, **kwargs)
+
+
+def make_members(algo: str, obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: list[int],
+                 overrides: Optional[Mapping[str, Any]] = None, budget_steps: int):
+    """A :class:`~tdterm.learners.base.Learner` of the seeds ``seeds`` of one grid cell."""
+    from ..handlers import get_handler
+
+    get_handler(handler)
+    config = learner_config(algo, overrides)
+    return get_algorithm(algo).load_factory()(obs_dim, act_dim, handler=handler, lam=lam, seeds=list(seeds),
+                                              config=config, budget_steps=budget_steps)

@@ -3,16 +3,42 @@
 from __future__ import annotations
 
 import math
-from typing import Mapping, Tuple
+from typing import Mapping, NamedTuple, Tuple
 
 import numpy as np
+import torch
 from torch import Tensor, nn
 
 from .configs import Diverged  # noqa: F401  (raised here, defined where torch is not needed)
 
+LOG_2PI = math.log(2 * math.pi)
+
+
 def tanh_log_det(u: Tensor) -> Tensor:
     """log(1 - tanh(u)^2) in the stable form 2 (log 2 - u - softplus(-2u))."""
     return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
+
+
+class SquashedSample(NamedTuple):
+    u: Tensor  # mean + std * noise, before the tanh
+    action: Tensor  # tanh(u), in (-1, 1)
+    log_prob: Tensor  # log pi(action), summed over the action's dimensions
+    std: Tensor  # exp(log_std)
+
+
+def squashed_gaussian(mean: Tensor, log_std: Tensor, noise: Tensor) -> SquashedSample:
+    """A reparameterized sample of the tanh-Gaussian policy and its log-probability:
+    a = tanh(u), u = mean + std noise, log pi(a) = sum(log N(noise) - log_std - log(1 - a^2))."""
+    std = log_std.exp()
+    u = mean + std * noise
+    log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * LOG_2PI).sum(-1) - tanh_log_det(u).sum(-1)
+    return SquashedSample(u, torch.tanh(u), log_prob, std)
+
+
+def gaussian_log_prob(z, log_std):
+    """log N(action; mean, diag(exp(log_std))^2) from z = (action - mean) / std, for NumPy
+    arrays or tensors with the action's dimensions last: -0.5 sum z^2 - sum log_std - d/2 log 2 pi."""
+    return -0.5 * (z * z).sum(-1) - log_std.sum() - 0.5 * LOG_2PI * z.shape[-1]
 
 
 class RewardRange:

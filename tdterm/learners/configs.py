@@ -57,9 +57,6 @@ class PPOConfig:
     divergence_factor: float = 100.0  # stop as diverged when |mean V| exceeds this x the bounds
 
 
-CONFIGS = {"sac": SACConfig, "ppo": PPOConfig}
-
-
 # The values each field may take, checked when a grid or run is checked -- so that a bad
 # value is one line at spec time, never a failure in every worker attempt or a run that
 # trains nothing and is stored as a result. (kind, low, high, how low and high may be met):
@@ -136,11 +133,9 @@ def check_config(config: Any) -> Any:
 
 def learner_config(algo: str, overrides: Optional[Mapping[str, Any]] = None):
     """The algorithm's default hyperparameters with ``overrides`` applied, every field checked."""
-    try:
-        config_cls = CONFIGS[algo]
-    except KeyError:
-        raise ValueError(f"unknown algorithm {algo!r}; known algorithms: {', '.join(CONFIGS)}") from None
-    return check_config(apply_overrides(config_cls(), overrides))
+    from .registry import get_algorithm
+
+    return check_config(apply_overrides(get_algorithm(algo).config(), overrides))
 
 
 def apply_overrides(config: Any, overrides: Optional[Mapping[str, Any]]) -> Any:

@@ -12,16 +12,18 @@ this is standard PPO.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from ..handlers import td_target
+from .base import SeedsInTurn
 from .common import (
     RewardRange,
     check_divergence,
+    gaussian_log_prob,
     numpy_rng_state,
     set_numpy_rng_state,
 )
@@ -84,7 +86,7 @@ class PPOLearner:
     algo = "ppo"
 
     def __init__(self, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: int,
-                 config: PPOConfig = PPOConfig(), capacity_hint: Optional[int] = None):
+                 config: PPOConfig = PPOConfig()):
         if config.precision not in PRECISIONS:
             raise ValueError(f"unknown precision {config.precision!r}; known: {', '.join(PRECISIONS)}")
         self.config = c = config
@@ -108,7 +110,6 @@ class PPOLearner:
         self._policy_np = self.net.numpy_layers(0)
         self._layers_np = self.net.numpy_layers()  # (2, in, out) / (2, 1, out) views
         self._grads_np = list(zip(*[iter([g.numpy() for g in self.net.grads])] * 2))
-        self._log_2pi = 0.5 * math.log(2 * math.pi) * act_dim
         self._log_std_np = self.log_std.detach().numpy()[0]
         self._log_std_grad_np = self.log_std_grad.numpy()[0]
         self.rollout = Rollout(c.n_steps, obs_dim, act_dim)
@@ -128,6 +129,9 @@ class PPOLearner:
             return np.minimum(np.maximum(mean, -1.0), 1.0)
         noise = self.rng.standard_normal(mean.shape).astype(np.float32)
         action = mean + np.exp(self._log_std_np) * noise
+        # log N(action; mean, std) with z = noise. Summed per dimension before the constant,
+        # unlike gaussian_log_prob: the same value to rounding, and this rounding is what every
+        # stored rollout (and so every PPO result) was computed with.
         log_prob = float((-0.5 * noise * noise - self._log_std_np).sum() - 0.5 * math.log(2 * math.pi) * mean.size)
         self._pending = (action, log_prob)
         # The env sees the clipped action; the rollout keeps the sampled one for the ratio.
@@ -216,15 +220,13 @@ class PPOLearner:
         c = self.config
         obs, action, old_log_prob, adv, ret = self._split(mb)
         batch = len(mb)
-        (w1, b1), (w2, b2), (w3, b3) = self._layers_np
-        h1 = np.tanh(obs @ w1 + b1)  # (2, batch, hidden): row 0 the policy, row 1 the value
-        h2 = np.tanh(h1 @ w2 + b2)
-        out = h2 @ w3 + b3
+        cache: list = []
+        out = self.net.numpy_forward(self._layers_np, obs, cache=cache)  # row 0 the policy, row 1 the value
         mean, v = out[0], out[1, :, 0]
         log_std = self._log_std_np
         inv_std = np.exp(-log_std)
         z = (action - mean) * inv_std
-        log_prob = -0.5 * (z * z).sum(1) - log_std.sum() - self._log_2pi
+        log_prob = gaussian_log_prob(z, log_std)
         ratio = np.exp(log_prob - old_log_prob)
         unclipped, clipped = ratio * adv, np.clip(ratio, 1 - c.clip_range, 1 + c.clip_range) * adv
         err = ret - v
@@ -241,17 +243,7 @@ class PPOLearner:
             g_log_std -= c.ent_coef
             loss -= c.ent_coef * float((0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum())
         self._log_std_grad_np[:] = g_log_std
-        (gw1, gb1), (gw2, gb2), (gw3, gb3) = self._grads_np
-        np.matmul(h2.transpose(0, 2, 1), g_out, out=gw3)
-        g_out.sum(1, keepdims=True, out=gb3)
-        g = g_out @ w3.transpose(0, 2, 1)
-        g *= 1.0 - h2 * h2
-        np.matmul(h1.transpose(0, 2, 1), g, out=gw2)
-        g.sum(1, keepdims=True, out=gb2)
-        g = g @ w2.transpose(0, 2, 1)
-        g *= 1.0 - h1 * h1
-        np.matmul(obs.T, g, out=gw1)
-        g.sum(1, keepdims=True, out=gb1)
+        self.net.numpy_backward(self._layers_np, cache, g_out, self._grads_np)
         return float(loss)
 
     def _autograd_gradient(self, mb: np.ndarray) -> float:
@@ -262,7 +254,7 @@ class PPOLearner:
         out = self.net(obs.unsqueeze(0).expand(2, -1, -1)).float()
         mean, v = out[0], out[1, :, 0]
         z = (action - mean) * (-log_std).exp()
-        log_prob = -0.5 * z.pow(2).sum(-1) - log_std.sum() - self._log_2pi
+        log_prob = gaussian_log_prob(z, log_std)
         ratio = (log_prob - old_log_prob).exp()
         policy_loss = -torch.min(ratio * adv, ratio.clamp(1 - c.clip_range, 1 + c.clip_range) * adv).mean()
         loss = policy_loss + c.vf_coef * (ret - v).pow(2).mean()
@@ -305,3 +297,11 @@ class PPOLearner:
         self._last_loss, self._last_value = state["last"]
         set_numpy_rng_state(self.rng, state["rng"])
         self.generator.set_state(state["generator"])
+
+
+def make_members(obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int],
+                 config: PPOConfig, budget_steps: int) -> SeedsInTurn:
+    """PPO's :class:`~tdterm.learners.base.LearnerFactory`: one learner per seed, taking turns
+    (a rollout holds ``n_steps`` whatever the budget)."""
+    return SeedsInTurn([PPOLearner(obs_dim, act_dim, handler=handler, lam=lam, seed=s, config=config)
+                        for s in seeds], act_dim)

@@ -16,19 +16,20 @@ and schedule -- a seed's numbers do not depend on which other seeds share its pr
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Union
+from typing import NamedTuple, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from ..handlers import get_handler, td_target
+from .base import Transitions
 from .common import (
     RewardRange,
     check_divergence,
     numpy_rng_state,
     set_numpy_rng_state,
-    tanh_log_det,
+    squashed_gaussian,
 )
 from .configs import PRECISIONS, SACConfig
 from .stacked import MemberAdam, StackedMLP
@@ -58,14 +59,14 @@ class StackedReplay:
         self.pos[members] = (pos + 1) % self.capacity
         self.size[members] = np.minimum(self.size[members] + 1, self.capacity)
 
-    def sample(self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool]):
+    def sample(self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool]) -> "Batch":
         zeros = torch.zeros(batch_size, dtype=torch.int64)
         idx = torch.stack([torch.randint(0, int(self.size[m]), (batch_size,), generator=g) if on else zeros
                            for m, (g, on) in enumerate(zip(generators, mask))])
         batch = self.flat.index_select(0, (idx + self._offsets).view(-1)).view(self.members, batch_size, -1)
         o, a = self.obs_dim, self.act_dim
-        return (batch[..., :o], batch[..., o:o + a], batch[..., o + a], batch[..., o + a + 1:2 * o + a + 1],
-                batch[..., -1])
+        return Batch(batch[..., :o], batch[..., o:o + a], batch[..., o + a], batch[..., o + a + 1:2 * o + a + 1],
+                     batch[..., -1])
 
     def member_state(self, m: int) -> dict:
         n = int(self.size[m])
@@ -77,6 +78,16 @@ class StackedReplay:
             raise ValueError(f"checkpoint holds {n} transitions, more than this buffer's {self.capacity}")
         self.data[m, :n] = state["data"]
         self.pos[m], self.size[m] = state["pos"], n
+
+
+class Batch(NamedTuple):
+    """Sampled transitions: (members, batch, ...) tensors."""
+
+    obs: Tensor
+    action: Tensor
+    reward: Tensor
+    next_obs: Tensor
+    terminated: Tensor
 
 
 def _twice(x: Tensor) -> Tensor:
@@ -155,14 +166,17 @@ class SACLearner:
         x = self.actor.numpy_forward(self._actor_np[m], obs)
         return np.tanh(x[0, :self.act_dim])
 
-    def observe(self, obs, action, reward, next_obs, terminated, truncated=None, active=None) -> None:
-        """One env step of the ``active`` members (arrays with a leading member axis)."""
+    def observe(self, step: Transitions, active: Optional[np.ndarray] = None) -> None:
+        """One env step of the ``active`` members; each stepping member past
+        ``learning_starts`` then takes ``updates_per_step`` gradient steps. (A replay buffer
+        needs only ``terminated``: a truncated transition bootstraps like any other.)"""
         active = self.active if active is None else active
         members = np.flatnonzero(active)
-        reward = np.asarray(reward, np.float32)
-        rows = np.concatenate([np.asarray(obs, np.float32)[members], np.asarray(action, np.float32)[members],
-                               reward[members, None], np.asarray(next_obs, np.float32)[members],
-                               np.asarray(terminated, np.float32)[members, None]], axis=1)
+        reward = np.asarray(step.reward, np.float32)
+        rows = np.concatenate([np.asarray(step.obs, np.float32)[members],
+                               np.asarray(step.action, np.float32)[members], reward[members, None],
+                               np.asarray(step.next_obs, np.float32)[members],
+                               np.asarray(step.terminated, np.float32)[members, None]], axis=1)
         self.buffer.add(members, rows)
         for m in members:
             self.rewards[m].update(float(reward[m]))
@@ -189,74 +203,125 @@ class SACLearner:
     def _sample(self, states: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
         """Reparameterized actions in (-1, 1) and their log-probabilities (fp32)."""
         mean, log_std = self.actor(states).float().split(self.act_dim, dim=-1)
-        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        u = mean + log_std.exp() * noise
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        return torch.tanh(u), log_prob - tanh_log_det(u).sum(-1)
+        sample = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)
+        return sample.action, sample.log_prob
+
+    def _bounds(self) -> Optional[tuple[Tensor, Tensor]]:
+        """Every member's value bounds as (members, 1) tensors, or None without value bounds."""
+        if not self.config.value_bounds:
+            return None
+        lo, hi = zip(*(self.bounds(m) for m in range(self.n)))
+        return torch.tensor(lo).unsqueeze(1), torch.tensor(hi).unsqueeze(1)
 
     @torch.no_grad()
     def update(self, mask: np.ndarray) -> None:
-        """One gradient step of every member in ``mask``: critics, then actor and
+        """One gradient step of every member in ``mask``: TD targets, critics, actor and
         temperature, then the targets. Gradients are taken by hand
-        (:meth:`StackedMLP.backward`), not by autograd; a test checks them against it."""
-        c, n, batch, ad = self.config, self.n, self.config.batch_size, self.act_dim
-        obs, action, reward, next_obs, terminated = self.buffer.sample(batch, self.generators, mask)
+        (:meth:`StackedMLP.backward`); :meth:`reference_update` is the same step through
+        autograd, and a test checks one against the other."""
+        batch = self.buffer.sample(self.config.batch_size, self.generators, mask)
         alpha = self.log_alpha.detach().exp().unsqueeze(1)
-        # One actor pass and one target-critic pass serve V(s) and V(s') together.
-        states = torch.cat([obs, next_obs], 1) if self.uses_value else next_obs
+        target = self._td_targets(batch, alpha, mask)
+        critic_loss, q_mean = self._critic_step(batch, target, mask)
+        actor_loss, log_prob = self._actor_step(batch.obs, alpha, mask)
+        self._temperature_step(log_prob)
+        # Actor and temperature share one Adam (one fused kernel call): one step for both.
+        self.actor_opt.step(mask)
+        self.actor.refresh()
+        self._soft_update()
+        on = torch.from_numpy(mask)
+        self._last_loss = torch.where(on, critic_loss + actor_loss, self._last_loss)
+        self._last_q = torch.where(on, q_mean, self._last_q)
+        self.updates += mask
+
+    def _td_targets(self, batch: "Batch", alpha: Tensor, mask: np.ndarray) -> Tensor:
+        """y from :func:`tdterm.handlers.td_target`, with the soft values V = min_i Q'_i(s, a)
+        - alpha log pi(a|s) of s' (and of s, where the handler reads it), one sampled action
+        each: one actor pass and one target-critic pass serve both."""
+        c, n, size = self.config, self.n, self.config.batch_size
+        states = torch.cat([batch.obs, batch.next_obs], 1) if self.uses_value else batch.next_obs
         sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
         q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
         soft_value = q_target.amin(1) - alpha * log_prob
-        value, next_value = soft_value.split(batch, 1) if self.uses_value else (soft_value, soft_value)
-        bounds = None
-        if c.value_bounds:
-            lo, hi = zip(*(self.bounds(m) for m in range(n)))
-            bounds = (torch.tensor(lo).unsqueeze(1), torch.tensor(hi).unsqueeze(1))
-        target = td_target(reward, value, next_value, terminated, gamma=c.gamma, handler=self.handler,
-                           lam=self.lam, bounds=bounds)
+        value, next_value = soft_value.split(size, 1) if self.uses_value else (soft_value, soft_value)
+        return td_target(batch.reward, value, next_value, batch.terminated, gamma=c.gamma, handler=self.handler,
+                         lam=self.lam, bounds=self._bounds())
 
-        # Critics: loss 0.5 mean (q - y)^2 per critic, summed over the twins.
-        q, cache = self.critic.forward_cached(_twice(torch.cat([obs, action], -1)))
-        error = q.float().view(n, 2, batch) - target.unsqueeze(1)
-        critic_loss = 0.5 * error.pow(2).mean(-1).sum(1)
-        self.critic.backward(cache, (error / batch).view(2 * n, batch, 1))
+    def _critic_step(self, batch: "Batch", target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
+        """Loss 0.5 mean (Q_i - y)^2 per critic, summed over the twins; its gradient by hand,
+        one Adam step. Returns each member's loss and mean Q."""
+        n, size = self.n, self.config.batch_size
+        q, cache = self.critic.forward_cached(_twice(torch.cat([batch.obs, batch.action], -1)))
+        q = q.float().view(n, 2, size)
+        error = q - target.unsqueeze(1)
+        loss = 0.5 * error.pow(2).mean(-1).sum(1)
+        self.critic.backward(cache, (error / size).view(2 * n, size, 1))
         self.critic_opt.step(mask)
         self.critic.refresh()
+        return loss, q.mean((1, 2))
 
-        # Actor: loss mean(alpha log pi(a|s) - min_i Q_i(s, a)), a = tanh(mean + std noise).
-        noise = self._noise(batch, mask)
+    def _actor_step(self, obs: Tensor, alpha: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
+        """Loss mean(alpha log pi(a|s) - min_i Q_i(s, a)), a = tanh(mean + std noise), through
+        the updated critics; its gradient by hand into the actor's gradient buffer. Returns
+        each member's loss and the batch's log-probabilities (for the temperature)."""
+        n, size, ad = self.n, self.config.batch_size, self.act_dim
+        noise = self._noise(size, mask)
         out, actor_cache = self.actor.forward_cached(obs)
         mean, raw_log_std = out.float().split(ad, dim=-1)
-        log_std = raw_log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
-        std = log_std.exp()
-        u = mean + std * noise
-        new_action = torch.tanh(u)
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1) - tanh_log_det(u).sum(-1)
-        q_new, critic_cache = self.critic.forward_cached(_twice(torch.cat([obs, new_action], -1)))
-        q_new = q_new.float().view(n, 2, batch)
-        actor_loss = (alpha * log_prob - q_new.amin(1)).mean(-1)
+        sample = squashed_gaussian(mean, raw_log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)
+        q_new, critic_cache = self.critic.forward_cached(_twice(torch.cat([obs, sample.action], -1)))
+        q_new = q_new.float().view(n, 2, size)
+        loss = (alpha * sample.log_prob - q_new.amin(1)).mean(-1)
         # d loss / d Q_i: -1/batch to the smaller twin (half each at a tie, as amin's gradient).
         first = (q_new[:, 0] < q_new[:, 1]).float() + 0.5 * (q_new[:, 0] == q_new[:, 1]).float()
-        g_q = torch.stack([first, 1.0 - first], 1) * (-1.0 / batch)
-        g_input = self.critic.backward(critic_cache, g_q.view(2 * n, batch, 1), weights=False,
+        g_q = torch.stack([first, 1.0 - first], 1) * (-1.0 / size)
+        g_input = self.critic.backward(critic_cache, g_q.view(2 * n, size, 1), weights=False,
                                        input_grad=slice(self.obs_dim, None))  # the action's columns
-        g_action = g_input.float().view(n, 2, batch, ad).sum(1)
+        g_action = g_input.float().view(n, 2, size, ad).sum(1)
         # Through a = tanh(u) and log pi = N(noise) - log_std - log(1 - tanh(u)^2):
         # d log pi / d u = 2 tanh(u), d u / d mean = 1, d u / d log_std = std noise.
-        g_log_prob = (alpha / batch).unsqueeze(-1)
-        g_u = g_action * (1.0 - new_action.pow(2)) + g_log_prob * 2.0 * new_action
+        g_log_prob = (alpha / size).unsqueeze(-1)
+        g_u = g_action * (1.0 - sample.action.pow(2)) + g_log_prob * 2.0 * sample.action
         in_range = (raw_log_std >= LOG_STD_MIN) & (raw_log_std <= LOG_STD_MAX)  # clamp's gradient
-        g_log_std = (g_u * std * noise - g_log_prob) * in_range
+        g_log_std = (g_u * sample.std * noise - g_log_prob) * in_range
         self.actor.backward(actor_cache, torch.cat([g_u, g_log_std], -1))
-        # Temperature: loss -log_alpha mean(log pi + target entropy).
+        return loss, sample.log_prob
+
+    def _temperature_step(self, log_prob: Tensor) -> None:
+        """Loss -log_alpha mean(log pi + target entropy): its gradient, stepped with the actor's."""
         self.alpha_grad.copy_(-(log_prob + self.target_entropy).mean(-1))
+
+    def _soft_update(self) -> None:
+        """Polyak averaging of the target critics: theta' <- theta' + tau (theta - theta')."""
+        self.target.flat.lerp_(self.critic.flat, self.config.tau)
+        self.target.refresh()
+
+    def reference_update(self, mask: np.ndarray) -> None:
+        """:meth:`update` with every gradient from torch's autograd on the same losses (slower):
+        the reference the hand-written derivatives are tested against."""
+        n, size = self.n, self.config.batch_size
+        batch = self.buffer.sample(size, self.generators, mask)
+        alpha = self.log_alpha.detach().exp().unsqueeze(1)
+        with torch.no_grad():
+            target = self._td_targets(batch, alpha, mask)
+        q = self.critic(_twice(torch.cat([batch.obs, batch.action], -1))).float().view(n, 2, size)
+        (0.5 * (q - target.unsqueeze(1)).pow(2).mean(-1).sum(1)).sum().backward()
+        self.critic.collect_grads()
+        self.critic_opt.step(mask)
+        self.critic.refresh()
+        self.critic.requires_grad_(False)
+        new_action, log_prob = self._sample(batch.obs, self._noise(size, mask))
+        q_new = self.critic(_twice(torch.cat([batch.obs, new_action], -1))).float().view(n, 2, size).amin(1)
+        (alpha * log_prob - q_new).mean(-1).sum().backward()
+        self.critic.requires_grad_(True)
+        (-(self.log_alpha * (log_prob.detach() + self.target_entropy).mean(-1))).sum().backward()
+        self.actor.collect_grads()
+        self.alpha_grad.copy_(self.log_alpha.grad)
+        self.log_alpha.grad = None
         self.actor_opt.step(mask)
         self.actor.refresh()
-
-        self.target.flat.lerp_(self.critic.flat, c.tau)
-        self.target.refresh()
-        self._last_loss = torch.where(torch.from_numpy(mask), critic_loss + actor_loss, self._last_loss)
-        self._last_q = torch.where(torch.from_numpy(mask), q.float().view(n, 2, batch).mean((1, 2)), self._last_q)
+        with torch.no_grad():
+            self._soft_update()
         self.updates += mask
 
     def check_divergence(self, m: int) -> None:
@@ -299,3 +364,11 @@ class SACLearner:
         set_numpy_rng_state(self.rngs[m], state["rng"])
         self.generators[m].set_state(state["generator"])
         self._last_loss[m], self._last_q[m] = state["last"]
+
+
+def make_members(obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int],
+                 config: SACConfig, budget_steps: int) -> SACLearner:
+    """SAC's :class:`~tdterm.learners.base.LearnerFactory`: all seeds stacked in one learner,
+    each replay buffer no larger than the budget's env steps."""
+    return SACLearner(obs_dim, act_dim, handler=handler, lam=lam, seed=list(seeds), config=config,
+                      capacity_hint=budget_steps)

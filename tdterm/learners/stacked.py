@@ -120,6 +120,16 @@ class StackedMLP:
         flat fp32 gradient (``weights``); the gradient of the input's columns
         ``input_grad`` (a slice) is returned.
 
+        Layer i computes a_i = h_i W_i + b_i on its input h_i (batch, in) per row, and
+        h_{i+1} = act(a_i) for every layer but the last. With g = d loss / d a_i (batch, out):
+
+            dW_i = h_i^T g,    db_i = sum over the batch of g,    d loss / d h_i = g W_i^T,
+
+        and the next g down is d loss / d h_i times act'(a_{i-1}), read from the layer's input
+        h_i = act(a_{i-1}): relu' = [h_i > 0] (``threshold_backward``), tanh' = 1 - h_i^2
+        (``tanh_backward``). A critic's last layer has one output: its products are of
+        vectors (``one_out``).
+
         Fewer, plainer operations than autograd's graph: measured, a SAC update lost about
         a fifth of its time to autograd's bookkeeping and to the strides it hands batched
         products, which make them copy their operands."""
@@ -182,13 +192,17 @@ class StackedMLP:
             blocks = [block[m * self.rows_per_member].numpy() for block in self.master]
         return list(zip(blocks[0::2], blocks[1::2]))
 
-    def numpy_forward(self, layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+    def numpy_forward(self, layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray,
+                      cache: Optional[list] = None) -> np.ndarray:
         """Inference on :meth:`numpy_layers` (a few microseconds a layer, against tens in torch's
-        dispatcher); the views share memory with the master, so they never need refreshing."""
+        dispatcher); the views share memory with the master, so they never need refreshing.
+        With ``cache`` (a list), every layer's input is appended to it, for :meth:`numpy_backward`."""
         x = np.asarray(x, np.float32)
         act = np.maximum if self.activation == "relu" else None
         last = len(layers) - 1
         for i, (weight, bias) in enumerate(layers):
+            if cache is not None:
+                cache.append(x)
             x = x @ weight + bias
             if i < last:
                 if act is not None:
@@ -196,6 +210,25 @@ class StackedMLP:
                 else:
                     np.tanh(x, out=x)
         return x
+
+    def numpy_backward(self, layers: Sequence[tuple[np.ndarray, np.ndarray]], inputs: Sequence[np.ndarray],
+                       grad: np.ndarray, grads: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+        """:meth:`backward` in NumPy, for every row of :meth:`numpy_layers` at once (any depth):
+        ``inputs`` from :meth:`numpy_forward`'s cache, ``grad`` = d loss / d output (rows, batch,
+        out), the weights' gradients written into ``grads`` ((weight, bias) pairs of NumPy views
+        of the flat gradient). The same equations as :meth:`backward`."""
+        g = grad
+        for i in range(len(layers) - 1, -1, -1):
+            h, (w, _), (gw, gb) = inputs[i], layers[i], grads[i]
+            np.matmul(h.T if h.ndim == 2 else h.transpose(0, 2, 1), g, out=gw)  # dW = h^T g
+            g.sum(1, keepdims=True, out=gb)  # db = sum over the batch of g
+            if i == 0:
+                break
+            g = g @ w.transpose(0, 2, 1)  # dh = g W^T, then through the activation h = act(a):
+            if self.activation == "tanh":
+                g *= 1.0 - h * h  # tanh'(a) = 1 - h^2
+            else:
+                g *= h > 0  # relu'(a) = [h > 0]
 
     def member_state(self, m: int) -> list[Tensor]:
         rows = self.member_rows(m)

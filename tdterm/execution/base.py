@@ -1,0 +1,97 @@
+"""The interface between the grid's driver and the machines that train: an :class:`Executor`
+launches runs and hands back a :class:`Handle` per launch, whose :meth:`Handle.poll` yields one
+:class:`Outcome` per run.
+
+Executors are named in :data:`EXECUTORS` (``tdterm run --executor NAME``). Adding one: a module
+with a class implementing :class:`Executor` (its handles implementing :class:`Handle`), one
+entry in :data:`EXECUTORS`, and its options in the CLI's ``_executor_options``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional, Protocol
+
+__all__ = ["EXECUTORS", "Executor", "Handle", "Outcome", "RunSpec", "load_executor"]
+
+RunSpec = tuple[int, str, dict]  # (run id, config hash, RunConfig.to_dict())
+
+
+@dataclass
+class Outcome:
+    """How one run ended: its result (``ok``), or the error and whether to try it again."""
+
+    ok: bool
+    result: Optional[dict] = None
+    error: str = ""
+    retryable: bool = True  # False: the same error would come back on every attempt
+
+
+class Handle(Protocol):
+    """One launch: a run, or seeds of one grid cell trained together."""
+
+    run_ids: list[int]
+    open: set[int]  # runs without an outcome yet
+    episodes: dict[int, int]  # run id -> episodes done (where the executor sees progress)
+    steps: dict[int, int]  # run id -> env steps done
+
+    @property
+    def done(self) -> bool:
+        """Every run's outcome was handed back and nothing of the launch is left running."""
+
+    def poll(self) -> list[tuple[int, Outcome]]:
+        """The outcomes that arrived since the last poll, each run's once."""
+
+    def settle(self, run_id: int) -> None:
+        """The database holds this run's result now: its files may go."""
+
+    def cancel(self) -> None:
+        """Stop what is still running (its runs go back to pending, by the driver)."""
+
+
+class Executor(Protocol):
+    def submit(self, runs: list[RunSpec]) -> Handle:
+        """Launch one run, or seeds of one grid cell (to train together in one process)."""
+
+    def slots(self, requested: Optional[int]) -> int:
+        """How many launches to keep running at once (``requested``, or what the machines hold)."""
+
+    def close(self) -> None:
+        """Release the executor's resources (a cluster, a client)."""
+
+
+@dataclass(frozen=True)
+class ExecutorEntry:
+    name: str
+    factory: str  # "module:Class", called as Class(checkpoint_dir, checkpoint_every, **options)
+    extra: Optional[str]  # the optional dependency group it needs, for the error message
+    help: str
+
+
+EXECUTORS: dict[str, ExecutorEntry] = {
+    e.name: e for e in [
+        ExecutorEntry("local", "tdterm.execution.local:LocalExecutor", None,
+                      "subprocesses on this machine"),
+        ExecutorEntry("dask", "tdterm.execution.dask:DaskExecutor", "dist",
+                      "a Dask cluster (--scheduler tcp://HOST:PORT or --local-cluster N)"),
+    ]
+}
+
+
+def load_executor(name: str, checkpoint_dir: Path, checkpoint_every: int, **options: Any) -> Executor:
+    """Build the executor ``name``. Raises ValueError for an unknown name or a bad option,
+    ImportError (naming the extra to install) when its dependencies are missing; other errors
+    (a scheduler that cannot be reached) pass through."""
+    try:
+        entry = EXECUTORS[name]
+    except KeyError:
+        raise ValueError(f"unknown executor {name!r}; known: {', '.join(EXECUTORS)}") from None
+    module, _, attr = entry.factory.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), attr)
+    except ImportError as exc:
+        hint = f"pip install 'tdterm[{entry.extra}]'" if entry.extra else "reinstall tdterm"
+        raise ImportError(f"--executor {name} needs the '{entry.extra}' extra: {hint} ({exc})") from exc
+    return cls(checkpoint_dir, checkpoint_every, **options)

@@ -1,0 +1,64 @@
+"""The algorithms tdterm trains: one entry each, read by everything that needs to know one.
+
+Torch-free: the grid's driver, the spec checks and the read-only commands read this table
+without importing a learner. An entry names its hyperparameter dataclass, the factory that
+builds its :class:`~tdterm.learners.base.Learner` (imported on first use), whether its seeds
+of one grid cell train stacked in one process, the table label and a measured rate.
+
+Adding an algorithm: write its learner (one module implementing
+:class:`~tdterm.learners.base.Learner`, or a single-seed learner wrapped in
+:class:`~tdterm.learners.base.SeedsInTurn`), its config dataclass in :mod:`.configs`, and one
+:class:`Algorithm` entry in :data:`ALGORITHMS` below. Grid specs then take its ``[name]``
+table of hyperparameters, reports label it, and the driver stacks its seeds if it says so.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any, Callable
+
+from .configs import PPOConfig, SACConfig
+
+__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm"]
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    name: str
+    config: type  # the hyperparameter dataclass (one set of defaults for every task)
+    factory: str  # "module:function" building its Learner (see learners.base.LearnerFactory)
+    learner: str  # "module:Class" of its learner, for make_learner
+    stacks_seeds: bool  # seeds of one cell can train in one process as stacked networks
+    label: str  # the paper's row label
+    rate: float  # env steps per second of one run on one core (benchmarks/throughput.py)
+    first_update: str  # the config field: env steps before the learner's first update
+
+    def load_factory(self) -> Callable[..., Any]:
+        return _load(self.factory)
+
+    def load_learner(self) -> type:
+        return _load(self.learner)
+
+
+def _load(path: str) -> Any:
+    module, _, attr = path.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+# Rates: pendulum-mujoco, fp32, one seed a process, 2-core Xeon with AMX (see the README).
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a for a in [
+        Algorithm("ppo", PPOConfig, "tdterm.learners.ppo:make_members", "tdterm.learners.ppo:PPOLearner",
+                  stacks_seeds=False, label="PPO-based", rate=8590.6, first_update="n_steps"),
+        Algorithm("sac", SACConfig, "tdterm.learners.sac:make_members", "tdterm.learners.sac:SACLearner",
+                  stacks_seeds=True, label="SAC-based", rate=165.9, first_update="learning_starts"),
+    ]
+}
+
+
+def get_algorithm(name: str) -> Algorithm:
+    try:
+        return ALGORITHMS[name]
+    except KeyError:
+        raise ValueError(f"unknown algorithm {name!r}; known algorithms: {', '.join(ALGORITHMS)}") from None

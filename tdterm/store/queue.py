@@ -1,0 +1,274 @@
+"""The run queue: grids become runs, and runs move pending -> running -> done / failed.
+
+Every change of a run's state is one conditional UPDATE: a claim takes a pending run and
+gives it a fresh ``claim_token``; finishing, failing, releasing and heartbeats change a row
+only while it is still running under the token its driver holds, so concurrent drivers
+never overwrite each other's transitions. An interrupted attempt (Ctrl-C, a dead driver)
+goes back to pending without counting; a failed one counts, up to ``max_attempts``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import uuid
+from datetime import timedelta
+from typing import Iterable, Optional
+
+from sqlalchemy import case, func, insert, select, tuple_, update
+from sqlalchemy.orm import Session
+
+from .engine import utcnow
+from .models import Grid, GridRun, Run
+
+__all__ = ["RunQueue", "claimable", "held"]
+
+# Runs a grid inserts per transaction: each holds the write lock for milliseconds.
+INSERT_CHUNK = 500
+
+
+def claimable(max_attempts: int) -> tuple:
+    """The rows a claim may take: pending, with attempts left."""
+    return (Run.status == "pending", Run.attempts < max_attempts)
+
+
+def held(run_id: int, token: Optional[str]) -> list:
+    """Run ``run_id`` while it is running under claim ``token`` (any claim where None)."""
+    conditions = [Run.id == run_id, Run.status == "running"]
+    if token is not None:
+        conditions.append(Run.claim_token == token)
+    return conditions
+
+
+def uncounted_attempt():
+    """attempts - 1, not below 0: an interrupted attempt is not a failed one."""
+    return case((Run.attempts > 0, Run.attempts - 1), else_=0)
+
+
+class RunQueue:
+    """The queue's operations, on :class:`tdterm.store.engine.Database`'s transactions."""
+
+    def _insert_ignore(self, table):
+        """INSERT ... ON CONFLICT DO NOTHING on SQLite and PostgreSQL (plain INSERT elsewhere)."""
+        name = self.write_engine.dialect.name
+        if name == "sqlite":
+            from sqlalchemy.dialects.sqlite import insert as dialect_insert
+        elif name == "postgresql":
+            from sqlalchemy.dialects.postgresql import insert as dialect_insert
+        else:
+            return insert(table)
+        return dialect_insert(table).on_conflict_do_nothing()
+
+    def add_grid(self, spec, *, code_version: str) -> tuple[int, int]:
+        """Store a grid and its runs; runs already present (same key) are linked, not duplicated.
+        Returns (grid id, number of runs new to the database).
+
+        Idempotent under concurrency: two drivers adding overlapping grids at once each link
+        the shared runs (insert-or-ignore on the run key). Runs go in chunks of
+        ``INSERT_CHUNK``, each its own short transaction, so a large grid never holds the
+        write lock for long; a grid cut off half-way is completed by adding it again."""
+        from ..grid import run_key
+
+        key_columns = (Run.algorithm, Run.handler, Run.task, Run.reward_sign, Run.seed, Run.config_hash)
+        rows = []
+        for config in spec.runs():
+            algorithm, handler, task, sign, seed, digest = run_key(config)
+            rows.append(dict(algorithm=algorithm, handler=handler, task=task, reward_sign=sign, seed=seed,
+                             config_hash=digest, episodes_budget=config.episodes, max_steps=config.max_steps,
+                             test_episodes=config.test_episodes, config=config.to_dict(),
+                             hyperparameters=config.hyperparameters(), status="pending", attempts=0))
+        grid_id = self._write(lambda s: s.execute(insert(Grid).values(
+            name=spec.name, spec=spec.to_dict(), code_version=code_version, created_at=utcnow())
+            .returning(Grid.id)).scalar_one())
+        new = 0
+        for start in range(0, len(rows), INSERT_CHUNK):
+            chunk = rows[start:start + INSERT_CHUNK]
+            keys = [tuple(r[c.key] for c in key_columns) for r in chunk]
+
+            def link(s: Session, chunk=chunk, keys=keys) -> int:
+                # RETURNING gives the rows this statement inserted, not those a concurrent
+                # driver inserted meanwhile (ON CONFLICT DO NOTHING skips those).
+                inserted = s.execute(self._insert_ignore(Run).values(chunk).returning(Run.id)).scalars().all()
+                ids = s.scalars(select(Run.id).where(tuple_(*key_columns).in_(keys))).all()
+                s.execute(self._insert_ignore(GridRun).values([{"grid_id": grid_id, "run_id": i} for i in ids]))
+                return len(inserted)
+
+            new += self._write(link)
+        return grid_id, new
+
+    def _claimed_values(self, host: str, pid: int) -> dict:
+        now = utcnow()
+        return dict(status="running", host=host, pid=pid, attempts=Run.attempts + 1, heartbeat_at=now,
+                    started_at=now, progress_episodes=0, error_tail=None, claim_token=uuid.uuid4().hex)
+
+    def claim(self, *, host: str, pid: int, max_attempts: int) -> Optional[Run]:
+        """Atomically move one pending run to running for this driver (None if none is left).
+
+        One UPDATE statement picks and takes the run, so two drivers on one database never
+        take the same grid point. The run's new ``claim_token`` is what this driver's later
+        changes of the row must present."""
+        while True:
+            pick = (select(Run.id).where(*claimable(max_attempts))
+                    .order_by(Run.id).limit(1).scalar_subquery())
+
+            def take(s: Session):
+                claimed = s.execute(
+                    update(Run).where(Run.id == pick, Run.status == "pending")
+                    .values(**self._claimed_values(host, pid)).returning(Run.id)).scalar()
+                if claimed is not None:
+                    return s.get(Run, claimed)
+                left = s.scalar(select(func.count()).select_from(Run).where(*claimable(max_attempts)))
+                return None if not left else False
+
+            run = self._write(take)
+            if run is not False:
+                return run
+            # Another driver took that run between the pick and the write: try the next one.
+
+    def claim_companions(self, run: Run, *, host: str, pid: int, max_attempts: int, limit: int) -> list[Run]:
+        """Take up to ``limit`` more pending runs of ``run``'s grid cell (same algorithm,
+        handler, task, sign and config hash; other seeds), to train with it in one process."""
+        if limit < 1:
+            return []
+        pick = (select(Run.id).where(
+            *claimable(max_attempts), Run.algorithm == run.algorithm,
+            Run.handler == run.handler, Run.task == run.task, Run.reward_sign == run.reward_sign,
+            Run.config_hash == run.config_hash, Run.id != run.id).order_by(Run.id).limit(limit))
+
+        def take(s: Session) -> list[Run]:
+            ids = s.execute(
+                update(Run).where(Run.id.in_(pick.scalar_subquery()), Run.status == "pending")
+                .values(**self._claimed_values(host, pid)).returning(Run.id)).scalars().all()
+            return [s.get(Run, i) for i in sorted(ids)]
+
+        return self._write(take)
+
+    def finish(self, run_id: int, result: dict) -> bool:
+        """Store a result; idempotent: a run that executed twice is stored once. (Results are
+        deterministic, so a result from a claim that was taken back is still the run's.)"""
+        values = dict(
+            status="done", finished_at=utcnow(), heartbeat_at=utcnow(),
+            code_version=result["code_version"], test_median=result["test_median"],
+            test_returns=result["test_returns"], learning_curve=result["learning_curve"],
+            episodes=result["episodes"], env_steps=result["env_steps"],
+            train_seconds=result["train_seconds"], progress_episodes=result["episodes"],
+            diverged_episode=result.get("diverged_episode"),
+            diverged_reason=result.get("diverged_reason"),
+            resumed_from_episode=result.get("resumed_from_episode"),
+            seed_group=result.get("seed_group"), error_tail=None, pid=None, claim_token=None)
+        return self._write(lambda s: s.execute(
+            update(Run).where(Run.id == run_id, Run.status != "done").values(**values)).rowcount) == 1
+
+    def fail(self, run_id: int, error_tail: str, *, max_attempts: int, token: Optional[str] = None,
+             retryable: bool = True) -> str:
+        """Record a failure of this driver's claim ``token``: the run goes back to pending
+        while attempts are left and the error may pass (``retryable``), else it is failed.
+        One conditional UPDATE: a run since finished, or claimed again by another driver, is
+        left as it is. Returns the run's status afterwards."""
+        conditions = held(run_id, token)
+        if retryable:
+            status = case((Run.attempts < max_attempts, "pending"), else_="failed")
+        else:
+            status = "failed"
+
+        def record(s: Session) -> str:
+            changed = s.execute(update(Run).where(*conditions).values(
+                status=status, error_tail=error_tail[-4000:], finished_at=utcnow(), pid=None,
+                claim_token=None).returning(Run.status)).scalar()
+            return changed if changed is not None else (s.scalar(select(Run.status).where(Run.id == run_id)) or "gone")
+
+        return self._write(record)
+
+    def release(self, claims: Iterable[tuple[int, Optional[str]]]) -> None:
+        """Runs interrupted on purpose (Ctrl-C, a failed launch) go back to pending; the
+        attempt is not counted. ``claims``: (run id, claim token)."""
+        claims = list(claims)
+        if not claims:
+            return
+
+        def give_back(s: Session) -> None:
+            for run_id, token in claims:
+                s.execute(update(Run).where(*held(run_id, token)).values(
+                    status="pending", pid=None, claim_token=None, attempts=uncounted_attempt()))
+
+        self._write(give_back)
+
+    def heartbeat(self, progress: dict[int, int], tokens: Optional[dict[int, str]] = None) -> None:
+        if not progress:
+            return
+        now = utcnow()
+        tokens = tokens or {}
+
+        def beat(s: Session) -> None:
+            for run_id, episodes in progress.items():
+                s.execute(update(Run).where(*held(run_id, tokens.get(run_id))).values(
+                    heartbeat_at=now, progress_episodes=episodes))
+
+        self._write(beat)
+
+    def recover_stale(self, *, stale_after: float) -> list[int]:
+        """Running rows whose driver is gone (pid dead on this host) or whose heartbeat is
+        older than ``stale_after`` seconds go back to pending, their interrupted attempt not
+        counted. Each row is taken back by one UPDATE conditional on the claim read, so a row
+        that a live driver finishes meanwhile stays done."""
+        if not (isinstance(stale_after, (int, float)) and math.isfinite(stale_after) and stale_after > 0):
+            raise ValueError(f"stale_after must be a positive number of seconds, got {stale_after!r}")
+        host = socket.gethostname()
+        cutoff = utcnow() - timedelta(seconds=stale_after)
+        with self.session() as s:
+            candidates = s.execute(select(Run.id, Run.host, Run.pid, Run.heartbeat_at, Run.claim_token)
+                                   .where(Run.status == "running").order_by(Run.id)).all()
+        stale = []
+        for run_id, run_host, pid, heartbeat_at, token in candidates:
+            dead = run_host == host and pid is not None and not _pid_alive(pid)
+            if dead or heartbeat_at is None or heartbeat_at < cutoff:
+                stale.append((run_id, token, pid, heartbeat_at,
+                              ("driver gone" if dead else "heartbeat stale") + f" (host {run_host}, pid {pid})"))
+        if not stale:
+            return []
+
+        def take_back(s: Session) -> list[int]:
+            recovered = []
+            for run_id, token, pid, heartbeat_at, why in stale:
+                same_claim = Run.claim_token == token if token is not None else Run.claim_token.is_(None)
+                same_beat = Run.heartbeat_at == heartbeat_at if heartbeat_at is not None else Run.heartbeat_at.is_(None)
+                changed = s.execute(update(Run).where(
+                    Run.id == run_id, Run.status == "running", same_claim, same_beat,
+                    Run.pid == pid if pid is not None else Run.pid.is_(None)).values(
+                    status="pending", pid=None, claim_token=None, attempts=uncounted_attempt(),
+                    error_tail=f"{why}; back to pending (the interrupted attempt is not counted)")).rowcount
+                if changed:
+                    recovered.append(run_id)
+            return recovered
+
+        return self._write(take_back)
+
+    def retry_failed(self, *, max_attempts: int) -> int:
+        return self._write(lambda s: s.execute(update(Run).where(Run.status == "failed", Run.attempts < max_attempts)
+                                               .values(status="pending")).rowcount)
+
+    def claim_possible(self, *, max_attempts: int) -> bool:
+        with self.session() as s:
+            return bool(s.scalar(select(func.count()).select_from(Run).where(*claimable(max_attempts))))
+
+    def stranded(self, *, max_attempts: int) -> int:
+        """Pending runs that no claim will take: their attempts are used up."""
+        with self.session() as s:
+            return int(s.scalar(select(func.count()).select_from(Run).where(
+                Run.status == "pending", Run.attempts >= max_attempts)) or 0)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    # A zombie still answers kill(0); treat it as gone.
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return True

@@ -1,0 +1,103 @@
+"""What every command shares: one-line errors, ``--set`` parsing, the database option and
+opening a store. Commands import from here; nothing here imports a command."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, List, Optional
+
+import typer
+
+__all__ = ["DB_HELP", "Db", "UsageError", "check_out", "fail", "open_store", "parse_sets", "stdout_for_results",
+           "store_errors", "upgrade_store"]
+
+
+class UsageError(Exception):
+    """Bad input from the user: reported as one line, exit code 2."""
+
+
+def fail(message: str) -> "typer.Exit":
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def check_out(path: Optional[Path]) -> Optional[Path]:
+    """An --out file that can be written: not a folder, in a folder that exists."""
+    if path is None:
+        return None
+    if path.is_dir():
+        raise fail(f"--out {str(path)!r} is a folder; give a file name")
+    parent = path.parent
+    if not parent.is_dir():
+        raise fail(f"--out {str(path)!r}: the folder {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise fail(f"--out {str(path)!r} cannot be written (permission denied)")
+    return path
+
+
+def parse_sets(pairs: Optional[List[str]]) -> dict:
+    overrides = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise UsageError(f"--set expects field=value, got {pair!r}")
+        key, value = pair.split("=", 1)
+        overrides[key.strip()] = value.strip()
+    return overrides
+
+
+def stdout_for_results():
+    """A handle on the real stdout, with fd 1 sent to stderr from now on.
+
+    pybullet's C library writes to file descriptor 1 when it loads; results must not mix
+    with that, so machine-readable output goes through a duplicate of the original fd 1.
+    """
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    return os.fdopen(saved, "w")
+
+
+DB_HELP = ("Results database: a path (SQLite) or an SQLAlchemy URL. Keep a PostgreSQL password "
+           "out of it (and out of shell history) with PGPASSWORD or ~/.pgpass.")
+
+
+Db = Annotated[str, typer.Option("--db", envvar="TDTERM_DB", help=DB_HELP)]
+
+
+@contextlib.contextmanager
+def store_errors(db: str):
+    """DatabaseError and the driver's own errors (OperationalError ...) as one line, exit 2,
+    never with a password."""
+    from tdterm.store import DatabaseError, redact
+
+    try:
+        yield
+    except DatabaseError as exc:
+        raise fail(redact(str(exc), db))
+    except typer.Exit:
+        raise
+    except Exception as exc:
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise fail(redact(f"cannot use the database {db!r}: {type(exc).__name__}: {first}", db))
+
+
+def open_store(db: str, *, must_exist: bool, allow_empty: bool = True, writable: bool = False):
+    """Open a results database and check its schema; nothing is written."""
+    from tdterm.store import Store
+
+    with store_errors(db):
+        store = Store(db, must_exist=must_exist, writable=writable)
+        # A writing command migrates an older schema (later, in upgrade_store); reads refuse it.
+        current = store.check_schema(allow_empty=writable or allow_empty)
+        if writable and not allow_empty and current is None:
+            store.check_schema(allow_empty=False)
+    return store
+
+
+def upgrade_store(store, db: str) -> None:
+    """Bring the schema to this code's (the first write of ``run`` and ``resume``)."""
+    with store_errors(db):
+        store.upgrade()

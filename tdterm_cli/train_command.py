@@ -1,0 +1,64 @@
+"""``tdterm train``: one run, trained and tested in this process."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from typing import List, Optional
+
+import typer
+
+from tdterm_cli.common import UsageError, fail, parse_sets, stdout_for_results
+
+
+def train(
+    algo: str = typer.Option(..., "--algo", help="Learner: sac or ppo."),
+    handler: str = typer.Option(..., "--handler", help="Terminal handler: zero, ignore or underest."),
+    task: str = typer.Option(..., "--task", help="Task name, e.g. pendulum-mujoco."),
+    sign: str = typer.Option("original", "--sign", help="Reward sign: positive, negative or original."),
+    seed: int = typer.Option(0, "--seed", help="Seed of every random number generator of the run."),
+    episodes: int = typer.Option(2000, "--episodes", help="Training episodes."),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop training at this many env steps."),
+    test_episodes: int = typer.Option(100, "--test-episodes", help="Test episodes for the median."),
+    truncation: str = typer.Option("terminal", "--truncation",
+                                   help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation."),
+    lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
+    sets: Optional[List[str]] = typer.Option(None, "--set", help="Learner hyperparameter field=value (repeatable)."),
+    as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
+) -> None:
+    """Train one run, test its deterministic policy and print the result."""
+    # One thread per process, as grid workers run: set before torch's OpenMP starts.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from tdterm.task_table import MissingExtraError
+    from tdterm.training import RunConfig
+
+    try:
+        config = RunConfig(algo, handler, task, sign, seed, episodes, max_steps, test_episodes,
+                           truncation, lam, parse_sets(sets))
+        config.validate()
+    except (ValueError, UsageError) as exc:
+        raise fail(str(exc))
+    from tdterm.training import budget_warnings
+
+    for line in budget_warnings([config]):
+        typer.echo(f"warning: {line}", err=True)
+    out = stdout_for_results() if as_json else sys.stdout
+    from tdterm_cli.progress import train_with_progress
+
+    try:
+        result = train_with_progress(config)
+    except MissingExtraError as exc:
+        raise fail(str(exc))
+    for line in budget_warnings([config], result):
+        typer.echo(f"warning: {line}", err=True)
+    if as_json:
+        keys = ("test_median", "test_returns", "episodes", "env_steps", "train_seconds",
+                "learning_curve", "status", "diverged_episode", "diverged_reason",
+                "code_version", "config", "hyperparameters")
+        out.write(json.dumps({k: getattr(result, k) for k in keys}) + "\n")
+        out.flush()
+        return
+    from tdterm_cli.progress import print_result
+
+    print_result(result)
