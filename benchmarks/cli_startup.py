@@ -22,12 +22,16 @@ from pathlib import Path
 
 
 def build(db: Path, n: int) -> None:
-    subprocess.run([sys.executable, "-m", "tdterm_cli", "db", "upgrade", "--db", str(db)], check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "tdterm_cli", "db", "upgrade", "--db", str(db)], check=True, capture_output=True
+    )
     rng = random.Random(0)
     con = sqlite3.connect(db)
-    tasks = [("pendulum-mujoco", s) for s in ("positive", "negative")] + \
-        [("reacher-mujoco", s) for s in ("positive", "negative")] + [("walker-walk", "original")]
+    tasks = (
+        [("pendulum-mujoco", s) for s in ("positive", "negative")]
+        + [("reacher-mujoco", s) for s in ("positive", "negative")]
+        + [("walker-walk", "original")]
+    )
     i = 0
     while i < n:
         for algo in ("ppo", "sac"):
@@ -42,9 +46,17 @@ def build(db: Path, n: int) -> None:
                         " test_returns, learning_curve, episodes, env_steps, train_seconds, code_version)"
                         " values (?, ?, ?, ?, ?, 'bench', 2000, null, 100, '{}', '{}', 'done', 1, ?, ?, ?, 2000,"
                         " 100000, 100.0, 'bench')",
-                        (algo, handler, task, sign, seed, rng.gauss(100, 10),
-                         json.dumps([rng.gauss(100, 10) for _ in range(100)]),
-                         json.dumps([rng.gauss(100, 10) for _ in range(2000)])))
+                        (
+                            algo,
+                            handler,
+                            task,
+                            sign,
+                            seed,
+                            rng.gauss(100, 10),
+                            json.dumps([rng.gauss(100, 10) for _ in range(100)]),
+                            json.dumps([rng.gauss(100, 10) for _ in range(2000)]),
+                        ),
+                    )
                     i += 1
     con.commit()
     con.close()
@@ -59,17 +71,23 @@ def main() -> int:
         db = Path(tmp) / "600.db"
         build(db, args.runs)
         print(f"database of {args.runs} runs: {db.stat().st_size / 1e6:.1f} MB")
-        commands = [["--help"], ["status", "--db", str(db)], ["status", "--db", str(db), "--json"],
-                    ["report", "--db", str(db), "--table", "1"],
-                    ["report", "--db", str(db), "--table", "1", "--format", "markdown", "--paper"],
-                    ["export", "--db", str(db), "--out", str(Path(tmp) / "runs.csv")]]
+        commands = [
+            ["--help"],
+            ["status", "--db", str(db)],
+            ["status", "--db", str(db), "--json"],
+            ["report", "--db", str(db), "--table", "1"],
+            ["report", "--db", str(db), "--table", "1", "--format", "markdown", "--paper"],
+            ["export", "--db", str(db), "--out", str(Path(tmp) / "runs.csv")],
+        ]
         for cmd in commands:
             times = []
             for _ in range(args.repeats):
                 start = time.perf_counter()
                 subprocess.run([sys.executable, "-m", "tdterm_cli", *cmd], check=True, capture_output=True)
                 times.append(time.perf_counter() - start)
-            label = "tdterm " + " ".join(c if not c.endswith(".db") else "DB" for c in cmd if "/" not in c or c.endswith(".db"))
+            label = "tdterm " + " ".join(
+                c if not c.endswith(".db") else "DB" for c in cmd if "/" not in c or c.endswith(".db")
+            )
             print(f"{label:55s} median {statistics.median(times):.3f} s  (min {min(times):.3f}, max {max(times):.3f})")
     return 0
 

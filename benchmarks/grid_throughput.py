@@ -32,8 +32,11 @@ test_episodes = 1
 def run(workers: int, spec: Path, tmp: Path) -> tuple[float, int]:
     db = tmp / f"w{workers}.db"
     start = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "tdterm_cli", "run", str(spec), "--db", str(db),
-                    "--workers", str(workers)], check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "tdterm_cli", "run", str(spec), "--db", str(db), "--workers", str(workers)],
+        check=True,
+        capture_output=True,
+    )
     wall = time.perf_counter() - start
     steps = sqlite3.connect(db).execute("select sum(env_steps) from runs where status = 'done'").fetchone()[0]
     return wall, steps

@@ -40,15 +40,31 @@ def main() -> int:
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as training does
     k, od, ad = args.seeds, args.obs_dim, args.act_dim
-    learner = make_learner("sac", od, ad, handler=args.handler, lam=0.5, seed=list(range(k)),
-                           overrides={"precision": args.precision, "learning_starts": 300}, capacity_hint=5000)
+    learner = make_learner(
+        "sac",
+        od,
+        ad,
+        handler=args.handler,
+        lam=0.5,
+        seed=list(range(k)),
+        overrides={"precision": args.precision, "learning_starts": 300},
+        capacity_hint=5000,
+    )
     rng = np.random.default_rng(0)
     everyone = np.ones(k, bool)
 
     def step():
-        learner.observe(Transitions(rng.standard_normal((k, od)).astype(np.float32), rng.uniform(-1, 1, (k, ad)).astype(np.float32),
-                        -np.ones(k, np.float32), rng.standard_normal((k, od)).astype(np.float32),
-                        rng.random(k) < 0.1, np.zeros(k, bool)), everyone)
+        learner.observe(
+            Transitions(
+                rng.standard_normal((k, od)).astype(np.float32),
+                rng.uniform(-1, 1, (k, ad)).astype(np.float32),
+                -np.ones(k, np.float32),
+                rng.standard_normal((k, od)).astype(np.float32),
+                rng.random(k) < 0.1,
+                np.zeros(k, bool),
+            ),
+            everyone,
+        )
 
     for _ in range(320):
         step()
@@ -59,17 +75,21 @@ def main() -> int:
             step()
         blocks.append((time.perf_counter() - start) / 20 * 1e3)
     blocks.sort()
-    print(f"{k} seeds, {args.precision}, handler {args.handler}: one update {blocks[0]:.2f} ms (min), "
-          f"{blocks[3]:.2f} ms (median) -> {blocks[0] / k:.2f} ms per seed")
+    print(
+        f"{k} seeds, {args.precision}, handler {args.handler}: one update {blocks[0]:.2f} ms (min), "
+        f"{blocks[3]:.2f} ms (median) -> {blocks[0] / k:.2f} ms per seed"
+    )
     with profile() as prof:
         for _ in range(10):
             step()
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
-    groups = {"matrix products": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
-              "ReLU forward and backward": ("aten::clamp_min_", "aten::relu_", "aten::threshold_backward"),
-              "copies and casts": ("aten::copy_", "aten::_to_copy", "aten::cat", "aten::index_select"),
-              "Adam and target update": ("aten::_fused_adam_", "aten::lerp_")}
+    groups = {
+        "matrix products": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
+        "ReLU forward and backward": ("aten::clamp_min_", "aten::relu_", "aten::threshold_backward"),
+        "copies and casts": ("aten::copy_", "aten::_to_copy", "aten::cat", "aten::index_select"),
+        "Adam and target update": ("aten::_fused_adam_", "aten::lerp_"),
+    }
     for name, ops in groups.items():
         share = sum(e.self_cpu_time_total for e in events if e.key in ops) / total
         print(f"  {name:28s} {100 * share:5.1f}% of the update")

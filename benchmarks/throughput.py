@@ -59,13 +59,37 @@ def child(args) -> None:
         from stable_baselines3 import PPO, SAC
 
         if args.algo == "sac":
-            model = SAC("MlpPolicy", env, learning_rate=3e-4, buffer_size=max(steps, 1000), batch_size=256,
-                        learning_starts=SAC_WARMUP, train_freq=1, gradient_steps=1, tau=0.005, gamma=0.99,
-                        policy_kwargs={"net_arch": [256, 256]}, device="cpu", seed=0, verbose=0)
+            model = SAC(
+                "MlpPolicy",
+                env,
+                learning_rate=3e-4,
+                buffer_size=max(steps, 1000),
+                batch_size=256,
+                learning_starts=SAC_WARMUP,
+                train_freq=1,
+                gradient_steps=1,
+                tau=0.005,
+                gamma=0.99,
+                policy_kwargs={"net_arch": [256, 256]},
+                device="cpu",
+                seed=0,
+                verbose=0,
+            )
         else:
-            model = PPO("MlpPolicy", env, learning_rate=3e-4, n_steps=2048, batch_size=64, n_epochs=10,
-                        gamma=0.99, gae_lambda=0.95, policy_kwargs={"net_arch": [64, 64]}, device="cpu",
-                        seed=0, verbose=0)
+            model = PPO(
+                "MlpPolicy",
+                env,
+                learning_rate=3e-4,
+                n_steps=2048,
+                batch_size=64,
+                n_epochs=10,
+                gamma=0.99,
+                gae_lambda=0.95,
+                policy_kwargs={"net_arch": [64, 64]},
+                device="cpu",
+                seed=0,
+                verbose=0,
+            )
         start = time.perf_counter()
         model.learn(total_timesteps=steps)
         seconds = time.perf_counter() - start
@@ -75,9 +99,21 @@ def child(args) -> None:
         overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
         if args.precision != "fp32":
             overrides["precision"] = args.precision
-        configs = [RunConfig(args.algo, args.handler, args.task, "original", seed, episodes=10**9,
-                             max_steps=steps, test_episodes=1, truncation="bootstrap", overrides=overrides)
-                   for seed in range(args.seed_batch)]
+        configs = [
+            RunConfig(
+                args.algo,
+                args.handler,
+                args.task,
+                "original",
+                seed,
+                episodes=10**9,
+                max_steps=steps,
+                test_episodes=1,
+                truncation="bootstrap",
+                overrides=overrides,
+            )
+            for seed in range(args.seed_batch)
+        ]
         results = train_group(configs)
         # All the process's seeds' env steps over the wall time the group trained for: the
         # work one core does, comparable with one SB3 run on one core.
@@ -86,11 +122,36 @@ def child(args) -> None:
     print(json.dumps({"steps_per_s": steps / seconds, "seconds": seconds, "peak_mb": peak}))
 
 
-def measure(impl: str, algo: str, task: str, steps: int, precision: str = "fp32", seed_batch: int = 1,
-            handler: str = "zero", code_dir: Optional[Path] = None) -> dict:
+def measure(
+    impl: str,
+    algo: str,
+    task: str,
+    steps: int,
+    precision: str = "fp32",
+    seed_batch: int = 1,
+    handler: str = "zero",
+    code_dir: Optional[Path] = None,
+) -> dict:
     code = [] if code_dir is None else ["--code", str(code_dir)]
-    cmd = [sys.executable, __file__, "--child", impl, "--algo", algo, "--task", task, "--steps", str(steps),
-           "--precision", precision, "--seed-batch", str(seed_batch), "--handler", handler, *code]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        impl,
+        "--algo",
+        algo,
+        "--task",
+        task,
+        "--steps",
+        str(steps),
+        "--precision",
+        precision,
+        "--seed-batch",
+        str(seed_batch),
+        "--handler",
+        handler,
+        *code,
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     if out.returncode != 0:
@@ -107,9 +168,12 @@ def main() -> int:
     parser.add_argument("--precision", default="fp32")
     parser.add_argument("--seed-batch", type=int, default=1, help=argparse.SUPPRESS)  # child only
     parser.add_argument("--handler", default="zero", help=argparse.SUPPRESS)  # child only
-    parser.add_argument("--sac-variants", default="fp32x1,bf16x1,bf16x8,bf16x8:underest",
-                        help="SAC precision x seeds per process [:handler] to measure (handler: zero, the "
-                             "computation SB3's SAC does, unless named), e.g. fp32x1,bf16x8,bf16x8:underest")
+    parser.add_argument(
+        "--sac-variants",
+        default="fp32x1,bf16x1,bf16x8,bf16x8:underest",
+        help="SAC precision x seeds per process [:handler] to measure (handler: zero, the "
+        "computation SB3's SAC does, unless named), e.g. fp32x1,bf16x8,bf16x8:underest",
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--sac-steps", type=int, default=4000)
     parser.add_argument("--ppo-steps", type=int, default=20480)
@@ -126,8 +190,10 @@ def main() -> int:
 
     import platform
 
-    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
-               platform.processor())
+    cpu = next(
+        (line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+        platform.processor(),
+    )
     print(f"CPU: {cpu}; one torch thread per process; {args.repeats} repeats, alternating A B A B")
     yardstick = "SB3" if args.against is None else f"tdterm at {args.against}"
     if args.against is not None:
@@ -157,28 +223,47 @@ def main() -> int:
             for key in runs:  # A B A B: one of each per repeat, in turn
                 runs[key].append(measure(key[0], algo, task, steps, key[1], key[2], key[3], key[4]))
         for (impl, precision, k, handler, code), rs in runs.items():
-            base = runs[("sb3", "fp32", 1, "zero", None)] if args.against is None else \
-                runs[(impl, precision, k, handler, args.against)]
+            base = (
+                runs[("sb3", "fp32", 1, "zero", None)]
+                if args.against is None
+                else runs[(impl, precision, k, handler, args.against)]
+            )
             rate = statistics.median(r["steps_per_s"] for r in rs)
             ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, base)]
             yard = impl == "sb3" or code is not None
-            row = {"algo": algo, "task": task, "impl": impl if code is None else f"tdterm@{code}",
-                   "precision": precision, "seed_batch": k, "handler": handler,
-                   "steps": steps, "steps_per_s": rate,
-                   "ratio_vs_sb3" if args.against is None else "ratio_vs_against":
-                       1.0 if yard else statistics.median(ratios),
-                   "peak_mb": max(r["peak_mb"] for r in rs), "all": [round(r["steps_per_s"], 1) for r in rs]}
+            row = {
+                "algo": algo,
+                "task": task,
+                "impl": impl if code is None else f"tdterm@{code}",
+                "precision": precision,
+                "seed_batch": k,
+                "handler": handler,
+                "steps": steps,
+                "steps_per_s": rate,
+                "ratio_vs_sb3" if args.against is None else "ratio_vs_against": 1.0
+                if yard
+                else statistics.median(ratios),
+                "peak_mb": max(r["peak_mb"] for r in rs),
+                "all": [round(r["steps_per_s"], 1) for r in rs],
+            }
             table.append(row)
             label = f"{impl}-{precision}-x{k}" + ("" if handler == "zero" else f"-{handler}")
             if task == "pendulum-mujoco" and code is None:
                 rates.setdefault(label, {})[algo] = rate
             seeds = f"{k} seed{'s' if k > 1 else ''}/process"
             who = "this tree" if impl == "tdterm" and code is None else ("SB3" if impl == "sb3" else "against")
-            ratio = "" if yard else f"ratio over {yardstick} {statistics.median(ratios):.3f} " \
+            ratio = (
+                ""
+                if yard
+                else f"ratio over {yardstick} {statistics.median(ratios):.3f} "
                 f"(paired: {', '.join(f'{x:.3f}' for x in ratios)})  "
-            print(f"{algo.upper():4s} {task:16s} {who:9s} {precision:5s} {seeds:16s} {handler:8s} "
-                  f"{rate:8.1f} env-steps/s per core  {ratio}peak {row['peak_mb']:.0f} MB/process  "
-                  f"runs {row['all']}", flush=True)
+            )
+            print(
+                f"{algo.upper():4s} {task:16s} {who:9s} {precision:5s} {seeds:16s} {handler:8s} "
+                f"{rate:8.1f} env-steps/s per core  {ratio}peak {row['peak_mb']:.0f} MB/process  "
+                f"runs {row['all']}",
+                flush=True,
+            )
 
     from tdterm.grid import preset
     from tdterm.tasks import get_task

@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Callable, IO
+from typing import IO, Callable
 
 __all__ = ["TEMP_SUFFIX", "atomic_write", "atomic_write_text", "fsync_dir", "remove_stale_temps"]
 

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Optional
+
+import tomllib
 
 from .learners.registry import ALGORITHMS
 from .training import RunConfig, config_hash
@@ -53,9 +54,23 @@ class GridSpec:
         """Every grid point, in a stable order (seeds outermost, so early results span cells)."""
         out = []
         for seed, algo, task, sign, handler in itertools.product(
-                self.seeds, self.algorithms, self.tasks, self.signs, self.handlers):
-            out.append(RunConfig(algo, handler, task, sign, int(seed), self.episodes, self.max_steps,
-                                 self.test_episodes, self.truncation, self.lam, self.overrides(algo)))
+            self.seeds, self.algorithms, self.tasks, self.signs, self.handlers
+        ):
+            out.append(
+                RunConfig(
+                    algo,
+                    handler,
+                    task,
+                    sign,
+                    int(seed),
+                    self.episodes,
+                    self.max_steps,
+                    self.test_episodes,
+                    self.truncation,
+                    self.lam,
+                    self.overrides(algo),
+                )
+            )
         return out
 
     def to_dict(self) -> dict:
@@ -86,8 +101,10 @@ class GridSpec:
 
         for seed in self.seeds:
             if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-                raise SpecError(f"seeds must be integers in [0, {MAX_SEED}] (2**31 - 1, what every results "
-                                f"database stores), got {seed!r}")
+                raise SpecError(
+                    f"seeds must be integers in [0, {MAX_SEED}] (2**31 - 1, what every results "
+                    f"database stores), got {seed!r}"
+                )
         if not isinstance(self.name, str) or not self.name.strip():
             raise SpecError(f"'name' must be a non-empty string, got {self.name!r}")
         if len(self.name) > MAX_GRID_NAME:
@@ -101,8 +118,9 @@ class GridSpec:
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise SpecError(f"'{key}' must be a positive integer, got {value!r}")
-        if self.max_steps is not None and (isinstance(self.max_steps, bool)
-                                           or not isinstance(self.max_steps, int) or self.max_steps < 1):
+        if self.max_steps is not None and (
+            isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1
+        ):
             raise SpecError(f"'max_steps' must be a positive integer, got {self.max_steps!r}")
         if isinstance(self.lam, bool) or not isinstance(self.lam, (int, float)) or not 0 <= self.lam <= 1:
             raise SpecError(f"'lam' must lie in [0, 1], got {self.lam!r}")
@@ -133,8 +151,9 @@ class GridSpec:
 def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
     unknown = sorted(set(data) - set(AXES) - set(SCALARS) - set(LEARNER_TABLES))
     if unknown:
-        raise SpecError(f"{origin}: unknown key {unknown[0]!r}; known keys: "
-                        f"{', '.join(AXES + SCALARS + LEARNER_TABLES)}")
+        raise SpecError(
+            f"{origin}: unknown key {unknown[0]!r}; known keys: {', '.join(AXES + SCALARS + LEARNER_TABLES)}"
+        )
     missing = [k for k in AXES + ("episodes",) if k not in data]
     if missing:
         raise SpecError(f"{origin}: missing key {missing[0]!r}")
@@ -144,8 +163,7 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
         kind = int if axis == "seeds" else str
         for value in data[axis]:
             if not isinstance(value, kind) or isinstance(value, bool):
-                raise SpecError(f"{origin}: '{axis}' must list {'integers' if kind is int else 'names'}, "
-                                f"got {value!r}")
+                raise SpecError(f"{origin}: '{axis}' must list {'integers' if kind is int else 'names'}, got {value!r}")
     for table in LEARNER_TABLES:
         if table in data and not isinstance(data[table], dict):
             raise SpecError(f"{origin}: '{table}' must be a table of hyperparameters")
@@ -198,29 +216,54 @@ ALL_HANDLERS = ["zero", "ignore", "underest"]
 
 PRESETS: dict[str, dict] = {
     "paper-table1": {
-        "name": "paper-table1", "algorithms": ["ppo", "sac"], "handlers": ALL_HANDLERS,
-        "tasks": TABLE1_TASKS, "signs": ["positive", "negative"], "seeds": list(range(12)),
-        "episodes": 2000, "test_episodes": 100, "truncation": "terminal",
+        "name": "paper-table1",
+        "algorithms": ["ppo", "sac"],
+        "handlers": ALL_HANDLERS,
+        "tasks": TABLE1_TASKS,
+        "signs": ["positive", "negative"],
+        "seeds": list(range(12)),
+        "episodes": 2000,
+        "test_episodes": 100,
+        "truncation": "terminal",
     },
     "paper-table2": {
-        "name": "paper-table2", "algorithms": ["ppo", "sac"], "handlers": ALL_HANDLERS,
-        "tasks": TABLE2_TASKS, "signs": ["original"], "seeds": list(range(12)),
-        "episodes": 2000, "test_episodes": 100, "truncation": "terminal",
+        "name": "paper-table2",
+        "algorithms": ["ppo", "sac"],
+        "handlers": ALL_HANDLERS,
+        "tasks": TABLE2_TASKS,
+        "signs": ["original"],
+        "seeds": list(range(12)),
+        "episodes": 2000,
+        "test_episodes": 100,
+        "truncation": "terminal",
     },
     # The paper's headline on a laptop: PPO on pendulum-mujoco, every handler, both signs,
     # 200k env steps a run (the budget measured to separate zero from underest). The step
     # budget binds, not the episodes: 2000 episodes of an agent that falls at once are only
     # ~10k steps, too few for a standard PPO to learn anything.
     "quick": {
-        "name": "quick", "algorithms": ["ppo"], "handlers": ALL_HANDLERS,
-        "tasks": ["pendulum-mujoco"], "signs": ["positive", "negative"], "seeds": [0, 1, 2],
-        "episodes": 100_000, "max_steps": 200_000, "test_episodes": 100, "truncation": "terminal",
+        "name": "quick",
+        "algorithms": ["ppo"],
+        "handlers": ALL_HANDLERS,
+        "tasks": ["pendulum-mujoco"],
+        "signs": ["positive", "negative"],
+        "seeds": [0, 1, 2],
+        "episodes": 100_000,
+        "max_steps": 200_000,
+        "test_episodes": 100,
+        "truncation": "terminal",
     },
     # Every code path in seconds: both learners, two handlers, small networks.
     "smoke": {
-        "name": "smoke", "algorithms": ["ppo", "sac"], "handlers": ["zero", "underest"],
-        "tasks": ["pendulum-mujoco"], "signs": ["negative"], "seeds": [0, 1],
-        "episodes": 20, "test_episodes": 3, "truncation": "terminal",
+        "name": "smoke",
+        "algorithms": ["ppo", "sac"],
+        "handlers": ["zero", "underest"],
+        "tasks": ["pendulum-mujoco"],
+        "signs": ["negative"],
+        "seeds": [0, 1],
+        "episodes": 20,
+        "test_episodes": 3,
+        "truncation": "terminal",
         "sac": {"hidden": 16, "batch_size": 16, "learning_starts": 20},
         "ppo": {"hidden": 16, "n_steps": 32, "minibatch_size": 16, "epochs": 2},
     },
@@ -237,7 +280,12 @@ def preset(name: str) -> GridSpec:
 
 def run_key(config: RunConfig) -> tuple[str, str, str, str, int, str]:
     """(algorithm, handler, task, sign, seed, hash of everything else that changes the result)."""
-    rest = {"episodes": config.episodes, "max_steps": config.max_steps,
-            "test_episodes": config.test_episodes, "truncation": config.truncation,
-            "lam": config.lam, "hyperparameters": config.hyperparameters()}
+    rest = {
+        "episodes": config.episodes,
+        "max_steps": config.max_steps,
+        "test_episodes": config.test_episodes,
+        "truncation": config.truncation,
+        "lam": config.lam,
+        "hyperparameters": config.hyperparameters(),
+    }
     return (config.algorithm, config.handler, config.task, config.sign, config.seed, config_hash(rest))

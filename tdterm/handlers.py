@@ -79,9 +79,7 @@ def kappa_max(gamma: float) -> float:
     return gamma * ((1.0 - math.sqrt(gamma)) / (1.0 - gamma)) ** 2
 
 
-def underest_correction(
-    reward: Tensor, value: Tensor, next_value: Tensor, gamma: float, lam: float
-) -> Tensor:
+def underest_correction(reward: Tensor, value: Tensor, next_value: Tensor, gamma: float, lam: float) -> Tensor:
     """U~ of eq. (proposal); non-negative by construction, zero where s is stationary."""
     dv_next = next_value - value
     dv_reward = reward / (1.0 - gamma) - value
@@ -107,9 +105,7 @@ def _underest(reward, value, next_value, gamma, lam):
 
 
 register_handler("zero", _zero, uses_value=False, description="y = r: the value after termination is 0")
-register_handler(
-    "ignore", _ignore, uses_value=False, description="y = r + gamma V(s'): termination is not special"
-)
+register_handler("ignore", _ignore, uses_value=False, description="y = r + gamma V(s'): termination is not special")
 register_handler(
     "underest",
     _underest,

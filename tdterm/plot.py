@@ -36,16 +36,21 @@ def plot_learning_curves(runs: pd.DataFrame, out: Path, *, table: int = 1, smoot
     # Columns nothing ran in are left out (all of them shown when none has runs).
     present = [c for c in columns if ((runs.task == c.task) & (runs.reward_sign == c.sign)).any()]
     columns = present or columns
-    fig, axes = plt.subplots(len(algorithms), len(columns), figsize=(4.2 * len(columns), 3.2 * len(algorithms)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(algorithms), len(columns), figsize=(4.2 * len(columns), 3.2 * len(algorithms)), squeeze=False
+    )
     colors = {"zero": "tab:red", "ignore": "tab:blue", "underest": "tab:green"}
     for i, algorithm in enumerate(algorithms):
         for j, column in enumerate(columns):
             ax = axes[i][j]
             cell = runs[(runs.algorithm == algorithm) & (runs.task == column.task) & (runs.reward_sign == column.sign)]
-            handlers = [h for h in HANDLER_ORDER if h in set(cell.handler)] + sorted(set(cell.handler) - set(HANDLER_ORDER))
+            handlers = [h for h in HANDLER_ORDER if h in set(cell.handler)] + sorted(
+                set(cell.handler) - set(HANDLER_ORDER)
+            )
             for handler in handlers:
-                curves = [_smooth(np.asarray(c, dtype=float), smooth) for c in cell[cell.handler == handler].learning_curve]
+                curves = [
+                    _smooth(np.asarray(c, dtype=float), smooth) for c in cell[cell.handler == handler].learning_curve
+                ]
                 length = max(len(c) for c in curves)
                 stacked = np.full((len(curves), length), np.nan)
                 for k, c in enumerate(curves):
@@ -65,8 +70,10 @@ def plot_learning_curves(runs: pd.DataFrame, out: Path, *, table: int = 1, smoot
                 ax.legend(fontsize=6)
             else:
                 ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, fontsize=8)
-    fig.suptitle(f"Learning curves, Table {table} (original reward, mean ± SD over seeds, "
-                 f"{smooth}-episode moving average)", fontsize=9)
+    fig.suptitle(
+        f"Learning curves, Table {table} (original reward, mean ± SD over seeds, {smooth}-episode moving average)",
+        fontsize=9,
+    )
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out, dpi=110)

@@ -23,8 +23,20 @@ from typing import Any, Iterable, Mapping, Optional, Sequence
 # time those imports take (pandas alone was most of its start-up).
 Record = Mapping[str, Any]
 
-__all__ = ["PAPER_TABLES", "Cell", "CellText", "Column", "PaperTable", "UNDERLINE_RULE", "build_table", "format_cell",
-           "holm", "load_published", "render", "summarize"]
+__all__ = [
+    "PAPER_TABLES",
+    "Cell",
+    "CellText",
+    "Column",
+    "PaperTable",
+    "UNDERLINE_RULE",
+    "build_table",
+    "format_cell",
+    "holm",
+    "load_published",
+    "render",
+    "summarize",
+]
 
 UNDERLINE_RULE = (
     "Underlined: within each algorithm, task and reward sign, the handler with the highest mean is "
@@ -57,8 +69,11 @@ def _paper_columns(table: int) -> list[Column]:
     from .task_table import tasks_of_table
 
     if table == 1:
-        return [Column(t.name, sign, f"{t.column} {sign.capitalize()}")
-                for t in tasks_of_table(1) for sign in ("positive", "negative")]
+        return [
+            Column(t.name, sign, f"{t.column} {sign.capitalize()}")
+            for t in tasks_of_table(1)
+            for sign in ("positive", "negative")
+        ]
     return [Column(t.name, "original", t.column) for t in tasks_of_table(table)]
 
 
@@ -96,8 +111,10 @@ def _incomplete_beta(a: float, b: float, x: float) -> float:
     d = 1.0 / (d if abs(d) > tiny else tiny)
     f = d
     for m in range(1, 500):
-        for numerator in (m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
-                          -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1))):
+        for numerator in (
+            m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
+            -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1)),
+        ):
             d = 1.0 + numerator * d
             d = 1.0 / (d if abs(d) > tiny else tiny)
             c = 1.0 + numerator / c
@@ -127,7 +144,7 @@ def _one_sided_welch(sample: Sequence[float], reference: Sequence[float]) -> flo
         return 0.0 if mean_s < mean_r else 1.0
     a, b = var_s / len(sample), var_r / len(reference)
     t = (mean_s - mean_r) / math.sqrt(a + b)
-    dof = (a + b) ** 2 / (a ** 2 / (len(sample) - 1) + b ** 2 / (len(reference) - 1))
+    dof = (a + b) ** 2 / (a**2 / (len(sample) - 1) + b**2 / (len(reference) - 1))
     return student_t_cdf(float(dof), float(t))
 
 
@@ -149,9 +166,17 @@ def summarize(runs: Iterable[Record], alpha: float = 0.05) -> list[dict]:
             raise ValueError(f"summarize needs the keys {sorted(missing)}")
         if not _missing(run["test_median"]):
             values.setdefault(tuple(run[c] for c in CELL), []).append(float(run["test_median"]))
-    out = [{**dict(zip(CELL, key)), "n": len(v), "mean": statistics.fmean(v),
-            "sd": statistics.stdev(v) if len(v) > 1 else math.nan, "underline": False, "p_value": math.nan}
-           for key, v in values.items()]
+    out = [
+        {
+            **dict(zip(CELL, key)),
+            "n": len(v),
+            "mean": statistics.fmean(v),
+            "sd": statistics.stdev(v) if len(v) > 1 else math.nan,
+            "underline": False,
+            "p_value": math.nan,
+        }
+        for key, v in values.items()
+    ]
     groups: dict[tuple, list[int]] = {}
     for i, cell in enumerate(out):
         groups.setdefault(tuple(cell[c] for c in GROUP), []).append(i)
@@ -305,12 +330,20 @@ class CellText:
 def cell_text(cell: Cell, paper: bool = False) -> CellText:
     published = None
     if paper:
-        published = ("—", False, None) if cell.paper_mean is None else (
-            format_number(cell.paper_mean), bool(cell.paper_underline), f"({format_number(cell.paper_sd)})")
+        published = (
+            ("—", False, None)
+            if cell.paper_mean is None
+            else (format_number(cell.paper_mean), bool(cell.paper_underline), f"({format_number(cell.paper_sd)})")
+        )
     if cell.empty:
         return CellText("—", False, None, None, published)
-    return CellText(format_number(cell.mean), cell.underline, f"({format_number(cell.sd)})",
-                    f"n={cell.n}" if cell.n < cell.planned else None, published)
+    return CellText(
+        format_number(cell.mean),
+        cell.underline,
+        f"({format_number(cell.sd)})",
+        f"n={cell.n}" if cell.n < cell.planned else None,
+        published,
+    )
 
 
 # style -> (underline markup, empty cell, seeds-short markup)
@@ -351,15 +384,17 @@ def budget_line(table: PaperTable) -> str:
     steps = f" or {join(budget['max_steps'])} env steps, whichever came first" if budget["max_steps"] else ""
     trained = ""
     if budget.get("trained_steps") is not None and budget.get("trained_episodes") is not None:
-        trained = (f" (median run: {budget['trained_episodes']:.0f} episodes, "
-                   f"{budget['trained_steps']:.0f} env steps)")
-    return (f"{table.name}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
-            f"episodes{steps}{trained}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
-            f"(the paper: 2000 episodes, 12 seeds, 100 test episodes).")
+        trained = f" (median run: {budget['trained_episodes']:.0f} episodes, {budget['trained_steps']:.0f} env steps)"
+    return (
+        f"{table.name}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
+        f"episodes{steps}{trained}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
+        f"(the paper: 2000 episodes, 12 seeds, 100 test episodes)."
+    )
 
 
-def render(runs: Iterable[Record], table: int, fmt: str = "markdown", *, alpha: float = 0.05,
-           paper: bool = False) -> str:
+def render(
+    runs: Iterable[Record], table: int, fmt: str = "markdown", *, alpha: float = 0.05, paper: bool = False
+) -> str:
     """The table as text in ``fmt`` (markdown, latex, csv); ``rich`` returns a markdown fallback
     here (the CLI renders Rich tables itself via :func:`build_table`)."""
     if fmt not in ("markdown", "latex", "csv", "rich"):
@@ -373,7 +408,7 @@ def render(runs: Iterable[Record], table: int, fmt: str = "markdown", *, alpha: 
         lines += [head, ""]
         lines.append("| method | handler | " + " | ".join(c.label for c in t.columns) + " |")
         lines.append("| --- | --- | " + " | ".join("---" for _ in t.columns) + " |")
-        for (a, h) in t.rows:
+        for a, h in t.rows:
             texts = [format_cell(t.cell(a, h, j), "markdown", paper=paper) for j in range(len(t.columns))]
             lines.append(f"| {algorithm_label(a)} | {h} | " + " | ".join(texts) + " |")
         lines += ["", rule]
@@ -402,12 +437,22 @@ def render(runs: Iterable[Record], table: int, fmt: str = "markdown", *, alpha: 
 
 def _csv(t: PaperTable) -> str:
     records = []
-    for (a, h) in t.rows:
+    for a, h in t.rows:
         for j, col in enumerate(t.columns):
             c = t.cell(a, h, j)
-            rec = {"table": t.number, "algorithm": a, "handler": h, "task": col.task, "reward_sign": col.sign,
-                   "n": c.n, "planned": c.planned, "mean": c.mean, "sd": c.sd,
-                   "underline": c.underline, "p_value": c.p_value}
+            rec = {
+                "table": t.number,
+                "algorithm": a,
+                "handler": h,
+                "task": col.task,
+                "reward_sign": col.sign,
+                "n": c.n,
+                "planned": c.planned,
+                "mean": c.mean,
+                "sd": c.sd,
+                "underline": c.underline,
+                "p_value": c.p_value,
+            }
             if t.paper:
                 rec.update(paper_mean=c.paper_mean, paper_sd=c.paper_sd, paper_underline=c.paper_underline)
             records.append(rec)

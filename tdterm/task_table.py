@@ -9,8 +9,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-__all__ = ["MissingExtraError", "SIGNS", "TASKS", "TRUNCATION_MODES", "TaskSpec", "get_task", "reward_offset",
-           "tasks_of_table"]
+__all__ = [
+    "MissingExtraError",
+    "SIGNS",
+    "TASKS",
+    "TRUNCATION_MODES",
+    "TaskSpec",
+    "get_task",
+    "reward_offset",
+    "tasks_of_table",
+]
 
 SIGNS = ("positive", "negative", "original")
 TRUNCATION_MODES = ("terminal", "bootstrap")
@@ -48,16 +56,35 @@ _TABLE1_OFFSETS = {
 TASKS: dict[str, TaskSpec] = {
     t.name: t
     for t in [
-        TaskSpec("pendulum-mujoco", 1, "mujoco", "InvertedDoublePendulum-v4", 1000,
-                 _TABLE1_OFFSETS["pendulum"], "Pendulum Mujoco"),
-        TaskSpec("pendulum-bullet", 1, "bullet", "InvertedDoublePendulumBulletEnv-v0", 1000,
-                 _TABLE1_OFFSETS["pendulum"], "Pendulum Pybullet"),
-        TaskSpec("reacher-mujoco", 1, "mujoco", "Reacher-v4", 50,
-                 _TABLE1_OFFSETS["reacher-mujoco"], "Reacher Mujoco"),
-        TaskSpec("reacher-bullet", 1, "bullet", "ReacherBulletEnv-v0", 150,
-                 _TABLE1_OFFSETS["reacher-bullet"], "Reacher Pybullet"),
-        TaskSpec("cartpole-sparse", 2, "dmc", "dm_control/cartpole-swingup_sparse-v0", 1000, {},
-                 "CartPole (sparse)"),
+        TaskSpec(
+            "pendulum-mujoco",
+            1,
+            "mujoco",
+            "InvertedDoublePendulum-v4",
+            1000,
+            _TABLE1_OFFSETS["pendulum"],
+            "Pendulum Mujoco",
+        ),
+        TaskSpec(
+            "pendulum-bullet",
+            1,
+            "bullet",
+            "InvertedDoublePendulumBulletEnv-v0",
+            1000,
+            _TABLE1_OFFSETS["pendulum"],
+            "Pendulum Pybullet",
+        ),
+        TaskSpec("reacher-mujoco", 1, "mujoco", "Reacher-v4", 50, _TABLE1_OFFSETS["reacher-mujoco"], "Reacher Mujoco"),
+        TaskSpec(
+            "reacher-bullet",
+            1,
+            "bullet",
+            "ReacherBulletEnv-v0",
+            150,
+            _TABLE1_OFFSETS["reacher-bullet"],
+            "Reacher Pybullet",
+        ),
+        TaskSpec("cartpole-sparse", 2, "dmc", "dm_control/cartpole-swingup_sparse-v0", 1000, {}, "CartPole (sparse)"),
         TaskSpec("finger-spin", 2, "dmc", "dm_control/finger-spin-v0", 1000, {}, "FingerSpin (sparse)"),
         TaskSpec("cheetah-run", 2, "dmc", "dm_control/cheetah-run-v0", 1000, {}, "Cheetah"),
         TaskSpec("walker-walk", 2, "dmc", "dm_control/walker-walk-v0", 1000, {}, "Walker"),

@@ -140,8 +140,8 @@ def _register_backend(spec: TaskSpec) -> None:
             # e.g. to egl, to render.)
             if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
                 os.environ["MUJOCO_GL"] = "disable"
-            import shimmy  # noqa: F401
             import dm_control  # noqa: F401
+            import shimmy  # noqa: F401
 
             gym.register_envs(shimmy)
     except ImportError as exc:
@@ -160,9 +160,7 @@ def make_env(task: str, sign: str, *, truncation: str = "terminal", **kwargs: An
     spec = get_task(task)
     offset = reward_offset(task, sign)
     if truncation not in TRUNCATION_MODES:
-        raise ValueError(
-            f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}"
-        )
+        raise ValueError(f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
     _register_backend(spec)
     with warnings.catch_warnings():
         # The v4 MuJoCo envs warn that they are deprecated; float64 spaces warn when cast.

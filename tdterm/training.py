@@ -27,8 +27,16 @@ from .files import atomic_write, remove_stale_temps
 from .handlers import get_handler
 from .task_table import TRUNCATION_MODES, get_task, reward_offset
 
-__all__ = ["RunConfig", "RunResult", "budget_warnings", "check_group", "code_version", "load_checkpoint", "train",
-           "train_group"]
+__all__ = [
+    "RunConfig",
+    "RunResult",
+    "budget_warnings",
+    "check_group",
+    "code_version",
+    "load_checkpoint",
+    "train",
+    "train_group",
+]
 
 
 @dataclass(frozen=True)
@@ -52,8 +60,10 @@ class RunConfig:
         from .store.models import MAX_SEED
 
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise ValueError(f"seed must be an integer in [0, {MAX_SEED}] (2**31 - 1, what every results "
-                             f"database stores), got {self.seed!r}")
+            raise ValueError(
+                f"seed must be an integer in [0, {MAX_SEED}] (2**31 - 1, what every results "
+                f"database stores), got {self.seed!r}"
+            )
         for key in ("episodes", "test_episodes"):
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, int):
@@ -125,11 +135,27 @@ def code_version() -> str:
     if not (root / ".git").exists():
         return __version__
     try:
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
-                                capture_output=True, text=True, timeout=5).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--",
-                                "tdterm", "tdterm_cli", "migrations", "pyproject.toml"],
-                               capture_output=True, text=True, timeout=5).stdout.strip()
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+        dirty = subprocess.run(
+            [
+                "git",
+                "-C",
+                str(root),
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                "tdterm",
+                "tdterm_cli",
+                "migrations",
+                "pyproject.toml",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return __version__
     if not commit:
@@ -157,15 +183,19 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
         needed = max(getattr(hp, name), 1)
         if result is not None:
             if result.env_steps < needed:
-                lines.append(f"the run ended after {result.env_steps} env steps ({result.episodes} episodes), before "
-                             f"the {needed} its first update needs ({name}): it tested an untrained policy")
+                lines.append(
+                    f"the run ended after {result.env_steps} env steps ({result.episodes} episodes), before "
+                    f"the {needed} its first update needs ({name}): it tested an untrained policy"
+                )
             continue
         most = c.episodes * spec.max_steps if c.max_steps is None else min(c.max_steps, c.episodes * spec.max_steps)
         if most < needed:
-            lines.append(f"{c.algorithm} on {c.task}: {c.episodes} episodes"
-                         + (f" / {c.max_steps} steps" if c.max_steps else "")
-                         + f" give at most {most} env steps, fewer than the {needed} its first update needs "
-                         f"({name}): the run tests an untrained policy")
+            lines.append(
+                f"{c.algorithm} on {c.task}: {c.episodes} episodes"
+                + (f" / {c.max_steps} steps" if c.max_steps else "")
+                + f" give at most {most} env steps, fewer than the {needed} its first update needs "
+                f"({name}): the run tests an untrained policy"
+            )
     return lines
 
 
@@ -195,9 +225,12 @@ def train(
     """Train and test one run. With ``checkpoint_path``, state is saved every
     ``checkpoint_every`` episodes and a run finding a checkpoint there continues from it."""
     member_progress = None if progress is None else (lambda m, e, s, r: progress(e, s, r))
-    return train_group([config], progress=member_progress,
-                       checkpoint_paths=None if checkpoint_path is None else [checkpoint_path],
-                       checkpoint_every=checkpoint_every)[0]
+    return train_group(
+        [config],
+        progress=member_progress,
+        checkpoint_paths=None if checkpoint_path is None else [checkpoint_path],
+        checkpoint_every=checkpoint_every,
+    )[0]
 
 
 def check_group(configs: Sequence[RunConfig]) -> None:
@@ -209,7 +242,9 @@ def check_group(configs: Sequence[RunConfig]) -> None:
         other = {k: v for k, v in config.to_dict().items() if k != "seed"}
         if other != first:
             differ = sorted(k for k in first if first[k] != other.get(k))
-            raise ValueError(f"runs trained together may differ only in their seed; these differ in {', '.join(differ)}")
+            raise ValueError(
+                f"runs trained together may differ only in their seed; these differ in {', '.join(differ)}"
+            )
     seeds = [c.seed for c in configs]
     if len(set(seeds)) != len(seeds):
         raise ValueError(f"a group lists a seed twice: {seeds}")
@@ -301,14 +336,20 @@ def train_group(
         raise ValueError(f"{n} runs but {len(paths)} checkpoint paths")
     c0 = configs[0]
     spec = get_task(c0.task)
-    members = [_Member(config, make_env(config.task, config.sign, truncation=config.truncation))
-               for config in configs]
+    members = [_Member(config, make_env(config.task, config.sign, truncation=config.truncation)) for config in configs]
     space = members[0].env
     obs_dim = int(np.prod(space.observation_space.shape))
     act_dim = int(np.prod(space.action_space.shape))
-    learner = make_members(c0.algorithm, obs_dim, act_dim, handler=c0.handler, lam=c0.lam,
-                           seeds=[c.seed for c in configs], overrides=c0.overrides,
-                           budget_steps=c0.max_steps or c0.episodes * spec.max_steps)
+    learner = make_members(
+        c0.algorithm,
+        obs_dim,
+        act_dim,
+        handler=c0.handler,
+        lam=c0.lam,
+        seeds=[c.seed for c in configs],
+        overrides=c0.overrides,
+        budget_steps=c0.max_steps or c0.episodes * spec.max_steps,
+    )
 
     for m, (member, path) in enumerate(zip(members, paths)):
         state = load_checkpoint(path, member.config) if path is not None else None
@@ -383,11 +424,16 @@ def train_group(
             path = paths[m]
             if path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0:
                 saving = time.perf_counter()
-                _save_checkpoint(path, {
-                    "config": member.config.to_dict(), "learner": learner.member_state(m),
-                    "curve": member.curve, "env_steps": member.env_steps,
-                    "train_seconds": member.train_seconds,
-                })
+                _save_checkpoint(
+                    path,
+                    {
+                        "config": member.config.to_dict(),
+                        "learner": learner.member_state(m),
+                        "curve": member.curve,
+                        "env_steps": member.env_steps,
+                        "train_seconds": member.train_seconds,
+                    },
+                )
                 untimed += time.perf_counter() - saving
             member.reset()
         elapsed = time.perf_counter() - started - untimed
@@ -409,10 +455,15 @@ def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: 
         test_median = float(statistics.median(test_returns))
     diverged = member.diverged
     return RunResult(
-        config=config.to_dict(), hyperparameters=config.hyperparameters(),
-        code_version=code_version(), status="done" if diverged is None else "diverged",
-        test_median=test_median, test_returns=test_returns, episodes=len(member.curve),
-        env_steps=member.env_steps, train_seconds=round(member.train_seconds, 3),
+        config=config.to_dict(),
+        hyperparameters=config.hyperparameters(),
+        code_version=code_version(),
+        status="done" if diverged is None else "diverged",
+        test_median=test_median,
+        test_returns=test_returns,
+        episodes=len(member.curve),
+        env_steps=member.env_steps,
+        train_seconds=round(member.train_seconds, 3),
         learning_curve=member.curve,
         diverged_episode=diverged[0] if diverged else None,
         diverged_reason=diverged[1] if diverged else None,
@@ -480,8 +531,7 @@ def load_checkpoint(path: Path, config: RunConfig) -> Optional[dict]:
         os.replace(path, refused)
     except OSError:
         refused = path
-    sys.stderr.write(f"tdterm: refused checkpoint {path}: {reason}; moved to {refused.name}, "
-                     "starting from scratch\n")
+    sys.stderr.write(f"tdterm: refused checkpoint {path}: {reason}; moved to {refused.name}, starting from scratch\n")
     sys.stderr.flush()
     return None
 

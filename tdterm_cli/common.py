@@ -11,8 +11,18 @@ from typing import Annotated, List, Optional
 
 import typer
 
-__all__ = ["DB_HELP", "Db", "UsageError", "check_out", "fail", "open_store", "parse_sets", "stdout_for_results",
-           "store_errors", "upgrade_store"]
+__all__ = [
+    "DB_HELP",
+    "Db",
+    "UsageError",
+    "check_out",
+    "fail",
+    "open_store",
+    "parse_sets",
+    "stdout_for_results",
+    "store_errors",
+    "upgrade_store",
+]
 
 
 class UsageError(Exception):
@@ -60,8 +70,10 @@ def stdout_for_results():
     return os.fdopen(saved, "w")
 
 
-DB_HELP = ("Results database: a path (SQLite) or an SQLAlchemy URL. Keep a PostgreSQL password "
-           "out of it (and out of shell history) with PGPASSWORD or ~/.pgpass.")
+DB_HELP = (
+    "Results database: a path (SQLite) or an SQLAlchemy URL. Keep a PostgreSQL password "
+    "out of it (and out of shell history) with PGPASSWORD or ~/.pgpass."
+)
 
 
 Db = Annotated[str, typer.Option("--db", envvar="TDTERM_DB", help=DB_HELP)]

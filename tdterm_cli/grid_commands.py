@@ -13,6 +13,7 @@ import typer
 
 from tdterm_cli.common import Db, check_out, fail, open_store, store_errors, upgrade_store
 
+
 def _default_checkpoint_dir(store) -> Path:
     if store.path is not None:
         return store.path.with_name(store.path.name + ".checkpoints")
@@ -23,9 +24,16 @@ def _default_checkpoint_dir(store) -> Path:
 WORKERS_PER_CORE = 4
 
 
-def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_every: int,
-                          seed_batch: int = 1, stale_after: float = 300.0, executor: str = "local",
-                          scheduler: Optional[str] = None, local_cluster: Optional[int] = None) -> Optional[int]:
+def _check_launch_options(
+    workers: Optional[int],
+    max_attempts: int,
+    checkpoint_every: int,
+    seed_batch: int = 1,
+    stale_after: float = 300.0,
+    executor: str = "local",
+    scheduler: Optional[str] = None,
+    local_cluster: Optional[int] = None,
+) -> Optional[int]:
     """Every launch option checked before the database is touched; returns the worker count
     (capped for the local executor)."""
     import math
@@ -54,8 +62,9 @@ def _check_launch_options(workers: Optional[int], max_attempts: int, checkpoint_
     if executor == "local" and workers is not None:
         cap = WORKERS_PER_CORE * (os.cpu_count() or 1)
         if workers > cap:
-            typer.echo(f"--workers {workers} capped at {cap} ({WORKERS_PER_CORE} per core: each run "
-                       "holds a core)", err=True)
+            typer.echo(
+                f"--workers {workers} capped at {cap} ({WORKERS_PER_CORE} per core: each run holds a core)", err=True
+            )
             workers = cap
     return workers
 
@@ -81,19 +90,28 @@ def _executor_options(executor: str, scheduler: Optional[str], local_cluster: Op
     return {"scheduler": scheduler, "local_cluster": local_cluster} if executor == "dask" else {}
 
 
-def _make_executor(store, *, checkpoint_dir: Optional[Path], checkpoint_every: int, executor: str,
-                   scheduler: Optional[str], local_cluster: Optional[int]):
+def _make_executor(
+    store,
+    *,
+    checkpoint_dir: Optional[Path],
+    checkpoint_every: int,
+    executor: str,
+    scheduler: Optional[str],
+    local_cluster: Optional[int],
+):
     from tdterm.execution.base import load_executor
 
     checkpoint_dir = _check_checkpoint_dir(checkpoint_dir or _default_checkpoint_dir(store))
     try:
-        return load_executor(executor, checkpoint_dir, checkpoint_every,
-                             **_executor_options(executor, scheduler, local_cluster))
+        return load_executor(
+            executor, checkpoint_dir, checkpoint_every, **_executor_options(executor, scheduler, local_cluster)
+        )
     except (ImportError, ValueError) as exc:
         raise fail(str(exc))
     except Exception as exc:  # OSError, TimeoutError, distributed's CommClosedError ...
         where = scheduler if scheduler is not None else "a local cluster"
-        raise fail(f"cannot reach the Dask scheduler {where}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise fail(f"cannot reach the Dask scheduler {where}: {type(exc).__name__}: {first}")
 
 
 def _resume_hint(store) -> str:
@@ -105,8 +123,7 @@ def _resume_hint(store) -> str:
     return hint
 
 
-def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after: float,
-            seed_batch: int = 1) -> None:
+def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after: float, seed_batch: int = 1) -> None:
     from tdterm.execution.driver import drive
     from tdterm.store import redact
     from tdterm_cli.progress import GridReporter
@@ -114,8 +131,15 @@ def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after
     workers = ex.slots(workers)
     try:
         with GridReporter(store) as reporter:
-            summary = drive(store, ex, workers=workers, max_attempts=max_attempts,
-                            stale_after=stale_after, reporter=reporter, seed_batch=seed_batch)
+            summary = drive(
+                store,
+                ex,
+                workers=workers,
+                max_attempts=max_attempts,
+                stale_after=stale_after,
+                reporter=reporter,
+                seed_batch=seed_batch,
+            )
     except Exception as exc:
         from sqlalchemy.exc import SQLAlchemyError
 
@@ -123,23 +147,38 @@ def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after
             raise
         first = str(exc).splitlines()[0] if str(exc) else ""
         typer.echo(redact(f"error: the grid stopped: {type(exc).__name__}: {first}"), err=True)
-        typer.echo("finished results stay in the checkpoint folder until the database holds them; "
-                   f"continue with: {_resume_hint(store)}", err=True)
+        typer.echo(
+            "finished results stay in the checkpoint folder until the database holds them; "
+            f"continue with: {_resume_hint(store)}",
+            err=True,
+        )
         raise typer.Exit(1)
     if summary.recovered:
-        typer.echo(f"{len(summary.recovered)} interrupted runs (driver gone or heartbeat stale) went back "
-                   "to pending and ran again", err=True)
+        typer.echo(
+            f"{len(summary.recovered)} interrupted runs (driver gone or heartbeat stale) went back "
+            "to pending and ran again",
+            err=True,
+        )
     counts = store.counts()
-    typer.echo(f"grid: {counts['done']} done, {counts['running']} running, {counts['pending']} pending, "
-               f"{counts['failed']} failed", err=True)
+    typer.echo(
+        f"grid: {counts['done']} done, {counts['running']} running, {counts['pending']} pending, "
+        f"{counts['failed']} failed",
+        err=True,
+    )
     if summary.interrupted:
-        typer.echo(f"interrupted: {len(summary.released)} running runs went back to pending; "
-                   f"continue with: {_resume_hint(store)}", err=True)
+        typer.echo(
+            f"interrupted: {len(summary.released)} running runs went back to pending; "
+            f"continue with: {_resume_hint(store)}",
+            err=True,
+        )
         raise typer.Exit(130)
     stranded = store.stranded(max_attempts=max_attempts)
     if stranded:
-        typer.echo(f"{stranded} pending runs will not run: they have used their {max_attempts} attempts; "
-                   f"give them more with --max-attempts N (N > {max_attempts})", err=True)
+        typer.echo(
+            f"{stranded} pending runs will not run: they have used their {max_attempts} attempts; "
+            f"give them more with --max-attempts N (N > {max_attempts})",
+            err=True,
+        )
         raise typer.Exit(1)
     if counts["failed"]:
         raise typer.Exit(1)
@@ -148,17 +187,26 @@ def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after
 # The launching options shared by `run` and `resume`.
 Workers = Annotated[Optional[int], typer.Option("--workers", help="Runs at once (default: the core count).")]
 MaxAttempts = Annotated[int, typer.Option("--max-attempts", help="Attempts per run before it stays failed.")]
-CheckpointDir = Annotated[Optional[Path], typer.Option(
-    "--checkpoint-dir", help="Where runs checkpoint (default: beside the database).")]
+CheckpointDir = Annotated[
+    Optional[Path], typer.Option("--checkpoint-dir", help="Where runs checkpoint (default: beside the database).")
+]
 CheckpointEvery = Annotated[int, typer.Option("--checkpoint-every", help="Checkpoint every K episodes (0: never).")]
-Executor = Annotated[str, typer.Option("--executor", help="local (subprocesses on this machine) or dask (a Dask cluster).")]
+Executor = Annotated[
+    str, typer.Option("--executor", help="local (subprocesses on this machine) or dask (a Dask cluster).")
+]
 Scheduler = Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT.")]
 LocalCluster = Annotated[Optional[int], typer.Option("--local-cluster", help="Start a Dask LocalCluster of N workers.")]
-StaleAfter = Annotated[float, typer.Option(
-    "--stale-after", help="Seconds without a heartbeat before a running run is taken back.")]
-SeedBatch = Annotated[int, typer.Option(
-    "--seed-batch", help="Train up to N seeds of one SAC grid cell together in one process (stacked "
-    "networks: faster per seed, most with precision=bf16; each seed's numbers are unchanged).")]
+StaleAfter = Annotated[
+    float, typer.Option("--stale-after", help="Seconds without a heartbeat before a running run is taken back.")
+]
+SeedBatch = Annotated[
+    int,
+    typer.Option(
+        "--seed-batch",
+        help="Train up to N seeds of one SAC grid cell together in one process (stacked "
+        "networks: faster per seed, most with precision=bf16; each seed's numbers are unchanged).",
+    ),
+]
 
 
 def run(
@@ -189,13 +237,20 @@ def run(
             table.add_column(col)
         for name in PRESETS:
             g = get_preset(name)
-            table.add_row(name, str(len(g.runs())), str(g.episodes), str(g.max_steps or "—"),
-                          str(len(g.seeds)), f"{g.core_hours():.1f}")
+            table.add_row(
+                name,
+                str(len(g.runs())),
+                str(g.episodes),
+                str(g.max_steps or "—"),
+                str(len(g.seeds)),
+                f"{g.core_hours():.1f}",
+            )
         Console().print(table)
         typer.echo("core-hours: every episode at its time limit, at one core's measured rate per algorithm")
         return
-    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch, stale_after,
-                                    executor, scheduler, local_cluster)
+    workers = _check_launch_options(
+        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster
+    )
     if spec is not None and preset is not None:
         raise fail("give a spec file or --preset, not both")
     try:
@@ -207,15 +262,20 @@ def run(
     for line in budget_warnings(grid.runs()):
         typer.echo(f"warning: {line}", err=True)
     store = open_store(db, must_exist=False, writable=True)
-    ex = _make_executor(store, checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every,
-                        executor=executor, scheduler=scheduler, local_cluster=local_cluster)
+    ex = _make_executor(
+        store,
+        checkpoint_dir=checkpoint_dir,
+        checkpoint_every=checkpoint_every,
+        executor=executor,
+        scheduler=scheduler,
+        local_cluster=local_cluster,
+    )
     # Nothing was written before this point: every bad input above leaves the database as it was.
     upgrade_store(store, db)
     with store_errors(db):
         grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
-    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after,
-            seed_batch=seed_batch)
+    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after, seed_batch=seed_batch)
 
 
 def resume(
@@ -231,16 +291,22 @@ def resume(
     seed_batch: SeedBatch = 1,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
-    workers = _check_launch_options(workers, max_attempts, checkpoint_every, seed_batch, stale_after,
-                                    executor, scheduler, local_cluster)
+    workers = _check_launch_options(
+        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster
+    )
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
-    ex = _make_executor(store, checkpoint_dir=checkpoint_dir, checkpoint_every=checkpoint_every,
-                        executor=executor, scheduler=scheduler, local_cluster=local_cluster)
+    ex = _make_executor(
+        store,
+        checkpoint_dir=checkpoint_dir,
+        checkpoint_every=checkpoint_every,
+        executor=executor,
+        scheduler=scheduler,
+        local_cluster=local_cluster,
+    )
     upgrade_store(store, db)
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
-    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after,
-            seed_batch=seed_batch)
+    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after, seed_batch=seed_batch)
 
 
 def status(
@@ -264,8 +330,10 @@ def status(
     console.print(table)
     for run in store.failures():
         tail = (run.error_tail or "").strip().splitlines()[-6:]
-        console.print(f"[red]failed[/red] run {run.id} {run.algorithm}/{run.handler} {run.task} "
-                      f"{run.reward_sign} seed {run.seed} after {run.attempts} attempts:")
+        console.print(
+            f"[red]failed[/red] run {run.id} {run.algorithm}/{run.handler} {run.task} "
+            f"{run.reward_sign} seed {run.seed} after {run.attempts} attempts:"
+        )
         for line in tail:
             console.print("    " + line, markup=False, highlight=False)
 
@@ -289,7 +357,7 @@ def export(
     if fmt == "csv":  # the csv module: pandas would be most of this command's start-up
         import csv
 
-        with (open(out, "w", newline="") if out is not None else contextlib.nullcontext(sys.stdout)) as stream:
+        with open(out, "w", newline="") if out is not None else contextlib.nullcontext(sys.stdout) as stream:
             writer = csv.writer(stream, lineterminator="\n")
             writer.writerow(columns)
             writer.writerows([("" if r[c] is None else r[c]) for c in columns] for r in records)
@@ -310,5 +378,8 @@ def db_upgrade(db: Db = "experiments.db") -> None:
     with store_errors(db):
         before = store.current_revision()
         head = store.upgrade()
-    typer.echo(f"database {store.display_url}: schema {before or 'empty'} -> {head}"
-               if before != head else f"database {store.display_url}: schema already at {head}")
+    typer.echo(
+        f"database {store.display_url}: schema {before or 'empty'} -> {head}"
+        if before != head
+        else f"database {store.display_url}: schema already at {head}"
+    )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Optional
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 err_console = Console(stderr=True)
 
@@ -21,11 +21,14 @@ def progress_columns() -> list:
     def whole(width: int) -> Column:
         return Column(no_wrap=True, min_width=width)
 
-    return [TextColumn("[bold]{task.description}", table_column=wrapping(3)),
-            BarColumn(bar_width=10, table_column=whole(10)),
-            TextColumn("{task.fields[count]}", table_column=whole(4)),
-            TextColumn("{task.fields[info]}", table_column=wrapping(4)),
-            TimeElapsedColumn(table_column=whole(7)), TimeRemainingColumn(table_column=whole(7))]
+    return [
+        TextColumn("[bold]{task.description}", table_column=wrapping(3)),
+        BarColumn(bar_width=10, table_column=whole(10)),
+        TextColumn("{task.fields[count]}", table_column=whole(4)),
+        TextColumn("{task.fields[info]}", table_column=wrapping(4)),
+        TimeElapsedColumn(table_column=whole(7)),
+        TimeRemainingColumn(table_column=whole(7)),
+    ]
 
 
 def train_with_progress(config):
@@ -48,8 +51,9 @@ def train_with_progress(config):
             else:
                 info += f" · {_short(steps)} steps"
             fraction = min(fraction, 1.0)
-            progress.update(bar, completed=fraction * scale, count=f"{fraction * 100:.0f}%",
-                            info=f"{info} · last {ret:.1f}")
+            progress.update(
+                bar, completed=fraction * scale, count=f"{fraction * 100:.0f}%", info=f"{info} · last {ret:.1f}"
+            )
 
         return train(config, progress=on_episode)
 
@@ -147,8 +151,9 @@ class GridReporter:
         if attempt > 1:
             info += f" · attempt {attempt}"
         fraction = min(fraction, 1.0)
-        self.bars.update(self.run_tasks[run_id], completed=fraction * self.SCALE,
-                         count=f"{fraction * 100:.0f}%", info=info)
+        self.bars.update(
+            self.run_tasks[run_id], completed=fraction * self.SCALE, count=f"{fraction * 100:.0f}%", info=info
+        )
 
     def finished(self, run_id: int, status: str, detail: str = "") -> None:
         task = self.run_tasks.pop(run_id, None)
@@ -156,14 +161,20 @@ class GridReporter:
         if task is not None:
             self.bars.remove_task(task)
         if status != "done":
-            err_console.print(f"run {run_id}: {status}" + (f" ({detail})" if detail else ""),
-                              markup=False, highlight=False)
+            err_console.print(
+                f"run {run_id}: {status}" + (f" ({detail})" if detail else ""), markup=False, highlight=False
+            )
 
     def counts(self, counts: dict) -> None:
         if self.grid_task is None:
             return
         total = sum(counts.values())
         finished = counts["done"] + counts["failed"]
-        self.bars.update(self.grid_task, total=total, completed=finished, count=f"{finished}/{total}",
-                         info=f"done {counts['done']} · running {counts['running']} · "
-                              f"pending {counts['pending']} · failed {counts['failed']}")
+        self.bars.update(
+            self.grid_task,
+            total=total,
+            completed=finished,
+            count=f"{finished}/{total}",
+            info=f"done {counts['done']} · running {counts['running']} · "
+            f"pending {counts['pending']} · failed {counts['failed']}",
+        )

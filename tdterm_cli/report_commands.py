@@ -119,8 +119,12 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
         previous = None
         for i, (a, h) in enumerate(rows):
             last_of_algorithm = i + 1 < len(rows) and rows[i + 1][0] != a
-            t.add_row(algorithm_label(a) if a != previous else "", h, *[texts[(a, h, j)] for j in block],
-                      end_section=last_of_algorithm)
+            t.add_row(
+                algorithm_label(a) if a != previous else "",
+                h,
+                *[texts[(a, h, j)] for j in block],
+                end_section=last_of_algorithm,
+            )
             previous = a
         console.print(t)
     if measured:
@@ -129,10 +133,15 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
     if hidden:
         console.print(f"Not shown, no runs: {', '.join(hidden)}.", style="dim", highlight=False)
     if not measured:
-        console.print(f"The database holds no runs for {name}: the paper's published values only.",
-                      style="dim", highlight=False)
-    console.print(UNDERLINE_RULE.format(alpha=alpha) + f" An underlined value is also marked "
-                  f"{UNDERLINE_MARK}like this{UNDERLINE_MARK}.", style="dim", highlight=False)
+        console.print(
+            f"The database holds no runs for {name}: the paper's published values only.", style="dim", highlight=False
+        )
+    console.print(
+        UNDERLINE_RULE.format(alpha=alpha) + f" An underlined value is also marked "
+        f"{UNDERLINE_MARK}like this{UNDERLINE_MARK}.",
+        style="dim",
+        highlight=False,
+    )
     if paper and measured:
         console.print(agreement_line(cells), highlight=False)
 

@@ -21,8 +21,9 @@ def train(
     episodes: int = typer.Option(2000, "--episodes", help="Training episodes."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop training at this many env steps."),
     test_episodes: int = typer.Option(100, "--test-episodes", help="Test episodes for the median."),
-    truncation: str = typer.Option("terminal", "--truncation",
-                                   help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation."),
+    truncation: str = typer.Option(
+        "terminal", "--truncation", help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation."
+    ),
     lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
     sets: Optional[List[str]] = typer.Option(None, "--set", help="Learner hyperparameter field=value (repeatable)."),
     as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
@@ -34,8 +35,9 @@ def train(
     from tdterm.training import RunConfig
 
     try:
-        config = RunConfig(algo, handler, task, sign, seed, episodes, max_steps, test_episodes,
-                           truncation, lam, parse_sets(sets))
+        config = RunConfig(
+            algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, parse_sets(sets)
+        )
         config.validate()
     except (ValueError, UsageError) as exc:
         raise fail(str(exc))
@@ -53,9 +55,20 @@ def train(
     for line in budget_warnings([config], result):
         typer.echo(f"warning: {line}", err=True)
     if as_json:
-        keys = ("test_median", "test_returns", "episodes", "env_steps", "train_seconds",
-                "learning_curve", "status", "diverged_episode", "diverged_reason",
-                "code_version", "config", "hyperparameters")
+        keys = (
+            "test_median",
+            "test_returns",
+            "episodes",
+            "env_steps",
+            "train_seconds",
+            "learning_curve",
+            "status",
+            "diverged_episode",
+            "diverged_reason",
+            "code_version",
+            "config",
+            "hyperparameters",
+        )
         out.write(json.dumps({k: getattr(result, k) for k in keys}) + "\n")
         out.flush()
         return

@@ -6,7 +6,6 @@ import sys
 import time
 from pathlib import Path
 
-
 # Commands a test runs in this process (Typer's CliRunner) unless it needs a process of its
 # own: an environment or working folder of its own (env=, cwd=), or `train`, whose --json
 # moves file descriptor 1. A process start costs about a second of imports; most tests run
@@ -18,8 +17,9 @@ def tdterm(*args, check=False, timeout=600, subprocess_=False, **kwargs):
     """Run ``tdterm ARGS``: a CompletedProcess-like object with returncode, stdout, stderr."""
     args = [str(a) for a in args]
     if subprocess_ or kwargs or (args and args[0] in SUBPROCESS_ONLY):
-        proc = subprocess.run([sys.executable, "-m", "tdterm_cli", *args], capture_output=True,
-                              text=True, timeout=timeout, **kwargs)
+        proc = subprocess.run(
+            [sys.executable, "-m", "tdterm_cli", *args], capture_output=True, text=True, timeout=timeout, **kwargs
+        )
     else:
         proc = _in_process(args)
     if check and proc.returncode != 0:
@@ -57,8 +57,9 @@ def _in_process(args):
 
 
 def spawn_tdterm(*args):
-    return subprocess.Popen([sys.executable, "-m", "tdterm_cli", *map(str, args)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "tdterm_cli", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def status(db):
@@ -106,9 +107,15 @@ def results(db):
     out = {}
     for run in store.runs():
         key = (run.algorithm, run.handler, run.task, run.reward_sign, run.seed, run.config_hash)
-        out[key] = {"status": run.status, "test_median": run.test_median, "curve": run.learning_curve,
-                    "attempts": run.attempts, "finished_at": run.finished_at,
-                    "resumed_from": run.resumed_from_episode, "test_returns": run.test_returns}
+        out[key] = {
+            "status": run.status,
+            "test_median": run.test_median,
+            "curve": run.learning_curve,
+            "attempts": run.attempts,
+            "finished_at": run.finished_at,
+            "resumed_from": run.resumed_from_episode,
+            "test_returns": run.test_returns,
+        }
     store.dispose()
     return out
 

@@ -6,9 +6,21 @@ import sys
 
 import pytest
 
-HEAVY = ["torch", "mujoco", "pybullet", "pybullet_envs_gymnasium", "dm_control", "shimmy", "gymnasium",
-         "stable_baselines3", "distributed",
-         "pandas", "numpy", "scipy", "matplotlib"]  # and no data-frame stack: report and export are plain Python
+HEAVY = [
+    "torch",
+    "mujoco",
+    "pybullet",
+    "pybullet_envs_gymnasium",
+    "dm_control",
+    "shimmy",
+    "gymnasium",
+    "stable_baselines3",
+    "distributed",
+    "pandas",
+    "numpy",
+    "scipy",
+    "matplotlib",
+]  # and no data-frame stack: report and export are plain Python
 
 PROBE = """
 import json, sys
@@ -25,21 +37,25 @@ print("HEAVY=" + json.dumps(heavy), file=sys.stderr)
 
 
 def loaded_heavy_modules(args):
-    proc = subprocess.run([sys.executable, "-c", PROBE, json.dumps(args), json.dumps(HEAVY)],
-                          capture_output=True, text=True, timeout=120)
-    line = [l for l in proc.stderr.splitlines() if l.startswith("HEAVY=")]
+    proc = subprocess.run(
+        [sys.executable, "-c", PROBE, json.dumps(args), json.dumps(HEAVY)], capture_output=True, text=True, timeout=120
+    )
+    line = [text for text in proc.stderr.splitlines() if text.startswith("HEAVY=")]
     assert line, proc.stderr
-    return json.loads(line[-1][len("HEAVY="):]), proc
+    return json.loads(line[-1][len("HEAVY=") :]), proc
 
 
-@pytest.mark.parametrize("args", [
-    ["--help"],
-    ["status", "--db", "{db}"],
-    ["status", "--db", "{db}", "--json"],
-    ["report", "--db", "{db}", "--table", "1"],
-    ["report", "--db", "{db}", "--format", "markdown", "--paper"],
-    ["export", "--db", "{db}"],
-])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--help"],
+        ["status", "--db", "{db}"],
+        ["status", "--db", "{db}", "--json"],
+        ["report", "--db", "{db}", "--table", "1"],
+        ["report", "--db", "{db}", "--format", "markdown", "--paper"],
+        ["export", "--db", "{db}"],
+    ],
+)
 def test_read_only_commands_import_no_torch_or_simulator(smoke_db, args):
     args = [a.format(db=smoke_db) for a in args]
     heavy, proc = loaded_heavy_modules(args)
@@ -55,7 +71,8 @@ import sys
 from tdterm.grid import preset
 from tdterm.training import RunConfig
 preset("paper-table1")
-RunConfig("sac", "underest", "walker-walk", "original", 0, 5, overrides={"hidden": "32", "precision": "bf16"}).validate()
+overrides = {"hidden": "32", "precision": "bf16"}
+RunConfig("sac", "underest", "walker-walk", "original", 0, 5, overrides=overrides).validate()
 print(sorted(m for m in ("torch", "mujoco", "dm_control", "pybullet") if m in sys.modules))
 """
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, check=True)

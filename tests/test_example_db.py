@@ -24,6 +24,8 @@ def test_example_database_is_a_finished_traceable_grid():
     statuses = dict(con.execute("select status, count(*) from runs group by status").fetchall())
     assert statuses.get("done", 0) >= 18 and set(statuses) == {"done"}
     assert con.execute("select count(*) from grids").fetchone()[0] >= 1
-    missing = con.execute("select count(*) from runs where code_version is null or hyperparameters is null "
-                          "or config is null or test_returns is null").fetchone()[0]
+    missing = con.execute(
+        "select count(*) from runs where code_version is null or hyperparameters is null "
+        "or config is null or test_returns is null"
+    ).fetchone()[0]
     assert missing == 0

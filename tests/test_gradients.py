@@ -13,8 +13,9 @@ from tdterm.learners.stacked import StackedMLP
 
 @pytest.mark.parametrize("activation,out", [("relu", 1), ("relu", 5), ("tanh", 3)])
 def test_stacked_backward_equals_autograd(activation, out):
-    net = StackedMLP(2, 2, [7, 16, 16, out], generators=[torch.Generator().manual_seed(s) for s in (0, 1)],
-                     activation=activation)
+    net = StackedMLP(
+        2, 2, [7, 16, 16, out], generators=[torch.Generator().manual_seed(s) for s in (0, 1)], activation=activation
+    )
     x = torch.randn(4, 9, 7, requires_grad=True)
     weight = torch.randn(4, 9, out)
     (net(x) * weight).sum().backward()  # autograd through the same layers
@@ -59,20 +60,36 @@ def _record_gradients(learner):
         def recording(mask, opt=opt, step=step):
             seen.append([g.clone() for _, g in opt.whole])
             step(mask)
+
         opt.step = recording
     return seen
 
 
 @pytest.mark.parametrize("handler,precision", [("zero", "fp32"), ("underest", "fp32"), ("underest", "bf16")])
 def test_sac_gradients_equal_autograd(handler, precision):
-    learner = make_learner("sac", 5, 2, handler=handler, lam=0.5, seed=[0, 1], capacity_hint=200,
-                           overrides={"learning_starts": 10**9, "hidden": 16, "batch_size": 32,
-                                      "precision": precision, "init_alpha": 0.3})
+    learner = make_learner(
+        "sac",
+        5,
+        2,
+        handler=handler,
+        lam=0.5,
+        seed=[0, 1],
+        capacity_hint=200,
+        overrides={"learning_starts": 10**9, "hidden": 16, "batch_size": 32, "precision": precision, "init_alpha": 0.3},
+    )
     rng = np.random.default_rng(0)
     for _ in range(100):
-        learner.observe(Transitions(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
-                        rng.standard_normal(2).astype(np.float32), rng.standard_normal((2, 5)).astype(np.float32),
-                        rng.random(2) < 0.2, np.zeros(2, bool)), np.ones(2, bool))
+        learner.observe(
+            Transitions(
+                rng.standard_normal((2, 5)).astype(np.float32),
+                rng.uniform(-1, 1, (2, 2)).astype(np.float32),
+                rng.standard_normal(2).astype(np.float32),
+                rng.standard_normal((2, 5)).astype(np.float32),
+                rng.random(2) < 0.2,
+                np.zeros(2, bool),
+            ),
+            np.ones(2, bool),
+        )
     reference = copy.deepcopy(learner)
     got, want = _record_gradients(learner), _record_gradients(reference)
     for _ in range(3):

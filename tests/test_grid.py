@@ -13,9 +13,11 @@ from tdterm.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
 def test_smoke_preset_completes_every_run(smoke_db):
     assert status(smoke_db) == {"pending": 0, "running": 0, "done": 8, "failed": 0}
     con = sqlite3.connect(smoke_db)
-    rows = con.execute("select algorithm, handler, seed, test_median, test_returns, learning_curve, "
-                       "code_version, config, hyperparameters, episodes_budget, test_episodes, "
-                       "attempts from runs").fetchall()
+    rows = con.execute(
+        "select algorithm, handler, seed, test_median, test_returns, learning_curve, "
+        "code_version, config, hyperparameters, episodes_budget, test_episodes, "
+        "attempts from runs"
+    ).fetchall()
     assert len(rows) == 8
     for algo, handler, seed, median, returns, curve, version, config, hyper, budget, tests, attempts in rows:
         assert median is not None and len(json.loads(returns)) == tests == 3
@@ -39,12 +41,14 @@ def test_running_a_grid_again_runs_nothing_twice(smoke_db, fresh_copy):
 
 def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp_path):
     db = tmp_path / "killed.db"
-    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2",
-                          "--checkpoint-every", "2")
+    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--checkpoint-every", "2")
     # Polled in-process and killed at once: a `tdterm status` per poll took up to a second on
     # a loaded machine, long enough for the running runs to finish before the kill landed.
-    wait_for(lambda: (lambda c: c is not None and c["done"] >= 2 and c["running"] >= 1)(counts_now(db)),
-             interval=0.02, what="two runs done and one running")
+    wait_for(
+        lambda: (lambda c: c is not None and c["done"] >= 2 and c["running"] >= 1)(counts_now(db)),
+        interval=0.02,
+        what="two runs done and one running",
+    )
     kill(driver.pid)
     driver.wait()
     wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
@@ -67,13 +71,16 @@ def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp
 
 def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     spec = tmp_path / "one.toml"
-    spec.write_text('algorithms = ["ppo"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
-                    'signs = ["negative"]\nseeds = [5]\nepisodes = 400\ntest_episodes = 3\n'
-                    '[ppo]\nhidden = 16\nn_steps = 64\nminibatch_size = 32\nepochs = 2\n')
+    spec.write_text(
+        'algorithms = ["ppo"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
+        'signs = ["negative"]\nseeds = [5]\nepisodes = 400\ntest_episodes = 3\n'
+        "[ppo]\nhidden = 16\nn_steps = 64\nminibatch_size = 32\nepochs = 2\n"
+    )
     db = tmp_path / "one.db"
     checkpoints = tmp_path / "ck"
-    driver = spawn_tdterm("run", spec, "--db", db, "--workers", "1", "--checkpoint-every", "50",
-                          "--checkpoint-dir", checkpoints)
+    driver = spawn_tdterm(
+        "run", spec, "--db", db, "--workers", "1", "--checkpoint-every", "50", "--checkpoint-dir", checkpoints
+    )
     wait_for(lambda: list(checkpoints.glob("*.pt")), what="a checkpoint")
     (pid,) = wait_for(worker_pids, what="the worker")
     kill(pid)
@@ -140,8 +147,9 @@ def test_export_csv_and_parquet(smoke_db, tmp_path):
     import pandas as pd
 
     csv = tdterm("export", "--db", smoke_db, "--format", "csv", check=True).stdout.splitlines()
-    assert csv[0].startswith("algorithm,handler,task,reward_sign,seed,status,test_median,episodes,"
-                             "env_steps,train_seconds")
+    assert csv[0].startswith(
+        "algorithm,handler,task,reward_sign,seed,status,test_median,episodes,env_steps,train_seconds"
+    )
     assert len(csv) == 9
     out = tmp_path / "runs.parquet"
     tdterm("export", "--db", smoke_db, "--format", "parquet", "--out", out, check=True)
@@ -191,8 +199,15 @@ BAD_SPECS = [
 
 
 def _spec_text(change):
-    base = {"algorithms": '["ppo"]', "handlers": '["zero"]', "tasks": '["pendulum-mujoco"]',
-            "signs": '["positive"]', "seeds": "[0]", "episodes": "2", "test_episodes": "1"}
+    base = {
+        "algorithms": '["ppo"]',
+        "handlers": '["zero"]',
+        "tasks": '["pendulum-mujoco"]',
+        "signs": '["positive"]',
+        "seeds": "[0]",
+        "episodes": "2",
+        "test_episodes": "1",
+    }
     key = change.split("=")[0].strip()
     lines = [f"{k} = {v}" for k, v in base.items() if k != key]
     return "\n".join(lines) + "\n" + change + "\n"
@@ -212,9 +227,11 @@ def test_bad_spec_is_exit_2_and_leaves_the_database_unchanged(smoke_db, tmp_path
 
 @pytest.mark.parametrize(
     "args,message",
-    [(["--preset", "huge"], "unknown preset 'huge'"),
-     (["--preset", "smoke", "--workers", "0"], "--workers must be at least 1"),
-     (["--preset", "smoke", "--max-attempts", "0"], "--max-attempts must be at least 1")],
+    [
+        (["--preset", "huge"], "unknown preset 'huge'"),
+        (["--preset", "smoke", "--workers", "0"], "--workers must be at least 1"),
+        (["--preset", "smoke", "--max-attempts", "0"], "--max-attempts must be at least 1"),
+    ],
 )
 def test_bad_run_options_are_exit_2(smoke_db, args, message):
     before = smoke_db.read_bytes()
@@ -223,8 +240,9 @@ def test_bad_run_options_are_exit_2(smoke_db, args, message):
     assert smoke_db.read_bytes() == before
 
 
-@pytest.mark.parametrize("command", [["run", "--preset", "smoke"], ["resume"], ["status"], ["export"],
-                                     ["db", "upgrade"]])
+@pytest.mark.parametrize(
+    "command", [["run", "--preset", "smoke"], ["resume"], ["status"], ["export"], ["db", "upgrade"]]
+)
 def test_a_file_that_is_not_a_database(tmp_path, command):
     junk = tmp_path / "notes.db"
     junk.write_text("these are my notes, not a database\n" * 20)
@@ -262,5 +280,12 @@ def test_spec_library_api(tmp_path):
     g = load_spec(spec)
     assert len(g.runs()) == 3 and g.name == "g"
     with pytest.raises(SpecError, match="missing key 'seeds'"):
-        spec_from_dict({"algorithms": ["ppo"], "handlers": ["zero"], "tasks": ["pendulum-mujoco"],
-                        "signs": ["positive"], "episodes": 1})
+        spec_from_dict(
+            {
+                "algorithms": ["ppo"],
+                "handlers": ["zero"],
+                "tasks": ["pendulum-mujoco"],
+                "signs": ["positive"],
+                "episodes": 1,
+            }
+        )

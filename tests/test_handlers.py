@@ -1,4 +1,3 @@
-
 import pytest
 import torch
 
@@ -10,8 +9,9 @@ def t(*xs):
 
 
 def target(r, v, v_next, handler, gamma, lam=0.5, terminated=True, bounds=None):
-    return td_target(t(r), t(v), t(v_next), torch.tensor([terminated]), gamma=gamma,
-                     handler=handler, lam=lam, bounds=bounds).item()
+    return td_target(
+        t(r), t(v), t(v_next), torch.tensor([terminated]), gamma=gamma, handler=handler, lam=lam, bounds=bounds
+    ).item()
 
 
 def test_kappa_max_worked_values():

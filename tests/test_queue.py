@@ -8,10 +8,25 @@ import pytest
 from tdterm.grid import spec_from_dict
 from tdterm.store import Run, Store, utcnow
 
-GRID = {"name": "q", "algorithms": ["sac"], "handlers": ["zero", "underest"], "tasks": ["pendulum-mujoco"],
-        "signs": ["negative"], "seeds": [0, 1, 2], "episodes": 4, "test_episodes": 2}
-RESULT = {"code_version": "t", "test_median": 1.5, "test_returns": [1.5], "learning_curve": [0.0],
-          "episodes": 4, "env_steps": 40, "train_seconds": 0.1}
+GRID = {
+    "name": "q",
+    "algorithms": ["sac"],
+    "handlers": ["zero", "underest"],
+    "tasks": ["pendulum-mujoco"],
+    "signs": ["negative"],
+    "seeds": [0, 1, 2],
+    "episodes": 4,
+    "test_episodes": 2,
+}
+RESULT = {
+    "code_version": "t",
+    "test_median": 1.5,
+    "test_returns": [1.5],
+    "learning_curve": [0.0],
+    "episodes": 4,
+    "env_steps": 40,
+    "train_seconds": 0.1,
+}
 
 
 @pytest.fixture

@@ -15,17 +15,25 @@ from pathlib import Path
 import pytest
 import torch
 
-from helpers import counts_now, results, spawn_tdterm, status, tdterm, wait_for, worker_pids
+from helpers import counts_now, results, status, tdterm, wait_for, worker_pids
 from tdterm.execution.driver import drive
-from tdterm.execution.base import Outcome
 from tdterm.execution.local import LocalExecutor
 from tdterm.grid import run_key, spec_from_dict
 from tdterm.store import Store
 from tdterm.training import RunConfig, train
 
 SMALL_PPO = {"hidden": 16, "n_steps": 32, "minibatch_size": 16, "epochs": 2}
-ONE_RUN = {"name": "one", "algorithms": ["ppo"], "handlers": ["zero"], "tasks": ["pendulum-mujoco"],
-           "signs": ["negative"], "seeds": [0], "episodes": 4, "test_episodes": 2, "ppo": SMALL_PPO}
+ONE_RUN = {
+    "name": "one",
+    "algorithms": ["ppo"],
+    "handlers": ["zero"],
+    "tasks": ["pendulum-mujoco"],
+    "signs": ["negative"],
+    "seeds": [0],
+    "episodes": 4,
+    "test_episodes": 2,
+    "ppo": SMALL_PPO,
+}
 
 
 def _toml(data: dict) -> str:
@@ -60,6 +68,7 @@ def _dead_pid() -> int:
 
 # -- 1. a crafted checkpoint never runs ------------------------------------------------------
 
+
 class _Payload:
     def __init__(self, marker):
         self.marker = str(marker)
@@ -90,8 +99,7 @@ def test_a_crafted_checkpoint_in_a_grids_folder_never_runs(tmp_path):
     folder = tmp_path / "g.db.checkpoints"
     folder.mkdir()
     marker = tmp_path / "payload-ran"
-    torch.save({"config": config.to_dict(), "learner": _Payload(marker)},
-               folder / f"run-1-{run_key(config)[5]}.pt")
+    torch.save({"config": config.to_dict(), "learner": _Payload(marker)}, folder / f"run-1-{run_key(config)[5]}.pt")
     tdterm("run", spec, "--db", db, "--workers", "1", check=True)
     assert not marker.exists()
     (run,) = results(db).values()
@@ -101,8 +109,7 @@ def test_a_crafted_checkpoint_in_a_grids_folder_never_runs(tmp_path):
 
 def test_every_checkpoint_tdterm_writes_loads_with_weights_only(tmp_path):
     for algo, overrides in (("ppo", SMALL_PPO), ("sac", {"hidden": 16, "batch_size": 16, "learning_starts": 20})):
-        config = RunConfig(algo, "underest", "pendulum-mujoco", "negative", 0, 2, test_episodes=1,
-                           overrides=overrides)
+        config = RunConfig(algo, "underest", "pendulum-mujoco", "negative", 0, 2, test_episodes=1, overrides=overrides)
         path = tmp_path / f"{algo}.pt"
         # Two episodes, a checkpoint after each but the last: the file holds episode 1.
         train(config, checkpoint_path=path, checkpoint_every=1)
@@ -139,12 +146,17 @@ def test_the_resume_hint_runs_as_printed_and_names_no_password():
     url = "postgresql+psycopg://u:SECRETPW@127.0.0.1:5432/x?sslmode=disable&password=SECRETPW"
     hint = _resume_hint(Store(url))
     assert "SECRETPW" not in hint and "PGPASSWORD" in hint
-    assert shlex.split(hint.split("  (")[0]) == ["tdterm", "resume", "--db",
-                                                 "postgresql+psycopg://u@127.0.0.1:5432/x?sslmode=disable"]
+    assert shlex.split(hint.split("  (")[0]) == [
+        "tdterm",
+        "resume",
+        "--db",
+        "postgresql+psycopg://u@127.0.0.1:5432/x?sslmode=disable",
+    ]
     assert Store(url).display_url.count("***") == 2
 
 
 # -- 3. a finished result is never lost --------------------------------------------------------
+
 
 class _FailingCommit(Store):
     """A store whose first result commit fails, as on a full disk."""
@@ -182,11 +194,14 @@ def test_a_failed_commit_loses_no_result_and_resume_does_not_retrain(tmp_path):
     (handle,) = executor.handles
     assert handle.proc is None  # picked up from the file: no process trained it again
     (run,) = results(db).values()
-    assert run["status"] == "done" and run["test_median"] == kept["test_median"] and run["curve"] == kept["learning_curve"]
+    assert (
+        run["status"] == "done" and run["test_median"] == kept["test_median"] and run["curve"] == kept["learning_curve"]
+    )
     assert not result_file.exists() and not list(folder.glob("*.pt"))  # removed once committed
 
 
 # -- 4. no run stranded in pending ------------------------------------------------------------
+
 
 def test_a_driver_killed_on_the_last_attempt_does_not_strand_its_run(tmp_path):
     db, store = _db_with_grid(tmp_path)
@@ -210,12 +225,18 @@ def test_runs_that_will_never_run_are_named_and_the_exit_is_non_zero(tmp_path):
 
 # -- 5. a second writer does not kill a live driver -------------------------------------------
 
+
 def test_a_writer_holding_the_lock_past_the_busy_timeout_does_not_kill_the_driver(tmp_path):
     db = tmp_path / "busy.db"
     spec = _spec_file(tmp_path, seeds=[0, 1, 2, 3], episodes=30)
     env = {**os.environ, "TDTERM_SQLITE_BUSY_MS": "300"}  # stands for the 30 s default
-    driver = subprocess.Popen([sys.executable, "-m", "tdterm_cli", "run", str(spec), "--db", str(db),
-                               "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "tdterm_cli", "run", str(spec), "--db", str(db), "--workers", "2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     wait_for(lambda: (counts_now(db) or {}).get("running"), what="a running run")
     for _ in range(3):  # three times the lock for 10x the busy timeout, while runs finish
         con = sqlite3.connect(db, timeout=30, isolation_level=None)
@@ -248,6 +269,7 @@ def test_a_large_grid_is_added_in_short_transactions_and_again_adds_nothing(tmp_
 
 
 # -- 6. concurrency on both backends ----------------------------------------------------------
+
 
 @pytest.fixture(params=["sqlite", "postgresql"])
 def any_db(request, tmp_path):
@@ -286,8 +308,15 @@ def test_taking_back_a_stale_run_never_overwrites_a_concurrent_finish(any_db, mo
     store = Store(any_db)
     store.add_grid(spec_from_dict(ONE_RUN), code_version="t")
     run = store.claim(host=__import__("socket").gethostname(), pid=_dead_pid(), max_attempts=3)
-    result = {"code_version": "t", "test_median": 1.0, "test_returns": [1.0], "learning_curve": [1.0],
-              "episodes": 1, "env_steps": 1, "train_seconds": 0.0}
+    result = {
+        "code_version": "t",
+        "test_median": 1.0,
+        "test_returns": [1.0],
+        "learning_curve": [1.0],
+        "episodes": 1,
+        "env_steps": 1,
+        "train_seconds": 0.0,
+    }
 
     def finished_meanwhile(pid):  # the live driver's result lands between the read and the write
         assert Store(any_db).finish(run.id, result)
@@ -311,11 +340,14 @@ def test_a_driver_whose_claim_was_taken_back_cannot_fail_the_new_claim(any_db):
     assert store.fail(new.id, "real error", max_attempts=3, token=new.claim_token) == "pending"
 
 
-@pytest.mark.parametrize("change,message", [
-    ({"seeds": [2**31]}, "seeds must be integers in [0, 2147483647]"),
-    ({"seeds": [2**40]}, "seeds must be integers in [0, 2147483647]"),
-    ({"name": "g" * 201}, "'name' must be at most 200 characters"),
-])
+@pytest.mark.parametrize(
+    "change,message",
+    [
+        ({"seeds": [2**31]}, "seeds must be integers in [0, 2147483647]"),
+        ({"seeds": [2**40]}, "seeds must be integers in [0, 2147483647]"),
+        ({"name": "g" * 201}, "'name' must be at most 200 characters"),
+    ],
+)
 def test_limits_that_postgresql_enforces_are_checked_up_front_on_both(any_db, tmp_path, change, message):
     spec = _spec_file(tmp_path, **change)
     proc = tdterm("run", spec, "--db", any_db)
@@ -330,6 +362,7 @@ def test_the_largest_seed_is_stored_on_both(any_db):
 
 
 # -- 7. Ctrl-C with Dask stops the remote training; two copies cannot clobber --------------------
+
 
 def test_cancelling_a_dask_run_stops_its_subprocess(tmp_path):
     pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
@@ -362,6 +395,7 @@ def test_two_copies_of_one_run_writing_the_same_files_both_give_its_result(tmp_p
 
 
 # -- 8. bad input: one line, exit 2, database unchanged ----------------------------------------
+
 
 def _one_line_exit_2(proc, message):
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
@@ -409,11 +443,14 @@ def test_bad_launch_options_change_nothing(failed_db, tmp_path, command, args, m
         assert not fresh.exists()
 
 
-@pytest.mark.parametrize("text,message", [
-    (b"name = \"caf\xe9\"\n", "is not UTF-8 text"),
-    (b"x = " + b"[" * 5000 + b"]" * 5000 + b"\n", "malformed TOML"),
-    (None, "'name' must be a non-empty string"),
-])
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        (b'name = "caf\xe9"\n', "is not UTF-8 text"),
+        (b"x = " + b"[" * 5000 + b"]" * 5000 + b"\n", "malformed TOML"),
+        (None, "'name' must be a non-empty string"),
+    ],
+)
 def test_bad_spec_files(tmp_path, text, message):
     spec = tmp_path / "s.toml"
     if text is None:
@@ -446,8 +483,9 @@ def test_a_read_only_database_is_refused_before_any_write(tmp_path, monkeypatch)
     Store(str(db))  # reading is fine
 
 
-@pytest.mark.parametrize("db,message", [("", "--db is empty"), (":memory:", "in-memory database"),
-                                        ("sqlite://", "in-memory database")])
+@pytest.mark.parametrize(
+    "db,message", [("", "--db is empty"), (":memory:", "in-memory database"), ("sqlite://", "in-memory database")]
+)
 @pytest.mark.parametrize("command", [["status"], ["run", "--preset", "smoke"], ["db", "upgrade"]])
 def test_an_empty_or_in_memory_database_is_refused(db, message, command):
     _one_line_exit_2(tdterm(*command, "--db", db), message)
@@ -464,8 +502,10 @@ def test_out_in_a_missing_folder_or_naming_a_folder(smoke_db, tmp_path, command)
 
 @pytest.mark.parametrize("seed", ["-1", str(2**66)])
 def test_train_seed_out_of_range(seed):
-    _one_line_exit_2(tdterm("train", "--algo", "ppo", "--handler", "zero", "--task", "pendulum-mujoco",
-                            "--seed", seed), "seed must be an integer in [0, 2147483647]")
+    _one_line_exit_2(
+        tdterm("train", "--algo", "ppo", "--handler", "zero", "--task", "pendulum-mujoco", "--seed", seed),
+        "seed must be an integer in [0, 2147483647]",
+    )
 
 
 @pytest.mark.parametrize("what", ["db", "spec"])
@@ -488,16 +528,20 @@ def test_workers_are_capped_and_the_cap_is_said(tmp_path):
 
 # -- 9. every hyperparameter checked at spec time -----------------------------------------------
 
-@pytest.mark.parametrize("table,field,value,message", [
-    ("ppo", "hidden", 1.5, "PPOConfig.hidden must be an integer in [1, inf), got 1.5"),
-    ("ppo", "precision", "fp64", "PPOConfig.precision must be one of 'fp32', 'bf16', got 'fp64'"),
-    ("ppo", "minibatch_size", 0, "PPOConfig.minibatch_size must be an integer in [1, inf), got 0"),
-    ("ppo", "gamma", 1.0, "PPOConfig.gamma must be a finite number in (0.0, 1.0), got 1.0"),
-    ("ppo", "epochs", -1, "PPOConfig.epochs must be an integer in [1, inf), got -1"),
-    ("ppo", "lr", "nan", "PPOConfig.lr must be a finite number in (0.0, inf), got nan"),
-    ("sac", "tau", 0.0, "SACConfig.tau must be a finite number in (0.0, 1.0], got 0.0"),
-    ("sac", "value_bounds", 1, "value_bounds must be true or false"),
-])
+
+@pytest.mark.parametrize(
+    "table,field,value,message",
+    [
+        ("ppo", "hidden", 1.5, "PPOConfig.hidden must be an integer in [1, inf), got 1.5"),
+        ("ppo", "precision", "fp64", "PPOConfig.precision must be one of 'fp32', 'bf16', got 'fp64'"),
+        ("ppo", "minibatch_size", 0, "PPOConfig.minibatch_size must be an integer in [1, inf), got 0"),
+        ("ppo", "gamma", 1.0, "PPOConfig.gamma must be a finite number in (0.0, 1.0), got 1.0"),
+        ("ppo", "epochs", -1, "PPOConfig.epochs must be an integer in [1, inf), got -1"),
+        ("ppo", "lr", "nan", "PPOConfig.lr must be a finite number in (0.0, inf), got nan"),
+        ("sac", "tau", 0.0, "SACConfig.tau must be a finite number in (0.0, 1.0], got 0.0"),
+        ("sac", "value_bounds", 1, "value_bounds must be true or false"),
+    ],
+)
 def test_a_bad_hyperparameter_is_refused_at_spec_time(smoke_db, tmp_path, table, field, value, message):
     spec = tmp_path / "hp.toml"
     data = {**ONE_RUN, "algorithms": [table], table: {field: value}}
@@ -520,6 +564,7 @@ def test_every_hyperparameter_has_a_checked_range():
 
 # -- 10. deterministic errors are not retried ---------------------------------------------------
 
+
 def test_an_import_error_in_the_worker_fails_once_and_says_why(tmp_path):
     broken = tmp_path / "broken"
     (broken / "mujoco").mkdir(parents=True)
@@ -535,18 +580,21 @@ def test_an_import_error_in_the_worker_fails_once_and_says_why(tmp_path):
 
 # -- 11. the working folder cannot shadow the package ----------------------------------------
 
+
 def test_run_from_a_folder_that_holds_a_tdterm_checkout(tmp_path):
     (tmp_path / "tdterm").mkdir()  # what `git clone .../tdterm` leaves in the parent folder
     (tmp_path / "tdterm" / "README.md").write_text("a checkout\n")
     spec = _spec_file(tmp_path)
     script = Path(sys.executable).with_name("tdterm")
-    proc = subprocess.run([str(script), "run", str(spec), "--db", "x.db"], cwd=tmp_path, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [str(script), "run", str(spec), "--db", "x.db"], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr
     assert status(tmp_path / "x.db")["done"] == 1
 
 
 # -- 12. progress counts the binding budget, header counts stay true, nothing cut ----------------
+
 
 class _FakeRun:
     id, algorithm, handler, task, reward_sign, seed = 123, "sac", "underest", "pendulum-mujoco", "negative", 11
@@ -580,16 +628,24 @@ def test_the_grid_header_counts_a_run_as_running_once_it_is_launched(tmp_path):
     seen = []
 
     class Reporter:
-        def started(self, run): pass
-        def progress(self, run_id, episodes, steps=0): pass
-        def finished(self, run_id, status, detail=""): pass
-        def counts(self, counts): seen.append(dict(counts))
+        def started(self, run):
+            pass
+
+        def progress(self, run_id, episodes, steps=0):
+            pass
+
+        def finished(self, run_id, status, detail=""):
+            pass
+
+        def counts(self, counts):
+            seen.append(dict(counts))
 
     drive(Store(str(db)), LocalExecutor(tmp_path / "ck", 0), workers=1, reporter=Reporter(), poll_interval=0.05)
     assert any(c["running"] == 1 for c in seen) and seen[-1]["done"] == 1
 
 
 # -- 13. the rich report at 80 columns ---------------------------------------------------------
+
 
 def _full_table1(db):
     con = sqlite3.connect(db)
@@ -601,7 +657,9 @@ def _full_table1(db):
                         "insert into runs (algorithm, handler, task, reward_sign, seed, config_hash, episodes_budget,"
                         " max_steps, test_episodes, config, hyperparameters, status, attempts, test_median, "
                         "learning_curve) values ('sac', ?, ?, ?, ?, 'h', 2000, null, 100, '{}', '{}', 'done', 1, ?, "
-                        "'[1.0]')", (handler, task, sign, seed, base + seed * 0.1))
+                        "'[1.0]')",
+                        (handler, task, sign, seed, base + seed * 0.1),
+                    )
     con.commit()
     con.close()
 
@@ -623,18 +681,38 @@ def test_the_rich_report_hides_columns_where_nothing_ran(smoke_db):
 
 
 def test_report_table_2_paper_shows_the_published_table_without_runs(smoke_db):
-    out = tdterm("report", "--db", smoke_db, "--table", "2", "--paper", env={**os.environ, "COLUMNS": "80"},
-                 check=True).stdout
+    out = tdterm(
+        "report", "--db", smoke_db, "--table", "2", "--paper", env={**os.environ, "COLUMNS": "80"}, check=True
+    ).stdout
     assert "paper _496.1_" in out and "holds no runs for Table II" in out
 
 
 # -- 14. noise ----------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("task", ["reacher-bullet", "finger-spin"])
 def test_train_prints_no_library_noise_and_a_summary(task):
-    proc = tdterm("train", "--algo", "sac", "--handler", "zero", "--task", task, "--episodes", "1",
-                  "--test-episodes", "3", "--set", "hidden=16", "--set", "learning_starts=20",
-                  "--set", "batch_size=16", env={k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}, check=True)
+    proc = tdterm(
+        "train",
+        "--algo",
+        "sac",
+        "--handler",
+        "zero",
+        "--task",
+        task,
+        "--episodes",
+        "1",
+        "--test-episodes",
+        "3",
+        "--set",
+        "hidden=16",
+        "--set",
+        "learning_starts=20",
+        "--set",
+        "batch_size=16",
+        env={k: v for k, v in os.environ.items() if k != "MUJOCO_GL"},
+        check=True,
+    )
     shown = proc.stdout + proc.stderr
     for noise in ("argv[0]=", "GLFWError", "DISPLAY", "pybullet build time"):
         assert noise not in shown
@@ -642,8 +720,20 @@ def test_train_prints_no_library_noise_and_a_summary(task):
 
 
 def test_a_budget_too_small_to_update_is_warned_about():
-    proc = tdterm("train", "--algo", "ppo", "--handler", "zero", "--task", "pendulum-mujoco", "--episodes", "5",
-                  "--test-episodes", "1", check=True)
+    proc = tdterm(
+        "train",
+        "--algo",
+        "ppo",
+        "--handler",
+        "zero",
+        "--task",
+        "pendulum-mujoco",
+        "--episodes",
+        "5",
+        "--test-episodes",
+        "1",
+        check=True,
+    )
     assert "before the 2048 its first update needs (n_steps)" in proc.stderr
 
 
@@ -653,6 +743,7 @@ def test_json_is_a_flag_in_the_help():
 
 
 # -- 15. leftovers: temporary files are unique, cleaned and never follow a symlink ---------------
+
 
 def test_temporary_files_never_follow_a_planted_symlink(tmp_path):
     from tdterm.files import atomic_write_text

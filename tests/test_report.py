@@ -88,10 +88,14 @@ def test_a_handler_with_fewer_than_two_seeds_leaves_the_group_untested():
 
 
 def test_groups_are_separate_per_algorithm_task_and_sign():
-    df = frame({("sac", "zero", "pendulum-mujoco", "negative"): [1.0, 1.1, 0.9],
-                ("sac", "underest", "pendulum-mujoco", "negative"): [50.0, 51.0, 49.0],
-                ("ppo", "zero", "pendulum-mujoco", "negative"): [50.0, 51.0, 49.0],
-                ("ppo", "underest", "pendulum-mujoco", "negative"): [1.0, 1.1, 0.9]})
+    df = frame(
+        {
+            ("sac", "zero", "pendulum-mujoco", "negative"): [1.0, 1.1, 0.9],
+            ("sac", "underest", "pendulum-mujoco", "negative"): [50.0, 51.0, 49.0],
+            ("ppo", "zero", "pendulum-mujoco", "negative"): [50.0, 51.0, 49.0],
+            ("ppo", "underest", "pendulum-mujoco", "negative"): [1.0, 1.1, 0.9],
+        }
+    )
     s = summarize(df)
     assert {(r["algorithm"], r["handler"]) for r in s if r["underline"]} == {("sac", "zero"), ("ppo", "underest")}
 
@@ -108,8 +112,11 @@ def test_runs_without_a_test_median_are_left_out_and_bad_input_is_named():
 def test_published_tables_ship_with_the_package():
     p = load_published()
     assert len(p) == 72
-    (cell,) = [r for r in p if (r["algorithm"], r["handler"], r["task"], r["reward_sign"])
-               == ("ppo", "zero", "pendulum-mujoco", "negative")]
+    (cell,) = [
+        r
+        for r in p
+        if (r["algorithm"], r["handler"], r["task"], r["reward_sign"]) == ("ppo", "zero", "pendulum-mujoco", "negative")
+    ]
     assert cell["mean"] == 35.6 and cell["underlined"] is True
     assert sum(r["underlined"] for r in p) not in (0, 72)
 
@@ -168,7 +175,8 @@ def _insert(db, medians):
                 "max_steps, test_episodes, config, hyperparameters, status, attempts, test_median, "
                 "learning_curve) values ('sac', ?, 'pendulum-mujoco', 'negative', ?, 'h', 2000, null, 100, "
                 "'{}', '{}', ?, 1, ?, ?)",
-                (handler, seed, "done" if v is not None else "failed", v, "[1.0, 2.0, 3.0]"))
+                (handler, seed, "done" if v is not None else "failed", v, "[1.0, 2.0, 3.0]"),
+            )
     con.commit()
     con.close()
 
@@ -188,8 +196,7 @@ def test_plot_writes_a_png_that_opens(smoke_db, tmp_path):
 
 @pytest.mark.parametrize(
     "args,message",
-    [(["--table", "3"], "unknown table 3"),
-     (["--format", "html"], "unknown format 'html'")],
+    [(["--table", "3"], "unknown table 3"), (["--format", "html"], "unknown format 'html'")],
 )
 def test_report_bad_input(smoke_db, args, message):
     proc = tdterm("report", "--db", smoke_db, *args)

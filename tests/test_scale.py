@@ -25,8 +25,9 @@ def test_smoke_grid_through_dask_matches_the_local_executor(local_reference, tmp
 
 def test_a_dask_worker_killed_mid_grid(local_reference, tmp_path):
     db = tmp_path / "dask-kill.db"
-    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--executor", "dask", "--local-cluster", "2",
-                          "--checkpoint-every", "2")
+    driver = spawn_tdterm(
+        "run", "--preset", "smoke", "--db", db, "--executor", "dask", "--local-cluster", "2", "--checkpoint-every", "2"
+    )
     pid = wait_for(lambda: worker_pids() and worker_pids()[0], what="a run on a Dask worker")
     with open(f"/proc/{pid}/stat") as f:
         dask_worker = int(f.read().split(")")[1].split()[1])  # the run's parent: the Dask worker
@@ -45,12 +46,20 @@ def test_dask_needs_a_scheduler_or_a_local_cluster(tmp_path):
 
 # -- PostgreSQL -----------------------------------------------------------------------------
 
+
 def _pg_results(url):
     from tdterm.store import Store
 
     store = Store(url, must_exist=True)
-    out = {(r.algorithm, r.handler, r.task, r.reward_sign, r.seed, r.config_hash):
-           (r.status, r.test_median, r.learning_curve, r.attempts) for r in store.runs()}
+    out = {
+        (r.algorithm, r.handler, r.task, r.reward_sign, r.seed, r.config_hash): (
+            r.status,
+            r.test_median,
+            r.learning_curve,
+            r.attempts,
+        )
+        for r in store.runs()
+    }
     store.dispose()
     return out
 

@@ -19,8 +19,19 @@ def close(a, b):
 
 
 def _configs(seeds, episodes=12, **overrides):
-    return [RunConfig("sac", "underest", "pendulum-mujoco", "negative", s, episodes, test_episodes=3,
-                      overrides={**SAC, **overrides}) for s in seeds]
+    return [
+        RunConfig(
+            "sac",
+            "underest",
+            "pendulum-mujoco",
+            "negative",
+            s,
+            episodes,
+            test_episodes=3,
+            overrides={**SAC, **overrides},
+        )
+        for s in seeds
+    ]
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
@@ -67,8 +78,9 @@ def test_seeds_resume_from_their_own_checkpoints_in_any_grouping(tmp_path):
         c.write_bytes(p.read_bytes())
     # Seed 1 resumes alone, seeds 0 and 2 together: each ends where an unbroken run ends.
     resumed = {1: train_group([configs[1]], checkpoint_paths=[paths[1]])[0]}
-    for c, r in zip([configs[0], configs[2]], train_group([configs[0], configs[2]],
-                                                          checkpoint_paths=[paths[0], paths[2]])):
+    for c, r in zip(
+        [configs[0], configs[2]], train_group([configs[0], configs[2]], checkpoint_paths=[paths[0], paths[2]])
+    ):
         resumed[c.seed] = r
     for config in configs:
         alone = train(config)
@@ -151,13 +163,27 @@ def test_grid_with_seed_batch_matches_the_grid_without(smoke_db, tmp_path):
 
 def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
     spec = tmp_path / "cell.toml"
-    spec.write_text('algorithms = ["sac"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
-                    'signs = ["negative"]\nseeds = [0, 1]\nepisodes = 600\ntest_episodes = 3\n'
-                    '[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 30\n')
+    spec.write_text(
+        'algorithms = ["sac"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
+        'signs = ["negative"]\nseeds = [0, 1]\nepisodes = 600\ntest_episodes = 3\n'
+        "[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 30\n"
+    )
     db = tmp_path / "cell.db"
     checkpoints = tmp_path / "ck"
-    driver = spawn_tdterm("run", spec, "--db", db, "--workers", "1", "--seed-batch", "2",
-                          "--checkpoint-every", "40", "--checkpoint-dir", checkpoints)
+    driver = spawn_tdterm(
+        "run",
+        spec,
+        "--db",
+        db,
+        "--workers",
+        "1",
+        "--seed-batch",
+        "2",
+        "--checkpoint-every",
+        "40",
+        "--checkpoint-dir",
+        checkpoints,
+    )
     wait_for(lambda: len(list(checkpoints.glob("*.pt"))) == 2, what="both seeds' checkpoints")
     (pid,) = wait_for(worker_pids, what="the worker")
     kill(pid)

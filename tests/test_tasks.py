@@ -9,10 +9,22 @@ TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.sign
 
 
 def test_registry_holds_the_papers_eight_tasks():
-    assert set(TASKS) == {"pendulum-mujoco", "pendulum-bullet", "reacher-mujoco", "reacher-bullet",
-                          "cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"}
+    assert set(TASKS) == {
+        "pendulum-mujoco",
+        "pendulum-bullet",
+        "reacher-mujoco",
+        "reacher-bullet",
+        "cartpole-sparse",
+        "finger-spin",
+        "cheetah-run",
+        "walker-walk",
+    }
     assert [n for n, s in TASKS.items() if s.table == 1] == [
-        "pendulum-mujoco", "pendulum-bullet", "reacher-mujoco", "reacher-bullet"]
+        "pendulum-mujoco",
+        "pendulum-bullet",
+        "reacher-mujoco",
+        "reacher-bullet",
+    ]
     assert {s.max_steps for n, s in TASKS.items() if s.table == 2} == {1000}
     assert TASKS["reacher-mujoco"].max_steps == 50 and TASKS["reacher-bullet"].max_steps == 150
 
@@ -79,9 +91,11 @@ def test_dm_control_ends_only_at_the_time_limit():
 
 @pytest.mark.parametrize(
     "task,sign,message",
-    [("nope", "original", "unknown task 'nope'"),
-     ("cheetah-run", "positive", "offers the signs original, not 'positive'"),
-     ("pendulum-mujoco", "sideways", "unknown sign 'sideways'")],
+    [
+        ("nope", "original", "unknown task 'nope'"),
+        ("cheetah-run", "positive", "offers the signs original, not 'positive'"),
+        ("pendulum-mujoco", "sideways", "unknown sign 'sideways'"),
+    ],
 )
 def test_bad_names_fail_clearly(task, sign, message):
     with pytest.raises(ValueError, match=message):

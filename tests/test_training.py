@@ -16,8 +16,7 @@ TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.sign
 @pytest.mark.parametrize("algo", ["sac", "ppo"])
 @pytest.mark.parametrize("task,sign", TASK_SIGNS)
 def test_every_task_sign_and_learner_trains_two_episodes(algo, task, sign, small):
-    config = RunConfig(algo, "underest", task, sign, seed=0, episodes=2, test_episodes=2,
-                       overrides=small[algo])
+    config = RunConfig(algo, "underest", task, sign, seed=0, episodes=2, test_episodes=2, overrides=small[algo])
     result = train(config)
     assert result.status == "done"
     assert result.episodes == 2 and len(result.learning_curve) == 2
@@ -30,8 +29,9 @@ def test_every_task_sign_and_learner_trains_two_episodes(algo, task, sign, small
 
 def test_returns_are_reported_on_the_original_reward(small):
     # reacher-mujoco positive: the learner sees r + 10, yet every original reward is < 0.
-    result = train(RunConfig("ppo", "zero", "reacher-mujoco", "positive", 0, 2, test_episodes=2,
-                             overrides=small["ppo"]))
+    result = train(
+        RunConfig("ppo", "zero", "reacher-mujoco", "positive", 0, 2, test_episodes=2, overrides=small["ppo"])
+    )
     assert all(r < 0 for r in result.learning_curve + result.test_returns)
 
 
@@ -43,22 +43,43 @@ def test_training_time_counts_env_resets_but_not_the_test(small, monkeypatch):
     reset, evaluate = training._Member.reset, training.evaluate
     monkeypatch.setattr(training._Member, "reset", lambda self: (time.sleep(0.05), reset(self)))
     monkeypatch.setattr(training, "evaluate", lambda policy, config: (time.sleep(1.0), evaluate(policy, config))[1])
-    result = train(RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 5, test_episodes=1,
-                             overrides=small["ppo"]))
+    result = train(
+        RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 5, test_episodes=1, overrides=small["ppo"])
+    )
     assert result.episodes == 5
     assert 4 * 0.05 <= result.train_seconds < 1.0  # the 4 resets between episodes, no test
 
 
 def _cli_json(*args):
-    out = subprocess.run([sys.executable, "-m", "tdterm_cli", "train", *args, "--json"],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "tdterm_cli", "train", *args, "--json"], capture_output=True, text=True, check=True
+    )
     return json.loads(out.stdout)
 
 
 def test_same_arguments_give_the_same_numbers():
-    args = ["--algo", "sac", "--handler", "underest", "--task", "pendulum-bullet", "--sign", "negative",
-            "--seed", "3", "--episodes", "6", "--test-episodes", "3",
-            "--set", "hidden=16", "--set", "batch_size=16", "--set", "learning_starts=30"]
+    args = [
+        "--algo",
+        "sac",
+        "--handler",
+        "underest",
+        "--task",
+        "pendulum-bullet",
+        "--sign",
+        "negative",
+        "--seed",
+        "3",
+        "--episodes",
+        "6",
+        "--test-episodes",
+        "3",
+        "--set",
+        "hidden=16",
+        "--set",
+        "batch_size=16",
+        "--set",
+        "learning_starts=30",
+    ]
     a, b = _cli_json(*args), _cli_json(*args)
     assert set(a) >= {"test_median", "test_returns", "episodes", "env_steps", "train_seconds", "learning_curve"}
     for key in ("test_median", "test_returns", "episodes", "env_steps", "learning_curve"):
@@ -69,8 +90,9 @@ def test_same_arguments_give_the_same_numbers():
 
 @pytest.mark.parametrize("algo", ["sac", "ppo"])
 def test_resuming_from_a_checkpoint_gives_the_uninterrupted_result(algo, small, tmp_path):
-    config = RunConfig(algo, "underest", "pendulum-mujoco", "negative", 1, episodes=12,
-                       test_episodes=3, overrides=small[algo])
+    config = RunConfig(
+        algo, "underest", "pendulum-mujoco", "negative", 1, episodes=12, test_episodes=3, overrides=small[algo]
+    )
     whole = train(config)
 
     class Killed(Exception):
@@ -93,8 +115,9 @@ def test_resuming_from_a_checkpoint_gives_the_uninterrupted_result(algo, small, 
 def test_divergence_is_reported_with_its_episode(small):
     # A factor this small makes any learned value count as far outside the bounds.
     overrides = {**small["sac"], "divergence_factor": 1e-9, "value_bounds": False}
-    result = train(RunConfig("sac", "underest", "pendulum-mujoco", "negative", 0, 50,
-                             test_episodes=2, overrides=overrides))
+    result = train(
+        RunConfig("sac", "underest", "pendulum-mujoco", "negative", 0, 50, test_episodes=2, overrides=overrides)
+    )
     assert result.status == "diverged"
     assert result.test_median is None
     assert result.diverged_episode == result.episodes >= 1
@@ -110,8 +133,11 @@ def test_a_registered_handler_reaches_the_learner_unchanged(small):
 
     if "recording-zero" not in HANDLERS:
         register_handler("recording-zero", recording_zero, uses_value=False)
-    train(RunConfig("sac", "recording-zero", "pendulum-mujoco", "negative", 0, 10, test_episodes=1,
-                    overrides=small["sac"]))
+    train(
+        RunConfig(
+            "sac", "recording-zero", "pendulum-mujoco", "negative", 0, 10, test_episodes=1, overrides=small["sac"]
+        )
+    )
     assert calls and calls[0] == (1, 16)  # (seeds, batch)
 
 
@@ -129,12 +155,14 @@ def test_overrides_are_parsed_by_type_and_unknown_fields_fail():
 
 @pytest.mark.parametrize(
     "args,message",
-    [(["--algo", "dqn"], "unknown algorithm 'dqn'"),
-     (["--handler", "bogus"], "unknown handler 'bogus'"),
-     (["--task", "moon-lander"], "unknown task 'moon-lander'"),
-     (["--sign", "positive", "--task", "walker-walk"], "offers the signs original"),
-     (["--set", "hidden"], "--set expects field=value"),
-     (["--episodes", "0"], "episodes must be at least 1")],
+    [
+        (["--algo", "dqn"], "unknown algorithm 'dqn'"),
+        (["--handler", "bogus"], "unknown handler 'bogus'"),
+        (["--task", "moon-lander"], "unknown task 'moon-lander'"),
+        (["--sign", "positive", "--task", "walker-walk"], "offers the signs original"),
+        (["--set", "hidden"], "--set expects field=value"),
+        (["--episodes", "0"], "episodes must be at least 1"),
+    ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(args, message):
     base = {"--algo": "sac", "--handler": "zero", "--task": "pendulum-mujoco", "--sign": "original"}
@@ -142,8 +170,7 @@ def test_cli_bad_input_is_one_line_and_exit_2(args, message):
     for key, value in base.items():
         if key not in args:
             argv += [key, value]
-    proc = subprocess.run([sys.executable, "-m", "tdterm_cli", "train", *argv, *args],
-                          capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "tdterm_cli", "train", *argv, *args], capture_output=True, text=True)
     assert proc.returncode == 2
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -151,14 +178,27 @@ def test_cli_bad_input_is_one_line_and_exit_2(args, message):
 
 @pytest.mark.parametrize("algo", ["sac", "ppo"])
 def test_precision_bf16_trains(algo, small):
-    result = train(RunConfig(algo, "underest", "reacher-mujoco", "negative", 0, 3, test_episodes=2,
-                             overrides={**small[algo], "precision": "bf16"}))
+    result = train(
+        RunConfig(
+            algo,
+            "underest",
+            "reacher-mujoco",
+            "negative",
+            0,
+            3,
+            test_episodes=2,
+            overrides={**small[algo], "precision": "bf16"},
+        )
+    )
     assert result.status == "done"
     if algo == "ppo":
         assert result.env_steps >= small["ppo"]["n_steps"]  # at least one update ran
     with pytest.raises(ValueError, match="precision must be one of"):
-        train(RunConfig("sac", "zero", "pendulum-mujoco", "negative", 0, 1,
-                        overrides={**small["sac"], "precision": "fp8"}))
+        train(
+            RunConfig(
+                "sac", "zero", "pendulum-mujoco", "negative", 0, 1, overrides={**small["sac"], "precision": "fp8"}
+            )
+        )
 
 
 def test_bf16_compute_copies_follow_the_fp32_master(small):
@@ -168,20 +208,37 @@ def test_bf16_compute_copies_follow_the_fp32_master(small):
     from tdterm.learners import make_learner
     from tdterm.learners.base import Transitions
 
-    learner = make_learner("sac", 5, 2, handler="underest", lam=0.5, seed=[0, 1], capacity_hint=100,
-                           overrides={**small["sac"], "precision": "bf16"})
+    learner = make_learner(
+        "sac",
+        5,
+        2,
+        handler="underest",
+        lam=0.5,
+        seed=[0, 1],
+        capacity_hint=100,
+        overrides={**small["sac"], "precision": "bf16"},
+    )
     rng = np.random.default_rng(0)
     for _ in range(40):
-        learner.observe(Transitions(rng.standard_normal((2, 5)).astype(np.float32), rng.uniform(-1, 1, (2, 2)).astype(np.float32),
-                        -np.ones(2, np.float32), rng.standard_normal((2, 5)).astype(np.float32),
-                        rng.random(2) < 0.2, np.zeros(2, bool)), np.ones(2, bool))
+        learner.observe(
+            Transitions(
+                rng.standard_normal((2, 5)).astype(np.float32),
+                rng.uniform(-1, 1, (2, 2)).astype(np.float32),
+                -np.ones(2, np.float32),
+                rng.standard_normal((2, 5)).astype(np.float32),
+                rng.random(2) < 0.2,
+                np.zeros(2, bool),
+            ),
+            np.ones(2, bool),
+        )
     assert (learner.updates > 0).all()
     for net in (learner.actor, learner.critic, learner.target):
         assert net.flat.dtype == torch.float32 and net.flat_c.dtype == torch.bfloat16
-        assert torch.equal(net.flat_c, net.flat[:net.split].to(torch.bfloat16))
+        assert torch.equal(net.flat_c, net.flat[: net.split].to(torch.bfloat16))
         # The output layer computes on the fp32 master itself.
-        assert all(p.dtype == torch.float32 and p.data_ptr() == m.data_ptr()
-                   for p, m in zip(net.params[-2:], net.master[-2:]))
+        assert all(
+            p.dtype == torch.float32 and p.data_ptr() == m.data_ptr() for p, m in zip(net.params[-2:], net.master[-2:])
+        )
     for opt in (learner.actor_opt, learner.critic_opt):
         assert all(t.dtype == torch.float32 for t in opt.exp_avg + opt.exp_avg_sq)
 
@@ -200,8 +257,19 @@ def test_time_limit_reaches_the_learner_as_set(truncation, flag, small, monkeypa
         original(self, step, active)
 
     monkeypatch.setattr(SACLearner, "observe", spy)
-    train(RunConfig("sac", "zero", "reacher-mujoco", "negative", 0, 2, test_episodes=1,
-                    truncation=truncation, overrides=small["sac"]))
+    train(
+        RunConfig(
+            "sac",
+            "zero",
+            "reacher-mujoco",
+            "negative",
+            0,
+            2,
+            test_episodes=1,
+            truncation=truncation,
+            overrides=small["sac"],
+        )
+    )
     assert len(seen) == 100
     ends = [i for i, (te, tr) in enumerate(seen) if te or tr]
     assert ends == [49, 99]
@@ -217,9 +285,15 @@ def test_stacked_ppo_step_equals_separate_networks():
 
     from tdterm.learners import make_learner
 
-    ppo = make_learner("ppo", 3, 2, handler="underest", lam=0.5, seed=0,
-                       overrides={"hidden": 8, "n_steps": 32, "minibatch_size": 32, "epochs": 1,
-                                  "max_grad_norm": 0.05})
+    ppo = make_learner(
+        "ppo",
+        3,
+        2,
+        handler="underest",
+        lam=0.5,
+        seed=0,
+        overrides={"hidden": 8, "n_steps": 32, "minibatch_size": 32, "epochs": 1, "max_grad_norm": 0.05},
+    )
 
     def separate(row: int, out: int) -> nn.Sequential:
         layers = []
@@ -227,8 +301,8 @@ def test_stacked_ppo_step_equals_separate_networks():
         for j, (w, b) in enumerate(zip(weights, biases)):
             lin = nn.Linear(w.shape[1], out if j == len(weights) - 1 else w.shape[2])
             with torch.no_grad():
-                lin.weight.copy_(w[row].t()[:lin.out_features])
-                lin.bias.copy_(b[row, 0, :lin.out_features])
+                lin.weight.copy_(w[row].t()[: lin.out_features])
+                lin.bias.copy_(b[row, 0, : lin.out_features])
             layers += [lin, nn.Tanh()]
         return nn.Sequential(*layers[:-1])
 
@@ -240,8 +314,14 @@ def test_stacked_ppo_step_equals_separate_networks():
     for _ in range(32):
         obs = rng.standard_normal(3).astype(np.float32)
         action = ppo.act(obs)
-        ppo.observe(obs, action, float(rng.standard_normal()), rng.standard_normal(3).astype(np.float32),
-                    bool(rng.random() < 0.1), False)
+        ppo.observe(
+            obs,
+            action,
+            float(rng.standard_normal()),
+            rng.standard_normal(3).astype(np.float32),
+            bool(rng.random() < 0.1),
+            False,
+        )
     # The rollout ppo just learned from, replayed through the separate networks.
     r, c = ppo.rollout.tensors(), ppo.config
     from tdterm.handlers import td_target
@@ -249,8 +329,9 @@ def test_stacked_ppo_step_equals_separate_networks():
     with torch.no_grad():
         v_all = value(torch.cat([r["obs"], r["next_obs"]])).squeeze(-1)
     v, v_next = v_all.split(32)
-    target = td_target(r["reward"], v, v_next, r["terminated"], gamma=c.gamma, handler="underest",
-                       lam=0.5, bounds=ppo.bounds())
+    target = td_target(
+        r["reward"], v, v_next, r["terminated"], gamma=c.gamma, handler="underest", lam=0.5, bounds=ppo.bounds()
+    )
     delta, not_done, adv, running = (target - v).tolist(), (1 - r["done"]).tolist(), [0.0] * 32, 0.0
     for t in range(31, -1, -1):
         running = delta[t] + c.gamma * c.gae_lambda * not_done[t] * running
@@ -261,8 +342,7 @@ def test_stacked_ppo_step_equals_separate_networks():
     a = adv[order]
     a = (a - a.mean()) / (a.std() + 1e-8)
     mean, val = policy(r["obs"][order]), value(r["obs"][order]).squeeze(-1)
-    log_prob = (-0.5 * ((r["action"][order] - mean) / log_std.exp()).pow(2) - log_std
-                - 0.5 * np.log(2 * np.pi)).sum(-1)
+    log_prob = (-0.5 * ((r["action"][order] - mean) / log_std.exp()).pow(2) - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
     ratio = (log_prob - r["log_prob"][order]).exp()
     loss = -torch.min(ratio * a, ratio.clamp(0.8, 1.2) * a).mean() + 0.5 * (returns[order] - val).pow(2).mean()
     loss.backward()
@@ -282,8 +362,7 @@ def test_ppo_numpy_gradient_equals_autograd():
 
     from tdterm.learners import make_learner
 
-    ppo = make_learner("ppo", 4, 3, handler="zero", lam=0.5, seed=0,
-                       overrides={"hidden": 16, "ent_coef": 0.01})
+    ppo = make_learner("ppo", 4, 3, handler="zero", lam=0.5, seed=0, overrides={"hidden": 16, "ent_coef": 0.01})
     with torch.no_grad():  # move the policy away from its near-zero start
         for block in ppo.net.master:
             block.add_(0.3 * torch.randn(block.shape, generator=torch.Generator().manual_seed(2)))
@@ -291,9 +370,16 @@ def test_ppo_numpy_gradient_equals_autograd():
         ppo.log_std.fill_(-0.4)
     rng = np.random.default_rng(3)
     batch = 48
-    mb = np.concatenate([rng.standard_normal((batch, 4)), rng.uniform(-1.5, 1.5, (batch, 3)),
-                         rng.normal(-2.5, 1.5, (batch, 1)), rng.standard_normal((batch, 1)),
-                         rng.standard_normal((batch, 1))], 1).astype(np.float32)
+    mb = np.concatenate(
+        [
+            rng.standard_normal((batch, 4)),
+            rng.uniform(-1.5, 1.5, (batch, 3)),
+            rng.normal(-2.5, 1.5, (batch, 1)),
+            rng.standard_normal((batch, 1)),
+            rng.standard_normal((batch, 1)),
+        ],
+        1,
+    ).astype(np.float32)
     obs, action, old = (torch.from_numpy(x) for x in (mb[:, :4], mb[:, 4:7], mb[:, 7]))
     mean = ppo.net(obs.unsqueeze(0).expand(2, -1, -1))[0]
     log_prob = (-0.5 * ((action - mean) / ppo.log_std.exp()).pow(2) - ppo.log_std).sum(-1)

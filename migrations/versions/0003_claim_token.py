@@ -4,21 +4,21 @@ Revision ID: 0003
 Revises: 0002
 Create Date: 2026-12-14
 """
-from alembic import op
+
 import sqlalchemy as sa
+from alembic import op
 
-
-revision = '0003'
-down_revision = '0002'
+revision = "0003"
+down_revision = "0002"
 branch_labels = None
 depends_on = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table('runs') as batch:
-        batch.add_column(sa.Column('claim_token', sa.String(32), nullable=True))
+    with op.batch_alter_table("runs") as batch:
+        batch.add_column(sa.Column("claim_token", sa.String(32), nullable=True))
 
 
 def downgrade() -> None:
-    with op.batch_alter_table('runs') as batch:
-        batch.drop_column('claim_token')
+    with op.batch_alter_table("runs") as batch:
+        batch.drop_column("claim_token")

@@ -71,11 +71,15 @@ class ExecutorEntry:
 
 
 EXECUTORS: dict[str, ExecutorEntry] = {
-    e.name: e for e in [
-        ExecutorEntry("local", "tdterm.execution.local:LocalExecutor", None,
-                      "subprocesses on this machine"),
-        ExecutorEntry("dask", "tdterm.execution.dask:DaskExecutor", "dist",
-                      "a Dask cluster (--scheduler tcp://HOST:PORT or --local-cluster N)"),
+    e.name: e
+    for e in [
+        ExecutorEntry("local", "tdterm.execution.local:LocalExecutor", None, "subprocesses on this machine"),
+        ExecutorEntry(
+            "dask",
+            "tdterm.execution.dask:DaskExecutor",
+            "dist",
+            "a Dask cluster (--scheduler tcp://HOST:PORT or --local-cluster N)",
+        ),
     ]
 }
 

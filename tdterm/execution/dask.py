@@ -86,14 +86,12 @@ class DaskHandle:
             exc = self.future.exception()
         except Exception as e:  # cancelled, or the scheduler went away
             exc = e
-        return [(rid, Outcome(False, error=f"dask task failed: {type(exc).__name__}: {exc}"))
-                for rid in self.run_ids]
+        return [(rid, Outcome(False, error=f"dask task failed: {type(exc).__name__}: {exc}")) for rid in self.run_ids]
 
     def settle(self, run_id: int) -> None:
         """The result is committed: its files go (on a worker: the folder is shared)."""
         try:
-            self.client.submit(settle_on_worker, [(run_id, self._digests[run_id])], self.checkpoint_dir,
-                               pure=False)
+            self.client.submit(settle_on_worker, [(run_id, self._digests[run_id])], self.checkpoint_dir, pure=False)
         except Exception:
             pass  # a leftover result file is harmless: the run is done in the database
 
@@ -107,8 +105,14 @@ class DaskHandle:
 
 
 class DaskExecutor:
-    def __init__(self, checkpoint_dir: Path, checkpoint_every: int, *, scheduler: Optional[str] = None,
-                 local_cluster: Optional[int] = None):
+    def __init__(
+        self,
+        checkpoint_dir: Path,
+        checkpoint_every: int,
+        *,
+        scheduler: Optional[str] = None,
+        local_cluster: Optional[int] = None,
+    ):
         self.checkpoint_dir = Path(checkpoint_dir).resolve()
         self.checkpoint_every = checkpoint_every
         self.cluster = None
@@ -116,8 +120,9 @@ class DaskExecutor:
             if local_cluster < 1:
                 raise ValueError(f"--local-cluster must be at least 1, got {local_cluster}")
             # One thread per worker process: each holds one run's subprocess at a time.
-            self.cluster = LocalCluster(n_workers=local_cluster, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, host="127.0.0.1")
+            self.cluster = LocalCluster(
+                n_workers=local_cluster, threads_per_worker=1, processes=True, dashboard_address=None, host="127.0.0.1"
+            )
             self.client = Client(self.cluster)
         else:
             self.client = Client(scheduler, timeout=float(os.environ.get("TDTERM_DASK_TIMEOUT", "30")))
@@ -128,8 +133,15 @@ class DaskExecutor:
 
     def submit(self, runs: list[RunSpec]) -> DaskHandle:
         key = f"tdterm-run-{runs[0][0]}-{uuid.uuid4().hex[:12]}"
-        future = self.client.submit(run_on_worker, [list(r) for r in runs], str(self.checkpoint_dir),
-                                    self.checkpoint_every, key, key=key, pure=False)
+        future = self.client.submit(
+            run_on_worker,
+            [list(r) for r in runs],
+            str(self.checkpoint_dir),
+            self.checkpoint_every,
+            key,
+            key=key,
+            pure=False,
+        )
         return DaskHandle(runs, future, self.client, str(self.checkpoint_dir))
 
     def close(self) -> None:

@@ -23,10 +23,17 @@ class Reporter(Protocol):
 
 
 class _Quiet:
-    def started(self, run): pass
-    def progress(self, run_id, episodes, steps=0): pass
-    def finished(self, run_id, status, detail=""): pass
-    def counts(self, counts): pass
+    def started(self, run):
+        pass
+
+    def progress(self, run_id, episodes, steps=0):
+        pass
+
+    def finished(self, run_id, status, detail=""):
+        pass
+
+    def counts(self, counts):
+        pass
 
 
 @dataclass
@@ -39,10 +46,18 @@ class DriveSummary:
     released: list[int] = field(default_factory=list)
 
 
-def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
-          stale_after: float = 300.0, heartbeat_every: float = 5.0,
-          reporter: Optional[Reporter] = None, poll_interval: float = 0.2,
-          seed_batch: int = 1) -> DriveSummary:
+def drive(
+    store: Store,
+    executor,
+    *,
+    workers: int,
+    max_attempts: int = 3,
+    stale_after: float = 300.0,
+    heartbeat_every: float = 5.0,
+    reporter: Optional[Reporter] = None,
+    poll_interval: float = 0.2,
+    seed_batch: int = 1,
+) -> DriveSummary:
     """Run every pending run of the database, at most ``workers`` processes at once.
 
     With ``seed_batch`` > 1 a process trains up to that many pending seeds of one SAC grid
@@ -69,15 +84,15 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
         reporter.counts(store.counts())
         while not stop["flag"]:
             launched = False
-            while len(running) < workers and not stop["flag"] \
-                    and store.claim_possible(max_attempts=max_attempts):
+            while len(running) < workers and not stop["flag"] and store.claim_possible(max_attempts=max_attempts):
                 run = store.claim(host=host, pid=pid, max_attempts=max_attempts)
                 if run is None:
                     break
                 group = [run]
                 if seed_batch > 1 and stacks_seeds(run.algorithm):
-                    group += store.claim_companions(run, host=host, pid=pid, max_attempts=max_attempts,
-                                                    limit=seed_batch - 1)
+                    group += store.claim_companions(
+                        run, host=host, pid=pid, max_attempts=max_attempts, limit=seed_batch - 1
+                    )
                 try:
                     handle = executor.submit([(r.id, r.config_hash, r.config) for r in group])
                 except BaseException:
@@ -103,12 +118,20 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
                         summary.completed += 1
                         reporter.finished(run_id, "done")
                     else:
-                        status = store.fail(run_id, outcome.error, max_attempts=max_attempts,
-                                            token=tokens.get(run_id), retryable=outcome.retryable)
+                        status = store.fail(
+                            run_id,
+                            outcome.error,
+                            max_attempts=max_attempts,
+                            token=tokens.get(run_id),
+                            retryable=outcome.retryable,
+                        )
                         summary.retried += status == "pending"
                         summary.failed += status == "failed"
-                        detail = "" if outcome.retryable else "not retried, the same error would recur: " + \
-                            _cause(outcome.error)
+                        detail = (
+                            ""
+                            if outcome.retryable
+                            else "not retried, the same error would recur: " + _cause(outcome.error)
+                        )
                         reporter.finished(run_id, "failed" if status == "failed" else "retry", detail)
                     tokens.pop(run_id, None)
                 if settled:
@@ -119,8 +142,10 @@ def drive(store: Store, executor, *, workers: int, max_attempts: int = 3,
                 break
             now = time.monotonic()
             if now - last_beat >= heartbeat_every:
-                store.heartbeat({rid: h.episodes.get(rid, 0) for h in running for rid in h.open},
-                                {rid: tokens.get(rid) for h in running for rid in h.open if tokens.get(rid)})
+                store.heartbeat(
+                    {rid: h.episodes.get(rid, 0) for h in running for rid in h.open},
+                    {rid: tokens.get(rid) for h in running for rid in h.open if tokens.get(rid)},
+                )
                 last_beat = now
             time.sleep(poll_interval)
         if stop["flag"]:

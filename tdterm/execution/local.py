@@ -73,9 +73,17 @@ class LocalHandle:
     that run is done, while the others may still train. A result handed back stays on disk
     until :meth:`settle` -- called once the database holds it."""
 
-    def __init__(self, run_ids: list[int], proc: Optional[subprocess.Popen], progress_fd: int,
-                 paths: list[dict[str, Path]], configs: list[dict], log: Path, spec: Path,
-                 ready: Optional[dict[int, dict]] = None):
+    def __init__(
+        self,
+        run_ids: list[int],
+        proc: Optional[subprocess.Popen],
+        progress_fd: int,
+        paths: list[dict[str, Path]],
+        configs: list[dict],
+        log: Path,
+        spec: Path,
+        ready: Optional[dict[int, dict]] = None,
+    ):
         self.run_ids = list(run_ids)
         # The worker's member index -> run id (progress lines): the runs it trains, in order.
         self._members = [rid for rid in self.run_ids if rid not in (ready or {})]
@@ -144,13 +152,17 @@ class LocalHandle:
             return settled
         self._read_progress()
         self._close_fd()
-        how = "exit code 0 without a result" if code == 0 else (
-            f"killed by signal {-code}" if code < 0 else f"exit code {code}")
+        how = (
+            "exit code 0 without a result"
+            if code == 0
+            else (f"killed by signal {-code}" if code < 0 else f"exit code {code}")
+        )
         retryable = True if self._error is None else bool(self._error.get("retryable", True))
         cause = "" if self._error is None else f"{self._error['error']}\n"
         for run_id in sorted(self.open):
             outcome = self._take_result(run_id) or Outcome(
-                False, error=f"worker {how}: {cause}{_tail(self._log)}", retryable=retryable)
+                False, error=f"worker {how}: {cause}{_tail(self._log)}", retryable=retryable
+            )
             settled.append((run_id, outcome))
         self.open.clear()
         if all(o.ok for _, o in settled) and code == 0:
@@ -193,8 +205,12 @@ class LocalExecutor:
 
     def paths(self, run_id: int, config_hash: str) -> dict[str, Path]:
         stem = self.checkpoint_dir / f"run-{run_id}-{config_hash}"
-        return {"checkpoint": stem.with_suffix(".pt"), "result": stem.with_suffix(".result.json"),
-                "log": stem.with_suffix(".log"), "spec": stem.with_suffix(".spec.json")}
+        return {
+            "checkpoint": stem.with_suffix(".pt"),
+            "result": stem.with_suffix(".result.json"),
+            "log": stem.with_suffix(".log"),
+            "spec": stem.with_suffix(".spec.json"),
+        }
 
     def submit(self, runs: list[RunSpec]) -> LocalHandle:
         """runs: (run id, config hash, config) of one run, or of seeds of one grid cell.
@@ -218,10 +234,18 @@ class LocalExecutor:
             first = paths[0]
             return LocalHandle(run_ids, None, -1, paths, configs, first["log"], first["spec"], ready)
         first = training[0][1]  # the group's log and spec are named after its first run trained
-        atomic_write_text(first["spec"], json.dumps({
-            "runs": [{"config": config, "result": str(p["result"]), "checkpoint": str(p["checkpoint"])}
-                     for (_, _, config), p in training],
-            "checkpoint_every": self.checkpoint_every}))
+        atomic_write_text(
+            first["spec"],
+            json.dumps(
+                {
+                    "runs": [
+                        {"config": config, "result": str(p["result"]), "checkpoint": str(p["checkpoint"])}
+                        for (_, _, config), p in training
+                    ],
+                    "checkpoint_every": self.checkpoint_every,
+                }
+            ),
+        )
         read_fd, write_fd = os.pipe()
         os.set_blocking(read_fd, False)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -230,8 +254,14 @@ class LocalExecutor:
             with open(first["log"], "ab") as log:
                 proc = subprocess.Popen(
                     [*worker_command(), str(first["spec"]), "--progress-fd", str(write_fd)],
-                    stdin=subprocess.DEVNULL, stdout=log, stderr=log, pass_fds=(write_fd,), env=env,
-                    cwd=self.checkpoint_dir, preexec_fn=_die_with_parent)
+                    stdin=subprocess.DEVNULL,
+                    stdout=log,
+                    stderr=log,
+                    pass_fds=(write_fd,),
+                    env=env,
+                    cwd=self.checkpoint_dir,
+                    preexec_fn=_die_with_parent,
+                )
         except BaseException:
             os.close(read_fd)
             raise

@@ -68,8 +68,13 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
             atomic_write_text(Path(entry["result"]), json.dumps(result.to_dict()))
 
     checkpoints = [Path(m["checkpoint"]) if m.get("checkpoint") else None for m in members]
-    results = train_group(configs, progress=on_episode, checkpoint_paths=checkpoints,
-                          checkpoint_every=int(spec.get("checkpoint_every") or 0), on_result=on_result)
+    results = train_group(
+        configs,
+        progress=on_episode,
+        checkpoint_paths=checkpoints,
+        checkpoint_every=int(spec.get("checkpoint_every") or 0),
+        on_result=on_result,
+    )
     return [r.to_dict() for r in results]
 
 

@@ -12,38 +12,72 @@ from typing import Any, Mapping, Optional
 from .configs import Diverged, PPOConfig, SACConfig, apply_overrides, learner_config
 from .registry import ALGORITHMS, Algorithm, get_algorithm
 
-__all__ = ["ALGORITHMS", "Algorithm", "Diverged", "PPOConfig", "PPOLearner", "SACConfig", "SACLearner",
-           "apply_overrides", "get_algorithm", "learner_config", "make_learner", "make_members"]
+__all__ = [
+    "ALGORITHMS",
+    "Algorithm",
+    "Diverged",
+    "PPOConfig",
+    "PPOLearner",
+    "SACConfig",
+    "SACLearner",
+    "apply_overrides",
+    "get_algorithm",
+    "learner_config",
+    "make_learner",
+    "make_members",
+]
 
 
 def __getattr__(name: str):
     if name == "SACLearner":
         from .sac import SACLearner
+
         return SACLearner
     if name == "PPOLearner":
         from .ppo import PPOLearner
+
         return PPOLearner
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def make_learner(algo: str, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: Any,
-                 overrides: Optional[Mapping[str, Any]] = None, **kwargs: Any):
+def make_learner(
+    algo: str,
+    obs_dim: int,
+    act_dim: int,
+    *,
+    handler: str,
+    lam: float,
+    seed: Any,
+    overrides: Optional[Mapping[str, Any]] = None,
+    **kwargs: Any,
+):
     """The algorithm's own learner class with its defaults and ``overrides`` (``kwargs`` go to
     its constructor: e.g. SAC's ``capacity_hint``)."""
     from ..handlers import get_handler
 
     get_handler(handler)  # fail early with the list of known handlers
     config = learner_config(algo, overrides)
-    return get_algorithm(algo).load_learner()(obs_dim, act_dim, handler=handler, lam=lam, seed=seed,
-                                              config=config, **kwargs)
+    return get_algorithm(algo).load_learner()(
+        obs_dim, act_dim, handler=handler, lam=lam, seed=seed, config=config, **kwargs
+    )
 
 
-def make_members(algo: str, obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: list[int],
-                 overrides: Optional[Mapping[str, Any]] = None, budget_steps: int):
+def make_members(
+    algo: str,
+    obs_dim: int,
+    act_dim: int,
+    *,
+    handler: str,
+    lam: float,
+    seeds: list[int],
+    overrides: Optional[Mapping[str, Any]] = None,
+    budget_steps: int,
+):
     """A :class:`~tdterm.learners.base.Learner` of the seeds ``seeds`` of one grid cell."""
     from ..handlers import get_handler
 
     get_handler(handler)
     config = learner_config(algo, overrides)
-    return get_algorithm(algo).load_factory()(obs_dim, act_dim, handler=handler, lam=lam, seeds=list(seeds),
-                                              config=config, budget_steps=budget_steps)
+    return get_algorithm(algo).load_factory()(
+        obs_dim, act_dim, handler=handler, lam=lam, seeds=list(seeds), config=config, budget_steps=budget_steps
+    )

@@ -60,8 +60,17 @@ class Learner(Protocol):
 class LearnerFactory(Protocol):
     """An algorithm's entry point (:class:`~tdterm.learners.registry.Algorithm.factory`)."""
 
-    def __call__(self, obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int],
-                 config: Any, budget_steps: int) -> Learner:
+    def __call__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        *,
+        handler: str,
+        lam: float,
+        seeds: Sequence[int],
+        config: Any,
+        budget_steps: int,
+    ) -> Learner:
         """A learner of ``len(seeds)`` members; ``budget_steps``: the most env steps a member
         will take (a replay buffer need not hold more)."""
 
@@ -98,8 +107,14 @@ class SeedsInTurn:
     def observe(self, step: Transitions, active: np.ndarray) -> None:
         for m in range(self.n):
             if active[m]:
-                self.learners[m].observe(step.obs[m], step.action[m], float(step.reward[m]), step.next_obs[m],
-                                         bool(step.terminated[m]), bool(step.truncated[m]))
+                self.learners[m].observe(
+                    step.obs[m],
+                    step.action[m],
+                    float(step.reward[m]),
+                    step.next_obs[m],
+                    bool(step.terminated[m]),
+                    bool(step.truncated[m]),
+                )
 
     def retire(self, m: int) -> None:
         pass  # a retired member is no longer asked to act or observe

@@ -73,7 +73,11 @@ class RewardRange:
 
 
 def check_divergence(
-    name: str, loss: float, value_mean: float, bounds: Tuple[float, float], factor: float,
+    name: str,
+    loss: float,
+    value_mean: float,
+    bounds: Tuple[float, float],
+    factor: float,
     gamma: float,
 ) -> None:
     """Raise :class:`Diverged` if a loss or value is non-finite or far outside the bounds."""

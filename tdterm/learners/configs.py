@@ -146,9 +146,7 @@ def apply_overrides(config: Any, overrides: Optional[Mapping[str, Any]]) -> Any:
     changes: dict[str, Any] = {}
     for key, raw in overrides.items():
         if key not in fields:
-            raise ValueError(
-                f"unknown {type(config).__name__} field {key!r}; known fields: {', '.join(fields)}"
-            )
+            raise ValueError(f"unknown {type(config).__name__} field {key!r}; known fields: {', '.join(fields)}")
         current = getattr(config, key)
         changes[key] = _coerce(key, raw, current, fields[key].type)
     return dataclasses.replace(config, **changes)

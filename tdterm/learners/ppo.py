@@ -85,8 +85,9 @@ class PPOLearner:
 
     algo = "ppo"
 
-    def __init__(self, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: int,
-                 config: PPOConfig = PPOConfig()):
+    def __init__(
+        self, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: int, config: PPOConfig = PPOConfig()
+    ):
         if config.precision not in PRECISIONS:
             raise ValueError(f"unknown precision {config.precision!r}; known: {', '.join(PRECISIONS)}")
         self.config = c = config
@@ -98,8 +99,9 @@ class PPOLearner:
         init = torch.Generator().manual_seed(seed)
         # Row 0 the policy mean, row 1 the value (its output in column 0; the padding columns
         # start at zero and get no gradient, so they stay zero).
-        self.net = StackedMLP(1, 2, [obs_dim, c.hidden, c.hidden, act_dim], generators=[init],
-                              precision=c.precision, activation="tanh")
+        self.net = StackedMLP(
+            1, 2, [obs_dim, c.hidden, c.hidden, act_dim], generators=[init], precision=c.precision, activation="tanh"
+        )
         _orthogonal(self.net, (0.01, 1.0), init)
         with torch.no_grad():
             self.net.master[-2][1, :, 1:] = 0.0
@@ -168,8 +170,16 @@ class PPOLearner:
             states = torch.cat([r["obs"], r["next_obs"]]).unsqueeze(0)
             values = self.net(states, rows=slice(1, 2))[0, :, 0].float()
         value, next_value = values.split(n)
-        target = td_target(r["reward"], value, next_value, r["terminated"], gamma=c.gamma,
-                           handler=self.handler, lam=self.lam, bounds=bounds)
+        target = td_target(
+            r["reward"],
+            value,
+            next_value,
+            r["terminated"],
+            gamma=c.gamma,
+            handler=self.handler,
+            lam=self.lam,
+            bounds=bounds,
+        )
         delta = (target - value).tolist()
         not_done = (1.0 - self.rollout.done).tolist()
         advantages = [0.0] * n
@@ -182,8 +192,9 @@ class PPOLearner:
         if bounds is not None:
             returns = returns.clamp(*bounds)
         # Everything a minibatch reads, in one table: one gather per minibatch.
-        table = torch.cat([r["obs"], r["action"], r["log_prob"][:, None], advantage[:, None],
-                           returns[:, None]], 1).numpy()
+        table = torch.cat(
+            [r["obs"], r["action"], r["log_prob"][:, None], advantage[:, None], returns[:, None]], 1
+        ).numpy()
         # fp32: forward and backward by hand in NumPy (measured: ~160 us a minibatch, against
         # ~780 us for ~150 small operations through autograd); bf16 needs torch.
         gradient = self._autograd_gradient if self.net.bf16 else self._numpy_gradient
@@ -192,7 +203,7 @@ class PPOLearner:
         for _ in range(c.epochs):
             order = torch.randperm(n, generator=self.generator).numpy()
             for start in range(0, n, c.minibatch_size):
-                loss_sum += gradient(table[order[start:start + c.minibatch_size]])
+                loss_sum += gradient(table[order[start : start + c.minibatch_size]])
                 # The global gradient-norm clip of both networks and log_std, as one.
                 norm = math.sqrt(float(flat_grad @ flat_grad) + float(log_std_grad @ log_std_grad))
                 scale = c.max_grad_norm / (norm + 1e-6)
@@ -212,7 +223,7 @@ class PPOLearner:
         adv = mb[:, -2]
         if self.config.normalize_advantage and len(mb) > 1:
             adv = (adv - adv.mean()) / (adv.std(ddof=1) + 1e-8)
-        return mb[:, :obs_dim], mb[:, obs_dim:obs_dim + act_dim], mb[:, -3], adv, mb[:, -1]
+        return mb[:, :obs_dim], mb[:, obs_dim : obs_dim + act_dim], mb[:, -3], adv, mb[:, -1]
 
     def _numpy_gradient(self, mb: np.ndarray) -> float:
         """The PPO loss of one minibatch, its gradient written to ``net.grad`` and
@@ -270,20 +281,28 @@ class PPOLearner:
         if self.updates == 0:
             return
         c = self.config
-        check_divergence("ppo", self._last_loss, self._last_value, self.bounds(),
-                         c.divergence_factor, c.gamma)
+        check_divergence("ppo", self._last_loss, self._last_value, self.bounds(), c.divergence_factor, c.gamma)
 
     def diagnostics(self) -> dict:
-        return {"v_mean": self._last_value, "loss": self._last_loss, "updates": self.updates,
-                "std": self.log_std.detach().exp()[0].tolist()}
+        return {
+            "v_mean": self._last_value,
+            "loss": self._last_loss,
+            "updates": self.updates,
+            "std": self.log_std.detach().exp()[0].tolist(),
+        }
 
     def state_dict(self) -> dict:
         return {
-            "net": self.net.member_state(0), "log_std": self.log_std.detach().clone(),
-            "opt": self.opt.member_state(0), "rollout": self.rollout.state_dict(),
-            "rewards": self.rewards.state_dict(), "env_steps": self.env_steps, "updates": self.updates,
+            "net": self.net.member_state(0),
+            "log_std": self.log_std.detach().clone(),
+            "opt": self.opt.member_state(0),
+            "rollout": self.rollout.state_dict(),
+            "rewards": self.rewards.state_dict(),
+            "env_steps": self.env_steps,
+            "updates": self.updates,
             "last": (float(self._last_loss), float(self._last_value)),
-            "rng": numpy_rng_state(self.rng), "generator": self.generator.get_state(),
+            "rng": numpy_rng_state(self.rng),
+            "generator": self.generator.get_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -299,9 +318,11 @@ class PPOLearner:
         self.generator.set_state(state["generator"])
 
 
-def make_members(obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int],
-                 config: PPOConfig, budget_steps: int) -> SeedsInTurn:
+def make_members(
+    obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int], config: PPOConfig, budget_steps: int
+) -> SeedsInTurn:
     """PPO's :class:`~tdterm.learners.base.LearnerFactory`: one learner per seed, taking turns
     (a rollout holds ``n_steps`` whatever the budget)."""
-    return SeedsInTurn([PPOLearner(obs_dim, act_dim, handler=handler, lam=lam, seed=s, config=config)
-                        for s in seeds], act_dim)
+    return SeedsInTurn(
+        [PPOLearner(obs_dim, act_dim, handler=handler, lam=lam, seed=s, config=config) for s in seeds], act_dim
+    )

@@ -48,11 +48,28 @@ def _load(path: str) -> Any:
 
 # Rates: pendulum-mujoco, fp32, one seed a process, 2-core Xeon with AMX (see the README).
 ALGORITHMS: dict[str, Algorithm] = {
-    a.name: a for a in [
-        Algorithm("ppo", PPOConfig, "tdterm.learners.ppo:make_members", "tdterm.learners.ppo:PPOLearner",
-                  stacks_seeds=False, label="PPO-based", rate=8590.6, first_update="n_steps"),
-        Algorithm("sac", SACConfig, "tdterm.learners.sac:make_members", "tdterm.learners.sac:SACLearner",
-                  stacks_seeds=True, label="SAC-based", rate=165.9, first_update="learning_starts"),
+    a.name: a
+    for a in [
+        Algorithm(
+            "ppo",
+            PPOConfig,
+            "tdterm.learners.ppo:make_members",
+            "tdterm.learners.ppo:PPOLearner",
+            stacks_seeds=False,
+            label="PPO-based",
+            rate=8590.6,
+            first_update="n_steps",
+        ),
+        Algorithm(
+            "sac",
+            SACConfig,
+            "tdterm.learners.sac:make_members",
+            "tdterm.learners.sac:SACLearner",
+            stacks_seeds=True,
+            label="SAC-based",
+            rate=165.9,
+            first_update="learning_starts",
+        ),
     ]
 }
 

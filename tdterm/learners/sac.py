@@ -61,12 +61,21 @@ class StackedReplay:
 
     def sample(self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool]) -> "Batch":
         zeros = torch.zeros(batch_size, dtype=torch.int64)
-        idx = torch.stack([torch.randint(0, int(self.size[m]), (batch_size,), generator=g) if on else zeros
-                           for m, (g, on) in enumerate(zip(generators, mask))])
+        idx = torch.stack(
+            [
+                torch.randint(0, int(self.size[m]), (batch_size,), generator=g) if on else zeros
+                for m, (g, on) in enumerate(zip(generators, mask))
+            ]
+        )
         batch = self.flat.index_select(0, (idx + self._offsets).view(-1)).view(self.members, batch_size, -1)
         o, a = self.obs_dim, self.act_dim
-        return Batch(batch[..., :o], batch[..., o:o + a], batch[..., o + a], batch[..., o + a + 1:2 * o + a + 1],
-                     batch[..., -1])
+        return Batch(
+            batch[..., :o],
+            batch[..., o : o + a],
+            batch[..., o + a],
+            batch[..., o + a + 1 : 2 * o + a + 1],
+            batch[..., -1],
+        )
 
     def member_state(self, m: int) -> dict:
         n = int(self.size[m])
@@ -104,9 +113,17 @@ class SACLearner:
 
     algo = "sac"
 
-    def __init__(self, obs_dim: int, act_dim: int, *, handler: str, lam: float,
-                 seed: Union[int, Sequence[int]], config: SACConfig = SACConfig(),
-                 capacity_hint: Optional[int] = None):
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        *,
+        handler: str,
+        lam: float,
+        seed: Union[int, Sequence[int]],
+        config: SACConfig = SACConfig(),
+        capacity_hint: Optional[int] = None,
+    ):
         if config.precision not in PRECISIONS:
             raise ValueError(f"unknown precision {config.precision!r}; known: {', '.join(PRECISIONS)}")
         self.seeds = [int(seed)] if isinstance(seed, (int, np.integer)) else [int(s) for s in seed]
@@ -121,12 +138,12 @@ class SACLearner:
         init = [torch.Generator().manual_seed(s) for s in self.seeds]
         self.rngs = [np.random.default_rng(s) for s in self.seeds]
         self.generators = [torch.Generator().manual_seed(s + 1) for s in self.seeds]
-        self.actor = StackedMLP(n, 1, [obs_dim, c.hidden, c.hidden, 2 * act_dim], generators=init,
-                                precision=c.precision)
+        self.actor = StackedMLP(
+            n, 1, [obs_dim, c.hidden, c.hidden, 2 * act_dim], generators=init, precision=c.precision
+        )
         critic_sizes = [obs_dim + act_dim, c.hidden, c.hidden, 1]
         self.critic = StackedMLP(n, 2, critic_sizes, generators=init, precision=c.precision)
-        self.target = StackedMLP(n, 2, critic_sizes, generators=init, precision=c.precision,
-                                 trainable=False)
+        self.target = StackedMLP(n, 2, critic_sizes, generators=init, precision=c.precision, trainable=False)
         self.target.flat.copy_(self.critic.flat)
         self.target.refresh()
         self.log_alpha = torch.full((n,), math.log(c.init_alpha), requires_grad=True)
@@ -164,7 +181,7 @@ class SACLearner:
     def act_member(self, m: int, obs: np.ndarray) -> np.ndarray:
         """Member ``m``'s deterministic action (the tanh of the mean) for one observation."""
         x = self.actor.numpy_forward(self._actor_np[m], obs)
-        return np.tanh(x[0, :self.act_dim])
+        return np.tanh(x[0, : self.act_dim])
 
     def observe(self, step: Transitions, active: Optional[np.ndarray] = None) -> None:
         """One env step of the ``active`` members; each stepping member past
@@ -173,10 +190,16 @@ class SACLearner:
         active = self.active if active is None else active
         members = np.flatnonzero(active)
         reward = np.asarray(step.reward, np.float32)
-        rows = np.concatenate([np.asarray(step.obs, np.float32)[members],
-                               np.asarray(step.action, np.float32)[members], reward[members, None],
-                               np.asarray(step.next_obs, np.float32)[members],
-                               np.asarray(step.terminated, np.float32)[members, None]], axis=1)
+        rows = np.concatenate(
+            [
+                np.asarray(step.obs, np.float32)[members],
+                np.asarray(step.action, np.float32)[members],
+                reward[members, None],
+                np.asarray(step.next_obs, np.float32)[members],
+                np.asarray(step.terminated, np.float32)[members, None],
+            ],
+            axis=1,
+        )
         self.buffer.add(members, rows)
         for m in members:
             self.rewards[m].update(float(reward[m]))
@@ -197,8 +220,9 @@ class SACLearner:
 
     def _noise(self, rows: int, mask: np.ndarray) -> Tensor:
         zeros = torch.zeros(rows, self.act_dim)
-        return torch.stack([torch.randn(rows, self.act_dim, generator=g) if on else zeros
-                            for g, on in zip(self.generators, mask)])
+        return torch.stack(
+            [torch.randn(rows, self.act_dim, generator=g) if on else zeros for g, on in zip(self.generators, mask)]
+        )
 
     def _sample(self, states: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
         """Reparameterized actions in (-1, 1) and their log-probabilities (fp32)."""
@@ -244,8 +268,16 @@ class SACLearner:
         q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
         soft_value = q_target.amin(1) - alpha * log_prob
         value, next_value = soft_value.split(size, 1) if self.uses_value else (soft_value, soft_value)
-        return td_target(batch.reward, value, next_value, batch.terminated, gamma=c.gamma, handler=self.handler,
-                         lam=self.lam, bounds=self._bounds())
+        return td_target(
+            batch.reward,
+            value,
+            next_value,
+            batch.terminated,
+            gamma=c.gamma,
+            handler=self.handler,
+            lam=self.lam,
+            bounds=self._bounds(),
+        )
 
     def _critic_step(self, batch: "Batch", target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
         """Loss 0.5 mean (Q_i - y)^2 per critic, summed over the twins; its gradient by hand,
@@ -275,8 +307,9 @@ class SACLearner:
         # d loss / d Q_i: -1/batch to the smaller twin (half each at a tie, as amin's gradient).
         first = (q_new[:, 0] < q_new[:, 1]).float() + 0.5 * (q_new[:, 0] == q_new[:, 1]).float()
         g_q = torch.stack([first, 1.0 - first], 1) * (-1.0 / size)
-        g_input = self.critic.backward(critic_cache, g_q.view(2 * n, size, 1), weights=False,
-                                       input_grad=slice(self.obs_dim, None))  # the action's columns
+        g_input = self.critic.backward(
+            critic_cache, g_q.view(2 * n, size, 1), weights=False, input_grad=slice(self.obs_dim, None)
+        )  # the action's columns
         g_action = g_input.float().view(n, 2, size, ad).sum(1)
         # Through a = tanh(u) and log pi = N(noise) - log_std - log(1 - tanh(u)^2):
         # d log pi / d u = 2 tanh(u), d u / d mean = 1, d u / d log_std = std noise.
@@ -328,22 +361,33 @@ class SACLearner:
         if self.updates[m] == 0:
             return
         c = self.config
-        check_divergence("sac", float(self._last_loss[m]), float(self._last_q[m]), self.bounds(m),
-                         c.divergence_factor, c.gamma)
+        check_divergence(
+            "sac", float(self._last_loss[m]), float(self._last_q[m]), self.bounds(m), c.divergence_factor, c.gamma
+        )
 
     def diagnostics(self, m: int = 0) -> dict:
-        return {"q_mean": float(self._last_q[m]), "loss": float(self._last_loss[m]),
-                "alpha": float(self.log_alpha.detach()[m].exp()), "updates": int(self.updates[m])}
+        return {
+            "q_mean": float(self._last_q[m]),
+            "loss": float(self._last_loss[m]),
+            "alpha": float(self.log_alpha.detach()[m].exp()),
+            "updates": int(self.updates[m]),
+        }
 
     # -- checkpoints (one member at a time) ------------------------------------------------
     def member_state(self, m: int) -> dict:
         return {
-            "seed": self.seeds[m], "actor": self.actor.member_state(m),
-            "critic": self.critic.member_state(m), "target": self.target.member_state(m),
-            "log_alpha": float(self.log_alpha.detach()[m]), "actor_opt": self.actor_opt.member_state(m),
-            "critic_opt": self.critic_opt.member_state(m), "buffer": self.buffer.member_state(m),
-            "rewards": self.rewards[m].state_dict(), "env_steps": int(self.env_steps[m]),
-            "updates": int(self.updates[m]), "rng": numpy_rng_state(self.rngs[m]),
+            "seed": self.seeds[m],
+            "actor": self.actor.member_state(m),
+            "critic": self.critic.member_state(m),
+            "target": self.target.member_state(m),
+            "log_alpha": float(self.log_alpha.detach()[m]),
+            "actor_opt": self.actor_opt.member_state(m),
+            "critic_opt": self.critic_opt.member_state(m),
+            "buffer": self.buffer.member_state(m),
+            "rewards": self.rewards[m].state_dict(),
+            "env_steps": int(self.env_steps[m]),
+            "updates": int(self.updates[m]),
+            "rng": numpy_rng_state(self.rngs[m]),
             "generator": self.generators[m].get_state(),
             "last": (float(self._last_loss[m]), float(self._last_q[m])),
         }
@@ -366,9 +410,11 @@ class SACLearner:
         self._last_loss[m], self._last_q[m] = state["last"]
 
 
-def make_members(obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int],
-                 config: SACConfig, budget_steps: int) -> SACLearner:
+def make_members(
+    obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int], config: SACConfig, budget_steps: int
+) -> SACLearner:
     """SAC's :class:`~tdterm.learners.base.LearnerFactory`: all seeds stacked in one learner,
     each replay buffer no larger than the budget's env steps."""
-    return SACLearner(obs_dim, act_dim, handler=handler, lam=lam, seed=list(seeds), config=config,
-                      capacity_hint=budget_steps)
+    return SACLearner(
+        obs_dim, act_dim, handler=handler, lam=lam, seed=list(seeds), config=config, capacity_hint=budget_steps
+    )

@@ -22,9 +22,17 @@ from torch import Tensor
 class StackedMLP:
     """``rows`` ReLU MLPs of the layer sizes ``sizes``; compute in fp32 or on bf16 copies."""
 
-    def __init__(self, members: int, rows_per_member: int, sizes: Sequence[int], *,
-                 generators: Sequence[torch.Generator], precision: str = "fp32",
-                 trainable: bool = True, activation: str = "relu"):
+    def __init__(
+        self,
+        members: int,
+        rows_per_member: int,
+        sizes: Sequence[int],
+        *,
+        generators: Sequence[torch.Generator],
+        precision: str = "fp32",
+        trainable: bool = True,
+        activation: str = "relu",
+    ):
         if activation not in ("relu", "tanh"):
             raise ValueError(f"unknown activation {activation!r}")
         self.activation = activation
@@ -50,7 +58,7 @@ class StackedMLP:
         # resolution instead of bf16's 8-bit significand. ``split`` ends the bf16 part.
         self.split = self.numel - sum(self.rows * a * b for a, b in self.shapes[-2:])
         if self.bf16:
-            self.flat_c = self.flat[:self.split].to(torch.bfloat16)
+            self.flat_c = self.flat[: self.split].to(torch.bfloat16)
             self.grad_c = torch.empty(self.split, dtype=torch.bfloat16) if trainable else None
         else:
             self.flat_c = self.flat
@@ -66,13 +74,13 @@ class StackedMLP:
         itself) for every layer but the output layer, whose blocks are views of ``master``."""
         if low is master:
             return self._views(master)
-        return self._views(low, self.shapes[:-2]) + self._views(master[self.split:], self.shapes[-2:])
+        return self._views(low, self.shapes[:-2]) + self._views(master[self.split :], self.shapes[-2:])
 
     def _views(self, flat: Tensor, shapes: Optional[Sequence[tuple[int, int]]] = None) -> list[Tensor]:
         out, offset = [], 0
         for a, b in self.shapes if shapes is None else shapes:
             n = self.rows * a * b
-            out.append(flat[offset:offset + n].view(self.rows, a, b))
+            out.append(flat[offset : offset + n].view(self.rows, a, b))
             offset += n
         return out
 
@@ -113,8 +121,9 @@ class StackedMLP:
         return x, inputs
 
     @torch.no_grad()
-    def backward(self, inputs: Sequence[Tensor], grad: Tensor, *, weights: bool = True,
-                 input_grad: Optional[slice] = None) -> Optional[Tensor]:
+    def backward(
+        self, inputs: Sequence[Tensor], grad: Tensor, *, weights: bool = True, input_grad: Optional[slice] = None
+    ) -> Optional[Tensor]:
         """Backpropagate ``grad`` (d loss / d output) through the layers of a
         :meth:`forward_cached` pass, by hand: the weights' gradient goes straight into the
         flat fp32 gradient (``weights``); the gradient of the input's columns
@@ -157,7 +166,7 @@ class StackedMLP:
                 else:
                     g = torch.ops.aten.tanh_backward(g, h)
         if weights and self.bf16:
-            self.grad[:self.split].copy_(self.grad_c)
+            self.grad[: self.split].copy_(self.grad_c)
         return g if input_grad is not None else None
 
     def requires_grad_(self, flag: bool) -> None:
@@ -166,12 +175,11 @@ class StackedMLP:
 
     def collect_grads(self) -> None:
         """Move the leaves' gradients into the flat fp32 gradient (one cat, one cast)."""
-        grads = [p.grad.view(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=p.dtype)
-                 for p in self.params]
+        grads = [p.grad.view(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=p.dtype) for p in self.params]
         if self.bf16:
             torch.cat(grads[:-2], out=self.grad_c)
-            self.grad[:self.split].copy_(self.grad_c)
-            torch.cat(grads[-2:], out=self.grad[self.split:])
+            self.grad[: self.split].copy_(self.grad_c)
+            torch.cat(grads[-2:], out=self.grad[self.split :])
         else:
             torch.cat(grads, out=self.grad)
         for p in self.params:
@@ -181,7 +189,7 @@ class StackedMLP:
         """After the fp32 master changed: refresh the bf16 copies (one cast)."""
         if self.bf16:
             with torch.no_grad():
-                self.flat_c.copy_(self.flat[:self.split])
+                self.flat_c.copy_(self.flat[: self.split])
 
     def numpy_layers(self, m: Optional[int] = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """NumPy views (in, out) / (1, out) of the fp32 master: member ``m``'s first row, or
@@ -192,8 +200,9 @@ class StackedMLP:
             blocks = [block[m * self.rows_per_member].numpy() for block in self.master]
         return list(zip(blocks[0::2], blocks[1::2]))
 
-    def numpy_forward(self, layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray,
-                      cache: Optional[list] = None) -> np.ndarray:
+    def numpy_forward(
+        self, layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, cache: Optional[list] = None
+    ) -> np.ndarray:
         """Inference on :meth:`numpy_layers` (a few microseconds a layer, against tens in torch's
         dispatcher); the views share memory with the master, so they never need refreshing.
         With ``cache`` (a list), every layer's input is appended to it, for :meth:`numpy_backward`."""
@@ -211,8 +220,13 @@ class StackedMLP:
                     np.tanh(x, out=x)
         return x
 
-    def numpy_backward(self, layers: Sequence[tuple[np.ndarray, np.ndarray]], inputs: Sequence[np.ndarray],
-                       grad: np.ndarray, grads: Sequence[tuple[np.ndarray, np.ndarray]]) -> None:
+    def numpy_backward(
+        self,
+        layers: Sequence[tuple[np.ndarray, np.ndarray]],
+        inputs: Sequence[np.ndarray],
+        grad: np.ndarray,
+        grads: Sequence[tuple[np.ndarray, np.ndarray]],
+    ) -> None:
         """:meth:`backward` in NumPy, for every row of :meth:`numpy_layers` at once (any depth):
         ``inputs`` from :meth:`numpy_forward`'s cache, ``grad`` = d loss / d output (rows, batch,
         out), the weights' gradients written into ``grads`` ((weight, bias) pairs of NumPy views
@@ -252,9 +266,15 @@ class MemberAdam:
     member left out (``mask``) keeps its weights, moments and step count unchanged.
     """
 
-    def __init__(self, nets: Sequence[StackedMLP], members: int, lr: float, eps: float = 1e-8,
-                 extra: Optional[Sequence[tuple[Tensor, Tensor]]] = None,  # (members, ...) tensors
-                 betas: tuple[float, float] = (0.9, 0.999)):
+    def __init__(
+        self,
+        nets: Sequence[StackedMLP],
+        members: int,
+        lr: float,
+        eps: float = 1e-8,
+        extra: Optional[Sequence[tuple[Tensor, Tensor]]] = None,  # (members, ...) tensors
+        betas: tuple[float, float] = (0.9, 0.999),
+    ):
         self.members, self.lr, self.eps, self.betas = members, lr, eps, betas
         # (parameter, gradient) pairs of whole buffers, and each member's slices of them.
         self.whole: list[tuple[Tensor, Tensor]] = []
@@ -267,7 +287,7 @@ class MemberAdam:
         for value, grad in extra or ():  # per-member tensors: (members, ...) value and gradient
             self.whole.append((value.detach(), grad))
             for m in range(members):
-                self.per_member[m].append((value.detach()[m:m + 1], grad[m:m + 1]))
+                self.per_member[m].append((value.detach()[m : m + 1], grad[m : m + 1]))
         self.exp_avg = [torch.zeros_like(p) for p, _ in self.whole]
         self.exp_avg_sq = [torch.zeros_like(p) for p, _ in self.whole]
         self._moments_per_member = [[] for _ in range(members)]
@@ -276,7 +296,7 @@ class MemberAdam:
             for net_or_extra, buffer in zip(list(nets) + [None] * len(extra or ()), moments):
                 for m in range(members):
                     if net_or_extra is None:
-                        views[m].append(buffer[m:m + 1])
+                        views[m].append(buffer[m : m + 1])
                     else:
                         rows = net_or_extra.member_rows(m)
                         views[m] += [v[rows] for v in net_or_extra._views(buffer)]
@@ -288,9 +308,21 @@ class MemberAdam:
     def _kernel(self, pairs, exp_avg, exp_avg_sq, step: int) -> None:
         self._step.fill_(step)
         params = [p for p, _ in pairs]
-        torch._fused_adam_(params, [g for _, g in pairs], exp_avg, exp_avg_sq, [], [self._step] * len(params),
-                           lr=self.lr, beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0,
-                           eps=self.eps, amsgrad=False, maximize=False)
+        torch._fused_adam_(
+            params,
+            [g for _, g in pairs],
+            exp_avg,
+            exp_avg_sq,
+            [],
+            [self._step] * len(params),
+            lr=self.lr,
+            beta1=self.betas[0],
+            beta2=self.betas[1],
+            weight_decay=0.0,
+            eps=self.eps,
+            amsgrad=False,
+            maximize=False,
+        )
 
     @torch.no_grad()
     def step(self, mask: Sequence[bool]) -> None:
@@ -306,8 +338,11 @@ class MemberAdam:
 
     def member_state(self, m: int) -> dict:
         exp_avg, exp_avg_sq = self._moments_per_member[m]
-        return {"step": int(self.steps[m]), "exp_avg": [t.clone() for t in exp_avg],
-                "exp_avg_sq": [t.clone() for t in exp_avg_sq]}
+        return {
+            "step": int(self.steps[m]),
+            "exp_avg": [t.clone() for t in exp_avg],
+            "exp_avg_sq": [t.clone() for t in exp_avg_sq],
+        }
 
     def load_member(self, m: int, state: dict) -> None:
         exp_avg, exp_avg_sq = self._moments_per_member[m]

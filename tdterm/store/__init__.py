@@ -16,9 +16,25 @@ from .queries import RECORD_COLUMNS, Queries
 from .queue import RunQueue
 from .secrets import redact, strip_password
 
-__all__ = ["Base", "DatabaseError", "Grid", "GridRun", "MAX_GRID_NAME", "MAX_NAME", "MAX_SEED",
-           "RECORD_COLUMNS", "Run", "STATUSES", "Store", "database_url", "head_revision", "known_revisions",
-           "redact", "strip_password", "utcnow"]
+__all__ = [
+    "Base",
+    "DatabaseError",
+    "Grid",
+    "GridRun",
+    "MAX_GRID_NAME",
+    "MAX_NAME",
+    "MAX_SEED",
+    "RECORD_COLUMNS",
+    "Run",
+    "STATUSES",
+    "Store",
+    "database_url",
+    "head_revision",
+    "known_revisions",
+    "redact",
+    "strip_password",
+    "utcnow",
+]
 
 
 class Store(Database, RunQueue, Queries):

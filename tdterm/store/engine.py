@@ -25,6 +25,8 @@ __all__ = ["Database", "DatabaseError", "database_url", "head_revision", "known_
 
 MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"
 SQLITE_HEADER = b"SQLite format 3\x00"
+
+
 class DatabaseError(RuntimeError):
     """The database cannot be used as asked; the message says why in one line."""
 
@@ -56,8 +58,9 @@ def _is_busy(exc: BaseException) -> bool:
     text = str(orig).lower()
     if "database is locked" in text or "database is busy" in text or "database table is locked" in text:
         return True
-    return getattr(orig, "sqlstate", None) in _RETRYABLE_SQLSTATES or \
-        getattr(orig, "pgcode", None) in _RETRYABLE_SQLSTATES
+    return (
+        getattr(orig, "sqlstate", None) in _RETRYABLE_SQLSTATES or getattr(orig, "pgcode", None) in _RETRYABLE_SQLSTATES
+    )
 
 
 def _sqlite_path(url: str) -> Optional[Path]:
@@ -90,8 +93,9 @@ def _alembic_config(connection):
     from alembic.config import Config
 
     if not (MIGRATIONS / "env.py").exists():
-        raise DatabaseError(f"the migrations folder is missing ({MIGRATIONS}); install tdterm "
-                            "from its source tree (pip install -e .)")
+        raise DatabaseError(
+            f"the migrations folder is missing ({MIGRATIONS}); install tdterm from its source tree (pip install -e .)"
+        )
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))
     config.attributes["connection"] = connection
@@ -164,8 +168,9 @@ class Database:
                 raise DatabaseError(f"the folder of {str(path)!r} does not exist")
             # SQLite writes its -wal and -shm files beside the database.
             if writable and not os.access(path.parent, os.W_OK | os.X_OK):
-                raise DatabaseError(f"the folder of {str(path)!r} is read-only: SQLite keeps its "
-                                    "write-ahead log beside the database")
+                raise DatabaseError(
+                    f"the folder of {str(path)!r} is read-only: SQLite keeps its write-ahead log beside the database"
+                )
         try:
             parsed = make_url(self.url)
         except Exception:
@@ -188,8 +193,7 @@ class Database:
         if self.is_sqlite:
             for engine, begin in ((self.engine, "BEGIN"), (self.write_engine, "BEGIN IMMEDIATE")):
                 writer = engine is self.write_engine
-                event.listen(engine, "connect",
-                             lambda c, r, writer=writer: _on_connect_sqlite(c, r, writer=writer))
+                event.listen(engine, "connect", lambda c, r, writer=writer: _on_connect_sqlite(c, r, writer=writer))
                 event.listen(engine, "begin", lambda conn, begin=begin: conn.exec_driver_sql(begin))
 
     # -- schema --------------------------------------------------------------------------
@@ -207,21 +211,30 @@ class Database:
                     return None
                 return conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
         except Exception as exc:
-            raise DatabaseError(redact(f"cannot read database {self.display_url!r}: {exc.__class__.__name__}: "
-                                       f"{str(exc).splitlines()[0]}")) from None
+            raise DatabaseError(
+                redact(
+                    f"cannot read database {self.display_url!r}: {exc.__class__.__name__}: {str(exc).splitlines()[0]}"
+                )
+            ) from None
 
     def check_schema(self, *, allow_empty: bool = True) -> Optional[str]:
         """Refuse a schema newer than this code (or, with ``allow_empty=False``, none at all)."""
         current = self.current_revision()
         known = known_revisions()
         if current is not None and current not in known:
-            raise DatabaseError(f"the database schema ({current}) is newer than this tdterm "
-                                f"(which knows {', '.join(sorted(known))}): upgrade tdterm")
+            raise DatabaseError(
+                f"the database schema ({current}) is newer than this tdterm "
+                f"(which knows {', '.join(sorted(known))}): upgrade tdterm"
+            )
         if current is None and not allow_empty:
-            raise DatabaseError(f"{self.display_url!r} holds no tdterm results (run 'tdterm db upgrade' or 'tdterm run')")
+            raise DatabaseError(
+                f"{self.display_url!r} holds no tdterm results (run 'tdterm db upgrade' or 'tdterm run')"
+            )
         if current is not None and not allow_empty and current != head_revision():
-            raise DatabaseError(f"the database schema ({current}) is older than this tdterm's ({head_revision()}): "
-                                f"run 'tdterm db upgrade --db {self.display_url}' (keeps every result)")
+            raise DatabaseError(
+                f"the database schema ({current}) is older than this tdterm's ({head_revision()}): "
+                f"run 'tdterm db upgrade --db {self.display_url}' (keeps every result)"
+            )
         return current
 
     def upgrade(self) -> str:
@@ -259,8 +272,10 @@ class Database:
                 if not _is_busy(exc) or time.monotonic() + delay > deadline:
                     raise
                 if not said:
-                    sys.stderr.write(f"tdterm: the database {self.display_url} is busy (another process is "
-                                     "writing); waiting for it\n")
+                    sys.stderr.write(
+                        f"tdterm: the database {self.display_url} is busy (another process is "
+                        "writing); waiting for it\n"
+                    )
                     said = True
             time.sleep(delay)
             delay = min(delay * 2, 2.0)

@@ -56,8 +56,7 @@ class Run(Base):
 
     __tablename__ = "runs"
     __table_args__ = (
-        UniqueConstraint("algorithm", "handler", "task", "reward_sign", "seed", "config_hash",
-                         name="uq_runs_key"),
+        UniqueConstraint("algorithm", "handler", "task", "reward_sign", "seed", "config_hash", name="uq_runs_key"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)

@@ -9,11 +9,26 @@ from .models import STATUSES, Run
 __all__ = ["Queries", "RECORD_COLUMNS"]
 
 # What `report` and `export` read of each run.
-RECORD_COLUMNS = ["id", "algorithm", "handler", "task", "reward_sign", "seed", "status", "test_median",
-                  "episodes", "env_steps", "train_seconds", "attempts", "episodes_budget", "max_steps",
-                  "test_episodes", "config_hash", "code_version", "diverged_episode"]
-
-
+RECORD_COLUMNS = [
+    "id",
+    "algorithm",
+    "handler",
+    "task",
+    "reward_sign",
+    "seed",
+    "status",
+    "test_median",
+    "episodes",
+    "env_steps",
+    "train_seconds",
+    "attempts",
+    "episodes_budget",
+    "max_steps",
+    "test_episodes",
+    "config_hash",
+    "code_version",
+    "diverged_episode",
+]
 
 
 class Queries:
@@ -44,13 +59,13 @@ class Queries:
 
         return pd.DataFrame(self.run_records(), columns=RECORD_COLUMNS)
 
-
     def curves_frame(self):
         """algorithm, handler, task, reward_sign, seed, learning_curve of every done run."""
         import pandas as pd
 
         columns = ["algorithm", "handler", "task", "reward_sign", "seed", "learning_curve"]
         with self.session() as s:
-            rows = s.execute(select(*[getattr(Run, c) for c in columns])
-                             .where(Run.status == "done").order_by(Run.id)).all()
+            rows = s.execute(
+                select(*[getattr(Run, c) for c in columns]).where(Run.status == "done").order_by(Run.id)
+            ).all()
         return pd.DataFrame(rows, columns=columns)

@@ -74,16 +74,33 @@ class RunQueue:
         rows = []
         for config in spec.runs():
             algorithm, handler, task, sign, seed, digest = run_key(config)
-            rows.append(dict(algorithm=algorithm, handler=handler, task=task, reward_sign=sign, seed=seed,
-                             config_hash=digest, episodes_budget=config.episodes, max_steps=config.max_steps,
-                             test_episodes=config.test_episodes, config=config.to_dict(),
-                             hyperparameters=config.hyperparameters(), status="pending", attempts=0))
-        grid_id = self._write(lambda s: s.execute(insert(Grid).values(
-            name=spec.name, spec=spec.to_dict(), code_version=code_version, created_at=utcnow())
-            .returning(Grid.id)).scalar_one())
+            rows.append(
+                dict(
+                    algorithm=algorithm,
+                    handler=handler,
+                    task=task,
+                    reward_sign=sign,
+                    seed=seed,
+                    config_hash=digest,
+                    episodes_budget=config.episodes,
+                    max_steps=config.max_steps,
+                    test_episodes=config.test_episodes,
+                    config=config.to_dict(),
+                    hyperparameters=config.hyperparameters(),
+                    status="pending",
+                    attempts=0,
+                )
+            )
+        grid_id = self._write(
+            lambda s: s.execute(
+                insert(Grid)
+                .values(name=spec.name, spec=spec.to_dict(), code_version=code_version, created_at=utcnow())
+                .returning(Grid.id)
+            ).scalar_one()
+        )
         new = 0
         for start in range(0, len(rows), INSERT_CHUNK):
-            chunk = rows[start:start + INSERT_CHUNK]
+            chunk = rows[start : start + INSERT_CHUNK]
             keys = [tuple(r[c.key] for c in key_columns) for r in chunk]
 
             def link(s: Session, chunk=chunk, keys=keys) -> int:
@@ -99,8 +116,17 @@ class RunQueue:
 
     def _claimed_values(self, host: str, pid: int) -> dict:
         now = utcnow()
-        return dict(status="running", host=host, pid=pid, attempts=Run.attempts + 1, heartbeat_at=now,
-                    started_at=now, progress_episodes=0, error_tail=None, claim_token=uuid.uuid4().hex)
+        return dict(
+            status="running",
+            host=host,
+            pid=pid,
+            attempts=Run.attempts + 1,
+            heartbeat_at=now,
+            started_at=now,
+            progress_episodes=0,
+            error_tail=None,
+            claim_token=uuid.uuid4().hex,
+        )
 
     def claim(self, *, host: str, pid: int, max_attempts: int) -> Optional[Run]:
         """Atomically move one pending run to running for this driver (None if none is left).
@@ -109,13 +135,15 @@ class RunQueue:
         take the same grid point. The run's new ``claim_token`` is what this driver's later
         changes of the row must present."""
         while True:
-            pick = (select(Run.id).where(*claimable(max_attempts))
-                    .order_by(Run.id).limit(1).scalar_subquery())
+            pick = select(Run.id).where(*claimable(max_attempts)).order_by(Run.id).limit(1).scalar_subquery()
 
             def take(s: Session):
                 claimed = s.execute(
-                    update(Run).where(Run.id == pick, Run.status == "pending")
-                    .values(**self._claimed_values(host, pid)).returning(Run.id)).scalar()
+                    update(Run)
+                    .where(Run.id == pick, Run.status == "pending")
+                    .values(**self._claimed_values(host, pid))
+                    .returning(Run.id)
+                ).scalar()
                 if claimed is not None:
                     return s.get(Run, claimed)
                 left = s.scalar(select(func.count()).select_from(Run).where(*claimable(max_attempts)))
@@ -131,15 +159,32 @@ class RunQueue:
         handler, task, sign and config hash; other seeds), to train with it in one process."""
         if limit < 1:
             return []
-        pick = (select(Run.id).where(
-            *claimable(max_attempts), Run.algorithm == run.algorithm,
-            Run.handler == run.handler, Run.task == run.task, Run.reward_sign == run.reward_sign,
-            Run.config_hash == run.config_hash, Run.id != run.id).order_by(Run.id).limit(limit))
+        pick = (
+            select(Run.id)
+            .where(
+                *claimable(max_attempts),
+                Run.algorithm == run.algorithm,
+                Run.handler == run.handler,
+                Run.task == run.task,
+                Run.reward_sign == run.reward_sign,
+                Run.config_hash == run.config_hash,
+                Run.id != run.id,
+            )
+            .order_by(Run.id)
+            .limit(limit)
+        )
 
         def take(s: Session) -> list[Run]:
-            ids = s.execute(
-                update(Run).where(Run.id.in_(pick.scalar_subquery()), Run.status == "pending")
-                .values(**self._claimed_values(host, pid)).returning(Run.id)).scalars().all()
+            ids = (
+                s.execute(
+                    update(Run)
+                    .where(Run.id.in_(pick.scalar_subquery()), Run.status == "pending")
+                    .values(**self._claimed_values(host, pid))
+                    .returning(Run.id)
+                )
+                .scalars()
+                .all()
+            )
             return [s.get(Run, i) for i in sorted(ids)]
 
         return self._write(take)
@@ -148,20 +193,35 @@ class RunQueue:
         """Store a result; idempotent: a run that executed twice is stored once. (Results are
         deterministic, so a result from a claim that was taken back is still the run's.)"""
         values = dict(
-            status="done", finished_at=utcnow(), heartbeat_at=utcnow(),
-            code_version=result["code_version"], test_median=result["test_median"],
-            test_returns=result["test_returns"], learning_curve=result["learning_curve"],
-            episodes=result["episodes"], env_steps=result["env_steps"],
-            train_seconds=result["train_seconds"], progress_episodes=result["episodes"],
+            status="done",
+            finished_at=utcnow(),
+            heartbeat_at=utcnow(),
+            code_version=result["code_version"],
+            test_median=result["test_median"],
+            test_returns=result["test_returns"],
+            learning_curve=result["learning_curve"],
+            episodes=result["episodes"],
+            env_steps=result["env_steps"],
+            train_seconds=result["train_seconds"],
+            progress_episodes=result["episodes"],
             diverged_episode=result.get("diverged_episode"),
             diverged_reason=result.get("diverged_reason"),
             resumed_from_episode=result.get("resumed_from_episode"),
-            seed_group=result.get("seed_group"), error_tail=None, pid=None, claim_token=None)
-        return self._write(lambda s: s.execute(
-            update(Run).where(Run.id == run_id, Run.status != "done").values(**values)).rowcount) == 1
+            seed_group=result.get("seed_group"),
+            error_tail=None,
+            pid=None,
+            claim_token=None,
+        )
+        return (
+            self._write(
+                lambda s: s.execute(update(Run).where(Run.id == run_id, Run.status != "done").values(**values)).rowcount
+            )
+            == 1
+        )
 
-    def fail(self, run_id: int, error_tail: str, *, max_attempts: int, token: Optional[str] = None,
-             retryable: bool = True) -> str:
+    def fail(
+        self, run_id: int, error_tail: str, *, max_attempts: int, token: Optional[str] = None, retryable: bool = True
+    ) -> str:
         """Record a failure of this driver's claim ``token``: the run goes back to pending
         while attempts are left and the error may pass (``retryable``), else it is failed.
         One conditional UPDATE: a run since finished, or claimed again by another driver, is
@@ -173,9 +233,12 @@ class RunQueue:
             status = "failed"
 
         def record(s: Session) -> str:
-            changed = s.execute(update(Run).where(*conditions).values(
-                status=status, error_tail=error_tail[-4000:], finished_at=utcnow(), pid=None,
-                claim_token=None).returning(Run.status)).scalar()
+            changed = s.execute(
+                update(Run)
+                .where(*conditions)
+                .values(status=status, error_tail=error_tail[-4000:], finished_at=utcnow(), pid=None, claim_token=None)
+                .returning(Run.status)
+            ).scalar()
             return changed if changed is not None else (s.scalar(select(Run.status).where(Run.id == run_id)) or "gone")
 
         return self._write(record)
@@ -189,8 +252,11 @@ class RunQueue:
 
         def give_back(s: Session) -> None:
             for run_id, token in claims:
-                s.execute(update(Run).where(*held(run_id, token)).values(
-                    status="pending", pid=None, claim_token=None, attempts=uncounted_attempt()))
+                s.execute(
+                    update(Run)
+                    .where(*held(run_id, token))
+                    .values(status="pending", pid=None, claim_token=None, attempts=uncounted_attempt())
+                )
 
         self._write(give_back)
 
@@ -202,8 +268,11 @@ class RunQueue:
 
         def beat(s: Session) -> None:
             for run_id, episodes in progress.items():
-                s.execute(update(Run).where(*held(run_id, tokens.get(run_id))).values(
-                    heartbeat_at=now, progress_episodes=episodes))
+                s.execute(
+                    update(Run)
+                    .where(*held(run_id, tokens.get(run_id)))
+                    .values(heartbeat_at=now, progress_episodes=episodes)
+                )
 
         self._write(beat)
 
@@ -217,14 +286,24 @@ class RunQueue:
         host = socket.gethostname()
         cutoff = utcnow() - timedelta(seconds=stale_after)
         with self.session() as s:
-            candidates = s.execute(select(Run.id, Run.host, Run.pid, Run.heartbeat_at, Run.claim_token)
-                                   .where(Run.status == "running").order_by(Run.id)).all()
+            candidates = s.execute(
+                select(Run.id, Run.host, Run.pid, Run.heartbeat_at, Run.claim_token)
+                .where(Run.status == "running")
+                .order_by(Run.id)
+            ).all()
         stale = []
         for run_id, run_host, pid, heartbeat_at, token in candidates:
             dead = run_host == host and pid is not None and not _pid_alive(pid)
             if dead or heartbeat_at is None or heartbeat_at < cutoff:
-                stale.append((run_id, token, pid, heartbeat_at,
-                              ("driver gone" if dead else "heartbeat stale") + f" (host {run_host}, pid {pid})"))
+                stale.append(
+                    (
+                        run_id,
+                        token,
+                        pid,
+                        heartbeat_at,
+                        ("driver gone" if dead else "heartbeat stale") + f" (host {run_host}, pid {pid})",
+                    )
+                )
         if not stale:
             return []
 
@@ -233,11 +312,23 @@ class RunQueue:
             for run_id, token, pid, heartbeat_at, why in stale:
                 same_claim = Run.claim_token == token if token is not None else Run.claim_token.is_(None)
                 same_beat = Run.heartbeat_at == heartbeat_at if heartbeat_at is not None else Run.heartbeat_at.is_(None)
-                changed = s.execute(update(Run).where(
-                    Run.id == run_id, Run.status == "running", same_claim, same_beat,
-                    Run.pid == pid if pid is not None else Run.pid.is_(None)).values(
-                    status="pending", pid=None, claim_token=None, attempts=uncounted_attempt(),
-                    error_tail=f"{why}; back to pending (the interrupted attempt is not counted)")).rowcount
+                changed = s.execute(
+                    update(Run)
+                    .where(
+                        Run.id == run_id,
+                        Run.status == "running",
+                        same_claim,
+                        same_beat,
+                        Run.pid == pid if pid is not None else Run.pid.is_(None),
+                    )
+                    .values(
+                        status="pending",
+                        pid=None,
+                        claim_token=None,
+                        attempts=uncounted_attempt(),
+                        error_tail=f"{why}; back to pending (the interrupted attempt is not counted)",
+                    )
+                ).rowcount
                 if changed:
                     recovered.append(run_id)
             return recovered
@@ -245,8 +336,13 @@ class RunQueue:
         return self._write(take_back)
 
     def retry_failed(self, *, max_attempts: int) -> int:
-        return self._write(lambda s: s.execute(update(Run).where(Run.status == "failed", Run.attempts < max_attempts)
-                                               .values(status="pending")).rowcount)
+        return self._write(
+            lambda s: (
+                s.execute(
+                    update(Run).where(Run.status == "failed", Run.attempts < max_attempts).values(status="pending")
+                ).rowcount
+            )
+        )
 
     def claim_possible(self, *, max_attempts: int) -> bool:
         with self.session() as s:
@@ -255,8 +351,12 @@ class RunQueue:
     def stranded(self, *, max_attempts: int) -> int:
         """Pending runs that no claim will take: their attempts are used up."""
         with self.session() as s:
-            return int(s.scalar(select(func.count()).select_from(Run).where(
-                Run.status == "pending", Run.attempts >= max_attempts)) or 0)
+            return int(
+                s.scalar(
+                    select(func.count()).select_from(Run).where(Run.status == "pending", Run.attempts >= max_attempts)
+                )
+                or 0
+            )
 
 
 def _pid_alive(pid: int) -> bool:
