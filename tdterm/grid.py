@@ -5,12 +5,18 @@ A spec's top-level keys are the axes ``algorithms``, ``handlers``, ``tasks``, ``
 plus optional ``lam``, ``truncation`` and one table per algorithm (``[sac]``, ``[ppo]``: the
 names of :data:`tdterm.learners.registry.ALGORITHMS`) overriding learner hyperparameters.
 Unknown keys and values are errors, never ignored.
+
+Sweeps: ``lam``, ``truncation`` and any learner field may be a list, which expands the grid
+like the other axes (``lam = [0, 0.5, 1]``; ``[sac] hidden = [64, 256]``: every SAC run once
+per width). Each combination is its own configuration (its own config hash): reports keep
+them apart and show a swept value with ``--by``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -41,42 +47,78 @@ class GridSpec:
     episodes: int
     max_steps: Optional[int] = None
     test_episodes: int = 100
-    lam: float = 0.5
-    truncation: str = "terminal"
+    lam: Any = 0.5  # a number, or a list of them (a sweep)
+    truncation: Any = "terminal"  # a mode, or a list of them
     learners: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # algorithm -> overrides
     name: str = "custom"
 
     def overrides(self, algorithm: str) -> dict:
-        """The spec's hyperparameters for ``algorithm`` (its ``[algorithm]`` table)."""
+        """The spec's hyperparameters for ``algorithm`` (its ``[algorithm]`` table, lists included)."""
         return dict(self.learners.get(algorithm, {}))
 
-    def runs(self) -> list[RunConfig]:
-        """Every grid point, in a stable order (seeds outermost, so early results span cells)."""
+    @property
+    def lams(self) -> tuple:
+        return tuple(self.lam) if isinstance(self.lam, (list, tuple)) else (self.lam,)
+
+    @property
+    def truncations(self) -> tuple:
+        return tuple(self.truncation) if isinstance(self.truncation, (list, tuple)) else (self.truncation,)
+
+    def learner_settings(self, algorithm: str) -> list[dict]:
+        """Every combination of ``algorithm``'s swept fields (one dict when nothing is swept)."""
+        table = self.overrides(algorithm)
+        swept = [k for k, v in table.items() if isinstance(v, (list, tuple))]
         out = []
+        for values in itertools.product(*(table[k] for k in swept)):
+            out.append({**table, **dict(zip(swept, values))})
+        return out
+
+    def sweeps(self) -> dict[str, list]:
+        """The swept keys and their values: lam, truncation, "ALGO.FIELD" for learner fields."""
+        out = {}
+        if len(self.lams) > 1:
+            out["lam"] = list(self.lams)
+        if len(self.truncations) > 1:
+            out["truncation"] = list(self.truncations)
+        for algo in self.algorithms:
+            for key, value in self.overrides(algo).items():
+                if isinstance(value, (list, tuple)):
+                    out[f"{algo}.{key}"] = list(value)
+        return out
+
+    def runs(self) -> list[RunConfig]:
+        """Every grid point, in a stable order (seeds outermost, so early results span cells;
+        swept values innermost)."""
+        out = []
+        settings = {algo: self.learner_settings(algo) for algo in self.algorithms}
         for seed, algo, task, sign, handler in itertools.product(
             self.seeds, self.algorithms, self.tasks, self.signs, self.handlers
         ):
-            out.append(
-                RunConfig(
-                    algo,
-                    handler,
-                    task,
-                    sign,
-                    int(seed),
-                    self.episodes,
-                    self.max_steps,
-                    self.test_episodes,
-                    self.truncation,
-                    self.lam,
-                    self.overrides(algo),
+            for lam, truncation, overrides in itertools.product(self.lams, self.truncations, settings[algo]):
+                out.append(
+                    RunConfig(
+                        algo,
+                        handler,
+                        task,
+                        sign,
+                        int(seed),
+                        self.episodes,
+                        self.max_steps,
+                        self.test_episodes,
+                        truncation,
+                        lam,
+                        overrides,
+                    )
                 )
-            )
         return out
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         for k in AXES:
             d[k] = list(d[k])
+        for k in ("lam", "truncation"):
+            if isinstance(d[k], tuple):
+                d[k] = list(d[k])
         del d["learners"]
         d.update({algo: self.overrides(algo) for algo in LEARNER_TABLES})  # as a spec file writes them
         return d
@@ -122,15 +164,23 @@ class GridSpec:
             isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1
         ):
             raise SpecError(f"'max_steps' must be a positive integer, got {self.max_steps!r}")
-        if isinstance(self.lam, bool) or not isinstance(self.lam, (int, float)) or not 0 <= self.lam <= 1:
-            raise SpecError(f"'lam' must lie in [0, 1], got {self.lam!r}")
-        if self.truncation not in TRUNCATION_MODES:
-            raise SpecError(f"unknown truncation {self.truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
+        _check_sweep("lam", self.lams)
+        for lam in self.lams:
+            if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 <= lam <= 1:
+                raise SpecError(f"'lam' must lie in [0, 1], got {lam!r}")
+        _check_sweep("truncation", self.truncations)
+        for truncation in self.truncations:
+            if truncation not in TRUNCATION_MODES:
+                raise SpecError(f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
         for algo in LEARNER_TABLES:
-            try:
-                learner_config(algo, self.overrides(algo))
-            except ValueError as exc:
-                raise SpecError(f"[{algo}]: {exc}") from None
+            for key, value in self.overrides(algo).items():
+                if isinstance(value, (list, tuple)):
+                    _check_sweep(f"[{algo}] {key}", value)
+            for settings in self.learner_settings(algo):
+                try:
+                    learner_config(algo, settings)
+                except ValueError as exc:
+                    raise SpecError(f"[{algo}]: {exc}") from None
         return self
 
     def core_hours(self) -> float:
@@ -143,9 +193,18 @@ class GridSpec:
             steps = self.episodes * get_task(task).max_steps
             if self.max_steps is not None:
                 steps = min(steps, self.max_steps)
-            runs = len(self.handlers) * len(self.signs) * len(self.seeds)
+            runs = len(self.handlers) * len(self.signs) * len(self.seeds) * len(self.lams) * len(self.truncations)
+            runs *= len(self.learner_settings(algo))
             total += runs * steps / ALGORITHMS[algo].rate
         return total / 3600.0
+
+
+def _check_sweep(key: str, values) -> None:
+    if not values:
+        raise SpecError(f"'{key}' lists no values")
+    seen = [json.dumps(v, sort_keys=True) for v in values]
+    if len(set(seen)) != len(seen):
+        raise SpecError(f"'{key}' lists a value twice: {list(values)}")
 
 
 def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
@@ -252,6 +311,36 @@ PRESETS: dict[str, dict] = {
         "max_steps": 200_000,
         "test_episodes": 100,
         "truncation": "terminal",
+    },
+    # The paper's lambda (0.5) against the alternatives, on the cells where the handlers differ
+    # most: underest on pendulum-mujoco, both signs, both learners; lam 0 is `ignore`'s target
+    # (no correction), 1 the full bound. 60k env steps a run: what SAC needs to learn the task
+    # (benchmarks/learning.py); PPO learns little in that budget. Under an hour on 2 cores.
+    "lambda-sweep": {
+        "name": "lambda-sweep",
+        "algorithms": ["ppo", "sac"],
+        "handlers": ["underest"],
+        "tasks": ["pendulum-mujoco"],
+        "signs": ["positive", "negative"],
+        "seeds": [0, 1],
+        "lam": [0.0, 0.5, 1.0],
+        "episodes": 100_000,
+        "max_steps": 60_000,
+        "test_episodes": 100,
+    },
+    # A time-limit end as a termination (the paper's setting) against a bootstrapped
+    # truncation, every handler, on reacher-mujoco, whose episodes always end at the limit.
+    "truncation": {
+        "name": "truncation",
+        "algorithms": ["ppo", "sac"],
+        "handlers": ALL_HANDLERS,
+        "tasks": ["reacher-mujoco"],
+        "signs": ["negative"],
+        "seeds": [0, 1],
+        "truncation": ["terminal", "bootstrap"],
+        "episodes": 100_000,
+        "max_steps": 30_000,
+        "test_episodes": 100,
     },
     # Every code path in seconds: both learners, two handlers, small networks.
     "smoke": {

@@ -12,6 +12,7 @@ as p = 1.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import math
 import statistics
@@ -152,13 +153,30 @@ def _missing(value: Any) -> bool:
     return value is None or (isinstance(value, float) and math.isnan(value))
 
 
-def summarize(runs: Iterable[Record], alpha: float = 0.05) -> list[dict]:
-    """One record per (algorithm, handler, task, reward_sign), in first-seen order: the cell's
-    keys and n, mean, sd, underline, p_value.
+def _records(runs) -> list:
+    """Mappings from an iterable of mappings or a pandas DataFrame (duck-typed: no import)."""
+    if hasattr(runs, "to_dict") and hasattr(runs, "columns"):
+        return runs.to_dict("records")
+    return list(runs)
 
-    ``runs`` holds one mapping per run with the keys algorithm, handler, task, reward_sign,
-    seed, test_median (runs without a test median are left out).
+
+def summarize(
+    runs, alpha: float = 0.05, *, ci: bool = False, bootstrap: Optional[Mapping[str, Any]] = None
+) -> list[dict]:
+    """One record per (algorithm, handler, task, reward_sign), in first-seen order: the cell's
+    keys and n, mean, sd, iqm, median, underline, p_value; with ``ci``, the bootstrap
+    intervals ci_low/ci_high (of the mean), iqm_low/iqm_high and median_low/median_high
+    (:data:`tdterm.stats.BOOTSTRAP`, or ``bootstrap``'s method, resamples, seed and level).
+
+    ``runs``: one mapping per run, or a pandas DataFrame, with the keys algorithm, handler,
+    task, reward_sign, seed, test_median (runs without a test median are left out). Where
+    they carry ``config_hash`` (as :meth:`tdterm.store.Store.run_records` and ``tdterm
+    export`` give them), a cell holding two configurations is refused
+    (:class:`tdterm.selection.MixedConfigurations`), never averaged.
     """
+    from .stats import iqm
+
+    runs = _records(runs)
     values: dict[tuple, list[float]] = {}
     for run in runs:
         missing = set(CELL + ["seed", "test_median"]) - set(run)
@@ -166,17 +184,29 @@ def summarize(runs: Iterable[Record], alpha: float = 0.05) -> list[dict]:
             raise ValueError(f"summarize needs the keys {sorted(missing)}")
         if not _missing(run["test_median"]):
             values.setdefault(tuple(run[c] for c in CELL), []).append(float(run["test_median"]))
+    if runs and all("config_hash" in r for r in runs):
+        from .selection import check_configurations
+
+        check_configurations([r for r in runs if not _missing(r["test_median"])])
     out = [
         {
             **dict(zip(CELL, key)),
             "n": len(v),
             "mean": statistics.fmean(v),
             "sd": statistics.stdev(v) if len(v) > 1 else math.nan,
+            "iqm": iqm(v),
+            "median": float(statistics.median(v)),
             "underline": False,
             "p_value": math.nan,
         }
         for key, v in values.items()
     ]
+    if ci:
+        from .stats import bootstrap_ci
+
+        for cell, v in zip(out, values.values()):
+            for name, prefix in (("mean", "ci"), ("iqm", "iqm"), ("median", "median")):
+                cell[f"{prefix}_low"], cell[f"{prefix}_high"] = bootstrap_ci(v, name, **(bootstrap or {}))
     groups: dict[tuple, list[int]] = {}
     for i, cell in enumerate(out):
         groups.setdefault(tuple(cell[c] for c in GROUP), []).append(i)
@@ -190,6 +220,34 @@ def summarize(runs: Iterable[Record], alpha: float = 0.05) -> list[dict]:
         for i, p in zip(others, holm(raw)):
             out[i]["p_value"] = p
             out[i]["underline"] = bool(p < alpha)
+    return out
+
+
+def improvements(runs, *, bootstrap: Optional[Mapping[str, Any]] = None) -> list[dict]:
+    """Per (algorithm, task, reward_sign) group of two or more handlers: for each handler X,
+    P(X > Y) over seeds against the best other handler Y (highest mean), with its bootstrap
+    interval. Records: algorithm, task, reward_sign, handler, other, p, low, high, n, n_other."""
+    from .stats import improvement_ci, probability_of_improvement
+
+    values: dict[tuple, list[float]] = {}
+    for run in _records(runs):
+        if not _missing(run["test_median"]):
+            values.setdefault(tuple(run[c] for c in CELL), []).append(float(run["test_median"]))
+    groups: dict[tuple, list[tuple]] = {}
+    for key in values:
+        groups.setdefault((key[0], key[2], key[3]), []).append(key)
+    out = []
+    for (algorithm, task, sign), keys in groups.items():
+        if len(keys) < 2:
+            continue
+        for key in keys:
+            others = [k for k in keys if k != key]
+            best = max(others, key=lambda k: statistics.fmean(values[k]))
+            x, y = values[key], values[best]
+            low, high = improvement_ci(x, y, **(bootstrap or {}))
+            out.append({"algorithm": algorithm, "task": task, "reward_sign": sign, "handler": key[1],
+                        "other": best[1], "p": probability_of_improvement(x, y), "low": low, "high": high,
+                        "n": len(x), "n_other": len(y)})  # fmt: skip
     return out
 
 
@@ -219,6 +277,9 @@ class Cell:
     paper_mean: Optional[float] = None
     paper_sd: Optional[float] = None
     paper_underline: Optional[bool] = None
+    value: float = math.nan  # the statistic the table shows (the mean unless --stat)
+    low: float = math.nan  # its confidence interval, where one was asked for
+    high: float = math.nan
 
     @property
     def empty(self) -> bool:
@@ -237,6 +298,15 @@ class PaperTable:
     cells: dict[tuple[str, str, int], Cell]
     budget: dict
     paper: bool = False
+    stat: str = "mean"  # what a cell shows: mean, iqm or median over seeds
+    ci: bool = False  # with its bootstrap interval in place of the SD
+    by: Optional[str] = None  # a swept key shown as rows ("underest lam=0.5")
+    improvements: list = dataclasses.field(default_factory=list)  # P(X > Y) per group, with ci
+
+    @property
+    def heading(self) -> str:
+        """What a cell holds: "mean of test medians (SD)", "iqm of test medians [95% CI]"."""
+        return f"{self.stat} of test medians " + ("[95% CI]" if self.ci else "(SD)")
 
     @property
     def name(self) -> str:
@@ -246,18 +316,40 @@ class PaperTable:
         return self.cells[(algorithm, handler, j)]
 
 
-def build_table(runs: Iterable[Record], table: int, *, alpha: float = 0.05, paper: bool = False) -> PaperTable:
+STATS = ("mean", "iqm", "median")
+
+
+def build_table(
+    runs: Iterable[Record],
+    table: int,
+    *,
+    alpha: float = 0.05,
+    paper: bool = False,
+    stat: str = "mean",
+    ci: bool = False,
+    by: Optional[str] = None,
+) -> PaperTable:
     """Table ``table`` from one mapping per run (the keys of
-    :meth:`tdterm.store.Store.run_records`)."""
+    :meth:`tdterm.store.Store.run_records`). A cell shows ``stat`` over seeds with the SD or,
+    with ``ci``, its bootstrap interval; ``by`` (a swept key: lam, truncation, sac.hidden ...)
+    splits each handler's row by that key's value. A cell holding two configurations raises
+    :class:`tdterm.selection.MixedConfigurations` (a LookupError)."""
     if table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
+    if stat not in STATS:
+        raise ValueError(f"unknown statistic {stat!r}; known: {', '.join(STATS)}")
     columns = PAPER_TABLES[table]
     wanted = {(c.task, c.sign) for c in columns}
-    runs = [r for r in runs if (r["task"], r["reward_sign"]) in wanted]
+    runs = [r for r in _records(runs) if (r["task"], r["reward_sign"]) in wanted]
     if not runs and not paper:
         raise LookupError(f"the database holds no runs for {table_name(table)} (--paper shows the published table)")
+    if by is not None:
+        from .selection import by_value, check_configurations
+
+        check_configurations(runs, by)
+        runs = [{**r, "handler": f"{r['handler']} {by}={_by_text(by_value(r, by))}"} for r in runs]
     done = [r for r in runs if r["status"] == "done" and not _missing(r["test_median"])]
-    index = {tuple(r[c] for c in CELL): r for r in summarize(done, alpha)}
+    index = {tuple(r[c] for c in CELL): r for r in summarize(done, alpha, ci=ci)}
     planned: dict[tuple, int] = {}
     for r in runs:
         key = tuple(r[c] for c in CELL)
@@ -271,7 +363,7 @@ def build_table(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
     present = {r["algorithm"] for r in runs} or set(ALGORITHMS)
     algorithms = [a for a in ALGORITHMS if a in present] + sorted(present - set(ALGORITHMS))
     present = {r["handler"] for r in runs} or set(HANDLER_ORDER)
-    handlers = [h for h in HANDLER_ORDER if h in present] + sorted(present - set(HANDLER_ORDER))
+    handlers = sorted(present, key=_handler_order)
     cells: dict[tuple[str, str, int], Cell] = {}
     for algorithm in algorithms:
         for handler in handlers:
@@ -282,6 +374,10 @@ def build_table(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
                 if row is not None:
                     cell.n, cell.mean, cell.sd = row["n"], row["mean"], row["sd"]
                     cell.underline, cell.p_value = row["underline"], row["p_value"]
+                    cell.value = row[stat]
+                    if ci:
+                        prefix = {"mean": "ci", "iqm": "iqm", "median": "median"}[stat]
+                        cell.low, cell.high = row[f"{prefix}_low"], row[f"{prefix}_high"]
                 p = published.get(key)
                 if p is not None:
                     cell.paper_mean, cell.paper_sd, cell.paper_underline = p["mean"], p["sd"], p["underlined"]
@@ -302,7 +398,27 @@ def build_table(runs: Iterable[Record], table: int, *, alpha: float = 0.05, pape
         "test_episodes": distinct("test_episodes"),
         "seeds": len({r["seed"] for r in runs}),
     }
-    return PaperTable(table, columns, [(a, h) for a in algorithms for h in handlers], cells, budget, paper)
+    rows = [(a, h) for a in algorithms for h in handlers]
+    return PaperTable(table, columns, rows, cells, budget, paper, stat, ci, by, improvements(done) if ci else [])
+
+
+def _by_text(value: Any) -> str:
+    if isinstance(value, float) and value.is_integer():
+        return f"{value:g}"
+    return "none" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def _handler_order(label: str) -> tuple:
+    """zero, ignore, underest, then other handlers by name; a --by row after its handler's
+    others, by its value (numbers in numeric order)."""
+    handler, _, variant = label.partition(" ")
+    rank = HANDLER_ORDER.index(handler) if handler in HANDLER_ORDER else len(HANDLER_ORDER)
+    value = variant.partition("=")[2]
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    return (rank, handler, 0 if number == number else 1, number if number == number else 0.0, value)
 
 
 def table_name(table: int) -> str:
@@ -310,9 +426,9 @@ def table_name(table: int) -> str:
     return f"Table {'I' * table}" if table in (1, 2) else f"Table {table}"
 
 
-def format_number(x: Optional[float]) -> str:
+def format_number(x: Optional[float], digits: int = 1) -> str:
     """A table's number: one decimal, "—" where there is none."""
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.1f}"
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
 @dataclass(frozen=True)
@@ -327,7 +443,9 @@ class CellText:
     paper: Optional[tuple[str, bool, Optional[str]]]  # (mean, underlined, "(sd)"); ("—", False, None): not published
 
 
-def cell_text(cell: Cell, paper: bool = False) -> CellText:
+def cell_text(cell: Cell, paper: bool = False, ci: bool = False) -> CellText:
+    """The cell's pieces: its statistic (``cell.value``, the mean by default) and SD, or with
+    ``ci`` its interval ``[low, high]``."""
     published = None
     if paper:
         published = (
@@ -337,12 +455,10 @@ def cell_text(cell: Cell, paper: bool = False) -> CellText:
         )
     if cell.empty:
         return CellText("—", False, None, None, published)
+    value = cell.mean if _missing(cell.value) else cell.value
+    spread = f"[{format_number(cell.low)}, {format_number(cell.high)}]" if ci else f"({format_number(cell.sd)})"
     return CellText(
-        format_number(cell.mean),
-        cell.underline,
-        f"({format_number(cell.sd)})",
-        f"n={cell.n}" if cell.n < cell.planned else None,
-        published,
+        format_number(value), cell.underline, spread, f"n={cell.n}" if cell.n < cell.planned else None, published
     )
 
 
@@ -354,14 +470,14 @@ _STYLES = {
 }
 
 
-def format_cell(cell: Cell, style: str, *, paper: bool = False) -> str:
+def format_cell(cell: Cell, style: str, *, paper: bool = False, ci: bool = False) -> str:
     """One cell as text: ``markdown`` (``<u>`` underlines), ``latex`` (``\\underline``) or
     ``plain`` (``_26.9_``); with ``paper``, the published value follows."""
     try:
         under, empty, short = _STYLES[style]
     except KeyError:
         raise ValueError(f"unknown cell style {style!r}; known: {', '.join(_STYLES)}") from None
-    t = cell_text(cell, paper)
+    t = cell_text(cell, paper, ci)
     mark = lambda text, on: under.format(text) if on else text  # noqa: E731
     text = empty if t.sd is None else f"{mark(t.mean, t.underline)} {t.sd}"
     if t.short:
@@ -386,20 +502,54 @@ def budget_line(table: PaperTable) -> str:
     if budget.get("trained_steps") is not None and budget.get("trained_episodes") is not None:
         trained = f" (median run: {budget['trained_episodes']:.0f} episodes, {budget['trained_steps']:.0f} env steps)"
     return (
-        f"{table.name}: mean (SD) over seeds of each run's test median; budget {join(budget['episodes'])} "
+        f"{table.name}: {table.stat} {'[95% CI]' if table.ci else '(SD)'} over seeds of each run's test median; "
+        f"budget {join(budget['episodes'])} "
         f"episodes{steps}{trained}; {budget['seeds']} seeds; {join(budget['test_episodes'])} test episodes "
         f"(the paper: 2000 episodes, 12 seeds, 100 test episodes)."
     )
 
 
+def interval_line(table: PaperTable) -> str:
+    """How the intervals were computed (printed under a table that shows them)."""
+    from .stats import BOOTSTRAP as b
+
+    return (
+        f"Intervals: {b['level']:.0%} {b['method']} bootstrap over seeds (scipy.stats.bootstrap), "
+        f"{b['resamples']} resamples, seed {b['seed']}; P(X > Y): the probability that a seed of handler X "
+        "ends above one of Y, the best other handler of its group (Mann-Whitney, ties count one half), "
+        "each sample resampled on its own."
+    )
+
+
+def improvement_lines(table: PaperTable) -> list[str]:
+    """One line per handler and group: P(X > Y) [low, high]."""
+    out = []
+    for r in table.improvements:
+        where = f"{algorithm_label(r['algorithm'])} {r['task']} {r['reward_sign']}"
+        out.append(
+            f"{where}: P({r['handler']} > {r['other']}) = {r['p']:.2f} "
+            f"[{format_number(r['low'], 2)}, {format_number(r['high'], 2)}] (n = {r['n']} / {r['n_other']})"
+        )
+    return out
+
+
 def render(
-    runs: Iterable[Record], table: int, fmt: str = "markdown", *, alpha: float = 0.05, paper: bool = False
+    runs: Iterable[Record],
+    table: int,
+    fmt: str = "markdown",
+    *,
+    alpha: float = 0.05,
+    paper: bool = False,
+    stat: str = "mean",
+    ci: bool = False,
+    by: Optional[str] = None,
 ) -> str:
     """The table as text in ``fmt`` (markdown, latex, csv); ``rich`` returns a markdown fallback
-    here (the CLI renders Rich tables itself via :func:`build_table`)."""
+    here (the CLI renders Rich tables itself via :func:`build_table`). ``stat``, ``ci`` and
+    ``by`` as in :func:`build_table`."""
     if fmt not in ("markdown", "latex", "csv", "rich"):
         raise ValueError(f"unknown format {fmt!r}; known formats: rich, markdown, latex, csv")
-    t = build_table(runs, table, alpha=alpha, paper=paper)
+    t = build_table(runs, table, alpha=alpha, paper=paper, stat=stat, ci=ci, by=by)
     if fmt == "csv":
         return _csv(t)
     head, rule = budget_line(t), UNDERLINE_RULE.format(alpha=alpha)
@@ -409,11 +559,13 @@ def render(
         lines.append("| method | handler | " + " | ".join(c.label for c in t.columns) + " |")
         lines.append("| --- | --- | " + " | ".join("---" for _ in t.columns) + " |")
         for a, h in t.rows:
-            texts = [format_cell(t.cell(a, h, j), "markdown", paper=paper) for j in range(len(t.columns))]
+            texts = [format_cell(t.cell(a, h, j), "markdown", paper=paper, ci=ci) for j in range(len(t.columns))]
             lines.append(f"| {algorithm_label(a)} | {h} | " + " | ".join(texts) + " |")
         lines += ["", rule]
         if paper:
             lines.append(agreement_line(t.cells))
+        if ci:
+            lines += ["", interval_line(t), ""] + [f"- {line}" for line in improvement_lines(t)]
         return "\n".join(lines) + "\n"
     # LaTeX, in the paper's layout
     lines.append(f"% {head}")
@@ -423,7 +575,7 @@ def render(
     lines.append("\\hline")
     for i, (a, h) in enumerate(t.rows):
         label = algorithm_label(a) if i == 0 or t.rows[i - 1][0] != a else ""
-        texts = [format_cell(t.cell(a, h, j), "latex", paper=paper) for j in range(len(t.columns))]
+        texts = [format_cell(t.cell(a, h, j), "latex", paper=paper, ci=ci) for j in range(len(t.columns))]
         lines.append(f"{label} & \\textit{{{h}}} & " + " & ".join(texts) + " \\\\")
         if i + 1 == len(t.rows) or t.rows[i + 1][0] != a:
             lines.append("\\hline")
@@ -432,6 +584,8 @@ def render(
     lines.append(f"% {rule}")
     if paper:
         lines.append(f"% {agreement_line(t.cells)}")
+    if ci:
+        lines += [f"% {interval_line(t)}"] + [f"% {line}" for line in improvement_lines(t)]
     return "\n".join(lines) + "\n"
 
 
@@ -453,6 +607,10 @@ def _csv(t: PaperTable) -> str:
                 "underline": c.underline,
                 "p_value": c.p_value,
             }
+            if t.stat != "mean" or t.ci:
+                rec.update({t.stat if t.stat != "mean" else "value": c.value})
+            if t.ci:
+                rec.update(ci_low=c.low, ci_high=c.high)
             if t.paper:
                 rec.update(paper_mean=c.paper_mean, paper_sd=c.paper_sd, paper_underline=c.paper_underline)
             records.append(rec)

@@ -113,3 +113,25 @@ def upgrade_store(store, db: str) -> None:
     """Bring the schema to this code's (the first write of ``run`` and ``resume``)."""
     with store_errors(db):
         store.upgrade()
+
+
+Where = Annotated[
+    Optional[List[str]],
+    typer.Option(
+        "--where",
+        help="Only runs with KEY=VALUE (repeatable): lam, truncation, episodes, max_steps, test_episodes, "
+        "config (hash prefix), algorithm, handler, task, sign, seed, or a hyperparameter (hidden, sac.hidden).",
+    ),
+]
+GridName = Annotated[Optional[str], typer.Option("--grid", help="Only the runs of the grid of this name.")]
+
+
+def selected_records(store, where: Optional[List[str]], grid: Optional[str], **options) -> list:
+    """The store's run records picked by ``--where`` and ``--grid`` (one line, exit 2, on a
+    key or grid that is not there)."""
+    from tdterm.selection import parse_where, select_runs
+
+    try:
+        return select_runs(store.run_records(**options), parse_where(where), grid)
+    except ValueError as exc:
+        raise fail(str(exc))

@@ -11,7 +11,17 @@ from typing import Annotated, Optional
 
 import typer
 
-from tdterm_cli.common import Db, check_out, fail, open_store, store_errors, upgrade_store
+from tdterm_cli.common import (
+    Db,
+    GridName,
+    Where,
+    check_out,
+    fail,
+    open_store,
+    selected_records,
+    store_errors,
+    upgrade_store,
+)
 
 
 def _default_checkpoint_dir(store) -> Path:
@@ -229,24 +239,29 @@ def run(
     from tdterm.grid import preset as get_preset
 
     if list_presets:
-        from rich.console import Console
-        from rich.table import Table
+        from tdterm_cli.progress import _short
 
-        table = Table(title="tdterm presets")
-        for col in ("preset", "runs", "episodes", "max steps", "seeds", "core-hours (estimate)"):
-            table.add_column(col)
+        cores = os.cpu_count() or 1
+        rows = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
         for name in PRESETS:
             g = get_preset(name)
-            table.add_row(
-                name,
-                str(len(g.runs())),
-                str(g.episodes),
-                str(g.max_steps or "—"),
-                str(len(g.seeds)),
-                f"{g.core_hours():.1f}",
-            )
-        Console().print(table)
-        typer.echo("core-hours: every episode at its time limit, at one core's measured rate per algorithm")
+            sweeps = "; ".join(f"{k} {'/'.join(f'{v:g}' if isinstance(v, float) else str(v) for v in vs)}"
+                               for k, vs in g.sweeps().items()) or "—"  # fmt: skip
+            # The binding budget: a step budget where one is set (the episodes then never bind).
+            budget = f"{_short(g.max_steps)} steps" if g.max_steps else f"{g.episodes} episodes"
+            hours = g.core_hours()
+            rows.append((name, str(len(g.runs())), budget, str(len(g.seeds)), f"{hours:.1f}", f"{hours / cores:.1f}",
+                         sweeps))  # fmt: skip
+        # Plain aligned text: a boxed table cut names and numbers at 80 columns.
+        widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
+        right = {1, 3, 4, 5}
+        for r in rows:
+            cells = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))]
+            typer.echo("  ".join(cells) + "  " + r[-1])
+        typer.echo(
+            "core-h: an upper estimate (every episode at its time limit, or max steps), at one core's measured "
+            f"rate per algorithm; h, {cores} cores: the same with {cores} runs at once"
+        )
         return
     workers = _check_launch_options(
         workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster
@@ -328,6 +343,7 @@ def status(
         table.add_column(key, justify="right")
     table.add_row(*[str(v) for v in counts.values()])
     console.print(table)
+    _print_grids_and_configurations(console, store)
     for run in store.failures():
         tail = (run.error_tail or "").strip().splitlines()[-6:]
         console.print(
@@ -338,38 +354,113 @@ def status(
             console.print("    " + line, markup=False, highlight=False)
 
 
+def _print_grids_and_configurations(console, store) -> None:
+    """The grids the database holds, and its configurations with what sets them apart (what a
+    report's --where picks from)."""
+    from rich.table import Table
+
+    from tdterm.selection import configurations
+
+    grids = Table(title="grids")
+    for col, justify in (("id", "right"), ("name", "left"), ("runs", "right"), ("done", "right"),
+                         ("created", "left"), ("code", "left")):  # fmt: skip
+        grids.add_column(col, justify=justify, overflow="fold")
+    for g in store.grid_summaries():
+        created = g["created_at"].strftime("%Y-%m-%d %H:%M") if g["created_at"] else "—"
+        grids.add_row(str(g["id"]), g["name"], str(g["runs"]), str(g["done"] or 0), created, g["code_version"] or "—")
+    console.print(grids)
+    found = configurations(store.run_records())
+    if not found:
+        return
+    table = Table(title=f"configurations ({len(found)}): pick with report --where KEY=VALUE or --grid NAME")
+    for col, justify in (("config", "left"), ("algorithms", "left"), ("runs", "right"), ("done", "right"),
+                         ("grids", "left"), ("sets it apart", "left")):  # fmt: skip
+        table.add_column(col, justify=justify, overflow="fold")
+    for c in found:
+        table.add_row(c["config_hash"][:8], ", ".join(c["algorithms"]), str(c["runs"]), str(c["done"]),
+                      ", ".join(c["grids"]) or "—", c["settings"] or "—")  # fmt: skip
+    console.print(table)
+
+
+# Export columns whose values are whole numbers or missing: nullable integers in parquet.
+INTEGER_COLUMNS = ("seed", "episodes", "env_steps", "attempts", "episodes_budget", "max_steps", "test_episodes",
+                   "diverged_episode")  # fmt: skip
+
+
+def _nullable_dtype(series) -> str:
+    """A column's type in parquet where some runs lack the field (a hyperparameter of the
+    other algorithm): pandas' nullable Int64, Float64 or boolean, else what it holds."""
+    values = [v for v in series if v is not None and v == v]
+    if values and all(isinstance(v, bool) for v in values):
+        return "boolean"
+    if values and all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        return "Int64"
+    if values and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return "Float64"
+    return "object" if any(not isinstance(v, str) for v in values) else "string"
+
+
+def export_rows(records: list) -> tuple[list[str], list[dict]]:
+    """(columns, rows): every run's record, its lambda and truncation, each hyperparameter in
+    a column of its own (empty where the run's algorithm has no such field), its grids and
+    its test returns."""
+    from tdterm.store import RECORD_COLUMNS
+
+    hyper = sorted({k for r in records for k in r["hyperparameters"]})
+    columns = [c for c in RECORD_COLUMNS if c != "id"] + ["lam", "truncation"] + hyper + ["grids", "test_returns"]
+    rows = []
+    for r in records:
+        row = {c: r.get(c) for c in RECORD_COLUMNS if c != "id"}
+        row.update(lam=r["lam"], truncation=r["truncation"], grids=list(r["grids"]), test_returns=r["test_returns"])
+        row.update({k: r["hyperparameters"].get(k) for k in hyper})
+        rows.append(row)
+    return columns, rows
+
+
 def export(
     db: Db = "experiments.db",
     fmt: str = typer.Option("csv", "--format", help="csv or parquet."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output file (csv default: stdout)."),
+    where: Where = None,
+    grid: GridName = None,
 ) -> None:
-    """One row per run: algorithm, handler, task, reward_sign, seed, status, test_median, ..."""
+    """One row per run: algorithm, handler, task, reward_sign, seed, status, test_median, the
+    budget, lam, truncation, config_hash, every hyperparameter, grids and test_returns (a
+    list in parquet, JSON text in CSV). Runs of every configuration, each row naming its own."""
     if fmt not in ("csv", "parquet"):
         raise fail(f"unknown format {fmt!r}; known: csv, parquet")
     if fmt == "parquet" and out is None:
         raise fail("--format parquet needs --out FILE")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    from tdterm.store import RECORD_COLUMNS
-
-    columns = [c for c in RECORD_COLUMNS if c != "id"]
-    records = store.run_records()
+    columns, rows = export_rows(selected_records(store, where, grid, test_returns=True))
     if fmt == "csv":  # the csv module: pandas would be most of this command's start-up
         import csv
+
+        def text(value):
+            if value is None:
+                return ""
+            return json.dumps(value) if isinstance(value, (list, dict)) else value
 
         with open(out, "w", newline="") if out is not None else contextlib.nullcontext(sys.stdout) as stream:
             writer = csv.writer(stream, lineterminator="\n")
             writer.writerow(columns)
-            writer.writerows([("" if r[c] is None else r[c]) for c in columns] for r in records)
+            writer.writerows([text(r[c]) for c in columns] for r in rows)
     else:
         try:
             import pandas as pd
 
-            pd.DataFrame(records, columns=RECORD_COLUMNS)[columns].to_parquet(out, index=False)
+            frame = pd.DataFrame(rows, columns=columns)
+            for column in columns:
+                if column in INTEGER_COLUMNS:
+                    frame[column] = frame[column].astype("Int64")
+                elif column not in ("grids", "test_returns"):
+                    frame[column] = frame[column].astype(_nullable_dtype(frame[column]))
+            frame.to_parquet(out, index=False)
         except ImportError as exc:
             raise fail(f"--format parquet needs the 'parquet' extra: pip install 'tdterm[parquet]' ({exc})")
     if out is not None:
-        typer.echo(f"wrote {len(records)} runs to {out}", err=True)
+        typer.echo(f"wrote {len(rows)} runs to {out}", err=True)
 
 
 def db_upgrade(db: Db = "experiments.db") -> None:

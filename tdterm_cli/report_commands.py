@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from tdterm_cli.common import Db, check_out, fail, open_store
+from tdterm_cli.common import Db, GridName, Where, check_out, fail, open_store, selected_records
 
 FORMATS = ("rich", "markdown", "latex", "csv")
 
@@ -19,9 +19,17 @@ def report(
     alpha: float = typer.Option(0.05, "--alpha", help="Significance level of the underline test."),
     paper: bool = typer.Option(False, "--paper", help="Show the paper's published value beside each cell."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write to this file instead of stdout."),
+    where: Where = None,
+    grid: GridName = None,
+    by: Optional[str] = typer.Option(None, "--by", help="Show a swept key's values as rows (lam, sac.hidden, ...)."),
+    ci: bool = typer.Option(False, "--ci", help="95% bootstrap intervals per cell, and P(X > Y) per group."),
+    stat: str = typer.Option("mean", "--stat", help="What a cell shows over seeds: mean, iqm or median."),
 ) -> None:
-    """Render Table I or II: mean (SD) of per-seed test medians, clearly worse handlers underlined."""
-    from tdterm.report import PAPER_TABLES
+    """Render Table I or II: mean (SD) of per-seed test medians, clearly worse handlers underlined.
+
+    A cell holds one configuration: where the database holds several for one cell (another
+    lambda, budget or hyperparameter), pick with --where or --grid, or show a swept key with --by."""
+    from tdterm.report import PAPER_TABLES, STATS
 
     if table not in PAPER_TABLES:
         raise fail(f"unknown table {table}; known tables: 1, 2")
@@ -29,18 +37,22 @@ def report(
         raise fail(f"unknown format {fmt!r}; known formats: {', '.join(FORMATS)}")
     if not 0 < alpha < 1:
         raise fail(f"--alpha must lie in (0, 1), got {alpha}")
+    if stat not in STATS:
+        raise fail(f"unknown --stat {stat!r}; known: {', '.join(STATS)}")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    runs = store.run_records()
+    runs = selected_records(store, where, grid)
     if not runs:
-        raise fail(f"the database {store.display_url} holds no runs")
+        picked = " matching --where/--grid" if where or grid else ""
+        raise fail(f"the database {store.display_url} holds no runs{picked}")
     from tdterm.report import render
 
+    options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by}
     try:
         if fmt == "rich" and out is None:
-            _print_rich(runs, table, alpha, paper)
+            _print_rich(runs, table, **options)
             return
-        text = render(runs, table, "markdown" if fmt == "rich" else fmt, alpha=alpha, paper=paper)
+        text = render(runs, table, "markdown" if fmt == "rich" else fmt, **options)
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     if out is None:
@@ -53,7 +65,7 @@ def report(
 UNDERLINE_MARK = "_"  # _26.9_: underlined, visible without a terminal's styles (a pipe, a log)
 
 
-def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
+def _print_rich(runs, table: int, *, alpha: float, paper: bool, stat: str, ci: bool, by: Optional[str]) -> None:
     """The table for a terminal. Columns where nothing ran are hidden (listed below it); a
     number is never cut: when the columns do not fit the width, the table is printed in
     blocks of columns, each with its method and handler."""
@@ -64,9 +76,18 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
     from rich.table import Table
     from rich.text import Text
 
-    from tdterm.report import UNDERLINE_RULE, agreement_line, algorithm_label, budget_line, build_table, cell_text
+    from tdterm.report import (
+        UNDERLINE_RULE,
+        agreement_line,
+        algorithm_label,
+        budget_line,
+        build_table,
+        cell_text,
+        improvement_lines,
+        interval_line,
+    )
 
-    paper_table = build_table(runs, table, alpha=alpha, paper=paper)
+    paper_table = build_table(runs, table, alpha=alpha, paper=paper, stat=stat, ci=ci, by=by)
     rows, cells, columns = paper_table.rows, paper_table.cells, paper_table.columns
     width = int(os.environ["COLUMNS"]) if os.environ.get("COLUMNS", "").isdigit() else None
     console = Console(width=width) if sys.stdout.isatty() or width else Console(width=120)
@@ -75,7 +96,7 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
         return f"{UNDERLINE_MARK}{value}{UNDERLINE_MARK}" if underline else value
 
     def styled(c) -> Text:
-        t = cell_text(c, paper)
+        t = cell_text(c, paper, ci)
         text = Text()
         text.append(marked(t.mean, t.underline), style="underline bold red" if t.underline else "")
         if t.sd is not None:
@@ -111,7 +132,7 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
     name = paper_table.name
     for k, block in enumerate(blocks):
         part = f" ({k + 1} of {len(blocks)})" if len(blocks) > 1 else ""
-        t = Table(title=f"{name}: mean of test medians (SD){part}")
+        t = Table(title=f"{name}: {paper_table.heading}{part}")
         t.add_column("method", no_wrap=True)
         t.add_column("handler", no_wrap=True)
         for j in block:
@@ -144,6 +165,10 @@ def _print_rich(runs, table: int, alpha: float, paper: bool) -> None:
     )
     if paper and measured:
         console.print(agreement_line(cells), highlight=False)
+    if ci and measured:
+        console.print(interval_line(paper_table), style="dim", highlight=False)
+        for line in improvement_lines(paper_table):
+            console.print(line, highlight=False)
 
 
 def plot(
@@ -151,8 +176,16 @@ def plot(
     out: Path = typer.Option(..., "--out", help="Image file: .png or .svg."),
     table: int = typer.Option(1, "--table", help="1 or 2."),
     smooth: int = typer.Option(20, "--smooth", help="Moving-average window in episodes."),
+    where: Where = None,
+    grid: GridName = None,
+    profile: bool = typer.Option(
+        False, "--profile", help="Performance profiles and the IQM per handler (scores normalised per task)."
+    ),
 ) -> None:
-    """Learning curves: one panel per table column and algorithm, one line per handler."""
+    """Learning curves: one panel per table column and algorithm, one line per handler.
+
+    With --profile: per algorithm and handler, the fraction of runs above each normalised
+    score, and the interquartile mean of the normalised scores, with bootstrap bands."""
     from tdterm.report import PAPER_TABLES
 
     if table not in PAPER_TABLES:
@@ -163,10 +196,16 @@ def plot(
         raise fail(f"--smooth must be at least 1, got {smooth}")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    from tdterm.plot import plot_learning_curves
+    runs = selected_records(store, where, grid, curves=not profile)
+    from tdterm.plot import plot_learning_curves, plot_profiles
+    from tdterm.selection import check_configurations
 
     try:
-        plot_learning_curves(store.curves_frame(), out, table=table, smooth=smooth)
+        check_configurations([r for r in runs if r["status"] == "done"])
+        if profile:
+            plot_profiles(runs, out, table=table)
+        else:
+            plot_learning_curves(runs, out, table=table, smooth=smooth)
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     typer.echo(f"wrote {out}", err=True)

@@ -1,6 +1,7 @@
 """The grid: presets, the database, launching, crashes and resume (each on a real SQLite file)."""
 
 import json
+import re
 import signal
 import sqlite3
 
@@ -289,3 +290,41 @@ def test_spec_library_api(tmp_path):
                 "episodes": 1,
             }
         )
+
+
+def test_a_sweep_spec_expands_to_the_product_of_its_axes():
+    spec = spec_from_dict(
+        {"algorithms": ["ppo", "sac"], "handlers": ["zero", "underest"], "tasks": ["pendulum-mujoco"],
+         "signs": ["negative"], "seeds": [0, 1], "episodes": 3, "lam": [0.0, 0.5, 1.0],
+         "truncation": ["terminal", "bootstrap"], "sac": {"hidden": [16, 32], "batch_size": 16}}
+    )  # fmt: skip
+    runs = spec.runs()
+    # seeds x handlers x lam x truncation, times 1 PPO setting and 2 SAC widths
+    assert len(runs) == 2 * 2 * 3 * 2 * (1 + 2)
+    keys = {(r.algorithm, r.handler, r.seed, r.lam, r.truncation, r.overrides.get("hidden")) for r in runs}
+    assert len(keys) == len(runs)
+    assert {r.overrides.get("hidden") for r in runs if r.algorithm == "sac"} == {16, 32}
+    assert all(r.overrides == {} for r in runs if r.algorithm == "ppo")
+    assert all(r.overrides["batch_size"] == 16 for r in runs if r.algorithm == "sac")
+    assert spec.sweeps() == {"lam": [0.0, 0.5, 1.0], "truncation": ["terminal", "bootstrap"], "sac.hidden": [16, 32]}
+    from tdterm.grid import run_key
+
+    assert len({run_key(r) for r in runs}) == len(runs)  # every combination its own configuration
+    # Without sweeps, the order of a grid's runs is what it always was.
+    plain = preset("quick").runs()
+    assert [(r.seed, r.sign, r.handler) for r in plain[:4]] == [
+        (0, "positive", "zero"), (0, "positive", "ignore"), (0, "positive", "underest"), (0, "negative", "zero")
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "change,message",
+    [({"lam": [0.5, 0.5]}, "lists a value twice"), ({"lam": [0.5, 2.0]}, "'lam' must lie in [0, 1]"),
+     ({"lam": []}, "lists no values"), ({"truncation": ["terminal", "never"]}, "unknown truncation 'never'"),
+     ({"sac": {"hidden": [16, -1]}}, "SACConfig.hidden must be"), ({"sac": {"hidden": []}}, "lists no values")],
+)  # fmt: skip
+def test_bad_sweep_values_are_refused(change, message):
+    base = {"algorithms": ["sac"], "handlers": ["zero"], "tasks": ["pendulum-mujoco"], "signs": ["negative"],
+            "seeds": [0], "episodes": 3}  # fmt: skip
+    with pytest.raises(SpecError, match=re.escape(message)):
+        spec_from_dict({**base, **change})

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from sqlalchemy import func, select
+from sqlalchemy import case, func, select
 
-from .models import STATUSES, Run
+from .models import STATUSES, Grid, GridRun, Run
 
 __all__ = ["Queries", "RECORD_COLUMNS"]
 
@@ -47,25 +47,55 @@ class Queries:
         with self.session() as s:
             return list(s.scalars(select(Run).order_by(Run.id)))
 
-    def run_records(self) -> list[dict]:
-        """One dict per run (the keys of :data:`RECORD_COLUMNS`), in id order."""
+    def run_records(self, *, curves: bool = False, test_returns: bool = False) -> list[dict]:
+        """One dict per run, in id order: the keys of :data:`RECORD_COLUMNS`, and what tells
+        its configuration apart (``lam``, ``truncation``, ``hyperparameters``: a dict) and the
+        names of the grids that hold it (``grids``); with ``curves`` its ``learning_curve``,
+        with ``test_returns`` its test returns."""
+        extra = [Run.config, Run.hyperparameters]
+        if curves:
+            extra.append(Run.learning_curve)
+        if test_returns:
+            extra.append(Run.test_returns)
         with self.session() as s:
-            rows = s.execute(select(*[getattr(Run, c) for c in RECORD_COLUMNS]).order_by(Run.id)).all()
-        return [dict(zip(RECORD_COLUMNS, row)) for row in rows]
+            rows = s.execute(select(*[getattr(Run, c) for c in RECORD_COLUMNS], *extra).order_by(Run.id)).all()
+            grids: dict[int, list[str]] = {}
+            for run_id, name in s.execute(
+                select(GridRun.run_id, Grid.name).join(Grid, Grid.id == GridRun.grid_id).order_by(Grid.id)
+            ).all():
+                names = grids.setdefault(run_id, [])
+                if name not in names:
+                    names.append(name)
+        out = []
+        n = len(RECORD_COLUMNS)
+        for row in rows:
+            record = dict(zip(RECORD_COLUMNS, row[:n]))
+            config, hyper = row[n] or {}, row[n + 1] or {}
+            record["lam"] = config.get("lam")
+            record["truncation"] = config.get("truncation")
+            record["hyperparameters"] = dict(hyper)
+            record["grids"] = grids.get(record["id"], [])
+            if curves:
+                record["learning_curve"] = row[n + 2]
+            if test_returns:
+                record["test_returns"] = row[-1]
+            out.append(record)
+        return out
+
+    def grid_summaries(self) -> list[dict]:
+        """Each grid: id, name, created_at, code_version, runs and runs done."""
+        with self.session() as s:
+            rows = s.execute(
+                select(Grid.id, Grid.name, Grid.created_at, Grid.code_version, func.count(Run.id),
+                       func.sum(case((Run.status == "done", 1), else_=0)))
+                .join(GridRun, GridRun.grid_id == Grid.id).join(Run, Run.id == GridRun.run_id)
+                .group_by(Grid.id, Grid.name, Grid.created_at, Grid.code_version).order_by(Grid.id)
+            ).all()  # fmt: skip
+        keys = ("id", "name", "created_at", "code_version", "runs", "done")
+        return [dict(zip(keys, row)) for row in rows]
 
     def runs_frame(self):
         """One row per run, as a pandas DataFrame (pandas is imported here only)."""
         import pandas as pd
 
-        return pd.DataFrame(self.run_records(), columns=RECORD_COLUMNS)
-
-    def curves_frame(self):
-        """algorithm, handler, task, reward_sign, seed, learning_curve of every done run."""
-        import pandas as pd
-
-        columns = ["algorithm", "handler", "task", "reward_sign", "seed", "learning_curve"]
-        with self.session() as s:
-            rows = s.execute(
-                select(*[getattr(Run, c) for c in columns]).where(Run.status == "done").order_by(Run.id)
-            ).all()
-        return pd.DataFrame(rows, columns=columns)
+        return pd.DataFrame(self.run_records())
