@@ -29,7 +29,7 @@ from .training import RunConfig, config_hash
 __all__ = ["GridSpec", "PRESETS", "SpecError", "load_spec", "preset", "run_key"]
 
 AXES = ("algorithms", "handlers", "tasks", "signs", "seeds")
-SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name")
+SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name", "handler_modules")
 LEARNER_TABLES = tuple(ALGORITHMS)  # [sac], [ppo]: one table of hyperparameters per algorithm
 
 
@@ -51,6 +51,7 @@ class GridSpec:
     truncation: Any = "terminal"  # a mode, or a list of them
     learners: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # algorithm -> overrides
     name: str = "custom"
+    handler_modules: tuple[str, ...] = ()  # plug-in modules defining handlers (tdterm.plugins)
 
     def overrides(self, algorithm: str) -> dict:
         """The spec's hyperparameters for ``algorithm`` (its ``[algorithm]`` table, lists included)."""
@@ -108,6 +109,7 @@ class GridSpec:
                         truncation,
                         lam,
                         overrides,
+                        tuple(self.handler_modules),
                     )
                 )
         return out
@@ -121,12 +123,27 @@ class GridSpec:
                 d[k] = list(d[k])
         del d["learners"]
         d.update({algo: self.overrides(algo) for algo in LEARNER_TABLES})  # as a spec file writes them
+        d["handler_modules"] = list(self.handler_modules)
+        if self.handler_modules:  # where each handler came from when the grid was launched
+            from .handlers import HANDLERS
+
+            d["handler_sources"] = {h: HANDLERS[h].source for h in self.handlers if h in HANDLERS}
+        else:
+            del d["handler_modules"]
         return d
 
     def validate(self) -> "GridSpec":
         from .handlers import HANDLERS
         from .learners import learner_config
+        from .plugins import PluginError, load_handler_plugins
         from .task_table import TASKS, TRUNCATION_MODES, get_task
+
+        if not isinstance(self.handler_modules, (list, tuple)):
+            raise SpecError(f"'handler_modules' must be a list of module names, got {self.handler_modules!r}")
+        try:
+            load_handler_plugins(self.handler_modules)
+        except PluginError as exc:
+            raise SpecError(str(exc)) from None
 
         known = {"algorithms": ALGORITHMS, "handlers": HANDLERS, "tasks": TASKS}
         for axis, registry in known.items():
@@ -228,6 +245,8 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
             raise SpecError(f"{origin}: '{table}' must be a table of hyperparameters")
     kwargs = {k: tuple(data[k]) for k in AXES}
     kwargs.update({k: data[k] for k in SCALARS if k in data})
+    if isinstance(kwargs.get("handler_modules"), list):
+        kwargs["handler_modules"] = tuple(kwargs["handler_modules"])
     kwargs["learners"] = {k: dict(data[k]) for k in LEARNER_TABLES if k in data}
     return GridSpec(**kwargs).validate()
 

@@ -12,6 +12,22 @@ Mis-designed Reward" (sections III-IV):
 
 Non-terminal transitions always get y = r + gamma V(s'). This module is the one place in
 tdterm where the terminal exception lives; learners call :func:`td_target` and nothing else.
+
+A handler of your own (:func:`register_handler`, or a plug-in: :mod:`tdterm.plugins`) is a
+*rule* ``rule(reward, value, next_value, gamma, lam) -> target``:
+
+* ``reward``, ``value`` = V(s), ``next_value`` = V(s') are tensors of one shape (a batch, or
+  (members, batch) for stacked seeds); ``gamma`` and ``lam`` are floats. The rule returns the
+  target for those transitions as a tensor of that shape: :func:`td_target` calls it on the
+  whole batch and keeps its value only where the transition is terminal.
+* It is called under ``torch.no_grad()`` on detached inputs: targets carry no gradient.
+* With value bounds on (the default), ``value`` and ``next_value`` arrive clamped into the
+  reward-derived range and the returned target is clamped after the rule.
+* ``uses_value=False`` says the rule never reads ``value`` (V(s)): learners then skip
+  computing it (SAC saves an actor and a target-critic pass) and pass ``next_value`` in its
+  place, so a rule that does read it must say ``uses_value=True``.
+* A plug-in module is imported by the grid's driver to check a spec: it must not import
+  torch at import time (use the tensors' own methods, or import torch inside the rule).
 """
 
 from __future__ import annotations
@@ -46,20 +62,64 @@ class TerminalHandler:
     # Whether the rule reads V(s); learners skip computing it where it is not needed.
     uses_value: bool
     description: str = ""
+    # Where it was defined: {"module": ..., "version": ...} (the distribution's version, where
+    # the module belongs to an installed one); a run records it with its result.
+    source: Optional[dict] = None
 
 
 HANDLERS: dict[str, TerminalHandler] = {}
 
 
+def _source_of(module: str) -> dict:
+    """The module and, where an installed distribution provides it, that distribution's name
+    and version."""
+    from importlib import metadata
+
+    top = module.split(".")[0]
+    if top == "tdterm":
+        from . import __version__
+
+        return {"module": module, "distribution": "tdterm", "version": __version__}
+    try:
+        names = metadata.packages_distributions().get(top) or []
+    except Exception:  # a broken distribution on the path must not stop a handler
+        names = []
+    for name in names:
+        try:
+            return {"module": module, "distribution": name, "version": metadata.version(name)}
+        except metadata.PackageNotFoundError:
+            continue
+    return {"module": module, "distribution": None, "version": None}
+
+
+def describe_source(source: Optional[dict]) -> str:
+    if not source:
+        return "an unknown module"
+    version = f" {source['version']}" if source.get("version") else ""
+    dist = f" ({source['distribution']}{version})" if source.get("distribution") else ""
+    return f"module {source['module']}{dist}"
+
+
 def register_handler(
-    name: str, rule: TerminalRule, *, uses_value: bool = True, description: str = ""
+    name: str, rule: TerminalRule, *, uses_value: bool = True, description: str = "", module: Optional[str] = None
 ) -> TerminalHandler:
-    """Add a handler to the registry so that every learner can use it by name."""
-    if name in HANDLERS:
-        raise ValueError(f"handler {name!r} is already registered")
+    """Add a handler to the registry so that every learner can use it by name. ``module``
+    (default: the caller's) is recorded as its source; a name another module already
+    registered is an error naming both."""
+    import sys
+
     if not isinstance(name, str) or not name or len(name) > 50:  # runs.handler holds 50 characters
         raise ValueError(f"a handler's name must be 1 to 50 characters, got {name!r}")
-    handler = TerminalHandler(name, rule, uses_value, description)
+    if not callable(rule):
+        raise ValueError(f"handler {name!r}: its rule must be callable, got {rule!r}")
+    module = module or sys._getframe(1).f_globals.get("__name__", "__main__")
+    source = _source_of(module)
+    if name in HANDLERS:
+        raise ValueError(
+            f"handler {name!r} is defined twice: by {describe_source(HANDLERS[name].source)} and by "
+            f"{describe_source(source)}"
+        )
+    handler = TerminalHandler(name, rule, uses_value, description, source)
     HANDLERS[name] = handler
     return handler
 

@@ -54,6 +54,7 @@ class RunConfig:
     truncation: str = "terminal"
     lam: float = 0.5
     overrides: Mapping[str, Any] = field(default_factory=dict)  # learner hyperparameters
+    handler_modules: tuple[str, ...] = ()  # plug-in modules to import for the handler (tdterm.plugins)
 
     def validate(self) -> None:
         from .learners import learner_config
@@ -72,6 +73,9 @@ class RunConfig:
             raise ValueError(f"max_steps must be an integer, got {self.max_steps!r}")
         if isinstance(self.lam, bool) or not isinstance(self.lam, (int, float)) or self.lam != self.lam:
             raise ValueError(f"lam must be a number in [0, 1], got {self.lam!r}")
+        from .plugins import load_handler_plugins
+
+        load_handler_plugins(self.handler_modules)
         get_handler(self.handler)
         get_task(self.task)
         reward_offset(self.task, self.sign)
@@ -96,11 +100,16 @@ class RunConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["overrides"] = dict(self.overrides)
+        if self.handler_modules:
+            d["handler_modules"] = list(self.handler_modules)
+        else:
+            del d["handler_modules"]  # a run without plug-ins keeps the config it always had
         return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
-        return cls(**{**d, "overrides": dict(d.get("overrides") or {})})
+        return cls(**{**d, "overrides": dict(d.get("overrides") or {}),
+                      "handler_modules": tuple(d.get("handler_modules") or ())})  # fmt: skip
 
 
 @dataclass
@@ -119,6 +128,7 @@ class RunResult:
     diverged_reason: Optional[str] = None
     resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
     seed_group: Optional[list[int]] = None  # the seeds trained with it in one process, if any
+    handler_source: Optional[dict] = None  # where its handler came from: module, distribution, version
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -469,6 +479,7 @@ def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: 
         diverged_reason=diverged[1] if diverged else None,
         resumed_from_episode=member.start_episode or None,
         seed_group=group if len(group) > 1 else None,
+        handler_source=get_handler(config.handler).source,
     )
 
 

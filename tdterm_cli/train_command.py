@@ -27,6 +27,9 @@ def train(
     lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
     sets: Optional[List[str]] = typer.Option(None, "--set", help="Learner hyperparameter field=value (repeatable)."),
     as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
+    handler_modules: Optional[List[str]] = typer.Option(
+        None, "--handler-module", help="Import this module for its handlers (repeatable; see tdterm.plugins)."
+    ),
 ) -> None:
     """Train one run, test its deterministic policy and print the result."""
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
@@ -36,8 +39,9 @@ def train(
 
     try:
         config = RunConfig(
-            algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, parse_sets(sets)
-        )
+            algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, parse_sets(sets),
+            tuple(handler_modules or ()),
+        )  # fmt: skip
         config.validate()
     except (ValueError, UsageError) as exc:
         raise fail(str(exc))
@@ -68,6 +72,7 @@ def train(
             "code_version",
             "config",
             "hyperparameters",
+            "handler_source",
         )
         out.write(json.dumps({k: getattr(result, k) for k in keys}) + "\n")
         out.flush()

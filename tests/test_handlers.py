@@ -114,5 +114,7 @@ def test_registered_handler_is_usable_by_name():
     if name not in HANDLERS:
         register_handler(name, lambda r, v, v2, g, lam: 0.5 * r, uses_value=False)
     assert target(4.0, 1.0, 1.0, name, 0.9) == 2.0
-    with pytest.raises(ValueError, match="already registered"):
+    with pytest.raises(ValueError, match="'half-zero-test' is defined twice: by module test_handlers"):
         register_handler(name, lambda r, v, v2, g, lam: r)
+    assert HANDLERS[name].source["module"] == "test_handlers"
+    assert HANDLERS["underest"].source["module"] == "tdterm.handlers"
