@@ -1,0 +1,1 @@
+"""tdterm's terminal handlers inside other libraries' learners (imported only when used)."""
