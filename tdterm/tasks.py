@@ -18,6 +18,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from . import task_table as _task_table
 from .task_table import (  # noqa: F401  (the task table, re-exported)
     _EXTRA,
     SIGNS,
@@ -29,16 +30,7 @@ from .task_table import (  # noqa: F401  (the task table, re-exported)
     reward_offset,
 )
 
-__all__ = [
-    "MissingExtraError",
-    "SIGNS",
-    "TASKS",
-    "TRUNCATION_MODES",
-    "TaskSpec",
-    "get_task",
-    "make_env",
-    "reward_offset",
-]
+__all__ = ["make_env", *_task_table.__all__]
 
 
 class RewardOffset(gym.Wrapper):
