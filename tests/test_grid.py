@@ -328,3 +328,35 @@ def test_bad_sweep_values_are_refused(change, message):
             "seeds": [0], "episodes": 3}  # fmt: skip
     with pytest.raises(SpecError, match=re.escape(message)):
         spec_from_dict({**base, **change})
+
+
+def test_verify_reexecutes_stored_runs_and_names_a_difference(smoke_db, fresh_copy):
+    proc = tdterm("verify", "--db", smoke_db, "--cheapest", "2", check=True)
+    assert proc.stdout.count(": match") == 2 and "2 of 2 runs match bit for bit" in proc.stderr
+    db = fresh_copy(smoke_db)
+    con = sqlite3.connect(db)
+    run_id = con.execute("select id from runs where algorithm = 'ppo' order by id limit 1").fetchone()[0]
+    con.execute("update runs set test_median = test_median + 1 where id = ?", (run_id,))
+    con.commit()
+    con.close()
+    proc = tdterm("verify", "--db", db, "--run", run_id)
+    assert proc.returncode == 1 and "DIFFERS" in proc.stdout and "test median" in proc.stdout
+    for args, message in ((["--run", 999], "no finished run with id 999"), ([], "give one of"),
+                          (["--cheapest", 0], "at least 1")):  # fmt: skip
+        bad = tdterm("verify", "--db", db, *args)
+        assert bad.returncode == 2 and message in bad.stderr
+
+
+def test_verify_reruns_a_stacked_seed_with_its_group(tmp_path):
+    spec = tmp_path / "stack.toml"
+    spec.write_text(
+        'name = "stack"\nalgorithms = ["sac"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
+        'signs = ["negative"]\nseeds = [3, 4]\nepisodes = 4\ntest_episodes = 1\n'
+        "[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 20\n"
+    )
+    db = tmp_path / "stack.db"
+    tdterm("run", spec, "--db", db, "--seed-batch", "2", "--workers", "1", check=True)
+    groups = sqlite3.connect(db).execute("select seed_group from runs").fetchall()
+    assert all(json.loads(g) == [3, 4] for (g,) in groups)
+    proc = tdterm("verify", "--db", db, "--run", "2", check=True)
+    assert "match" in proc.stdout

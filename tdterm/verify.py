@@ -1,0 +1,107 @@
+"""Re-execute stored runs from their stored configuration and check that today's code gives
+the same numbers bit for bit (``tdterm verify``).
+
+A run trained stacked with other seeds (SAC ``--seed-batch``) is re-executed with the same
+group, in the same order: a stacked seed's rounding depends on its companions' shapes only,
+but tdterm promises its numbers only for the group it ran in.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+__all__ = ["Verdict", "cheapest", "sample", "verify"]
+
+
+@dataclass
+class Verdict:
+    run_id: int
+    label: str  # algorithm/handler task sign seed
+    stored_code: str
+    matches: bool
+    differences: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def cost(run) -> float:
+    """A run's expected cost in seconds: its env steps at its algorithm's measured rate."""
+    from .learners.registry import ALGORITHMS
+
+    entry = ALGORITHMS.get(run.algorithm)
+    rate = entry.rate if entry is not None else 100.0
+    steps = run.env_steps or (run.max_steps or run.episodes_budget * 1000)
+    return steps / rate * (len(run.seed_group) if run.seed_group else 1)
+
+
+def cheapest(runs: Sequence, n: int) -> list:
+    return sorted(runs, key=lambda r: (cost(r), r.id))[:n]
+
+
+def sample(runs: Sequence, n: int, seed: int = 0) -> list:
+    return sorted(random.Random(seed).sample(list(runs), min(n, len(runs))), key=lambda r: r.id)
+
+
+def _first_difference(stored: Sequence[float], now: Sequence[float]) -> Optional[int]:
+    for i, (a, b) in enumerate(zip(stored, now)):
+        if a != b and not (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)):
+            return i
+    return None if len(stored) == len(now) else min(len(stored), len(now))
+
+
+def compare(run, result) -> list[str]:
+    """What differs between a stored run and a fresh result (empty: bit for bit the same)."""
+    out = []
+    if result.diverged_episode != run.diverged_episode:
+        out.append(f"diverged at episode {run.diverged_episode} then, {result.diverged_episode} now")
+    if result.test_median != run.test_median:
+        out.append(f"test median {run.test_median!r} then, {result.test_median!r} now")
+    if list(result.test_returns or []) != list(run.test_returns or []):
+        out.append("test returns differ")
+    curve, stored = list(result.learning_curve), list(run.learning_curve or [])
+    first = _first_difference(stored, curve)
+    if first is not None:
+        out.append(f"learning curve differs from episode {first + 1} ({len(stored)} episodes then, {len(curve)} now)")
+    if result.env_steps != run.env_steps:
+        out.append(f"env steps {run.env_steps} then, {result.env_steps} now")
+    return out
+
+
+def verify(store, runs: Sequence, *, on_verdict: Optional[Callable[[Verdict], None]] = None) -> list[Verdict]:
+    """Re-execute each of ``runs`` (done rows of ``store``, diverged ones included) and compare."""
+    import time
+
+    from sqlalchemy import select
+
+    from .store import Run
+    from .training import RunConfig, train_group
+
+    verdicts = []
+    for run in runs:
+        group = [run]
+        if run.seed_group:
+            with store.session() as s:
+                rows = s.scalars(select(Run).where(
+                    Run.algorithm == run.algorithm, Run.handler == run.handler, Run.task == run.task,
+                    Run.reward_sign == run.reward_sign, Run.config_hash == run.config_hash,
+                    Run.seed.in_(run.seed_group))).all()  # fmt: skip
+            by_seed = {r.seed: r for r in rows}
+            missing = [s for s in run.seed_group if s not in by_seed]
+            if missing:
+                raise LookupError(
+                    f"run {run.id} was trained with seeds {run.seed_group}; seeds {missing} are not stored"
+                )
+            group = [by_seed[s] for s in run.seed_group]
+        started = time.perf_counter()
+        results = train_group([RunConfig.from_dict(r.config) for r in group])
+        result = results[[r.id for r in group].index(run.id)]
+        differences = compare(run, result)
+        verdict = Verdict(run.id, f"{run.algorithm}/{run.handler} {run.task} {run.reward_sign} seed {run.seed}",
+                          run.code_version or "?", not differences, differences,
+                          round(time.perf_counter() - started, 1))  # fmt: skip
+        verdicts.append(verdict)
+        if on_verdict is not None:
+            on_verdict(verdict)
+    return verdicts
