@@ -6,6 +6,10 @@ plus optional ``lam``, ``truncation`` and one table per algorithm (``[sac]``, ``
 names of :data:`tdterm.learners.registry.ALGORITHMS`) overriding learner hyperparameters.
 Unknown keys and values are errors, never ignored.
 
+Budgets per algorithm and task: tables ``[budget.sac]``, ``[budget."reacher-mujoco"]`` and
+``[budget."sac.reacher-mujoco"]`` set ``episodes``, ``max_steps`` and ``test_episodes`` for
+those runs (the most specific table wins, then the top-level keys).
+
 Sweeps: ``lam``, ``truncation`` and any learner field may be a list, which expands the grid
 like the other axes (``lam = [0, 0.5, 1]``; ``[sac] hidden = [64, 256]``: every SAC run once
 per width). Each combination is its own configuration (its own config hash): reports keep
@@ -29,7 +33,8 @@ from .training import RunConfig, config_hash
 __all__ = ["GridSpec", "PRESETS", "SpecError", "load_spec", "preset", "run_key"]
 
 AXES = ("algorithms", "handlers", "tasks", "signs", "seeds")
-SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name", "handler_modules")
+SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name", "handler_modules", "budget")
+BUDGET_KEYS = ("episodes", "max_steps", "test_episodes")
 LEARNER_TABLES = tuple(ALGORITHMS)  # [sac], [ppo]: one table of hyperparameters per algorithm
 
 
@@ -52,6 +57,15 @@ class GridSpec:
     learners: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # algorithm -> overrides
     name: str = "custom"
     handler_modules: tuple[str, ...] = ()  # plug-in modules defining handlers (tdterm.plugins)
+    budget: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # "sac", "task", "sac.task" -> budget
+
+    def budget_for(self, algorithm: str, task: str) -> tuple[int, Optional[int], int]:
+        """(episodes, max_steps, test_episodes) of a run: the top-level keys, overridden by
+        ``[budget.TASK]``, then ``[budget.ALGO]``, then ``[budget."ALGO.TASK"]``."""
+        out = {"episodes": self.episodes, "max_steps": self.max_steps, "test_episodes": self.test_episodes}
+        for key in (task, algorithm, f"{algorithm}.{task}"):
+            out.update(self.budget.get(key, {}))
+        return out["episodes"], out["max_steps"], out["test_episodes"]
 
     def overrides(self, algorithm: str) -> dict:
         """The spec's hyperparameters for ``algorithm`` (its ``[algorithm]`` table, lists included)."""
@@ -95,6 +109,7 @@ class GridSpec:
         for seed, algo, task, sign, handler in itertools.product(
             self.seeds, self.algorithms, self.tasks, self.signs, self.handlers
         ):
+            episodes, max_steps, test_episodes = self.budget_for(algo, task)
             for lam, truncation, overrides in itertools.product(self.lams, self.truncations, settings[algo]):
                 out.append(
                     RunConfig(
@@ -103,9 +118,9 @@ class GridSpec:
                         task,
                         sign,
                         int(seed),
-                        self.episodes,
-                        self.max_steps,
-                        self.test_episodes,
+                        episodes,
+                        max_steps,
+                        test_episodes,
                         truncation,
                         lam,
                         overrides,
@@ -122,6 +137,8 @@ class GridSpec:
             if isinstance(d[k], tuple):
                 d[k] = list(d[k])
         del d["learners"]
+        if not self.budget:
+            del d["budget"]  # a spec without per-task budgets is stored as it always was
         d.update({algo: self.overrides(algo) for algo in LEARNER_TABLES})  # as a spec file writes them
         d["handler_modules"] = list(self.handler_modules)
         if self.handler_modules:  # where each handler came from when the grid was launched
@@ -173,14 +190,24 @@ class GridSpec:
             for sign in self.signs:
                 if sign not in offered:
                     raise SpecError(f"task {task!r} offers the signs {', '.join(offered)}, not {sign!r}")
-        for key in ("episodes", "test_episodes"):
-            value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise SpecError(f"'{key}' must be a positive integer, got {value!r}")
-        if self.max_steps is not None and (
-            isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1
-        ):
-            raise SpecError(f"'max_steps' must be a positive integer, got {self.max_steps!r}")
+        budgets = [("", {"episodes": self.episodes, "test_episodes": self.test_episodes, "max_steps": self.max_steps})]
+        if not isinstance(self.budget, Mapping):
+            raise SpecError(f"'budget' must be a table of budgets, got {self.budget!r}")
+        scopes = set(self.algorithms) | set(self.tasks) | {f"{a}.{t}" for a in self.algorithms for t in self.tasks}
+        for scope, table in self.budget.items():
+            if scope not in scopes:
+                raise SpecError(f"[budget.{scope!r}]: not an algorithm, task or 'algorithm.task' of this grid; "
+                                f"known: {', '.join(sorted(scopes))}")  # fmt: skip
+            if not isinstance(table, Mapping) or set(table) - set(BUDGET_KEYS):
+                raise SpecError(f"[budget.{scope!r}] may set {', '.join(BUDGET_KEYS)}, got {table!r}")
+            budgets.append((f"[budget.{scope!r}] ", table))
+        for where, table in budgets:
+            for key in ("episodes", "test_episodes", "max_steps"):
+                if key not in table or (key == "max_steps" and table[key] is None):
+                    continue
+                value = table[key]
+                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                    raise SpecError(f"{where}'{key}' must be a positive integer, got {value!r}")
         _check_sweep("lam", self.lams)
         for lam in self.lams:
             if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 <= lam <= 1:
@@ -207,9 +234,10 @@ class GridSpec:
 
         total = 0.0
         for algo, task in itertools.product(self.algorithms, self.tasks):
-            steps = self.episodes * get_task(task).max_steps
-            if self.max_steps is not None:
-                steps = min(steps, self.max_steps)
+            episodes, max_steps, _ = self.budget_for(algo, task)
+            steps = episodes * get_task(task).max_steps
+            if max_steps is not None:
+                steps = min(steps, max_steps)
             runs = len(self.handlers) * len(self.signs) * len(self.seeds) * len(self.lams) * len(self.truncations)
             runs *= len(self.learner_settings(algo))
             total += runs * steps / ALGORITHMS[algo].rate
@@ -245,6 +273,8 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
             raise SpecError(f"{origin}: '{table}' must be a table of hyperparameters")
     kwargs = {k: tuple(data[k]) for k in AXES}
     kwargs.update({k: data[k] for k in SCALARS if k in data})
+    if "budget" in kwargs and isinstance(kwargs["budget"], dict):
+        kwargs["budget"] = {k: dict(v) if isinstance(v, dict) else v for k, v in kwargs["budget"].items()}
     if isinstance(kwargs.get("handler_modules"), list):
         kwargs["handler_modules"] = tuple(kwargs["handler_modules"])
     kwargs["learners"] = {k: dict(data[k]) for k in LEARNER_TABLES if k in data}

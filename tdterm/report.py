@@ -397,6 +397,8 @@ def build_table(
         "max_steps": distinct("max_steps"),
         "test_episodes": distinct("test_episodes"),
         "seeds": len({r["seed"] for r in runs}),
+        # (algorithm, task) -> "100000 episodes or 60000 env steps", where budgets differ
+        "per_run": {(r["algorithm"], r["task"]): _budget_text(r["episodes_budget"], r.get("max_steps")) for r in runs},
     }
     rows = [(a, h) for a in algorithms for h in handlers]
     return PaperTable(table, columns, rows, cells, budget, paper, stat, ci, by, improvements(done) if ci else [])
@@ -491,6 +493,11 @@ def format_cell(cell: Cell, style: str, *, paper: bool = False, ci: bool = False
     return text
 
 
+def _budget_text(episodes: Any, max_steps: Any) -> str:
+    steps = "" if _missing(max_steps) else f" or {int(max_steps)} env steps"
+    return f"{int(episodes)} episodes{steps}"
+
+
 def budget_line(table: PaperTable) -> str:
     budget = table.budget
 
@@ -498,6 +505,17 @@ def budget_line(table: PaperTable) -> str:
         return "/".join(str(v) for v in values) if values else "—"
 
     steps = f" or {join(budget['max_steps'])} env steps, whichever came first" if budget["max_steps"] else ""
+    per_run = budget.get("per_run") or {}
+    if len(set(per_run.values())) > 1:  # budgets per algorithm or task: say which is which
+        groups: dict[str, list[str]] = {}
+        for (algorithm, task), text in sorted(per_run.items()):
+            groups.setdefault(f"{algorithm_label(algorithm)} {text}", []).append(task)
+        listed = "; ".join(f"{k} ({', '.join(v)})" for k, v in groups.items())
+        return (
+            f"{table.name}: {table.stat} {'[95% CI]' if table.ci else '(SD)'} over seeds of each run's test median; "
+            f"budgets, whichever came first: {listed}; {budget['seeds']} seeds; {join(budget['test_episodes'])} "
+            "test episodes (the paper: 2000 episodes, 12 seeds, 100 test episodes)."
+        )
     trained = ""
     if budget.get("trained_steps") is not None and budget.get("trained_episodes") is not None:
         trained = f" (median run: {budget['trained_episodes']:.0f} episodes, {budget['trained_steps']:.0f} env steps)"

@@ -58,6 +58,8 @@ def _value(run: Record, key: str) -> tuple[bool, Any]:
         return True, run.get(RUN_KEYS[key])
     hyper = run.get("hyperparameters") or {}
     algo, dot, field = key.partition(".")
+    if dot and field in RUN_KEYS:  # sac.max_steps=60000: a run key of one algorithm's runs
+        return run["algorithm"] == algo, run.get(RUN_KEYS[field])
     if dot:
         return (run["algorithm"] == algo and field in hyper), hyper.get(field)
     return key in hyper, hyper.get(key)
@@ -88,7 +90,8 @@ def select_runs(runs: Iterable[Record], where: Sequence[tuple[str, str]] = (), g
     """The runs matching every ``where`` (KEY, VALUE) and, with ``grid``, in that grid.
 
     A hyperparameter without an algorithm (``hidden=64``) constrains the runs that have that
-    field and leaves the others; ``sac.hidden=64`` constrains SAC's runs only."""
+    field and leaves the others; ``sac.hidden=64`` (and ``sac.max_steps=60000``) constrains
+    SAC's runs only."""
     runs = list(runs)
     if grid is not None:
         names = sorted({g for r in runs for g in r.get("grids") or ()})

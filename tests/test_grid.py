@@ -360,3 +360,35 @@ def test_verify_reruns_a_stacked_seed_with_its_group(tmp_path):
     assert all(json.loads(g) == [3, 4] for (g,) in groups)
     proc = tdterm("verify", "--db", db, "--run", "2", check=True)
     assert "match" in proc.stdout
+
+
+def test_budgets_per_algorithm_and_task():
+    spec = spec_from_dict(
+        {"algorithms": ["ppo", "sac"], "handlers": ["zero"], "tasks": ["pendulum-mujoco", "reacher-mujoco"],
+         "signs": ["negative"], "seeds": [0], "episodes": 100, "max_steps": 300_000,
+         "budget": {"sac": {"max_steps": 50_000}, "sac.reacher-mujoco": {"max_steps": 20_000, "test_episodes": 10},
+                    "reacher-mujoco": {"episodes": 50}}}
+    )  # fmt: skip
+    got = {(r.algorithm, r.task): (r.episodes, r.max_steps, r.test_episodes) for r in spec.runs()}
+    assert got == {
+        ("ppo", "pendulum-mujoco"): (100, 300_000, 100),
+        ("ppo", "reacher-mujoco"): (50, 300_000, 100),
+        ("sac", "pendulum-mujoco"): (100, 50_000, 100),
+        ("sac", "reacher-mujoco"): (50, 20_000, 10),
+    }
+    assert spec.to_dict()["budget"]["sac"] == {"max_steps": 50_000}
+    assert "budget" not in preset("quick").to_dict()  # specs without budgets are stored as before
+
+
+@pytest.mark.parametrize(
+    "budget,message",
+    [({"td3": {"max_steps": 5}}, "not an algorithm, task or 'algorithm.task' of this grid"),
+     ({"sac": {"steps": 5}}, "may set episodes, max_steps, test_episodes"),
+     ({"sac": {"max_steps": 0}}, "'max_steps' must be a positive integer"),
+     ({"sac.pendulum-mujoco": {"episodes": 1.5}}, "'episodes' must be a positive integer")],
+)  # fmt: skip
+def test_bad_budgets_are_refused(budget, message):
+    base = {"algorithms": ["sac"], "handlers": ["zero"], "tasks": ["pendulum-mujoco"], "signs": ["negative"],
+            "seeds": [0], "episodes": 3}  # fmt: skip
+    with pytest.raises(SpecError, match=re.escape(message)):
+        spec_from_dict({**base, "budget": budget})

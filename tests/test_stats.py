@@ -197,3 +197,17 @@ def test_report_ci_and_the_profile_plot_on_the_example_database(tmp_path):
         out = tmp_path / f"profile{suffix}"
         tdterm("plot", "--db", "experiments.db.example", "--profile", "--out", out, check=True)
         assert out.stat().st_size > 5000
+
+
+def test_a_report_names_each_algorithms_budget_and_where_scopes_a_run_key(tmp_path):
+    db = tmp_path / "budgets.db"
+    spec = {**BASE, "algorithms": ["ppo", "sac"], "name": "b", "max_steps": 300_000,
+            "budget": {"sac": {"max_steps": 60_000}}}  # fmt: skip
+    _fill(db, spec, lambda r: 10.0 + r.seed)
+    text = tdterm("report", "--db", db, "--format", "markdown", check=True).stdout
+    assert "PPO-based 4 episodes or 300000 env steps (pendulum-mujoco)" in text
+    assert "SAC-based 4 episodes or 60000 env steps (pendulum-mujoco)" in text
+    only_sac = tdterm("report", "--db", db, "--format", "markdown", "--where", "sac.max_steps=60000", check=True)
+    assert "| SAC-based |" in only_sac.stdout and "| PPO-based |" in only_sac.stdout  # PPO's runs pass
+    none = tdterm("report", "--db", db, "--format", "markdown", "--where", "max_steps=60000", check=True)
+    assert "| PPO-based |" not in none.stdout
