@@ -363,8 +363,8 @@ PRESETS: dict[str, dict] = {
     },
     # The paper's lambda (0.5) against the alternatives, on the cells where the handlers differ
     # most: underest on pendulum-mujoco, both signs, both learners; lam 0 is `ignore`'s target
-    # (no correction), 1 the full bound. 60k env steps a run: what SAC needs to learn the task
-    # (benchmarks/learning.py); PPO learns little in that budget. Under an hour on 2 cores.
+    # (no correction), 1 the full bound. SAC 60k env steps a run (what it needs to learn the
+    # task: benchmarks/learning.py), PPO 300k. Under an hour on 2 cores.
     "lambda-sweep": {
         "name": "lambda-sweep",
         "algorithms": ["ppo", "sac"],
@@ -374,11 +374,13 @@ PRESETS: dict[str, dict] = {
         "seeds": [0, 1],
         "lam": [0.0, 0.5, 1.0],
         "episodes": 100_000,
-        "max_steps": 60_000,
+        "max_steps": 300_000,
+        "budget": {"sac": {"max_steps": 60_000}},
         "test_episodes": 100,
     },
     # A time-limit end as a termination (the paper's setting) against a bootstrapped
     # truncation, every handler, on reacher-mujoco, whose episodes always end at the limit.
+    # PPO 300k env steps a run, SAC 30k.
     "truncation": {
         "name": "truncation",
         "algorithms": ["ppo", "sac"],
@@ -388,7 +390,8 @@ PRESETS: dict[str, dict] = {
         "seeds": [0, 1],
         "truncation": ["terminal", "bootstrap"],
         "episodes": 100_000,
-        "max_steps": 30_000,
+        "max_steps": 300_000,
+        "budget": {"sac": {"max_steps": 30_000}},
         "test_episodes": 100,
     },
     # Every code path in seconds: both learners, two handlers, small networks.

@@ -248,7 +248,17 @@ def run(
             sweeps = "; ".join(f"{k} {'/'.join(f'{v:g}' if isinstance(v, float) else str(v) for v in vs)}"
                                for k, vs in g.sweeps().items()) or "—"  # fmt: skip
             # The binding budget: a step budget where one is set (the episodes then never bind).
-            budget = f"{_short(g.max_steps)} steps" if g.max_steps else f"{g.episodes} episodes"
+            texts = {}
+            for algo in g.algorithms:
+                for task in g.tasks:
+                    episodes, max_steps, _ = g.budget_for(algo, task)
+                    texts.setdefault(algo, set()).add(
+                        f"{_short(max_steps)} steps" if max_steps else f"{episodes} episodes"
+                    )
+            if len({t for v in texts.values() for t in v}) == 1:
+                budget = next(iter(texts[g.algorithms[0]]))
+            else:
+                budget = ", ".join(f"{a} {'/'.join(sorted(v))}" for a, v in texts.items())
             hours = g.core_hours()
             rows.append((name, str(len(g.runs())), budget, str(len(g.seeds)), f"{hours:.1f}", f"{hours / cores:.1f}",
                          sweeps))  # fmt: skip
