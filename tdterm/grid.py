@@ -140,13 +140,16 @@ class GridSpec:
         if not self.budget:
             del d["budget"]  # a spec without per-task budgets is stored as it always was
         d.update({algo: self.overrides(algo) for algo in LEARNER_TABLES})  # as a spec file writes them
-        d["handler_modules"] = list(self.handler_modules)
-        if self.handler_modules:  # where each handler came from when the grid was launched
-            from .handlers import HANDLERS
-
-            d["handler_sources"] = {h: HANDLERS[h].source for h in self.handlers if h in HANDLERS}
+        if self.handler_modules:
+            d["handler_modules"] = list(self.handler_modules)
         else:
             del d["handler_modules"]
+        from .handlers import HANDLERS
+
+        # Where each handler came from when the grid was launched, where one is a plug-in's.
+        sources = {h: HANDLERS[h].source for h in self.handlers if h in HANDLERS}
+        if any((src or {}).get("distribution") != "tdterm" for src in sources.values()):
+            d["handler_sources"] = sources
         return d
 
     def validate(self) -> "GridSpec":

@@ -53,10 +53,13 @@ def _spec(tmp_path, handlers, modules=None) -> Path:
     return path
 
 
-def test_a_spec_module_handler_runs_in_a_grid_and_its_source_is_recorded(tmp_path):
+@pytest.mark.parametrize("executor", [[], ["--executor", "dask", "--local-cluster", "1"]], ids=["local", "dask"])
+def test_a_spec_module_handler_runs_in_a_grid_and_its_source_is_recorded(tmp_path, executor):
+    if executor:
+        pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
     plugins = _module(tmp_path / "plugins", "my_handlers", "halved", "return 0.5 * reward")
     db = tmp_path / "g.db"
-    proc = tdterm("run", _spec(tmp_path, ["zero", "halved"], ["my_handlers"]), "--db", db, env=_env(plugins))
+    proc = tdterm("run", _spec(tmp_path, ["zero", "halved"], ["my_handlers"]), "--db", db, *executor, env=_env(plugins))
     assert proc.returncode == 0, proc.stderr
     runs = results(db)
     assert {key[1] for key in runs} == {"zero", "halved"}
@@ -67,6 +70,20 @@ def test_a_spec_module_handler_runs_in_a_grid_and_its_source_is_recorded(tmp_pat
     assert spec["handler_modules"] == ["my_handlers"]
     assert spec["handler_sources"]["halved"]["module"] == "my_handlers"
     assert spec["handler_sources"]["zero"]["module"] == "tdterm.handlers"
+
+
+def test_an_entry_point_handler_runs_in_a_grid(tmp_path):
+    site = _distribution(tmp_path / "site", "acme-handlers", "1.2.3", "acme_handlers", "acme")
+    db = tmp_path / "g.db"
+    proc = tdterm("run", _spec(tmp_path, ["acme"]), "--db", db, env=_env(site))
+    assert proc.returncode == 0, proc.stderr
+    import sqlite3
+
+    spec = json.loads(sqlite3.connect(db).execute("select spec from grids").fetchone()[0])
+    assert "handler_modules" not in spec  # found through the entry point alone
+    assert spec["handler_sources"]["acme"] == {"module": "acme_handlers", "distribution": "acme-handlers",
+                                               "version": "1.2.3"}  # fmt: skip
+    assert [r["status"] for r in results(db).values()] == ["done"]
 
 
 def test_an_entry_point_handler_reaches_train_and_names_its_distribution(tmp_path):

@@ -14,17 +14,9 @@ from tdterm.integrations.sb3 import HandlerPPO, HandlerSAC  # noqa: E402
 from tdterm.tasks import make_env  # noqa: E402
 
 
-class _Small(dict):
-    """Small networks; a fresh policy_kwargs each time (SB3 adds its own keys to the dict)."""
-
-    def keys(self):
-        return ["policy_kwargs", "device", "seed", "verbose"]
-
-    def __getitem__(self, key):
-        return {"policy_kwargs": {"net_arch": [16, 16]}, "device": "cpu", "seed": 0, "verbose": 0}[key]
-
-
-SMALL = _Small()
+def small() -> dict:
+    """Small networks, seeded; a fresh dict each call (SB3 adds its own keys to policy_kwargs)."""
+    return {"policy_kwargs": {"net_arch": [16, 16]}, "device": "cpu", "seed": 0, "verbose": 0}
 
 
 def _env(truncation="bootstrap"):
@@ -45,7 +37,7 @@ class Counting(BaseCallback):
 @pytest.mark.parametrize("handler", ["underest", "zero"])
 def test_handler_sac_hands_sb3_the_handlers_terminal_targets(handler):
     model = HandlerSAC("MlpPolicy", _env(), handler=handler, lam=0.5, truncation="terminal", learning_starts=60,
-                       batch_size=32, **SMALL)  # fmt: skip
+                       batch_size=32, **small())  # fmt: skip
     counter = Counting()
     model.learn(160, callback=counter)  # reacher ends every 50 steps: terminal transitions in the buffer
     assert counter.steps == 160 and model.replay_buffer.handle_timeout_termination is False
@@ -71,11 +63,11 @@ def test_handler_sac_hands_sb3_the_handlers_terminal_targets(handler):
     th.testing.assert_close(got.rewards.reshape(-1)[~terminal], raw.rewards.reshape(-1)[~terminal])
     assert th.equal(got.dones, raw.dones)  # SB3's target r + (1 - done) gamma V' is then the handler's
     if handler == "zero":
-        th.testing.assert_close(got.rewards, raw.rewards)  # zero: y = r
+        assert th.equal(got.rewards, raw.rewards)  # zero: y = r, SB3's own target at a termination
 
 
 def test_bootstrap_keeps_sbs_timeouts_and_save_load_keeps_the_handler(tmp_path):
-    model = HandlerSAC("MlpPolicy", _env(), handler="underest", lam=0.25, learning_starts=60, batch_size=32, **SMALL)
+    model = HandlerSAC("MlpPolicy", _env(), handler="underest", lam=0.25, learning_starts=60, batch_size=32, **small())
     model.learn(120)
     assert model.replay_buffer.handle_timeout_termination is True
     sample = model.replay_buffer.sample(32)
@@ -99,7 +91,7 @@ def test_handler_ppo_replaces_terminal_rewards_before_sb3_stores_them():
             return True
 
     model = HandlerPPO("MlpPolicy", _env(), handler="underest", lam=0.5, truncation="terminal", n_steps=128,
-                       batch_size=32, n_epochs=1, **SMALL)  # fmt: skip
+                       batch_size=32, n_epochs=1, **small())  # fmt: skip
     model.learn(128, callback=Watch())
     assert len(seen) == 2  # two 50-step episodes ended in the rollout
     buffer = model.rollout_buffer
@@ -109,7 +101,7 @@ def test_handler_ppo_replaces_terminal_rewards_before_sb3_stores_them():
     assert all(truncated is False for _, truncated in seen)  # a termination: SB3 does not bootstrap it
     # underest targets at the ends are r + gamma V(s') - U~ <= r + gamma V(s'): never above ignore's
     plain = HandlerPPO("MlpPolicy", _env(), handler="zero", truncation="terminal", n_steps=128, batch_size=32,
-                       n_epochs=1, **SMALL)  # fmt: skip
+                       n_epochs=1, **small())  # fmt: skip
     plain.learn(128)
     ends = [i - 1 for i in range(1, plain.rollout_buffer.buffer_size) if plain.rollout_buffer.episode_starts[i, 0]]
     assert all(-10.0 < plain.rollout_buffer.rewards[i, 0] < 0.0 for i in ends)  # zero: the env's own reward
@@ -117,8 +109,39 @@ def test_handler_ppo_replaces_terminal_rewards_before_sb3_stores_them():
 
 def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="unknown handler 'bogus'"):
-        HandlerSAC("MlpPolicy", _env(), handler="bogus", **SMALL)
+        HandlerSAC("MlpPolicy", _env(), handler="bogus", **small())
     with pytest.raises(ValueError, match="unknown truncation"):
-        HandlerPPO("MlpPolicy", _env(), truncation="never", **SMALL)
+        HandlerPPO("MlpPolicy", _env(), truncation="never", **small())
     with pytest.raises(ValueError, match="lam must lie"):
-        HandlerPPO("MlpPolicy", _env(), lam=2.0, **SMALL)
+        HandlerPPO("MlpPolicy", _env(), lam=2.0, **small())
+
+
+def _learn(model, steps: int) -> None:
+    model.set_random_seed(0)  # SB3 seeds at construction only: each model from the same RNG state
+    model.learn(steps)
+
+
+def _same_parameters(a, b) -> bool:
+    return all(th.equal(x, y) for x, y in zip(a.policy.state_dict().values(), b.policy.state_dict().values()))
+
+
+def test_zero_with_bootstrap_is_sb3_itself():
+    """handler='zero', truncation='bootstrap': every target is SB3's, so training on the same
+    seed gives SB3's weights exactly (pendulum-mujoco negative: episodes end by termination)."""
+    env = lambda: make_env("pendulum-mujoco", "negative", truncation="bootstrap")  # noqa: E731
+    ours = HandlerSAC("MlpPolicy", env(), handler="zero", learning_starts=50, batch_size=32, **small())
+    theirs = sb3.SAC("MlpPolicy", env(), learning_starts=50, batch_size=32, **small())
+    _learn(ours, 300)
+    _learn(theirs, 300)
+    assert float(ours.replay_buffer.dones[: ours.replay_buffer.pos].sum()) > 3  # terminal transitions were sampled
+    assert _same_parameters(ours, theirs)
+    ours = HandlerPPO("MlpPolicy", env(), handler="zero", n_steps=256, batch_size=64, n_epochs=2, **small())
+    theirs = sb3.PPO("MlpPolicy", env(), n_steps=256, batch_size=64, n_epochs=2, **small())
+    _learn(ours, 512)
+    _learn(theirs, 512)
+    assert np.array_equal(ours.rollout_buffer.returns, theirs.rollout_buffer.returns)
+    assert _same_parameters(ours, theirs)
+    # and a handler that changes the terminal targets changes the weights
+    other = HandlerPPO("MlpPolicy", env(), handler="underest", n_steps=256, batch_size=64, n_epochs=2, **small())
+    _learn(other, 512)
+    assert not _same_parameters(other, theirs)

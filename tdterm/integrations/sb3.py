@@ -111,7 +111,9 @@ class HandlerSAC(SAC):
         terminal = samples.dones.reshape(-1) > 0.5
         if not bool(terminal.any()):
             return samples
-        with th.no_grad():
+        # The values' sampled actions draw from a fork of torch's global generator: SB3's own
+        # draws (its next actions, its policy's) stay what they would be without the handler.
+        with th.no_grad(), th.random.fork_rng(devices=[]):
             alpha = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
             alpha = alpha.reshape(-1)[0]
             next_value = self._soft_value(samples.next_observations[terminal], alpha)
