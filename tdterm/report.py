@@ -398,7 +398,11 @@ def build_table(
         "test_episodes": distinct("test_episodes"),
         "seeds": len({r["seed"] for r in runs}),
         # (algorithm, task) -> "100000 episodes or 60000 env steps", where budgets differ
-        "per_run": {(r["algorithm"], r["task"]): _budget_text(r["episodes_budget"], r.get("max_steps")) for r in runs},
+        "per_run": {
+            (r["algorithm"], r["task"]): _budget_text(r["episodes_budget"], r.get("max_steps"))
+            for r in runs
+            if not _missing(r.get("episodes_budget"))
+        },
     }
     rows = [(a, h) for a in algorithms for h in handlers]
     return PaperTable(table, columns, rows, cells, budget, paper, stat, ci, by, improvements(done) if ci else [])
