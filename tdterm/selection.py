@@ -133,8 +133,13 @@ def configurations(runs: Sequence[Record]) -> list[dict]:
         if run["algorithm"] not in entry["algorithms"]:
             entry["algorithms"].append(run["algorithm"])
         entry["grids"] += [g for g in run.get("grids") or () if g not in entry["grids"]]
+    # The keys whose values differ between configurations of one algorithm (an SAC and a PPO
+    # configuration differ in every hyperparameter by nature: that sets nothing apart).
     keys = sorted({k for c in values.values() for k in c})
-    differ = [k for k in keys if len({_text(c.get(k)) for c in values.values()}) > 1]
+    by_algorithm: dict[str, list[dict]] = {}
+    for h, c in values.items():
+        by_algorithm.setdefault(info[h]["algorithms"][0], []).append(c)
+    differ = [k for k in keys if any(len({_text(c.get(k)) for c in group}) > 1 for group in by_algorithm.values())]
     out = []
     for h in sorted(values, key=lambda h: [_text(values[h].get(k)) for k in differ] + [h]):
         settings = ", ".join(f"{k}={_text(values[h].get(k))}" for k in differ if k in values[h])
@@ -162,10 +167,13 @@ def check_configurations(runs: Sequence[Record], by: Optional[str] = None) -> No
     algorithm, handler, task, sign = mixed[0][:4]
     first = found[0]
     if differ:
-        hint = f"--where {differ[0]}={_text(first['values'].get(differ[0]))}"
+        last = differ[-1]
+        hint = f"--where {last}={_text(first['values'].get(last))}"
     else:
         hint = f"--where config={first['config_hash'][:8]}"
-    by_hint = f", or show them as rows with --by {differ[0]}" if len(differ) == 1 and differ[0] != by else ""
+    rows = [k for k in differ if k != by]
+    by_hint = f", or show them as rows with --by {rows[0]}" if len(rows) == 1 else (
+        f", or --where on all but one of {', '.join(rows)} and --by the other" if len(rows) > 1 else "")  # fmt: skip
     raise MixedConfigurations(
         f"the runs hold {len(found)} configurations for the same cells (e.g. {algorithm}/{handler} {task} {sign}), "
         f"and a cell never averages across them: {'; '.join(parts)}. Pick one with {hint} (several --where "
