@@ -239,7 +239,7 @@ def run(
     from tdterm.grid import preset as get_preset
 
     if list_presets:
-        from tdterm_cli.progress import _short
+        from tdterm_cli.progress import short_count
 
         cores = os.cpu_count() or 1
         rows = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
@@ -253,7 +253,7 @@ def run(
                 for task in g.tasks:
                     episodes, max_steps, _ = g.budget_for(algo, task)
                     texts.setdefault(algo, set()).add(
-                        f"{_short(max_steps)} steps" if max_steps else f"{episodes} episodes"
+                        f"{short_count(max_steps)} steps" if max_steps else f"{episodes} episodes"
                     )
             if len({t for v in texts.values() for t in v}) == 1:
                 budget = next(iter(texts[g.algorithms[0]]))

@@ -44,12 +44,12 @@ def train_with_progress(config):
 
         def on_episode(episode: int, steps: int, ret: float) -> None:
             fraction = episode / config.episodes
-            info = f"ep {_short(episode)}/{_short(config.episodes)}"
+            info = f"ep {short_count(episode)}/{short_count(config.episodes)}"
             if config.max_steps:
                 fraction = max(fraction, steps / config.max_steps)
-                info += f" · {_short(steps)}/{_short(config.max_steps)} steps"
+                info += f" · {short_count(steps)}/{short_count(config.max_steps)} steps"
             else:
-                info += f" · {_short(steps)} steps"
+                info += f" · {short_count(steps)} steps"
             fraction = min(fraction, 1.0)
             progress.update(
                 bar, completed=fraction * scale, count=f"{fraction * 100:.0f}%", info=f"{info} · last {ret:.1f}"
@@ -98,7 +98,7 @@ def print_result(result) -> None:
     console.print(table)
 
 
-def _short(n: int) -> str:
+def short_count(n: int) -> str:
     """12345 -> '12.3k', 200000 -> '200k': budgets stay short enough for 80 columns."""
     if n < 10_000:
         return str(n)
@@ -144,10 +144,10 @@ class GridReporter:
             return
         budget, max_steps, attempt = self.budgets[run_id]
         fraction = episodes / budget if budget else 0.0
-        info = f"ep {_short(episodes)}/{_short(budget)}"
+        info = f"ep {short_count(episodes)}/{short_count(budget)}"
         if max_steps:
             fraction = max(fraction, steps / max_steps)
-            info += f" · {_short(steps)}/{_short(max_steps)} steps"
+            info += f" · {short_count(steps)}/{short_count(max_steps)} steps"
         if attempt > 1:
             info += f" · attempt {attempt}"
         fraction = min(fraction, 1.0)
