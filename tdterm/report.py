@@ -344,10 +344,10 @@ def build_table(
     if not runs and not paper:
         raise LookupError(f"the database holds no runs for {table_name(table)} (--paper shows the published table)")
     if by is not None:
-        from .selection import by_value, check_configurations
+        from .selection import by_value, check_configurations, value_text
 
         check_configurations(runs, by)
-        runs = [{**r, "handler": f"{r['handler']} {by}={_by_text(by_value(r, by))}"} for r in runs]
+        runs = [{**r, "handler": f"{r['handler']} {by}={value_text(by_value(r, by))}"} for r in runs]
     done = [r for r in runs if r["status"] == "done" and not _missing(r["test_median"])]
     index = {tuple(r[c] for c in CELL): r for r in summarize(done, alpha, ci=ci)}
     planned: dict[tuple, int] = {}
@@ -406,12 +406,6 @@ def build_table(
     }
     rows = [(a, h) for a in algorithms for h in handlers]
     return PaperTable(table, columns, rows, cells, budget, paper, stat, ci, by, improvements(done) if ci else [])
-
-
-def _by_text(value: Any) -> str:
-    if isinstance(value, float) and value.is_integer():
-        return f"{value:g}"
-    return "none" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def _handler_order(label: str) -> tuple:

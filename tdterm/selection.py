@@ -13,7 +13,16 @@ from __future__ import annotations
 import math
 from typing import Any, Iterable, Mapping, Optional, Sequence
 
-__all__ = ["MixedConfigurations", "by_value", "configuration", "parse_where", "select_runs", "check_configurations"]
+__all__ = [
+    "MixedConfigurations",
+    "by_value",
+    "check_configurations",
+    "configuration",
+    "configurations",
+    "parse_where",
+    "select_runs",
+    "value_text",
+]
 
 Record = Mapping[str, Any]
 CELL = ("algorithm", "handler", "task", "reward_sign")
@@ -111,7 +120,8 @@ def by_value(run: Record, key: str) -> Any:
     return value if has else None
 
 
-def _text(value: Any) -> str:
+def value_text(value: Any) -> str:
+    """A key's value as --where, --by and the messages write it (0.5, 1, true, none)."""
     if isinstance(value, float) and value.is_integer():
         return f"{value:g}" if abs(value) < 1e15 else str(value)
     return "none" if value is None else str(value).lower() if isinstance(value, bool) else str(value)
@@ -139,10 +149,10 @@ def configurations(runs: Sequence[Record]) -> list[dict]:
     by_algorithm: dict[str, list[dict]] = {}
     for h, c in values.items():
         by_algorithm.setdefault(info[h]["algorithms"][0], []).append(c)
-    differ = [k for k in keys if any(len({_text(c.get(k)) for c in group}) > 1 for group in by_algorithm.values())]
+    differ = [k for k in keys if any(len({value_text(c.get(k)) for c in group}) > 1 for group in by_algorithm.values())]
     out = []
-    for h in sorted(values, key=lambda h: [_text(values[h].get(k)) for k in differ] + [h]):
-        settings = ", ".join(f"{k}={_text(values[h].get(k))}" for k in differ if k in values[h])
+    for h in sorted(values, key=lambda h: [value_text(values[h].get(k)) for k in differ] + [h]):
+        settings = ", ".join(f"{k}={value_text(values[h].get(k))}" for k in differ if k in values[h])
         out.append({"config_hash": h, **info[h], "values": values[h], "differ": differ, "settings": settings})
     return out
 
@@ -152,7 +162,7 @@ def check_configurations(runs: Sequence[Record], by: Optional[str] = None) -> No
     than one configuration; its one-line message lists them and how to pick one."""
     hashes: dict[tuple, set] = {}
     for run in runs:
-        key = tuple(run[c] for c in CELL) + ((_text(by_value(run, by)),) if by else ())
+        key = tuple(run[c] for c in CELL) + ((value_text(by_value(run, by)),) if by else ())
         hashes.setdefault(key, set()).add(run["config_hash"])
     mixed = [cell for cell, found in hashes.items() if len(found) > 1]
     if not mixed:
@@ -168,7 +178,7 @@ def check_configurations(runs: Sequence[Record], by: Optional[str] = None) -> No
     first = found[0]
     if differ:
         last = differ[-1]
-        hint = f"--where {last}={_text(first['values'].get(last))}"
+        hint = f"--where {last}={value_text(first['values'].get(last))}"
     else:
         hint = f"--where config={first['config_hash'][:8]}"
     rows = [k for k in differ if k != by]

@@ -627,16 +627,9 @@ def test_the_grid_header_counts_a_run_as_running_once_it_is_launched(tmp_path):
     db, _ = _db_with_grid(tmp_path)
     seen = []
 
-    class Reporter:
-        def started(self, run):
-            pass
+    from tdterm.execution.driver import _Quiet
 
-        def progress(self, run_id, episodes, steps=0):
-            pass
-
-        def finished(self, run_id, status, detail=""):
-            pass
-
+    class Reporter(_Quiet):  # only the counts matter here
         def counts(self, counts):
             seen.append(dict(counts))
 
