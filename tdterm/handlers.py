@@ -184,6 +184,7 @@ def td_target(
     handler: str,
     lam: float = 0.5,
     bounds: Optional[Tuple[Union[float, Tensor], Union[float, Tensor]]] = None,
+    stats: Optional[dict] = None,
 ) -> Tensor:
     """TD targets y for a batch of transitions (all tensors of one shape).
 
@@ -192,6 +193,14 @@ def td_target(
     clamped into [lo, hi] before the rule and y after it, for every transition (lo and hi
     may be tensors that broadcast against the batch: one range per seed); with
     ``bounds=None`` the paper's formula stands as written. The result carries no gradient.
+
+    ``stats`` (a dict) receives diagnostics, reduced over the last axis (per seed for stacked
+    (members, batch) inputs), without changing the targets: ``v_clamped``, ``next_v_clamped``
+    and ``target_clamped``, the fractions of V(s), V(s') and y the bounds moved; and at
+    terminal transitions ``gap_sum``, ``gap_max`` and ``terminals``: the sum and largest of
+    what the handler takes off the bootstrapped target, r + gamma V(s') - y (U~ for
+    ``underest``, 0 for ``ignore``, gamma V(s') for ``zero``), and how many there were
+    (``gap_max`` is -inf where there were none).
     """
     import torch
 
@@ -204,11 +213,30 @@ def td_target(
             lo, hi = bounds
             if bool(torch.as_tensor(lo > hi).any()):
                 raise ValueError(f"bounds must satisfy lo <= hi, got {bounds}")
+            if stats is not None:
+                stats["v_clamped"] = _outside(value, lo, hi)
+                stats["next_v_clamped"] = _outside(next_value, lo, hi)
             value = value.clamp(lo, hi)
             next_value = next_value.clamp(lo, hi)
         target = reward + gamma * next_value
         terminal_target = rule(reward, value, next_value, gamma, lam)
-        target = torch.where(terminated.bool(), terminal_target, target)
+        terminal = terminated.bool()
+        if stats is not None:
+            gap = target - terminal_target
+            stats["gap_sum"] = torch.where(terminal, gap, 0.0).sum(-1)
+            stats["gap_max"] = torch.where(terminal, gap, -math.inf).amax(-1)
+            stats["terminals"] = terminal.sum(-1).to(gap.dtype)
+        target = torch.where(terminal, terminal_target, target)
         if bounds is not None:
+            if stats is not None:
+                stats["target_clamped"] = _outside(target, lo, hi)
             target = target.clamp(lo, hi)
+        elif stats is not None:
+            none = torch.zeros(target.shape[:-1])
+            stats["v_clamped"] = stats["next_v_clamped"] = stats["target_clamped"] = none
     return target
+
+
+def _outside(x: Tensor, lo, hi) -> Tensor:
+    """The fraction of ``x`` outside [lo, hi], over the last axis."""
+    return ((x < lo) | (x > hi)).float().mean(-1)

@@ -1,7 +1,9 @@
-"""Learning curves: training return (original reward) against episodes, mean +- SD over seeds."""
+"""Figures: learning curves and diagnostics against env steps or episodes, performance profiles."""
 
 from __future__ import annotations
 
+import textwrap
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -30,9 +32,64 @@ def _frame(runs, columns: list[str]) -> pd.DataFrame:
     return frame
 
 
-def plot_learning_curves(runs, out: Path, *, table: int = 1, smooth: int = 20) -> Path:
-    """One panel per table column and algorithm, one line per handler (mean +- SD band).
-    ``runs``: run records (with ``learning_curve``) or a DataFrame of them."""
+# One column of a paper: the figure is drawn at this width, so its 8-pt text stays 8 pt there.
+COLUMN_WIDTH_IN = 3.5
+GRID_POINTS = 120  # the common x grid every run is put on
+
+
+def _series(record, metric: str, x: str) -> tuple[np.ndarray, np.ndarray]:
+    """A run's stored points of ``metric`` against ``x`` (``env_steps`` or ``episode``): from
+    its diagnostics, or for ``return`` against episodes of a run stored without them, its
+    learning curve."""
+    from .diagnostics import series
+
+    diagnostics = record.get("diagnostics")
+    if isinstance(diagnostics, dict):
+        xs, ys = series(diagnostics, metric, x)
+        return np.asarray(xs, float), np.asarray(ys, float)
+    curve = record.get("learning_curve")
+    if metric == "return" and x == "episode" and isinstance(curve, list) and curve:
+        return np.arange(1, len(curve) + 1, dtype=float), np.asarray(curve, float)
+    return np.empty(0), np.empty(0)
+
+
+def _on_grid(xs: np.ndarray, ys: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """The run's values at the grid's x (linear between its points), NaN past its last point
+    and before its first: a seed contributes only where it has data."""
+    out = np.interp(grid, xs, ys)
+    out[(grid < xs[0]) | (grid > xs[-1])] = np.nan
+    return out
+
+
+def _band(values: np.ndarray, band: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean and band (SD, or a 95% percentile bootstrap interval of the mean over seeds) per x
+    column of ``values`` (seeds x grid), over the seeds present in each column."""
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(values, axis=0)
+        if band == "sd":
+            sd = np.nanstd(values, axis=0)
+            return mean, mean - sd, mean + sd
+        n = values.shape[0]
+        picks = rng.integers(0, n, (1000, n))
+        resampled = np.nanmean(values[picks], axis=1)  # (1000, grid)
+        low, high = np.nanpercentile(resampled, [2.5, 97.5], axis=0)
+    return mean, low, high
+
+
+def plot_learning_curves(
+    runs, out: Path, *, table: int = 1, smooth: int = 10, x: str = "env_steps", metric: str = "return",
+    band: str = "sd", dpi: int = 200,
+) -> Path:  # fmt: skip
+    """Curves of ``metric`` (a stored diagnostic; ``return``: the training return on the
+    original reward) against ``x`` (``env_steps`` or ``episode``): one panel per algorithm and
+    table column, one line per handler.
+
+    Each run's stored points are smoothed (a moving average of ``smooth`` points) and put on a
+    common grid of the panel's x range; the mean over seeds is drawn only where at least half
+    of the handler's seeds still have data, and a tick marks each x where a seed's data ends.
+    ``band``: ``sd`` or ``ci`` (a 95% bootstrap interval of the mean over seeds). Drawn
+    ``COLUMN_WIDTH_IN`` wide, two panels a row, 8-pt text."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -40,58 +97,86 @@ def plot_learning_curves(runs, out: Path, *, table: int = 1, smooth: int = 20) -
 
     if table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
+    if x not in ("env_steps", "episode"):
+        raise ValueError(f"x must be env_steps or episode, got {x!r}")
+    if band not in ("sd", "ci"):
+        raise ValueError(f"band must be sd or ci, got {band!r}")
     columns = PAPER_TABLES[table]
-    runs = _frame(runs, ["algorithm", "handler", "task", "reward_sign", "seed", "learning_curve"])
-    runs = runs[runs["learning_curve"].notna()]
+    runs = _frame(runs, ["algorithm", "handler", "task", "reward_sign", "seed", "learning_curve", "diagnostics"])
+    known = sorted({m for d in runs["diagnostics"] if isinstance(d, dict) for m in _metrics(d)})
+    if metric != "return" and metric not in known:
+        raise LookupError(f"no stored diagnostic {metric!r}; stored: {', '.join(known) or 'none'}")
+    points = {}
+    for index, record in runs.iterrows():
+        xs, ys = _series(record, metric, x)
+        if len(xs):
+            points[index] = (xs, _smooth(ys, smooth))
+    runs = runs.loc[list(points)]
     algorithms = [a for a in ALGORITHMS if a in set(runs["algorithm"])]
     if not algorithms:
-        raise LookupError(f"the database holds no learning curves for Table {table}")
-    # Columns nothing ran in are left out (all of them shown when none has runs).
+        hint = (
+            " (runs stored before diagnostics have curves against episodes only: --x episodes)"
+            if x == "env_steps"
+            else ""
+        )
+        raise LookupError(f"the database holds no {metric} curves for Table {table}{hint}")
     present = [c for c in columns if ((runs.task == c.task) & (runs.reward_sign == c.sign)).any()]
-    columns = present or columns
-    fig, axes = plt.subplots(
-        len(algorithms), len(columns), figsize=(4.2 * len(columns), 3.2 * len(algorithms)), squeeze=False
-    )
-    colors = {"zero": "tab:red", "ignore": "tab:blue", "underest": "tab:green"}
-    for i, algorithm in enumerate(algorithms):
-        for j, column in enumerate(columns):
-            ax = axes[i][j]
-            cell = runs[(runs.algorithm == algorithm) & (runs.task == column.task) & (runs.reward_sign == column.sign)]
-            handlers = [h for h in HANDLER_ORDER if h in set(cell.handler)] + sorted(
-                set(cell.handler) - set(HANDLER_ORDER)
-            )
-            for handler in handlers:
-                curves = [
-                    _smooth(np.asarray(c, dtype=float), smooth) for c in cell[cell.handler == handler].learning_curve
-                ]
-                length = max(len(c) for c in curves)
-                stacked = np.full((len(curves), length), np.nan)
-                for k, c in enumerate(curves):
-                    stacked[k, : len(c)] = c
-                episodes = np.arange(1, length + 1)
-                mean = np.nanmean(stacked, axis=0)
-                sd = np.nanstd(stacked, axis=0)
-                ax.plot(episodes, mean, color=colors.get(handler), label=f"{handler} (n={len(curves)})", lw=1.2)
-                ax.fill_between(episodes, mean - sd, mean + sd, color=colors.get(handler), alpha=0.2, lw=0)
-            ax.set_title(f"{algorithm_label(algorithm)}: {column.label}", fontsize=8)
-            ax.tick_params(labelsize=7)
-            if i == len(algorithms) - 1:
-                ax.set_xlabel("episode", fontsize=8)
-            if j == 0:
-                ax.set_ylabel("training return", fontsize=8)
-            if handlers:
-                ax.legend(fontsize=6)
-            else:
-                ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, fontsize=8)
-    fig.suptitle(
-        f"Learning curves, Table {table} (original reward, mean ± SD over seeds, {smooth}-episode moving average)",
-        fontsize=9,
-    )
-    fig.tight_layout()
+    panels = [(a, c) for a in algorithms for c in (present or columns)]
+    ncols = min(2, len(panels))
+    nrows = -(-len(panels) // ncols)
+    width = COLUMN_WIDTH_IN
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width, 0.35 + 1.75 * nrows), squeeze=False, layout="constrained")
+    rng = np.random.default_rng(0)
+    seen = {}
+    for k, (algorithm, column) in enumerate(panels):
+        ax = axes[k // ncols][k % ncols]
+        cell = runs[(runs.algorithm == algorithm) & (runs.task == column.task) & (runs.reward_sign == column.sign)]
+        handlers = [h for h in HANDLER_ORDER if h in set(cell.handler)] + sorted(set(cell.handler) - set(HANDLER_ORDER))
+        top = max((points[i][0][-1] for i in cell.index), default=1.0)
+        grid = np.linspace(0.0, top, GRID_POINTS)
+        for n_color, handler in enumerate(handlers):
+            color = COLORS.get(handler, f"C{3 + n_color}")
+            series = [points[i] for i in cell[cell.handler == handler].index]
+            values = np.vstack([_on_grid(xs, ys, grid) for xs, ys in series])
+            present_seeds = np.sum(~np.isnan(values), axis=0)
+            enough = present_seeds >= max(1, -(-len(series) // 2))  # at least half the seeds
+            mean, low, high = _band(values, band, rng)
+            mean, low, high = (np.where(enough, v, np.nan) for v in (mean, low, high))
+            ax.plot(grid, mean, color=color, lw=1.0)
+            ax.fill_between(grid, low, high, color=color, alpha=0.25, lw=0)
+            ends = sorted(xs[-1] for xs, _ in series)[:-1]  # where seeds drop out (all but the longest)
+            if ends:
+                ax.plot(ends, [0.0] * len(ends), "|", color=color, ms=5, mew=0.8,
+                        transform=ax.get_xaxis_transform(), clip_on=False)  # fmt: skip
+            seen.setdefault(handler, (color, set()))[1].add(len(series))
+        title = f"{algorithm_label(algorithm)} · {column.label}"
+        ax.set_title(textwrap.fill(title, 26), fontsize=8)
+        ax.tick_params(labelsize=8)
+        ax.xaxis.get_offset_text().set_fontsize(8)
+        ax.yaxis.get_offset_text().set_fontsize(8)
+        if k // ncols == nrows - 1 or k + ncols >= len(panels):
+            ax.set_xlabel("env steps" if x == "env_steps" else "episode", fontsize=8)
+        if k % ncols == 0:
+            ax.set_ylabel("return" if metric == "return" else metric, fontsize=8)
+        if not handlers:
+            ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, fontsize=8)
+    for k in range(len(panels), nrows * ncols):
+        axes[k // ncols][k % ncols].set_visible(False)
+    handles = [plt.Line2D([], [], color=c, lw=1.2) for c, _ in seen.values()]
+    labels = [f"{h} (n={'/'.join(str(n) for n in sorted(ns))})" for h, (_, ns) in seen.items()]
+    what = "SD" if band == "sd" else "95% bootstrap CI of the mean"
+    fig.legend(handles, labels, loc="outside upper center", ncols=min(3, len(labels)), fontsize=8, frameon=False,
+               title=f"mean ± {what} over seeds; | a seed's last point", title_fontsize=8)  # fmt: skip
     out = Path(out)
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
+
+
+def _metrics(diagnostics: dict) -> list[str]:
+    from .diagnostics import metric_names
+
+    return metric_names(diagnostics)
 
 
 COLORS = {"zero": "tab:red", "ignore": "tab:blue", "underest": "tab:green"}

@@ -9,6 +9,7 @@ episode boundary ends with the result an uninterrupted run gives.
 
 from __future__ import annotations
 
+import base64
 import dataclasses
 import hashlib
 import json
@@ -23,8 +24,10 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 import numpy as np
 
 from . import __version__
+from .diagnostics import compact
 from .files import atomic_write, remove_stale_temps
 from .handlers import get_handler
+from .provenance import provenance
 from .task_table import TRUNCATION_MODES, get_task, reward_offset
 
 __all__ = [
@@ -129,9 +132,22 @@ class RunResult:
     resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
     seed_group: Optional[list[int]] = None  # the seeds trained with it in one process, if any
     handler_source: Optional[dict] = None  # where its handler came from: module, distribution, version
+    diagnostics: Optional[dict] = None  # per-episode diagnostics, compacted (tdterm.diagnostics)
+    provenance: Optional[dict] = None  # the versions, CPU and OS it ran with (tdterm.provenance)
+    policy: Optional[bytes] = None  # the final policy (tdterm.policy), a torch.save file
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """JSON-able: the policy's bytes as base64 text."""
+        d = dataclasses.asdict(self)
+        if self.policy is not None:
+            d["policy"] = base64.b64encode(self.policy).decode("ascii")
+        return d
+
+    @staticmethod
+    def policy_bytes(d: Mapping[str, Any]) -> Optional[bytes]:
+        """The policy of a result dict (:meth:`to_dict`), as bytes."""
+        text = d.get("policy")
+        return None if text is None else base64.b64decode(text)
 
 
 def code_version() -> str:
@@ -231,15 +247,20 @@ def train(
     progress: Optional[ProgressFn] = None,
     checkpoint_path: Optional[Path] = None,
     checkpoint_every: int = 0,
+    diagnostics: bool = True,
+    tensorboard: Optional[Path] = None,
 ) -> RunResult:
     """Train and test one run. With ``checkpoint_path``, state is saved every
-    ``checkpoint_every`` episodes and a run finding a checkpoint there continues from it."""
+    ``checkpoint_every`` episodes and a run finding a checkpoint there continues from it.
+    ``diagnostics`` and ``tensorboard``: as :func:`train_group`."""
     member_progress = None if progress is None else (lambda m, e, s, r: progress(e, s, r))
     return train_group(
         [config],
         progress=member_progress,
         checkpoint_paths=None if checkpoint_path is None else [checkpoint_path],
         checkpoint_every=checkpoint_every,
+        diagnostics=diagnostics,
+        tensorboard=tensorboard,
     )[0]
 
 
@@ -290,9 +311,11 @@ class _Member:
     def __init__(self, config: RunConfig, env):
         self.config, self.env = config, env
         self.curve: list[float] = []
+        self.diagnostics: list[dict] = []  # one row per episode (tdterm.diagnostics)
         self.env_steps, self.train_seconds, self.start_episode = 0, 0.0, 0
         self.obs = None
         self.episode_return = 0.0
+        self.episode_steps = 0
         self.diverged: Optional[tuple[int, str]] = None
         self.done = False
 
@@ -302,6 +325,7 @@ class _Member:
     def reset(self) -> None:
         self.obs, _ = self.env.reset(seed=_episode_seed(self.config.seed, len(self.curve)))
         self.episode_return = 0.0
+        self.episode_steps = 0
 
 
 def train_group(
@@ -311,6 +335,8 @@ def train_group(
     checkpoint_paths: Optional[Sequence[Optional[Path]]] = None,
     checkpoint_every: int = 0,
     on_result: Optional[Callable[[int, "RunResult"], None]] = None,
+    diagnostics: bool = True,
+    tensorboard: Optional[Path] = None,
 ) -> list[RunResult]:
     """Train and test several seeds of one grid cell in one process, in lockstep.
 
@@ -319,6 +345,10 @@ def train_group(
     at its own episode boundaries, to its own path, and continues from there: any subset of
     seeds can be resumed together. A member that reaches its budget is tested at once and
     handed to ``on_result`` while the others go on.
+
+    ``diagnostics`` records the learner's diagnostics per episode (they change no number of
+    the run); ``tensorboard`` (a folder) also writes them live as TensorBoard event files,
+    one subfolder per run (:func:`tdterm.tensorboard.run_folder`).
     """
     import torch
     from threadpoolctl import threadpool_limits
@@ -361,13 +391,21 @@ def train_group(
         budget_steps=c0.max_steps or c0.episodes * spec.max_steps,
     )
 
+    learner.set_diagnostics(diagnostics)
     for m, (member, path) in enumerate(zip(members, paths)):
         state = load_checkpoint(path, member.config) if path is not None else None
         if state is not None:
             learner.load_member(m, state["learner"])
             member.curve = list(state["curve"])
+            # (A checkpoint from before diagnostics has none: its episodes get empty rows.)
+            member.diagnostics = list(state.get("diagnostics") or [{} for _ in member.curve])
             member.env_steps, member.train_seconds = state["env_steps"], state["train_seconds"]
             member.start_episode = len(member.curve)
+    writers = None
+    if tensorboard is not None:
+        from .tensorboard import RunWriters
+
+        writers = RunWriters(tensorboard, configs)
 
     results: list[Optional[RunResult]] = [None] * n
     active = np.ones(n, bool)
@@ -377,8 +415,12 @@ def train_group(
         member.done = True
         active[m] = False
         learner.retire(m)
-        member.env.close()
         results[m] = _result(member, lambda o: learner.act_member(m, o), [c.seed for c in configs])
+        if member.diverged is None:
+            results[m].policy = learner.member_policy(m, member.env, member.config.to_dict())
+        member.env.close()
+        if writers is not None:
+            writers.close(m)
         if on_result is not None:
             on_result(m, results[m])
 
@@ -412,6 +454,7 @@ def train_group(
             member = members[m]
             member.episode_return += infos[m]["original_reward"]
             member.env_steps += 1
+            member.episode_steps += 1
             member.obs = next_obs[m].copy()
             if terminated[m] or truncated[m] or not member.budget_left():
                 ending.append(m)
@@ -420,6 +463,17 @@ def train_group(
             member = members[m]
             member.curve.append(member.episode_return)
             episode = len(member.curve)
+            if diagnostics:
+                row = {
+                    "episode": episode,
+                    "env_steps": member.env_steps,
+                    "return": member.episode_return,
+                    "length": member.episode_steps,
+                    **learner.episode_diagnostics(m),
+                }
+                member.diagnostics.append(row)
+                if writers is not None:
+                    writers.write(m, row)
             try:
                 learner.check_divergence(m)
             except Diverged as exc:
@@ -440,6 +494,7 @@ def train_group(
                         "config": member.config.to_dict(),
                         "learner": learner.member_state(m),
                         "curve": member.curve,
+                        "diagnostics": member.diagnostics,
                         "env_steps": member.env_steps,
                         "train_seconds": member.train_seconds,
                     },
@@ -480,26 +535,56 @@ def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: 
         resumed_from_episode=member.start_episode or None,
         seed_group=group if len(group) > 1 else None,
         handler_source=get_handler(config.handler).source,
+        diagnostics=compact(member.diagnostics),
+        provenance=provenance(),
     )
 
 
 def evaluate(policy: Callable[[np.ndarray], np.ndarray], config: RunConfig) -> list[float]:
     """Returns (original reward) of a deterministic policy on separately seeded episodes."""
+    return rollout(policy, config)[0]
+
+
+def rollout(
+    policy: Optional[Callable[[np.ndarray], np.ndarray]],
+    config: RunConfig,
+    *,
+    episodes: Optional[int] = None,
+    seed: Optional[int] = None,
+    sample: Any = None,
+    film: bool = False,
+    max_frames: Optional[int] = None,
+) -> tuple[list[float], list]:
+    """Test episodes of a policy: their returns on the original reward and, with ``film``, the
+    first episode's frames (``render_mode="rgb_array"``; at most ``max_frames``). The episodes are seeded as a run's
+    test episodes are, from ``seed`` (default: the run's): with the run's own seed and test
+    episodes, a run's deterministic policy gives its test returns. ``sample`` (a
+    :class:`tdterm.policy.Policy`) acts stochastically instead, its noise seeded from the seed."""
     from .tasks import make_env
 
-    env = make_env(config.task, config.sign, truncation=config.truncation)
-    returns = []
-    for i in range(config.test_episodes):
-        obs, _ = env.reset(seed=_test_seed(config.seed, i))
+    env = make_env(
+        config.task, config.sign, truncation=config.truncation, **({"render_mode": "rgb_array"} if film else {})
+    )
+    base = config.seed if seed is None else seed
+    rng = np.random.default_rng(base)
+    act = policy if sample is None else (lambda o: sample.sample(o, rng))
+    returns, frames = [], []
+    for i in range(config.test_episodes if episodes is None else episodes):
+        obs, _ = env.reset(seed=_test_seed(base, i))
+        filming = film and i == 0
+        if filming:
+            frames.append(env.render())
         total = 0.0
         while True:
-            obs, _, terminated, truncated, info = env.step(policy(obs))
+            obs, _, terminated, truncated, info = env.step(act(obs))
             total += info["original_reward"]
+            if filming and (max_frames is None or len(frames) < max_frames):
+                frames.append(env.render())
             if terminated or truncated:
                 break
         returns.append(total)
     env.close()
-    return returns
+    return returns, frames
 
 
 def _save_checkpoint(path: Path, state: dict) -> None:

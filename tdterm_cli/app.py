@@ -3,15 +3,15 @@ imports (torch, simulators) happen inside the commands that need them, so ``tdte
 answers at once.
 
 Commands live in ``train_command`` (one run), ``grid_commands`` (run, resume, status,
-export, db upgrade), ``report_commands`` (report, plot) and ``verify_command`` (verify); what
-they share is in ``common``.
+export, db upgrade), ``report_commands`` (report, plot), ``verify_command`` (verify) and
+``run_commands`` (evaluate, status --run); what they share is in ``common``.
 """
 
 from __future__ import annotations
 
 import typer
 
-from tdterm_cli import grid_commands, report_commands, train_command, verify_command
+from tdterm_cli import grid_commands, report_commands, run_commands, train_command, verify_command
 
 app = typer.Typer(
     name="tdterm",
@@ -33,10 +33,11 @@ def _root() -> None:
 app.command()(train_command.train)
 for command in (grid_commands.run, grid_commands.resume, grid_commands.status, grid_commands.export):
     app.command()(command)
-for command in (report_commands.report, report_commands.plot, verify_command.verify):
+for command in (report_commands.report, report_commands.plot, verify_command.verify, run_commands.evaluate):
     app.command()(command)
 db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
 db_app.command("upgrade")(grid_commands.db_upgrade)
+db_app.command("compact")(grid_commands.db_compact)
 app.add_typer(db_app, name="db")
 
 

@@ -108,20 +108,32 @@ def _make_executor(
     executor: str,
     scheduler: Optional[str],
     local_cluster: Optional[int],
+    tensorboard: Optional[Path] = None,
 ):
     from tdterm.execution.base import load_executor
 
     checkpoint_dir = _check_checkpoint_dir(checkpoint_dir or _default_checkpoint_dir(store))
+    options = _executor_options(executor, scheduler, local_cluster)
+    if tensorboard is not None:
+        options["tensorboard"] = _check_tensorboard(tensorboard)
     try:
-        return load_executor(
-            executor, checkpoint_dir, checkpoint_every, **_executor_options(executor, scheduler, local_cluster)
-        )
+        return load_executor(executor, checkpoint_dir, checkpoint_every, **options)
     except (ImportError, ValueError) as exc:
         raise fail(str(exc))
     except Exception as exc:  # OSError, TimeoutError, distributed's CommClosedError ...
         where = scheduler if scheduler is not None else "a local cluster"
         first = str(exc).splitlines()[0] if str(exc) else ""
         raise fail(f"cannot reach the Dask scheduler {where}: {type(exc).__name__}: {first}")
+
+
+def _check_tensorboard(path: Path) -> Path:
+    from tdterm.tensorboard import EXTRA_HINT, available
+
+    if not available():
+        raise fail(EXTRA_HINT)
+    if path.exists() and not path.is_dir():
+        raise fail(f"--tensorboard {str(path)!r} is a file, not a folder")
+    return path
 
 
 def _resume_hint(store) -> str:
@@ -217,6 +229,14 @@ SeedBatch = Annotated[
         "networks: faster per seed, most with precision=bf16; each seed's numbers are unchanged).",
     ),
 ]
+TensorBoard = Annotated[
+    Optional[Path],
+    typer.Option(
+        "--tensorboard",
+        help="Also write each run's per-episode diagnostics live as TensorBoard event files under this "
+        "folder, one subfolder per run (the 'tensorboard' extra).",
+    ),
+]
 
 
 def run(
@@ -232,6 +252,7 @@ def run(
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
     seed_batch: SeedBatch = 1,
+    tensorboard: TensorBoard = None,
     list_presets: bool = typer.Option(False, "--list-presets", help="List the presets and exit."),
 ) -> None:
     """Run a method x task x reward-sign x seed grid, storing every result in the database."""
@@ -294,6 +315,7 @@ def run(
         executor=executor,
         scheduler=scheduler,
         local_cluster=local_cluster,
+        tensorboard=tensorboard,
     )
     # Nothing was written before this point: every bad input above leaves the database as it was.
     upgrade_store(store, db)
@@ -314,6 +336,7 @@ def resume(
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
     seed_batch: SeedBatch = 1,
+    tensorboard: TensorBoard = None,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
     workers = _check_launch_options(
@@ -327,6 +350,7 @@ def resume(
         executor=executor,
         scheduler=scheduler,
         local_cluster=local_cluster,
+        tensorboard=tensorboard,
     )
     upgrade_store(store, db)
     retried = store.retry_failed(max_attempts=max_attempts)
@@ -337,9 +361,17 @@ def resume(
 def status(
     db: Db = "experiments.db",
     as_json: bool = typer.Option(False, "--json", help='Print {"pending": n, "running": n, "done": n, "failed": n}.'),
+    run_id: Optional[int] = typer.Option(
+        None, "--run", help="One run whole: config, budget, timings, result, provenance (with --json: as JSON)."
+    ),
 ) -> None:
     """Counts of runs by status, and the failures with their error tails."""
     store = open_store(db, must_exist=True, allow_empty=False)
+    if run_id is not None:
+        from tdterm_cli.run_commands import show_run
+
+        show_run(store, run_id, as_json=as_json)
+        return
     counts = store.counts()
     if as_json:
         typer.echo(json.dumps(counts))
@@ -471,6 +503,21 @@ def export(
             raise fail(f"--format parquet needs the 'parquet' extra: pip install 'tdterm[parquet]' ({exc})")
     if out is not None:
         typer.echo(f"wrote {len(rows)} runs to {out}", err=True)
+
+
+def db_compact(db: Db = "experiments.db") -> None:
+    """Make a database small to ship or archive: drop the full per-episode learning curves of
+    finished runs whose diagnostics keep their compacted curve (what `plot` draws), then
+    VACUUM. Results, test returns, diagnostics and policies are kept."""
+    store = open_store(db, must_exist=True, allow_empty=False, writable=True)
+    before = store.path.stat().st_size if store.path is not None else None
+    with store_errors(db):
+        dropped = store.drop_learning_curves()
+        store.vacuum()
+    size = ""
+    if before is not None:
+        size = f"; {before / 1e6:.1f} MB -> {store.path.stat().st_size / 1e6:.1f} MB"
+    typer.echo(f"database {store.display_url}: dropped the full learning curves of {dropped} runs{size}")
 
 
 def db_upgrade(db: Db = "experiments.db") -> None:

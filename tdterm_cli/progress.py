@@ -31,7 +31,7 @@ def progress_columns() -> list:
     ]
 
 
-def train_with_progress(config):
+def train_with_progress(config, tensorboard=None):
     """Train one run with a bar that counts whichever budget binds (episodes or env steps)."""
     from tdterm.training import train
 
@@ -55,7 +55,7 @@ def train_with_progress(config):
                 bar, completed=fraction * scale, count=f"{fraction * 100:.0f}%", info=f"{info} · last {ret:.1f}"
             )
 
-        return train(config, progress=on_episode)
+        return train(config, progress=on_episode, tensorboard=tensorboard)
 
 
 def summarize_returns(returns) -> str:

@@ -175,14 +175,22 @@ def plot(
     db: Db = "experiments.db",
     out: Path = typer.Option(..., "--out", help="Image file: .png or .svg."),
     table: int = typer.Option(1, "--table", help="1 or 2."),
-    smooth: int = typer.Option(20, "--smooth", help="Moving-average window in episodes."),
+    smooth: int = typer.Option(
+        10,
+        "--smooth",
+        help="Moving-average window in stored points (an episode each up to 250 episodes, else a bin of episodes).",
+    ),
+    x: str = typer.Option("env_steps", "--x", help="x axis: env_steps or episodes."),
+    metric: str = typer.Option("return", "--metric", help="return, or a stored diagnostic (q_mean, u_mean, ...)."),
+    band: str = typer.Option("sd", "--band", help="sd, or ci (95% bootstrap interval of the mean over seeds)."),
     where: Where = None,
     grid: GridName = None,
     profile: bool = typer.Option(
         False, "--profile", help="Performance profiles and the IQM per handler (scores normalised per task)."
     ),
 ) -> None:
-    """Learning curves: one panel per table column and algorithm, one line per handler.
+    """Learning curves (or --metric: a stored diagnostic) against env steps (or --x episodes):
+    one panel per algorithm and table column, one line per handler, mean and band over seeds.
 
     With --profile: per algorithm and handler, the fraction of runs above each normalised
     score, and the interquartile mean of the normalised scores, with bootstrap bands."""
@@ -194,9 +202,14 @@ def plot(
         raise fail(f"--out must end in .png or .svg, got {out.name!r}")
     if smooth < 1:
         raise fail(f"--smooth must be at least 1, got {smooth}")
+    axis = {"env_steps": "env_steps", "steps": "env_steps", "episodes": "episode", "episode": "episode"}.get(x)
+    if axis is None:
+        raise fail(f"--x must be env_steps or episodes, got {x!r}")
+    if band not in ("sd", "ci"):
+        raise fail(f"--band must be sd or ci, got {band!r}")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    runs = selected_records(store, where, grid, curves=not profile)
+    runs = selected_records(store, where, grid, curves=not profile, diagnostics=not profile)
     from tdterm.plot import plot_learning_curves, plot_profiles
     from tdterm.selection import check_configurations
 
@@ -205,7 +218,7 @@ def plot(
         if profile:
             plot_profiles(runs, out, table=table)
         else:
-            plot_learning_curves(runs, out, table=table, smooth=smooth)
+            plot_learning_curves(runs, out, table=table, smooth=smooth, x=axis, metric=metric, band=band)
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     typer.echo(f"wrote {out}", err=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from pathlib import Path
 from typing import List, Optional
 
 import typer
@@ -30,6 +31,14 @@ def train(
     handler_modules: Optional[List[str]] = typer.Option(
         None, "--handler-module", help="Import this module for its handlers (repeatable; see tdterm.plugins)."
     ),
+    tensorboard: Optional[Path] = typer.Option(
+        None,
+        "--tensorboard",
+        help="Also write the run's diagnostics live as TensorBoard event files under this folder.",
+    ),
+    policy_out: Optional[Path] = typer.Option(
+        None, "--policy-out", help="Save the final policy to this file (torch.load(..., weights_only=True) reads it)."
+    ),
 ) -> None:
     """Train one run, test its deterministic policy and print the result."""
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
@@ -45,6 +54,11 @@ def train(
         config.validate()
     except (ValueError, UsageError) as exc:
         raise fail(str(exc))
+    if tensorboard is not None:
+        from tdterm.tensorboard import EXTRA_HINT, available
+
+        if not available():
+            raise fail(EXTRA_HINT)
     from tdterm.training import budget_warnings
 
     for line in budget_warnings([config]):
@@ -53,9 +67,13 @@ def train(
     from tdterm_cli.progress import train_with_progress
 
     try:
-        result = train_with_progress(config)
+        result = train_with_progress(config, tensorboard=tensorboard)
     except MissingExtraError as exc:
         raise fail(str(exc))
+    if policy_out is not None and result.policy is not None:
+        from tdterm.files import atomic_write
+
+        atomic_write(policy_out, lambda f: f.write(result.policy))
     for line in budget_warnings([config], result):
         typer.echo(f"warning: {line}", err=True)
     if as_json:
@@ -73,6 +91,8 @@ def train(
             "config",
             "hyperparameters",
             "handler_source",
+            "diagnostics",
+            "provenance",
         )
         out.write(json.dumps({k: getattr(result, k) for k in keys}) + "\n")
         out.flush()

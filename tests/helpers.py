@@ -115,21 +115,26 @@ def results(db):
             "finished_at": run.finished_at,
             "resumed_from": run.resumed_from_episode,
             "test_returns": run.test_returns,
+            "diagnostics": run.diagnostics,
         }
     store.dispose()
     return out
 
 
-def worker_pids():
+def worker_pids(under):
+    """The pids of tdterm worker processes whose spec file lies under the folder ``under`` (a
+    test's tmp_path): a test sees its own workers only, not those of a test running beside it
+    (``pytest -n 2``)."""
+    roots = {str(Path(under).absolute()), str(Path(under).resolve())}
     pids = []
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
             continue
         try:
-            cmd = (entry / "cmdline").read_bytes().split(b"\0")
+            cmd = (entry / "cmdline").read_bytes().decode(errors="replace").split("\0")
         except OSError:
             continue
-        if b"tdterm.execution.worker" in cmd:
+        if "tdterm.execution.worker" in cmd and any(arg.startswith(root + os.sep) for arg in cmd for root in roots):
             pids.append(int(entry.name))
     return pids
 

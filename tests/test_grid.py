@@ -52,7 +52,7 @@ def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp
     )
     kill(driver.pid)
     driver.wait()
-    wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
+    wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="workers to die with the driver")
     before_resume = results(db)
     done_before = {k: v["finished_at"] for k, v in before_resume.items() if v["status"] == "done"}
     assert 2 <= len(done_before) < 8, "the kill must land mid-grid"
@@ -83,7 +83,7 @@ def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
         "run", spec, "--db", db, "--workers", "1", "--checkpoint-every", "50", "--checkpoint-dir", checkpoints
     )
     wait_for(lambda: list(checkpoints.glob("*.pt")), what="a checkpoint")
-    (pid,) = wait_for(worker_pids, what="the worker")
+    (pid,) = wait_for(lambda: worker_pids(tmp_path), what="the worker")
     kill(pid)
     out, err = driver.communicate(timeout=600)
     assert driver.returncode == 0, err
@@ -95,7 +95,7 @@ def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     from tdterm.training import train
 
     whole = train(load_spec(spec).runs()[0])
-    assert run["curve"] == whole.learning_curve
+    assert run["curve"] == whole.learning_curve and run["diagnostics"] == whole.diagnostics
     assert run["test_returns"] == whole.test_returns
     assert not list(checkpoints.glob("*.pt")), "a finished run's checkpoint is removed"
 
@@ -162,9 +162,9 @@ def test_db_upgrade_on_an_empty_file_and_again(tmp_path):
     db = tmp_path / "empty.db"
     db.touch()
     first = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "empty -> 0003" in first.stdout
+    assert "empty -> 0004" in first.stdout
     again = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "already at 0003" in again.stdout
+    assert "already at 0004" in again.stdout
     assert status(db) == {"pending": 0, "running": 0, "done": 0, "failed": 0}
 
 

@@ -369,13 +369,12 @@ def test_cancelling_a_dask_run_stops_its_subprocess(tmp_path):
     from tdterm.execution.dask import DaskExecutor
 
     (config,) = spec_from_dict({**ONE_RUN, "episodes": 100_000}).runs()
-    before = set(worker_pids())
     executor = DaskExecutor(tmp_path / "ck", 0, local_cluster=1)
     try:
         handle = executor.submit([(1, "h", config.to_dict())])
-        wait_for(lambda: set(worker_pids()) - before, timeout=120, what="the run's subprocess")
+        wait_for(lambda: worker_pids(tmp_path), timeout=120, what="the run's subprocess")
         handle.cancel()
-        wait_for(lambda: not (set(worker_pids()) - before), timeout=30, what="the subprocess to stop")
+        wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="the subprocess to stop")
     finally:
         executor.close()
 

@@ -28,7 +28,7 @@ def test_a_dask_worker_killed_mid_grid(local_reference, tmp_path):
     driver = spawn_tdterm(
         "run", "--preset", "smoke", "--db", db, "--executor", "dask", "--local-cluster", "2", "--checkpoint-every", "2"
     )
-    pid = wait_for(lambda: worker_pids() and worker_pids()[0], what="a run on a Dask worker")
+    pid = wait_for(lambda: worker_pids(tmp_path) and worker_pids(tmp_path)[0], what="a run on a Dask worker")
     with open(f"/proc/{pid}/stat") as f:
         dask_worker = int(f.read().split(")")[1].split()[1])  # the run's parent: the Dask worker
     kill(dask_worker)
@@ -65,19 +65,20 @@ def _pg_results(url):
 
 
 def test_postgres_migrations(pg_url):
-    assert "empty -> 0003" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
-    assert "already at 0003" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
+    assert "empty -> 0004" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
+    assert "already at 0004" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
     assert ":***@" in tdterm("db", "upgrade", "--db", pg_url).stdout  # the password is never shown
 
 
-def test_postgres_smoke_grid_resume_and_report(pg_url, local_reference):
-    driver = spawn_tdterm("run", "--preset", "smoke", "--db", pg_url, "--workers", "2")
+def test_postgres_smoke_grid_resume_and_report(pg_url, local_reference, tmp_path):
+    checkpoints = ("--checkpoint-dir", tmp_path / "ck")
+    driver = spawn_tdterm("run", "--preset", "smoke", "--db", pg_url, "--workers", "2", *checkpoints)
     wait_for(lambda: (status_when_ready(pg_url) or {"done": 0})["done"] >= 2, what="two runs done on PostgreSQL")
     kill(driver.pid)
     driver.wait()
-    wait_for(lambda: not worker_pids(), timeout=30, what="workers to die with the driver")
+    wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="workers to die with the driver")
     assert status(pg_url)["done"] < 8
-    tdterm("resume", "--db", pg_url, "--workers", "2", check=True)
+    tdterm("resume", "--db", pg_url, "--workers", "2", *checkpoints, check=True)
     assert status(pg_url) == {"pending": 0, "running": 0, "done": 8, "failed": 0}
     runs = _pg_results(pg_url)
     assert {k: (v[1], v[2]) for k, v in runs.items()} == _medians(local_reference)

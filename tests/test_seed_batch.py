@@ -185,7 +185,7 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
         checkpoints,
     )
     wait_for(lambda: len(list(checkpoints.glob("*.pt"))) == 2, what="both seeds' checkpoints")
-    (pid,) = wait_for(worker_pids, what="the worker")
+    (pid,) = wait_for(lambda: worker_pids(tmp_path), what="the worker")
     kill(pid)
     out, err = driver.communicate(timeout=600)
     assert driver.returncode == 0, err
@@ -198,7 +198,7 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
         (run,) = [r for k, r in runs.items() if k[4] == config.seed]
         assert run["status"] == "done" and run["attempts"] == 2
         assert run["resumed_from"] is not None and run["resumed_from"] % 40 == 0
-        assert run["curve"] == whole.learning_curve
+        assert run["curve"] == whole.learning_curve and run["diagnostics"] == whole.diagnostics
         assert run["test_returns"] == whole.test_returns
     assert not list(checkpoints.glob("*.pt"))
 
@@ -214,12 +214,13 @@ def test_an_older_schema_is_upgraded_by_resume_and_named_by_reads(tmp_path):
     db = tmp_path / "old.db"
     tdterm("db", "upgrade", "--db", db, check=True)
     con = sqlite3.connect(db)
-    con.execute("alter table runs drop column seed_group")
-    con.execute("alter table runs drop column claim_token")
+    for column in ("seed_group", "claim_token", "diagnostics", "handler_source", "provenance"):
+        con.execute(f"alter table runs drop column {column}")
+    con.execute("drop table policies")
     con.execute("update alembic_version set version_num = '0001'")
     con.commit()
     con.close()
     proc = tdterm("status", "--db", db)
     assert proc.returncode == 2 and "older than this tdterm" in proc.stderr and "tdterm db upgrade" in proc.stderr
     tdterm("resume", "--db", db, check=True)
-    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0003",)
+    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0004",)

@@ -387,12 +387,12 @@ def test_ppo_numpy_gradient_equals_autograd():
     adv = torch.from_numpy(mb[:, 8])
     clipped = ((ratio > 1.2) & (adv > 0)) | ((ratio < 0.8) & (adv < 0))
     assert 3 <= int(clipped.sum()) <= batch - 3  # the case under test: both branches taken
-    got_loss = ppo._numpy_gradient(mb)
+    got_loss = ppo._numpy_gradient(mb, np.zeros(2))
     got = ppo.net.grad.clone(), ppo.log_std_grad.clone()
     ppo.net.grad.zero_()
     for p in ppo.net.params:
         p.grad = None
-    want_loss = ppo._autograd_gradient(mb)
+    want_loss = ppo._autograd_gradient(mb, np.zeros(2))
     assert got_loss == pytest.approx(want_loss, rel=1e-5)
     assert got[0].abs().max() > 0.01
     torch.testing.assert_close(got[0], ppo.net.grad, rtol=1e-4, atol=1e-6)

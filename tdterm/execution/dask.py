@@ -29,12 +29,15 @@ def _cancel_event(key: str):
     return Event(f"{key}-cancel")
 
 
-def run_on_worker(runs: list, checkpoint_dir: str, checkpoint_every: int, key: Optional[str] = None) -> list[dict]:
+def run_on_worker(
+    runs: list, checkpoint_dir: str, checkpoint_every: int, key: Optional[str] = None, tensorboard: Optional[str] = None
+) -> list[dict]:
     """The Dask task: one run (or seeds of one cell) as a subprocess of this worker. Returns
     one outcome per run (``ok``, ``result``, ``error``, ``retryable``), settled per run as the
     local executor settles them. The driver cancels by setting the task's cancel event: the
     subprocess is then stopped here (``Future.cancel`` alone does not reach a running task)."""
-    handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every).submit([tuple(r) for r in runs])
+    board = Path(tensorboard) if tensorboard else None
+    handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every, board).submit([tuple(r) for r in runs])
     outcomes: dict[int, Outcome] = {}
     event = _cancel_event(key) if key else None
     try:
@@ -112,9 +115,12 @@ class DaskExecutor:
         *,
         scheduler: Optional[str] = None,
         local_cluster: Optional[int] = None,
+        tensorboard: Optional[Path] = None,
     ):
         self.checkpoint_dir = Path(checkpoint_dir).resolve()
         self.checkpoint_every = checkpoint_every
+        # A folder the workers can reach (shared, like the checkpoint folder).
+        self.tensorboard = None if tensorboard is None else str(Path(tensorboard).resolve())
         self.cluster = None
         if local_cluster is not None:
             if local_cluster < 1:
@@ -139,6 +145,7 @@ class DaskExecutor:
             str(self.checkpoint_dir),
             self.checkpoint_every,
             key,
+            self.tensorboard,
             key=key,
             pure=False,
         )

@@ -198,10 +198,11 @@ class LocalExecutor:
     """Launches ``python -P -m tdterm.execution.worker`` per run (or per group of seeds of one
     cell), each run with its own checkpoint and result file."""
 
-    def __init__(self, checkpoint_dir: Path, checkpoint_every: int):
+    def __init__(self, checkpoint_dir: Path, checkpoint_every: int, tensorboard: Optional[Path] = None):
         # Absolute: workers start in this folder, and the paths in their specs must not move.
         self.checkpoint_dir = Path(checkpoint_dir).absolute()
         self.checkpoint_every = checkpoint_every
+        self.tensorboard = None if tensorboard is None else Path(tensorboard).absolute()
 
     def paths(self, run_id: int, config_hash: str) -> dict[str, Path]:
         stem = self.checkpoint_dir / f"run-{run_id}-{config_hash}"
@@ -243,6 +244,7 @@ class LocalExecutor:
                         for (_, _, config), p in training
                     ],
                     "checkpoint_every": self.checkpoint_every,
+                    **({"tensorboard": str(self.tensorboard)} if self.tensorboard is not None else {}),
                 }
             ),
         )

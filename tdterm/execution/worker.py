@@ -1,7 +1,8 @@
 """Runs in their own process: ``python -P -m tdterm.execution.worker SPEC.json``.
 
 SPEC.json holds ``runs`` -- one entry per run, each with ``config`` (a RunConfig as a dict),
-``result`` (where to write its result) and ``checkpoint`` -- and ``checkpoint_every``.
+``result`` (where to write its result) and ``checkpoint`` -- ``checkpoint_every``, and
+``tensorboard`` (a folder for live event files, or absent).
 Several runs in one spec are seeds of one grid cell, trained together (stacked SAC).
 Progress goes as JSON lines to the file descriptor named by ``--progress-fd``, and so does a
 failure (``{"error": ..., "retryable": ...}``) before the process exits non-zero; stdout is
@@ -74,6 +75,7 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
         checkpoint_paths=checkpoints,
         checkpoint_every=int(spec.get("checkpoint_every") or 0),
         on_result=on_result,
+        tensorboard=Path(spec["tensorboard"]) if spec.get("tensorboard") else None,
     )
     return [r.to_dict() for r in results]
 

@@ -49,6 +49,19 @@ class Learner(Protocol):
         """Raise :class:`~tdterm.learners.configs.Diverged` if member ``m``'s values left
         their bounds by far or became non-finite."""
 
+    def episode_diagnostics(self, m: int) -> dict:
+        """Member ``m``'s diagnostics (name -> float or None) over its updates since the
+        previous call, which the training loop makes at each of its episode ends; {} while
+        ``record_diagnostics`` is off. Reading them changes no number of the run."""
+
+    def set_diagnostics(self, on: bool) -> None:
+        """Whether updates record diagnostics (on by default; off only to measure their cost
+        and to check that they change nothing)."""
+
+    def member_policy(self, m: int, env, config: dict) -> bytes:
+        """Member ``m``'s final policy as a policy file (:mod:`tdterm.policy`); ``env`` gives
+        the spaces, ``config`` (the run's, as a dict) is stored with it."""
+
     def member_state(self, m: int) -> dict:
         """Member ``m``'s whole state (a checkpoint: tensors, numbers and plain containers,
         so that it loads with ``torch.load(weights_only=True)``)."""
@@ -81,6 +94,8 @@ class SingleSeedLearner(Protocol):
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray: ...
     def observe(self, obs, action, reward: float, next_obs, terminated: bool, truncated: bool) -> None: ...
     def check_divergence(self) -> None: ...
+    def episode_diagnostics(self) -> dict: ...
+    def policy(self, env, config: dict) -> bytes: ...
     def state_dict(self) -> dict: ...
     def load_state_dict(self, state: dict) -> None: ...
 
@@ -121,6 +136,16 @@ class SeedsInTurn:
 
     def check_divergence(self, m: int) -> None:
         self.learners[m].check_divergence()
+
+    def episode_diagnostics(self, m: int) -> dict:
+        return self.learners[m].episode_diagnostics() if self.learners[m].record_diagnostics else {}
+
+    def member_policy(self, m: int, env, config: dict) -> bytes:
+        return self.learners[m].policy(env, config)
+
+    def set_diagnostics(self, on: bool) -> None:
+        for learner in self.learners:
+            learner.record_diagnostics = on
 
     def member_state(self, m: int) -> dict:
         return self.learners[m].state_dict()

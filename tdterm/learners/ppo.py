@@ -121,6 +121,10 @@ class PPOLearner:
         self._pending: Optional[tuple[np.ndarray, float]] = None
         self._last_loss = 0.0
         self._last_value = 0.0
+        self.record_diagnostics = True
+        self._diag_sum: dict = {}  # sums over the updates since the last episode ended
+        self._diag_updates = 0
+        self._diag_last: dict = {}
 
     def _policy_mean(self, obs: np.ndarray) -> np.ndarray:
         return self.net.numpy_forward(self._policy_np, obs)[0]
@@ -170,6 +174,7 @@ class PPOLearner:
             states = torch.cat([r["obs"], r["next_obs"]]).unsqueeze(0)
             values = self.net(states, rows=slice(1, 2))[0, :, 0].float()
         value, next_value = values.split(n)
+        stats = {} if self.record_diagnostics else None
         target = td_target(
             r["reward"],
             value,
@@ -179,6 +184,7 @@ class PPOLearner:
             handler=self.handler,
             lam=self.lam,
             bounds=bounds,
+            stats=stats,
         )
         delta = (target - value).tolist()
         not_done = (1.0 - self.rollout.done).tolist()
@@ -200,10 +206,11 @@ class PPOLearner:
         gradient = self._autograd_gradient if self.net.bf16 else self._numpy_gradient
         flat_grad, log_std_grad = self.net.grad.numpy(), self._log_std_grad_np
         loss_sum, batches = 0.0, 0
+        parts = np.zeros(2)  # the policy and value losses, summed over minibatches
         for _ in range(c.epochs):
             order = torch.randperm(n, generator=self.generator).numpy()
             for start in range(0, n, c.minibatch_size):
-                loss_sum += gradient(table[order[start : start + c.minibatch_size]])
+                loss_sum += gradient(table[order[start : start + c.minibatch_size]], parts)
                 # The global gradient-norm clip of both networks and log_std, as one.
                 norm = math.sqrt(float(flat_grad @ flat_grad) + float(log_std_grad @ log_std_grad))
                 scale = c.max_grad_norm / (norm + 1e-6)
@@ -216,6 +223,38 @@ class PPOLearner:
         self._last_loss = loss_sum / max(batches, 1)
         self._last_value = float(value.mean())
         self.updates += 1
+        if stats is not None:
+            row = {
+                "v_mean": self._last_value,
+                "policy_loss": float(parts[0]) / max(batches, 1),
+                "value_loss": float(parts[1]) / max(batches, 1),
+                "std": float(self.log_std.detach().exp().mean()),
+                **{k: float(stats[k]) for k in ("v_clamped", "next_v_clamped", "target_clamped")},
+                "gap_sum": float(stats["gap_sum"]),
+                "terminals": float(stats["terminals"]),
+            }
+            for key, v in row.items():
+                self._diag_sum[key] = self._diag_sum.get(key, 0.0) + v
+            gap_max = float(stats["gap_max"])
+            self._diag_sum["gap_max"] = max(self._diag_sum.get("gap_max", -math.inf), gap_max)
+            self._diag_updates += 1
+
+    def episode_diagnostics(self) -> dict:
+        """The diagnostics of the updates since the previous call (an episode's; usually none or
+        one, a rollout being longer than most episodes): the mean V(s) of the rollout, the
+        policy and value losses, the policy's std, the fractions the value bounds clamped, and
+        the mean and largest terminal gap r + gamma V(s') - y (None without terminal
+        transitions). An episode without an update repeats the previous values."""
+        k = self._diag_updates
+        if k == 0:
+            return dict(self._diag_last)
+        sums = dict(self._diag_sum)
+        terminals, gap, gap_max = sums.pop("terminals"), sums.pop("gap_sum"), sums.pop("gap_max")
+        out = {name: v / k for name, v in sums.items()}
+        out["u_mean"] = gap / terminals if terminals else None
+        out["u_max"] = gap_max if terminals else None
+        self._diag_sum, self._diag_updates, self._diag_last = {}, 0, out
+        return dict(out)
 
     def _split(self, mb: np.ndarray):
         """A minibatch's columns: obs, action, old log-prob, (normalized) advantage, return."""
@@ -225,9 +264,10 @@ class PPOLearner:
             adv = (adv - adv.mean()) / (adv.std(ddof=1) + 1e-8)
         return mb[:, :obs_dim], mb[:, obs_dim : obs_dim + act_dim], mb[:, -3], adv, mb[:, -1]
 
-    def _numpy_gradient(self, mb: np.ndarray) -> float:
+    def _numpy_gradient(self, mb: np.ndarray, parts: np.ndarray) -> float:
         """The PPO loss of one minibatch, its gradient written to ``net.grad`` and
-        ``log_std_grad``: both tanh networks forward and backward by hand (fp32)."""
+        ``log_std_grad``: both tanh networks forward and backward by hand (fp32). The policy
+        and value losses are added to ``parts``."""
         c = self.config
         obs, action, old_log_prob, adv, ret = self._split(mb)
         batch = len(mb)
@@ -241,7 +281,9 @@ class PPOLearner:
         ratio = np.exp(log_prob - old_log_prob)
         unclipped, clipped = ratio * adv, np.clip(ratio, 1 - c.clip_range, 1 + c.clip_range) * adv
         err = ret - v
-        loss = -np.minimum(unclipped, clipped).mean() + c.vf_coef * (err * err).mean()
+        policy_loss, value_loss = -np.minimum(unclipped, clipped).mean(), (err * err).mean()
+        loss = policy_loss + c.vf_coef * value_loss
+        parts += (policy_loss, value_loss)
         # d loss / d log_prob: through the unclipped term where it is the smaller (at a tie the
         # ratio lies inside the clip range, where the clipped term has the same gradient).
         g_log_prob = np.where(unclipped <= clipped, ratio * adv * (-1.0 / batch), 0.0)
@@ -257,7 +299,7 @@ class PPOLearner:
         self.net.numpy_backward(self._layers_np, cache, g_out, self._grads_np)
         return float(loss)
 
-    def _autograd_gradient(self, mb: np.ndarray) -> float:
+    def _autograd_gradient(self, mb: np.ndarray, parts: np.ndarray) -> float:
         """The same loss and gradient through torch's autograd (bf16 products)."""
         c = self.config
         obs, action, old_log_prob, adv, ret = (torch.from_numpy(np.ascontiguousarray(x)) for x in self._split(mb))
@@ -268,7 +310,9 @@ class PPOLearner:
         log_prob = gaussian_log_prob(z, log_std)
         ratio = (log_prob - old_log_prob).exp()
         policy_loss = -torch.min(ratio * adv, ratio.clamp(1 - c.clip_range, 1 + c.clip_range) * adv).mean()
-        loss = policy_loss + c.vf_coef * (ret - v).pow(2).mean()
+        value_loss = (ret - v).pow(2).mean()
+        loss = policy_loss + c.vf_coef * value_loss
+        parts += (float(policy_loss.detach()), float(value_loss.detach()))
         if c.ent_coef:
             loss = loss - c.ent_coef * (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum()
         loss.backward()
@@ -283,13 +327,19 @@ class PPOLearner:
         c = self.config
         check_divergence("ppo", self._last_loss, self._last_value, self.bounds(), c.divergence_factor, c.gamma)
 
-    def diagnostics(self) -> dict:
-        return {
-            "v_mean": self._last_value,
-            "loss": self._last_loss,
-            "updates": self.updates,
-            "std": self.log_std.detach().exp()[0].tolist(),
-        }
+    def policy(self, env, config: dict) -> bytes:
+        """The final policy as a policy file (:mod:`tdterm.policy`): the mean network's row."""
+        from ..policy import policy_bytes
+
+        return policy_bytes(
+            algorithm="ppo",
+            config=config,
+            layers=[block[0] for block in self.net.master],
+            activation=self.net.activation,
+            head="clip",
+            env=env,
+            log_std=self.log_std.detach(),
+        )
 
     def state_dict(self) -> dict:
         return {
@@ -303,6 +353,7 @@ class PPOLearner:
             "last": (float(self._last_loss), float(self._last_value)),
             "rng": numpy_rng_state(self.rng),
             "generator": self.generator.get_state(),
+            "diagnostics": {"sum": dict(self._diag_sum), "updates": self._diag_updates, "last": dict(self._diag_last)},
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -316,6 +367,9 @@ class PPOLearner:
         self._last_loss, self._last_value = state["last"]
         set_numpy_rng_state(self.rng, state["rng"])
         self.generator.set_state(state["generator"])
+        diag = state.get("diagnostics")  # absent from checkpoints written before diagnostics
+        if diag is not None:
+            self._diag_sum, self._diag_updates, self._diag_last = dict(diag["sum"]), diag["updates"], dict(diag["last"])
 
 
 def make_members(

@@ -99,6 +99,21 @@ class Batch(NamedTuple):
     terminated: Tensor
 
 
+# What an update adds to each member's diagnostics (episode_diagnostics): means of the first
+# seven, sums of the terminal gaps and their count.
+_SUMMED = (
+    "q_mean",
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "v_clamped",
+    "next_v_clamped",
+    "target_clamped",
+    "gap_sum",
+    "terminals",
+)
+
+
 def _twice(x: Tensor) -> Tensor:
     """(members, batch, in) -> (2 members, batch, in): each member's input for its twin critics."""
     return x.repeat_interleave(2, dim=0)
@@ -161,6 +176,13 @@ class SACLearner:
         self._stacked_np = self.actor.numpy_layers()
         self._last_loss = torch.zeros(n)
         self._last_q = torch.zeros(n)
+        # Diagnostics (episode_diagnostics): sums over each member's updates since its last
+        # episode ended, and the largest terminal gap; reading them never changes a number.
+        self.record_diagnostics = True
+        self._diag_sum = torch.zeros(n, len(_SUMMED))
+        self._diag_max = torch.full((n,), -math.inf)
+        self._diag_updates = np.zeros(n, np.int64)
+        self._diag_last: list[dict] = [{} for _ in range(n)]
 
     # -- acting --------------------------------------------------------------------------
     def act(self, obs: np.ndarray, active: Optional[np.ndarray] = None) -> np.ndarray:
@@ -245,7 +267,8 @@ class SACLearner:
         autograd, and a test checks one against the other."""
         batch = self.buffer.sample(self.config.batch_size, self.generators, mask)
         alpha = self.log_alpha.detach().exp().unsqueeze(1)
-        target = self._td_targets(batch, alpha, mask)
+        stats = {} if self.record_diagnostics else None
+        target = self._td_targets(batch, alpha, mask, stats)
         critic_loss, q_mean = self._critic_step(batch, target, mask)
         actor_loss, log_prob = self._actor_step(batch.obs, alpha, mask)
         self._temperature_step(log_prob)
@@ -257,8 +280,41 @@ class SACLearner:
         self._last_loss = torch.where(on, critic_loss + actor_loss, self._last_loss)
         self._last_q = torch.where(on, q_mean, self._last_q)
         self.updates += mask
+        if stats is not None:
+            row = torch.stack([q_mean, critic_loss, actor_loss, alpha[:, 0], *(stats[k] for k in _SUMMED[4:])], 1)
+            self._diag_sum += torch.where(on.unsqueeze(1), row, 0.0)
+            self._diag_max = torch.where(on, torch.maximum(self._diag_max, stats["gap_max"]), self._diag_max)
+            self._diag_updates += mask
 
-    def _td_targets(self, batch: "Batch", alpha: Tensor, mask: np.ndarray) -> Tensor:
+    def set_diagnostics(self, on: bool) -> None:
+        self.record_diagnostics = on
+
+    def episode_diagnostics(self, m: int) -> dict:
+        """Member ``m``'s diagnostics over the updates since its previous call (an episode's):
+        means of the batch's Q, the critic and actor losses, alpha and the fractions the value
+        bounds clamped; the mean and largest terminal gap r + gamma V(s') - y (U~ for
+        ``underest``; None where no batch held a terminal transition). An episode without
+        updates repeats the previous episode's values ({} before the first update)."""
+        if not self.record_diagnostics:
+            return {}
+        k = int(self._diag_updates[m])
+        if k == 0:
+            return dict(self._diag_last[m])
+        sums = dict(zip(_SUMMED, self._diag_sum[m].tolist()))
+        terminals = sums.pop("terminals")
+        gap = sums.pop("gap_sum")
+        out = {name: value / k for name, value in sums.items()}
+        if not self.uses_value:
+            out["v_clamped"] = None  # V(s) is never computed: V(s') stands in for it
+        out["u_mean"] = gap / terminals if terminals else None
+        out["u_max"] = float(self._diag_max[m]) if terminals else None
+        self._diag_sum[m] = 0.0
+        self._diag_max[m] = -math.inf
+        self._diag_updates[m] = 0
+        self._diag_last[m] = out
+        return dict(out)
+
+    def _td_targets(self, batch: "Batch", alpha: Tensor, mask: np.ndarray, stats: Optional[dict] = None) -> Tensor:
         """y from :func:`tdterm.handlers.td_target`, with the soft values V = min_i Q'_i(s, a)
         - alpha log pi(a|s) of s' (and of s, where the handler reads it), one sampled action
         each: one actor pass and one target-critic pass serve both."""
@@ -277,6 +333,7 @@ class SACLearner:
             handler=self.handler,
             lam=self.lam,
             bounds=self._bounds(),
+            stats=stats,
         )
 
     def _critic_step(self, batch: "Batch", target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
@@ -365,13 +422,19 @@ class SACLearner:
             "sac", float(self._last_loss[m]), float(self._last_q[m]), self.bounds(m), c.divergence_factor, c.gamma
         )
 
-    def diagnostics(self, m: int = 0) -> dict:
-        return {
-            "q_mean": float(self._last_q[m]),
-            "loss": float(self._last_loss[m]),
-            "alpha": float(self.log_alpha.detach()[m].exp()),
-            "updates": int(self.updates[m]),
-        }
+    def member_policy(self, m: int, env, config: dict) -> bytes:
+        """Member ``m``'s final policy as a policy file (:mod:`tdterm.policy`)."""
+        from ..policy import policy_bytes
+
+        rows = self.actor.member_rows(m)
+        return policy_bytes(
+            algorithm="sac",
+            config=config,
+            layers=[block[rows][0] for block in self.actor.master],
+            activation=self.actor.activation,
+            head="tanh",
+            env=env,
+        )
 
     # -- checkpoints (one member at a time) ------------------------------------------------
     def member_state(self, m: int) -> dict:
@@ -390,6 +453,12 @@ class SACLearner:
             "rng": numpy_rng_state(self.rngs[m]),
             "generator": self.generators[m].get_state(),
             "last": (float(self._last_loss[m]), float(self._last_q[m])),
+            "diagnostics": {
+                "sum": self._diag_sum[m].clone(),
+                "max": float(self._diag_max[m]),
+                "updates": int(self._diag_updates[m]),
+                "last": dict(self._diag_last[m]),
+            },
         }
 
     def load_member(self, m: int, state: dict) -> None:
@@ -408,6 +477,12 @@ class SACLearner:
         set_numpy_rng_state(self.rngs[m], state["rng"])
         self.generators[m].set_state(state["generator"])
         self._last_loss[m], self._last_q[m] = state["last"]
+        diag = state.get("diagnostics")  # absent from checkpoints written before diagnostics
+        if diag is not None:
+            self._diag_sum[m] = diag["sum"]
+            self._diag_max[m] = diag["max"]
+            self._diag_updates[m] = diag["updates"]
+            self._diag_last[m] = dict(diag["last"])
 
 
 def make_members(

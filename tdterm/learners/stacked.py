@@ -19,6 +19,25 @@ import torch
 from torch import Tensor
 
 
+def numpy_mlp(
+    layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, cache: Optional[list] = None
+) -> np.ndarray:
+    """An MLP's forward pass in NumPy fp32: ``x @ W + b`` a layer, ``activation`` between them
+    (:meth:`StackedMLP.numpy_forward`, and a saved policy's :class:`tdterm.policy.Policy`)."""
+    x = np.asarray(x, np.float32)
+    last = len(layers) - 1
+    for i, (weight, bias) in enumerate(layers):
+        if cache is not None:
+            cache.append(x)
+        x = x @ weight + bias
+        if i < last:
+            if activation == "relu":
+                np.maximum(x, 0.0, out=x)
+            else:
+                np.tanh(x, out=x)
+    return x
+
+
 class StackedMLP:
     """``rows`` ReLU MLPs of the layer sizes ``sizes``; compute in fp32 or on bf16 copies."""
 
@@ -206,19 +225,7 @@ class StackedMLP:
         """Inference on :meth:`numpy_layers` (a few microseconds a layer, against tens in torch's
         dispatcher); the views share memory with the master, so they never need refreshing.
         With ``cache`` (a list), every layer's input is appended to it, for :meth:`numpy_backward`."""
-        x = np.asarray(x, np.float32)
-        act = np.maximum if self.activation == "relu" else None
-        last = len(layers) - 1
-        for i, (weight, bias) in enumerate(layers):
-            if cache is not None:
-                cache.append(x)
-            x = x @ weight + bias
-            if i < last:
-                if act is not None:
-                    act(x, 0.0, out=x)
-                else:
-                    np.tanh(x, out=x)
-        return x
+        return numpy_mlp(layers, x, self.activation, cache)
 
     def numpy_backward(
         self,

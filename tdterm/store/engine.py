@@ -246,6 +246,22 @@ class Database:
             command.upgrade(_alembic_config(conn), "head")
         return head_revision()
 
+    def vacuum(self) -> None:
+        """Give freed pages back (SQLite: VACUUM, after a WAL checkpoint; PostgreSQL's
+        autovacuum does this itself)."""
+        if self.path is None:
+            return
+        import sqlite3
+
+        self.dispose()  # no pooled connection of ours may hold the file
+        con = sqlite3.connect(self.path, isolation_level=None, timeout=LOCK_WAIT_SECONDS)
+        try:
+            con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            con.execute("VACUUM")
+            con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        finally:
+            con.close()
+
     def session(self) -> Session:
         """A session for reading."""
         return Session(self.engine, expire_on_commit=False)

@@ -5,7 +5,18 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Optional
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Integer, MetaData, String, Text, UniqueConstraint
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 # Alembic's recommended naming convention: constraints get stable names, so that batch
@@ -98,5 +109,20 @@ class Run(Base):
     resumed_from_episode: Mapped[Optional[int]] = mapped_column(Integer)
     # The seeds it was trained with in one process (stacked SAC), None when it ran alone.
     seed_group: Mapped[Optional[list]] = mapped_column(JSON(none_as_null=True))
+    # Per-episode diagnostics, compacted (tdterm.diagnostics); where the handler came from;
+    # the versions, CPU and OS it ran with (tdterm.provenance).
+    diagnostics: Mapped[Optional[dict]] = mapped_column(JSON(none_as_null=True))
+    handler_source: Mapped[Optional[dict]] = mapped_column(JSON(none_as_null=True))
+    provenance: Mapped[Optional[dict]] = mapped_column(JSON(none_as_null=True))
 
     grids: Mapped[list[Grid]] = relationship(secondary="grid_runs", back_populates="runs")
+
+
+class Policy(Base):
+    """A finished run's final policy: a policy file's bytes (tdterm.policy), apart from the
+    runs table so that reading runs never reads them."""
+
+    __tablename__ = "policies"
+
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    data: Mapped[bytes] = mapped_column(LargeBinary)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 from sqlalchemy import case, func, select
 
-from .models import STATUSES, Grid, GridRun, Run
+from .models import STATUSES, Grid, GridRun, Policy, Run
 
 __all__ = ["Queries", "RECORD_COLUMNS"]
 
@@ -47,14 +49,41 @@ class Queries:
         with self.session() as s:
             return list(s.scalars(select(Run).order_by(Run.id)))
 
-    def run_records(self, *, curves: bool = False, test_returns: bool = False) -> list[dict]:
+    def run(self, run_id: int) -> Optional[Run]:
+        with self.session() as s:
+            return s.get(Run, run_id)
+
+    def run_grids(self, run_id: int) -> list[Grid]:
+        with self.session() as s:
+            return list(
+                s.scalars(
+                    select(Grid)
+                    .join(GridRun, GridRun.grid_id == Grid.id)
+                    .where(GridRun.run_id == run_id)
+                    .order_by(Grid.id)
+                )
+            )
+
+    def policy(self, run_id: int) -> Optional[bytes]:
+        """The run's saved policy file (:mod:`tdterm.policy`), or None."""
+        with self.session() as s:
+            return s.scalar(select(Policy.data).where(Policy.run_id == run_id))
+
+    def policy_ids(self) -> set[int]:
+        with self.session() as s:
+            return set(s.scalars(select(Policy.run_id)))
+
+    def run_records(self, *, curves: bool = False, test_returns: bool = False, diagnostics: bool = False) -> list[dict]:
         """One dict per run, in id order: the keys of :data:`RECORD_COLUMNS`, and what tells
         its configuration apart (``lam``, ``truncation``, ``hyperparameters``: a dict) and the
         names of the grids that hold it (``grids``); with ``curves`` its ``learning_curve``,
-        with ``test_returns`` its test returns."""
+        with ``test_returns`` its test returns, with ``diagnostics`` its compacted
+        diagnostics (:mod:`tdterm.diagnostics`)."""
         extra = [Run.config, Run.hyperparameters]
         if curves:
             extra.append(Run.learning_curve)
+        if diagnostics:
+            extra.append(Run.diagnostics)
         if test_returns:
             extra.append(Run.test_returns)
         with self.session() as s:
@@ -77,6 +106,8 @@ class Queries:
             record["grids"] = grids.get(record["id"], [])
             if curves:
                 record["learning_curve"] = row[n + 2]
+            if diagnostics:
+                record["diagnostics"] = row[n + 2 + int(curves)]
             if test_returns:
                 record["test_returns"] = row[-1]
             out.append(record)

@@ -9,6 +9,7 @@ goes back to pending without counting; a failed one counts, up to ``max_attempts
 
 from __future__ import annotations
 
+import base64
 import math
 import os
 import socket
@@ -16,11 +17,11 @@ import uuid
 from datetime import timedelta
 from typing import Iterable, Optional
 
-from sqlalchemy import case, func, insert, select, tuple_, update
+from sqlalchemy import case, delete, func, insert, null, select, tuple_, update
 from sqlalchemy.orm import Session
 
 from .engine import utcnow
-from .models import Grid, GridRun, Run
+from .models import Grid, GridRun, Policy, Run
 
 __all__ = ["RunQueue", "claimable", "held"]
 
@@ -208,15 +209,37 @@ class RunQueue:
             diverged_reason=result.get("diverged_reason"),
             resumed_from_episode=result.get("resumed_from_episode"),
             seed_group=result.get("seed_group"),
+            diagnostics=result.get("diagnostics"),
+            handler_source=result.get("handler_source"),
+            provenance=result.get("provenance"),
             error_tail=None,
             pid=None,
             claim_token=None,
         )
-        return (
-            self._write(
-                lambda s: s.execute(update(Run).where(Run.id == run_id, Run.status != "done").values(**values)).rowcount
+        policy = result.get("policy")
+        data = base64.b64decode(policy) if isinstance(policy, str) else policy
+
+        def store(s: Session) -> bool:
+            stored = s.execute(update(Run).where(Run.id == run_id, Run.status != "done").values(**values)).rowcount == 1
+            if stored and data is not None:
+                s.execute(delete(Policy).where(Policy.run_id == run_id))
+                s.add(Policy(run_id=run_id, data=data))
+            return stored
+
+        return self._write(store)
+
+    def drop_learning_curves(self) -> int:
+        """Empty the per-episode learning curve of every finished run whose diagnostics hold
+        its compacted curve (returns against episodes and env steps, tdterm.diagnostics);
+        returns how many. For a database to ship or archive: nothing else changes."""
+        return self._write(
+            lambda s: (
+                s.execute(
+                    update(Run)
+                    .where(Run.status == "done", Run.diagnostics.is_not(None), Run.learning_curve.is_not(None))
+                    .values(learning_curve=null())
+                ).rowcount
             )
-            == 1
         )
 
     def fail(

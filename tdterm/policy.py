@@ -1,0 +1,116 @@
+"""A run's final policy, saved with its result and loadable without running code.
+
+A policy file is what ``torch.save`` writes for a dict of tensors, numbers, strings and plain
+containers only, so ``torch.load(path, weights_only=True)`` reads it:
+
+* ``format``: ``"tdterm-policy-1"``; ``algorithm``; ``config``: the run's RunConfig as a dict;
+* ``layers``: the actor's fp32 weights and biases, ``[W0, b0, W1, b1, ...]``, W (in, out) and
+  b (1, out), ``activation`` between layers (``relu`` or ``tanh``);
+* ``head``: how the last layer's output becomes an action: ``"tanh"`` (SAC: the output is the
+  mean and log-std of a tanh-Gaussian; the deterministic action is tanh(mean)) or ``"clip"``
+  (PPO: the output is the mean, clipped to [-1, 1]); ``log_std`` (PPO) the policy's log-std;
+* ``observation_space``, ``action_space``: shape, low and high of the env's spaces (actions
+  are in [-1, 1], the env's own range rescaled).
+
+:class:`Policy` acts exactly as the learner's test policy did (the same NumPy operations on the
+same weights), so rerunning the run's test episodes gives its stored test median.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional, Union
+
+import numpy as np
+
+FORMAT = "tdterm-policy-1"
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's clamp of the log-std
+
+
+def space_dict(space) -> dict:
+    return {
+        "shape": [int(d) for d in space.shape],
+        "low": np.asarray(space.low, np.float64).ravel().tolist(),
+        "high": np.asarray(space.high, np.float64).ravel().tolist(),
+    }
+
+
+def policy_bytes(*, algorithm: str, config: dict, layers: list, activation: str, head: str, env, log_std=None) -> bytes:
+    """A policy file's bytes (``layers``: fp32 tensors [W0, b0, ...] of one network)."""
+    import torch
+
+    state = {
+        "format": FORMAT,
+        "algorithm": algorithm,
+        "config": config,
+        "layers": [torch.as_tensor(t, dtype=torch.float32).clone().contiguous() for t in layers],
+        "activation": activation,
+        "head": head,
+        "act_dim": int(np.prod(env.action_space.shape)),
+        "observation_space": space_dict(env.observation_space),
+        "action_space": space_dict(env.action_space),
+    }
+    if log_std is not None:
+        state["log_std"] = torch.as_tensor(log_std, dtype=torch.float32).clone().reshape(-1)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    return buffer.getvalue()
+
+
+@dataclass
+class Policy:
+    algorithm: str
+    config: dict
+    layers: list  # [(W (in, out), b (1, out))] NumPy fp32
+    activation: str
+    head: str
+    act_dim: int
+    observation_space: dict
+    action_space: dict
+    log_std: Optional[np.ndarray] = None
+
+    @classmethod
+    def load(cls, source: Union[bytes, str, Path]) -> "Policy":
+        """From a policy file's bytes or path (``torch.load(weights_only=True)``)."""
+        import torch
+
+        f: Any = io.BytesIO(source) if isinstance(source, (bytes, bytearray, memoryview)) else source
+        state = torch.load(f, weights_only=True)
+        if not isinstance(state, dict) or state.get("format") != FORMAT:
+            raise ValueError(f"not a tdterm policy file (format {FORMAT})")
+        blocks = [t.numpy() for t in state["layers"]]
+        log_std = state.get("log_std")
+        return cls(
+            algorithm=state["algorithm"],
+            config=state["config"],
+            layers=list(zip(blocks[0::2], blocks[1::2])),
+            activation=state["activation"],
+            head=state["head"],
+            act_dim=int(state["act_dim"]),
+            observation_space=state["observation_space"],
+            action_space=state["action_space"],
+            log_std=None if log_std is None else log_std.numpy(),
+        )
+
+    def _output(self, obs: np.ndarray) -> np.ndarray:
+        from .learners.stacked import numpy_mlp
+
+        return numpy_mlp(self.layers, obs, self.activation)[0]
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic action for one observation: what the run's test episodes used."""
+        x = self._output(obs)
+        if self.head == "tanh":
+            return np.tanh(x[: self.act_dim])
+        return np.minimum(np.maximum(x, -1.0), 1.0)
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A stochastic action: the policy's Gaussian (tanh-squashed for SAC, clipped for PPO)."""
+        x = self._output(obs)
+        if self.head == "tanh":
+            mean, log_std = x[: self.act_dim], np.clip(x[self.act_dim :], LOG_STD_MIN, LOG_STD_MAX)
+            return np.tanh(mean + np.exp(log_std) * rng.standard_normal(self.act_dim))
+        std = np.exp(self.log_std) if self.log_std is not None else 0.0
+        return np.clip(x + std * rng.standard_normal(self.act_dim), -1.0, 1.0)

@@ -1,0 +1,174 @@
+"""One stored run: ``tdterm status --run ID`` shows it whole, ``tdterm evaluate`` reruns its
+saved policy (and films it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from tdterm_cli.common import Db, fail, open_store
+
+VIDEO_FPS = 30
+VIDEO_HINT = "--video needs the 'video' extra: pip install 'tdterm[video]' (imageio with imageio-ffmpeg)"
+
+
+def _get_run(store, run_id: int):
+    run = store.run(run_id)
+    if run is None:
+        raise fail(f"no run {run_id} in {store.display_url}")
+    return run
+
+
+def run_record(store, run) -> dict:
+    """Everything stored of a run but its curves and diagnostics' points."""
+    diagnostics = run.diagnostics or {}
+    return {
+        "id": run.id,
+        "grids": [g.name for g in store.run_grids(run.id)],
+        "algorithm": run.algorithm,
+        "handler": run.handler,
+        "task": run.task,
+        "sign": run.reward_sign,
+        "seed": run.seed,
+        "config_hash": run.config_hash,
+        "status": run.status,
+        "attempts": run.attempts,
+        "budget": {"episodes": run.episodes_budget, "max_steps": run.max_steps, "test_episodes": run.test_episodes},
+        "config": run.config,
+        "hyperparameters": run.hyperparameters,
+        "code_version": run.code_version,
+        "timings": {
+            "started_at": run.started_at.isoformat() if run.started_at else None,
+            "finished_at": run.finished_at.isoformat() if run.finished_at else None,
+            "train_seconds": run.train_seconds,
+        },
+        "result": {
+            "test_median": run.test_median,
+            "episodes": run.episodes,
+            "env_steps": run.env_steps,
+            "diverged_episode": run.diverged_episode,
+            "diverged_reason": run.diverged_reason,
+            "resumed_from_episode": run.resumed_from_episode,
+            "seed_group": run.seed_group,
+        },
+        "handler_source": run.handler_source,
+        "provenance": run.provenance,
+        "diagnostics": {"episodes": diagnostics.get("episodes"), "metrics": list(diagnostics.get("columns", {}))},
+        "policy_saved": store.policy(run.id) is not None,
+        "error_tail": run.error_tail,
+    }
+
+
+def show_run(store, run_id: int, *, as_json: bool) -> None:
+    record = run_record(store, _get_run(store, run_id))
+    if as_json:
+        typer.echo(json.dumps(record, default=str))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"run {run_id} in {store.display_url}", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value", overflow="fold")
+    for key, value in record.items():
+        if isinstance(value, dict):
+            text = "\n".join(f"{k}: {v}" for k, v in value.items() if k != "packages")
+            if key == "provenance" and value:
+                text += "\n" + ", ".join(f"{k} {v}" for k, v in value.get("packages", {}).items() if v)
+            value = text
+        table.add_row(key, "" if value is None else str(value))
+    Console().print(table)
+
+
+def evaluate(
+    db: Db = "experiments.db",
+    run_id: int = typer.Option(..., "--run", help="The run's id (tdterm status, tdterm export)."),
+    episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes (default: the run's test episodes)."),
+    seed: Optional[int] = typer.Option(
+        None, "--seed", help="Seed the episodes from this seed (default: the run's, as its test did)."
+    ),
+    video: Optional[Path] = typer.Option(None, "--video", help="Write an MP4 of the first episode (off-screen)."),
+    frames: Optional[int] = typer.Option(None, "--frames", help="Film at most N frames (default: the whole episode)."),
+    deterministic: bool = typer.Option(
+        True, "--deterministic/--stochastic", help="The mean action (as the test) or samples of the policy."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Rerun a stored run's saved policy: its returns and their median (on the run's own test
+    seeds it gives the stored test median exactly), optionally filmed."""
+    if episodes is not None and episodes < 1:
+        raise fail(f"--episodes must be at least 1, got {episodes}")
+    if frames is not None and frames < 1:
+        raise fail(f"--frames must be at least 1, got {frames}")
+    if video is not None:
+        import importlib.util
+
+        if importlib.util.find_spec("imageio") is None or importlib.util.find_spec("imageio_ffmpeg") is None:
+            raise fail(VIDEO_HINT)
+        if video.parent and not video.parent.exists():
+            raise fail(f"the folder of --video {str(video)!r} does not exist")
+        # MuJoCo (and dm_control) render off-screen through EGL here; set before they load.
+        os.environ["MUJOCO_GL"] = os.environ.get("TDTERM_MUJOCO_GL", "egl")
+        os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    store = open_store(db, must_exist=True, allow_empty=False)
+    run = _get_run(store, run_id)
+    data = store.policy(run_id)
+    if data is None:
+        why = "it has not finished" if run.status != "done" else "it was stored before policies were saved"
+        raise fail(f"run {run_id} has no saved policy ({why})")
+    from tdterm.policy import Policy
+    from tdterm.task_table import MissingExtraError
+    from tdterm.training import RunConfig, rollout
+
+    policy = Policy.load(data)
+    config = RunConfig.from_dict(run.config)
+    try:
+        config.validate()
+        returns, shots = rollout(
+            policy if deterministic else None,
+            config,
+            episodes=episodes if episodes is not None else config.test_episodes,
+            seed=seed,
+            sample=None if deterministic else policy,
+            film=video is not None,
+            max_frames=frames,
+        )
+    except MissingExtraError as exc:
+        raise fail(str(exc))
+    median = statistics.median(returns)
+    if video is not None:
+        _write_video(video, shots, fps=VIDEO_FPS)
+    same = seed is None and episodes in (None, config.test_episodes) and deterministic
+    if as_json:
+        out = {"run": run_id, "returns": returns, "median": median, "stored_test_median": run.test_median}
+        if video is not None:
+            out["video"] = {"path": str(video), "frames": len(shots)}
+        typer.echo(json.dumps(out))
+        return
+    typer.echo(f"run {run_id} {run.algorithm}/{run.handler} {run.task} {run.reward_sign} seed {run.seed}")
+    typer.echo("returns: " + " ".join(f"{r:.1f}" for r in returns))
+    line = f"median {median:.4f} over {len(returns)} episodes"
+    if same and run.test_median is not None:
+        line += f" (stored test median {run.test_median:.4f}: {'the same' if median == run.test_median else 'DIFFERS'})"
+    typer.echo(line)
+    if video is not None:
+        typer.echo(f"video: {video} ({len(shots)} frames of the first episode)")
+
+
+def _write_video(path: Path, frames: list, fps: int) -> None:
+    import imageio.v2 as imageio
+
+    if not frames:
+        raise fail("the environment rendered no frames")
+    writer = imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=8)
+    try:
+        for frame in frames:
+            writer.append_data(frame)
+    finally:
+        writer.close()
