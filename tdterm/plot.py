@@ -77,9 +77,22 @@ def _band(values: np.ndarray, band: str, rng: np.random.Generator) -> tuple[np.n
     return mean, low, high
 
 
+def seed_curve(series, grid: np.ndarray, band: str = "sd", rng=None):
+    """One handler's line from its seeds' ``series`` ((x, y) arrays each) on ``grid``: the mean
+    and band over the seeds that have data at each x, NaN wherever fewer than half of them do
+    (so that a line never turns into one seed's curve), and the x where seeds drop out (every
+    seed's last point but the longest's)."""
+    rng = np.random.default_rng(0) if rng is None else rng
+    values = np.vstack([_on_grid(np.asarray(xs, float), np.asarray(ys, float), grid) for xs, ys in series])
+    enough = np.sum(~np.isnan(values), axis=0) >= max(1, -(-len(series) // 2))
+    mean, low, high = (np.where(enough, v, np.nan) for v in _band(values, band, rng))
+    ends = sorted(float(xs[-1]) for xs, _ in series)[:-1]
+    return mean, low, high, ends
+
+
 def plot_learning_curves(
     runs, out: Path, *, table: int = 1, smooth: int = 10, x: str = "env_steps", metric: str = "return",
-    band: str = "sd", dpi: int = 200,
+    band: str = "sd", dpi: int = 200, by: str | None = None,
 ) -> Path:  # fmt: skip
     """Curves of ``metric`` (a stored diagnostic; ``return``: the training return on the
     original reward) against ``x`` (``env_steps`` or ``episode``): one panel per algorithm and
@@ -88,7 +101,8 @@ def plot_learning_curves(
     Each run's stored points are smoothed (a moving average of ``smooth`` points) and put on a
     common grid of the panel's x range; the mean over seeds is drawn only where at least half
     of the handler's seeds still have data, and a tick marks each x where a seed's data ends.
-    ``band``: ``sd`` or ``ci`` (a 95% bootstrap interval of the mean over seeds). Drawn
+    ``band``: ``sd`` or ``ci`` (a 95% bootstrap interval of the mean over seeds). ``by`` (a
+    swept key: lam, value_bounds, sac.hidden, ...) draws one line per handler and value. Drawn
     ``COLUMN_WIDTH_IN`` wide, two panels a row, 8-pt text."""
     import matplotlib
 
@@ -111,7 +125,11 @@ def plot_learning_curves(
         xs, ys = _series(record, metric, x)
         if len(xs):
             points[index] = (xs, _smooth(ys, smooth))
-    runs = runs.loc[list(points)]
+    runs = runs.loc[list(points)].copy()
+    if by is not None:
+        from .selection import by_value, value_text
+
+        runs["handler"] = [f"{r['handler']} {by}={value_text(by_value(r, by))}" for _, r in runs.iterrows()]
     algorithms = [a for a in ALGORITHMS if a in set(runs["algorithm"])]
     if not algorithms:
         hint = (
@@ -131,20 +149,15 @@ def plot_learning_curves(
     for k, (algorithm, column) in enumerate(panels):
         ax = axes[k // ncols][k % ncols]
         cell = runs[(runs.algorithm == algorithm) & (runs.task == column.task) & (runs.reward_sign == column.sign)]
-        handlers = [h for h in HANDLER_ORDER if h in set(cell.handler)] + sorted(set(cell.handler) - set(HANDLER_ORDER))
+        handlers = sorted(set(cell.handler), key=lambda h: (_handler_rank(h), h))
         top = max((points[i][0][-1] for i in cell.index), default=1.0)
         grid = np.linspace(0.0, top, GRID_POINTS)
-        for n_color, handler in enumerate(handlers):
-            color = COLORS.get(handler, f"C{3 + n_color}")
+        for handler in handlers:
+            color = COLORS.get(handler) or (seen[handler][0] if handler in seen else f"C{(3 + len(seen)) % 10}")
             series = [points[i] for i in cell[cell.handler == handler].index]
-            values = np.vstack([_on_grid(xs, ys, grid) for xs, ys in series])
-            present_seeds = np.sum(~np.isnan(values), axis=0)
-            enough = present_seeds >= max(1, -(-len(series) // 2))  # at least half the seeds
-            mean, low, high = _band(values, band, rng)
-            mean, low, high = (np.where(enough, v, np.nan) for v in (mean, low, high))
+            mean, low, high, ends = seed_curve(series, grid, band, rng)
             ax.plot(grid, mean, color=color, lw=1.0)
             ax.fill_between(grid, low, high, color=color, alpha=0.25, lw=0)
-            ends = sorted(xs[-1] for xs, _ in series)[:-1]  # where seeds drop out (all but the longest)
             if ends:
                 ax.plot(ends, [0.0] * len(ends), "|", color=color, ms=5, mew=0.8,
                         transform=ax.get_xaxis_transform(), clip_on=False)  # fmt: skip
@@ -171,6 +184,11 @@ def plot_learning_curves(
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
+
+
+def _handler_rank(label: str) -> int:
+    name = label.split(" ", 1)[0]
+    return HANDLER_ORDER.index(name) if name in HANDLER_ORDER else len(HANDLER_ORDER)
 
 
 def _metrics(diagnostics: dict) -> list[str]:

@@ -36,6 +36,7 @@ __all__ = [
     "budget_warnings",
     "check_group",
     "code_version",
+    "is_one_cell",
     "load_checkpoint",
     "train",
     "train_group",
@@ -130,7 +131,9 @@ class RunResult:
     diverged_episode: Optional[int] = None
     diverged_reason: Optional[str] = None
     resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
-    seed_group: Optional[list[int]] = None  # the seeds trained with it in one process, if any
+    # What was trained with it in one process, if anything: the seeds of its cell, or (a stack
+    # across cells) each member's [handler, sign, seed, config hash].
+    seed_group: Optional[list] = None
     handler_source: Optional[dict] = None  # where its handler came from: module, distribution, version
     diagnostics: Optional[dict] = None  # per-episode diagnostics, compacted (tdterm.diagnostics)
     provenance: Optional[dict] = None  # the versions, CPU and OS it ran with (tdterm.provenance)
@@ -264,21 +267,33 @@ def train(
     )[0]
 
 
+# What runs trained in one process must share: the networks' shapes and every learner setting
+# (a stack's members differ in seed, handler, sign, lambda, truncation and budget).
+STACK_KEYS = ("algorithm", "task", "overrides", "handler_modules")
+
+
 def check_group(configs: Sequence[RunConfig]) -> None:
-    """Runs trained together must be seeds of one grid cell: equal but for the seed."""
+    """Runs trained together share their algorithm, task, learner settings and plug-ins; each
+    run at most once."""
     if not configs:
         raise ValueError("a group needs at least one run")
-    first = {k: v for k, v in configs[0].to_dict().items() if k != "seed"}
+    first = configs[0].to_dict()
     for config in configs[1:]:
-        other = {k: v for k, v in config.to_dict().items() if k != "seed"}
-        if other != first:
-            differ = sorted(k for k in first if first[k] != other.get(k))
+        other = config.to_dict()
+        differ = [k for k in STACK_KEYS if first.get(k) != other.get(k)]
+        if differ:
             raise ValueError(
-                f"runs trained together may differ only in their seed; these differ in {', '.join(differ)}"
+                f"runs trained together must share {', '.join(STACK_KEYS)}; these differ in {', '.join(differ)}"
             )
-    seeds = [c.seed for c in configs]
-    if len(set(seeds)) != len(seeds):
-        raise ValueError(f"a group lists a seed twice: {seeds}")
+    keys = [json.dumps(c.to_dict(), sort_keys=True) for c in configs]
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"a group lists a run twice: seeds {[c.seed for c in configs]}")
+
+
+def is_one_cell(configs: Sequence[RunConfig]) -> bool:
+    """Whether the runs are seeds of one grid cell (equal but for the seed)."""
+    first = {k: v for k, v in configs[0].to_dict().items() if k != "seed"}
+    return all({k: v for k, v in c.to_dict().items() if k != "seed"} == first for c in configs[1:])
 
 
 _MALLOC_TUNED = False
@@ -350,6 +365,30 @@ def train_group(
     the run); ``tensorboard`` (a folder) also writes them live as TensorBoard event files,
     one subfolder per run (:func:`tdterm.tensorboard.run_folder`).
     """
+    check_group(configs)
+    for config in configs:
+        config.validate()
+    # Members that need V(s) first: a stack's target passes go by runs of such members.
+    order = sorted(range(len(configs)), key=lambda m: not get_handler(configs[m].handler).uses_value)
+    if order == list(range(len(configs))):
+        return _train_group(configs, progress, checkpoint_paths, checkpoint_every, on_result, diagnostics, tensorboard)
+    paths = None if checkpoint_paths is None else [checkpoint_paths[m] for m in order]
+    results = _train_group(
+        [configs[m] for m in order],
+        None if progress is None else (lambda m, *a: progress(order[m], *a)),
+        paths,
+        checkpoint_every,
+        None if on_result is None else (lambda m, r: on_result(order[m], r)),
+        diagnostics,
+        tensorboard,
+    )
+    out: list = [None] * len(configs)
+    for position, m in enumerate(order):
+        out[m] = results[position]
+    return out
+
+
+def _train_group(configs, progress, checkpoint_paths, checkpoint_every, on_result, diagnostics, tensorboard):
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -357,9 +396,6 @@ def train_group(
     from .learners.base import Transitions
     from .tasks import make_env
 
-    check_group(configs)
-    for config in configs:
-        config.validate()
     tune_malloc()
     torch.set_num_threads(1)
     # NumPy's BLAS (acting, PPO's minibatches) too: by default it keeps a thread per core.
@@ -380,15 +416,16 @@ def train_group(
     space = members[0].env
     obs_dim = int(np.prod(space.observation_space.shape))
     act_dim = int(np.prod(space.action_space.shape))
+    one_cell = is_one_cell(configs)
     learner = make_members(
         c0.algorithm,
         obs_dim,
         act_dim,
-        handler=c0.handler,
-        lam=c0.lam,
+        handler=c0.handler if one_cell else [c.handler for c in configs],
+        lam=c0.lam if one_cell else [c.lam for c in configs],
         seeds=[c.seed for c in configs],
         overrides=c0.overrides,
-        budget_steps=c0.max_steps or c0.episodes * spec.max_steps,
+        budget_steps=max(c.max_steps or c.episodes * spec.max_steps for c in configs),
     )
 
     learner.set_diagnostics(diagnostics)
@@ -409,13 +446,15 @@ def train_group(
 
     results: list[Optional[RunResult]] = [None] * n
     active = np.ones(n, bool)
+    # What each result records of its group: the seeds (one cell), or each member's key.
+    group: list = [c.seed for c in configs] if one_cell else [member_key(c) for c in configs]
 
     def finish(m: int) -> None:
         member = members[m]
         member.done = True
         active[m] = False
         learner.retire(m)
-        results[m] = _result(member, lambda o: learner.act_member(m, o), [c.seed for c in configs])
+        results[m] = _result(member, lambda o: learner.act_member(m, o), group)
         if member.diverged is None:
             results[m].policy = learner.member_policy(m, member.env, member.config.to_dict())
         member.env.close()
@@ -511,7 +550,16 @@ def train_group(
     return results  # type: ignore[return-value]
 
 
-def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: list[int]) -> RunResult:
+def member_key(config: RunConfig) -> list:
+    """A member of a stack across cells, as its result records it: [handler, sign, seed,
+    config hash] -- with the algorithm and task the stack shares, a run's key."""
+    from .grid import run_key
+
+    _, handler, _, sign, seed, digest = run_key(config)
+    return [handler, sign, seed, digest]
+
+
+def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: list) -> RunResult:
     config = member.config
     test_returns: list[float] = []
     test_median: Optional[float] = None

@@ -69,6 +69,24 @@ def compare(run, result) -> list[str]:
     return out
 
 
+def _member_run(store, run, key: list):
+    """The stored run of a stack member [handler, sign, seed, config hash] of ``run``'s stack."""
+    from sqlalchemy import select
+
+    from .store import Run
+
+    handler, sign, seed, digest = key
+    with store.session() as s:
+        member = s.scalars(select(Run).where(
+            Run.algorithm == run.algorithm, Run.task == run.task, Run.handler == handler, Run.reward_sign == sign,
+            Run.seed == seed, Run.config_hash == digest)).first()  # fmt: skip
+    if member is None:
+        raise LookupError(
+            f"run {run.id} was trained with {handler}/{sign} seed {seed} ({digest[:8]}), which is not stored"
+        )
+    return member
+
+
 def verify(store, runs: Sequence, *, on_verdict: Optional[Callable[[Verdict], None]] = None) -> list[Verdict]:
     """Re-execute each of ``runs`` (done rows of ``store``, diverged ones included) and compare."""
     import time
@@ -81,7 +99,9 @@ def verify(store, runs: Sequence, *, on_verdict: Optional[Callable[[Verdict], No
     verdicts = []
     for run in runs:
         group = [run]
-        if run.seed_group:
+        if run.seed_group and isinstance(run.seed_group[0], list):  # a stack across cells
+            group = [_member_run(store, run, key) for key in run.seed_group]
+        elif run.seed_group:
             with store.session() as s:
                 rows = s.scalars(select(Run).where(
                     Run.algorithm == run.algorithm, Run.handler == run.handler, Run.task == run.task,

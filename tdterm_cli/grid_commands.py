@@ -43,6 +43,7 @@ def _check_launch_options(
     executor: str = "local",
     scheduler: Optional[str] = None,
     local_cluster: Optional[int] = None,
+    stack: int = 1,
 ) -> Optional[int]:
     """Every launch option checked before the database is touched; returns the worker count
     (capped for the local executor)."""
@@ -50,6 +51,8 @@ def _check_launch_options(
 
     if seed_batch < 1:
         raise fail(f"--seed-batch must be at least 1, got {seed_batch}")
+    if stack < 1:
+        raise fail(f"--stack must be at least 1, got {stack}")
     if workers is not None and workers < 1:
         raise fail(f"--workers must be at least 1, got {workers}")
     if max_attempts < 1:
@@ -145,7 +148,9 @@ def _resume_hint(store) -> str:
     return hint
 
 
-def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after: float, seed_batch: int = 1) -> None:
+def _launch(
+    store, ex, *, workers: Optional[int], max_attempts: int, stale_after: float, seed_batch: int = 1, stack: int = 1
+) -> None:
     from tdterm.execution.driver import drive
     from tdterm.store import redact
     from tdterm_cli.progress import GridReporter
@@ -161,6 +166,7 @@ def _launch(store, ex, *, workers: Optional[int], max_attempts: int, stale_after
                 stale_after=stale_after,
                 reporter=reporter,
                 seed_batch=seed_batch,
+                stack=stack,
             )
     except Exception as exc:
         from sqlalchemy.exc import SQLAlchemyError
@@ -229,6 +235,14 @@ SeedBatch = Annotated[
         "networks: faster per seed, most with precision=bf16; each seed's numbers are unchanged).",
     ),
 ]
+Stack = Annotated[
+    int,
+    typer.Option(
+        "--stack",
+        help="Train up to N SAC runs of one task and learner setting together in one process, across cells "
+        "(handlers, signs, lambdas, seeds, budgets; each run's numbers are unchanged).",
+    ),
+]
 TensorBoard = Annotated[
     Optional[Path],
     typer.Option(
@@ -252,6 +266,7 @@ def run(
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
     seed_batch: SeedBatch = 1,
+    stack: Stack = 1,
     tensorboard: TensorBoard = None,
     list_presets: bool = typer.Option(False, "--list-presets", help="List the presets and exit."),
 ) -> None:
@@ -295,7 +310,7 @@ def run(
         )
         return
     workers = _check_launch_options(
-        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster
+        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster, stack
     )
     if spec is not None and preset is not None:
         raise fail("give a spec file or --preset, not both")
@@ -322,7 +337,15 @@ def run(
     with store_errors(db):
         grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
-    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after, seed_batch=seed_batch)
+    _launch(
+        store,
+        ex,
+        workers=workers,
+        max_attempts=max_attempts,
+        stale_after=stale_after,
+        seed_batch=seed_batch,
+        stack=stack,
+    )
 
 
 def resume(
@@ -336,11 +359,12 @@ def resume(
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
     seed_batch: SeedBatch = 1,
+    stack: Stack = 1,
     tensorboard: TensorBoard = None,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
     workers = _check_launch_options(
-        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster
+        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster, stack
     )
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
     ex = _make_executor(
@@ -355,7 +379,15 @@ def resume(
     upgrade_store(store, db)
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
-    _launch(store, ex, workers=workers, max_attempts=max_attempts, stale_after=stale_after, seed_batch=seed_batch)
+    _launch(
+        store,
+        ex,
+        workers=workers,
+        max_attempts=max_attempts,
+        stale_after=stale_after,
+        seed_batch=seed_batch,
+        stack=stack,
+    )
 
 
 def status(

@@ -183,6 +183,7 @@ def plot(
     x: str = typer.Option("env_steps", "--x", help="x axis: env_steps or episodes."),
     metric: str = typer.Option("return", "--metric", help="return, or a stored diagnostic (q_mean, u_mean, ...)."),
     band: str = typer.Option("sd", "--band", help="sd, or ci (95% bootstrap interval of the mean over seeds)."),
+    by: Optional[str] = typer.Option(None, "--by", help="One line per handler and value of a swept key (lam, ...)."),
     where: Where = None,
     grid: GridName = None,
     profile: bool = typer.Option(
@@ -214,11 +215,11 @@ def plot(
     from tdterm.selection import check_configurations
 
     try:
-        check_configurations([r for r in runs if r["status"] == "done"])
+        check_configurations([r for r in runs if r["status"] == "done"], by=None if profile else by)
         if profile:
             plot_profiles(runs, out, table=table)
         else:
-            plot_learning_curves(runs, out, table=table, smooth=smooth, x=axis, metric=metric, band=band)
+            plot_learning_curves(runs, out, table=table, smooth=smooth, x=axis, metric=metric, band=band, by=by)
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     typer.echo(f"wrote {out}", err=True)

@@ -198,3 +198,20 @@ def _has_pyav():
     except ImportError:
         return False
     return True
+
+
+def test_db_compact_drops_only_the_full_curves(tiny_db, tmp_path):
+    import shutil
+
+    db = tmp_path / "copy.db"
+    shutil.copy(tiny_db, db)
+    before = tdterm("report", "--db", db, "--table", "1", "--format", "csv", check=True).stdout
+    kept = _rows(db, "select id, test_median, test_returns, diagnostics from runs order by id")
+    out = tdterm("db", "compact", "--db", db, check=True).stdout
+    assert "dropped the full learning curves of 6 runs" in out
+    assert _rows(db, "select count(*) from runs where learning_curve is not null") == [(0,)]
+    assert _rows(db, "select id, test_median, test_returns, diagnostics from runs order by id") == kept
+    assert _rows(db, "select count(*) from policies") == [(6,)]
+    assert tdterm("report", "--db", db, "--table", "1", "--format", "csv", check=True).stdout == before
+    tdterm("plot", "--db", db, "--out", tmp_path / "c.png", check=True)  # curves from the diagnostics
+    assert "of 0 runs" in tdterm("db", "compact", "--db", db, check=True).stdout

@@ -236,3 +236,30 @@ def test_student_t_cdf_matches_scipy():
     for dof in (1.0, 1.3, 2.0, 5.5, 11.7, 30.0, 200.0):
         for t in (-40.0, -8.0, -3.0, -1.0, -0.1, 0.0, 0.5, 2.0, 6.0, 25.0):
             assert student_t_cdf(dof, t) == pytest.approx(float(stdtr(dof, t)), rel=1e-9, abs=1e-15), (dof, t)
+
+
+def test_plot_is_one_paper_column_wide_and_takes_metric_x_and_band(smoke_db, tmp_path):
+    for args in ([], ["--metric", "q_mean", "--band", "ci"], ["--x", "episodes", "--metric", "u_mean"]):
+        out = tmp_path / "fig.png"
+        tdterm("plot", "--db", smoke_db, "--out", out, *args, check=True)
+        width, height = struct.unpack(">II", out.read_bytes()[16:24])
+        assert width == 700 and height > 300  # 3.5 in at 200 dpi
+    proc = tdterm("plot", "--db", smoke_db, "--out", tmp_path / "x.png", "--metric", "nope")
+    assert proc.returncode == 2 and "no stored diagnostic 'nope'" in proc.stderr and "q_mean" in proc.stderr
+    proc = tdterm("plot", "--db", smoke_db, "--out", tmp_path / "x.png", "--x", "time")
+    assert proc.returncode == 2 and "--x must be env_steps or episodes" in proc.stderr
+
+
+def test_a_mean_curve_needs_half_the_seeds_and_marks_where_they_drop_out():
+    from tdterm.plot import seed_curve
+
+    grid = np.linspace(0, 100, 11)
+    long = (np.array([0.0, 100.0]), np.array([0.0, 10.0]))
+    short = [(np.array([0.0, 40.0]), np.array([2.0, 2.0])), (np.array([0.0, 60.0]), np.array([4.0, 4.0]))]
+    mean, low, high, ends = seed_curve([long, *short], grid)
+    assert ends == [40.0, 60.0]
+    assert mean[0] == pytest.approx(2.0) and mean[4] == pytest.approx((4.0 + 2.0 + 4.0) / 3)
+    assert mean[6] == pytest.approx((6.0 + 4.0) / 2)  # two of three seeds: still drawn
+    assert np.isnan(mean[7:]).all() and np.isnan(low[7:]).all()  # one seed of three: not a mean
+    mean, low, high, _ = seed_curve([long, *short], grid, band="ci")
+    assert (low[:7] <= mean[:7]).all() and (mean[:7] <= high[:7]).all()

@@ -1,5 +1,6 @@
-"""Several seeds of one SAC grid cell trained together in one process (stacked networks)."""
+"""SAC runs trained together in one process (stacked networks): seeds of one cell, members of several."""
 
+import json
 import sqlite3
 
 import numpy as np
@@ -13,9 +14,8 @@ SAC = {"hidden": 16, "batch_size": 16, "learning_starts": 30}
 
 
 def close(a, b):
-    """Equal up to float rounding: a batched matrix product may round differently from a lone
-    one (measured: relative 1e-10 after a dozen episodes); any mixing of seeds is far larger."""
-    return len(a) == len(b) and np.allclose(a, b, rtol=1e-6, atol=1e-6)
+    """Bit for bit: a member's numbers never depend on its companions."""
+    return list(a) == list(b)
 
 
 def _configs(seeds, episodes=12, **overrides):
@@ -96,13 +96,72 @@ def test_seeds_resume_from_their_own_checkpoints_in_any_grouping(tmp_path):
         assert again.test_returns == whole.test_returns
 
 
-def test_only_seeds_of_one_cell_train_together():
+def test_only_runs_of_one_task_and_learner_setting_train_together():
     a = _configs([0])[0]
-    b = RunConfig("sac", "zero", "pendulum-mujoco", "negative", 1, 12, test_episodes=3, overrides=SAC)
-    with pytest.raises(ValueError, match="differ only in their seed; these differ in handler"):
-        train_group([a, b])
-    with pytest.raises(ValueError, match="lists a seed twice"):
+    for other, differ in (
+        (RunConfig("sac", "underest", "reacher-mujoco", "negative", 1, 12, test_episodes=3, overrides=SAC), "task"),
+        (
+            RunConfig(
+                "sac", "underest", "pendulum-mujoco", "negative", 1, 12, test_episodes=3, overrides={**SAC, "hidden": 8}
+            ),
+            "overrides",
+        ),  # fmt: skip
+    ):
+        with pytest.raises(ValueError, match=f"must share .*; these differ in {differ}"):
+            train_group([a, other])
+    with pytest.raises(ValueError, match="lists a run twice"):
         train_group([a, a])
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_a_member_of_a_stack_across_cells_gets_the_numbers_it_gets_alone(precision):
+    """Handlers (with and without V(s)), signs, lambdas, seeds and budgets mixed in one stack."""
+    o = {**SAC, "precision": precision}
+    configs = [
+        RunConfig("sac", "underest", "pendulum-mujoco", "negative", 0, 16, None, 3, overrides=o),
+        RunConfig("sac", "zero", "pendulum-mujoco", "positive", 1, 12, None, 3, overrides=o),
+        RunConfig("sac", "underest", "pendulum-mujoco", "positive", 0, 14, None, 3, lam=0.25, overrides=o),
+        RunConfig("sac", "ignore", "pendulum-mujoco", "negative", 0, 16, None, 3, overrides=o),
+    ]
+    together = train_group(configs)
+    for config, run in zip(configs, together):
+        alone = train(config)
+        assert run.learning_curve == alone.learning_curve and run.test_returns == alone.test_returns
+        assert run.diagnostics == alone.diagnostics
+        assert run.seed_group[configs.index(config)][:3] == [config.handler, config.sign, config.seed]
+
+
+def test_stacked_members_stay_bit_identical_over_many_updates():
+    """Hundreds of updates on synthetic transitions: every member of a stack of five, mixed
+    handlers, against itself alone (an Adam step over the whole stacked buffer once moved a
+    member's last bias by an ulp after about a hundred updates)."""
+    from tdterm.learners import make_members
+    from tdterm.learners.base import Transitions
+
+    o = {"hidden": 16, "batch_size": 16, "learning_starts": 20}
+    handlers = ["underest", "zero", "underest", "ignore", "underest"]
+    k = len(handlers)
+    stack = make_members("sac", 11, 2, handler=handlers, lam=[0.5] * k, seeds=list(range(k)), overrides=o,
+                         budget_steps=1000)  # fmt: skip
+    alone = [make_members("sac", 11, 2, handler=h, lam=0.5, seeds=[m], overrides=o, budget_steps=1000)
+             for m, h in enumerate(handlers)]  # fmt: skip
+    rng = np.random.default_rng(0)
+    for _ in range(420):
+        obs, nxt = (rng.standard_normal((k, 11)).astype(np.float32) for _ in range(2))
+        act = rng.uniform(-1, 1, (k, 2)).astype(np.float32)
+        rew = (rng.standard_normal(k) - 5).astype(np.float32)
+        term, trunc = rng.random(k) < 0.1, np.zeros(k, bool)
+        stack.observe(Transitions(obs, act, rew, nxt, term, trunc), np.ones(k, bool))
+        for m, learner in enumerate(alone):
+            one = slice(m, m + 1)
+            learner.observe(
+                Transitions(obs[one], act[one], rew[one], nxt[one], term[one], trunc[one]), np.ones(1, bool)
+            )
+    assert stack.updates[0] == 401
+    for m, learner in enumerate(alone):
+        for net in ("actor", "critic", "target"):
+            mine = getattr(stack, net).member_blocks(m)
+            assert all(torch.equal(a, b) for a, b in zip(mine, getattr(learner, net).master)), (m, net)
 
 
 def test_member_adam_is_torch_adam_per_member_and_a_masked_member_stays_put():
@@ -159,6 +218,26 @@ def test_grid_with_seed_batch_matches_the_grid_without(smoke_db, tmp_path):
     assert set(groups.values()) == {"[0, 1]"}  # SAC's two seeds shared a process
     ppo = sqlite3.connect(db).execute("select count(*) from runs where algorithm = 'ppo' and seed_group is null")
     assert ppo.fetchone()[0] == 4  # PPO runs one seed per process
+
+
+def test_grid_with_a_stack_across_cells_matches_the_grid_without_and_verifies(smoke_db, tmp_path):
+    db = tmp_path / "stacked.db"
+    tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--stack", "4", check=True)
+    reference, stacked = results(smoke_db), results(db)
+    assert stacked.keys() == reference.keys()
+    for key, run in stacked.items():
+        assert run["status"] == "done"
+        assert run["test_returns"] == reference[key]["test_returns"] and run["curve"] == reference[key]["curve"], key
+        assert run["diagnostics"] == reference[key]["diagnostics"], key
+    con = sqlite3.connect(db)
+    groups = [json.loads(g) for (g,) in con.execute("select seed_group from runs where algorithm = 'sac'")]
+    # All four SAC runs (two handlers x two seeds) shared one process; underest (needs V(s)) first.
+    assert all(len(g) == 4 for g in groups) and [m[0] for m in groups[0]] == ["underest"] * 2 + ["zero"] * 2
+    run_id = con.execute("select min(id) from runs where algorithm = 'sac'").fetchone()[0]
+    out = tdterm("verify", "--db", db, "--run", run_id, check=True).stdout
+    assert "match" in out
+    proc = tdterm("run", "--preset", "smoke", "--db", tmp_path / "x.db", "--stack", "0")
+    assert proc.returncode == 2 and "--stack must be at least 1" in proc.stderr
 
 
 def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):

@@ -57,15 +57,20 @@ def drive(
     reporter: Optional[Reporter] = None,
     poll_interval: float = 0.2,
     seed_batch: int = 1,
+    stack: int = 1,
 ) -> DriveSummary:
     """Run every pending run of the database, at most ``workers`` processes at once.
 
     With ``seed_batch`` > 1 a process trains up to that many pending seeds of one SAC grid
-    cell together; each still gets its own row, checkpoint and result.
+    cell together; with ``stack`` > 1, up to that many pending SAC runs of one task and
+    learner setting, across cells (tdterm.training.train_group); each still gets its own row,
+    checkpoint and result.
     SIGINT/SIGTERM stop cleanly: running runs are stopped and go back to pending.
     """
     if seed_batch < 1:
         raise ValueError(f"seed_batch must be at least 1, got {seed_batch}")
+    if stack < 1:
+        raise ValueError(f"stack must be at least 1, got {stack}")
     reporter = reporter or _Quiet()
     host, pid = socket.gethostname(), os.getpid()
     summary = DriveSummary()
@@ -89,9 +94,10 @@ def drive(
                 if run is None:
                     break
                 group = [run]
-                if seed_batch > 1 and stacks_seeds(run.algorithm):
+                size = max(seed_batch, stack)
+                if size > 1 and stacks_seeds(run.algorithm):
                     group += store.claim_companions(
-                        run, host=host, pid=pid, max_attempts=max_attempts, limit=seed_batch - 1
+                        run, host=host, pid=pid, max_attempts=max_attempts, limit=size - 1, across_cells=stack > 1
                     )
                 try:
                     handle = executor.submit([(r.id, r.config_hash, r.config) for r in group])

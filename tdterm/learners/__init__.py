@@ -7,7 +7,7 @@ learners themselves load on first use.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Sequence, Union
 
 from .configs import Diverged, PPOConfig, SACConfig, apply_overrides, learner_config
 from .registry import ALGORITHMS, Algorithm, get_algorithm
@@ -67,16 +67,18 @@ def make_members(
     obs_dim: int,
     act_dim: int,
     *,
-    handler: str,
-    lam: float,
+    handler: Union[str, Sequence[str]],
+    lam: Union[float, Sequence[float]],
     seeds: list[int],
     overrides: Optional[Mapping[str, Any]] = None,
     budget_steps: int,
 ):
-    """A :class:`~tdterm.learners.base.Learner` of the seeds ``seeds`` of one grid cell."""
+    """A :class:`~tdterm.learners.base.Learner` of the members ``seeds``: seeds of one grid
+    cell (one ``handler`` and ``lam``), or of several cells of one task (one each)."""
     from ..handlers import get_handler
 
-    get_handler(handler)
+    for name in [handler] if isinstance(handler, str) else handler:
+        get_handler(name)
     config = learner_config(algo, overrides)
     return get_algorithm(algo).load_factory()(
         obs_dim, act_dim, handler=handler, lam=lam, seeds=list(seeds), config=config, budget_steps=budget_steps

@@ -9,7 +9,7 @@ with its members' networks stacked (:mod:`.sac`); a learner of one seed (PPO) is
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol, Sequence
+from typing import Any, NamedTuple, Protocol, Sequence, Union
 
 import numpy as np
 
@@ -78,14 +78,16 @@ class LearnerFactory(Protocol):
         obs_dim: int,
         act_dim: int,
         *,
-        handler: str,
-        lam: float,
+        handler: Union[str, Sequence[str]],
+        lam: Union[float, Sequence[float]],
         seeds: Sequence[int],
         config: Any,
         budget_steps: int,
     ) -> Learner:
-        """A learner of ``len(seeds)`` members; ``budget_steps``: the most env steps a member
-        will take (a replay buffer need not hold more)."""
+        """A learner of ``len(seeds)`` members: seeds of one cell (one ``handler`` and ``lam``)
+        or members of several cells of one task (one handler and lambda each; a member's
+        numbers must not depend on its companions'). ``budget_steps``: the most env steps a
+        member will take (a replay buffer need not hold more)."""
 
 
 class SingleSeedLearner(Protocol):

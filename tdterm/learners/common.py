@@ -26,13 +26,40 @@ class SquashedSample(NamedTuple):
     std: Tensor  # exp(log_std)
 
 
+# Elements per member that keep an elementwise kernel's vectorized body aligned to each member
+# of a stack: torch's CPU loops run 2 vectors at a time (64 bf16 or 32 fp32 values on AVX-512)
+# and the remainder through scalar code, whose exp, tanh and log1p can differ from the vector
+# ones by an ulp. A member whose slab is a multiple of this is computed the same way alone and
+# in any stack; one whose slab is not is computed on its own slice.
+MEMBER_ALIGN = 64
+
+
 def squashed_gaussian(mean: Tensor, log_std: Tensor, noise: Tensor) -> SquashedSample:
     """A reparameterized sample of the tanh-Gaussian policy and its log-probability:
-    a = tanh(u), u = mean + std noise, log pi(a) = sum(log N(noise) - log_std - log(1 - a^2))."""
+    a = tanh(u), u = mean + std noise, log pi(a) = sum(log N(noise) - log_std - log(1 - a^2)).
+
+    Stacked (members, batch, act_dim) inputs whose per-member slab is not a multiple of
+    ``MEMBER_ALIGN`` elements (batch sizes other than the default's) are computed member by
+    member, so that a member gets the numbers it gets alone."""
+    if mean.dim() == 3 and mean.shape[0] > 1 and (mean.shape[1] * mean.shape[2]) % MEMBER_ALIGN:
+        parts = [_squashed_gaussian(mean[m : m + 1], log_std[m : m + 1], noise[m : m + 1]) for m in range(len(mean))]
+        return SquashedSample(*(torch.cat(xs) for xs in zip(*parts)))
+    return _squashed_gaussian(mean, log_std, noise)
+
+
+def _squashed_gaussian(mean: Tensor, log_std: Tensor, noise: Tensor) -> SquashedSample:
     std = log_std.exp()
     u = mean + std * noise
     log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * LOG_2PI).sum(-1) - tanh_log_det(u).sum(-1)
     return SquashedSample(u, torch.tanh(u), log_prob, std)
+
+
+def member_exp(x: Tensor) -> Tensor:
+    """exp of a per-member vector (members,), member by member: each value computed as it is
+    for a learner of one member (see ``MEMBER_ALIGN``)."""
+    if len(x) == 1:
+        return x.exp()
+    return torch.cat([x[m : m + 1].exp() for m in range(len(x))])
 
 
 def gaussian_log_prob(z, log_std):

@@ -12,7 +12,7 @@ this is standard PPO.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -373,10 +373,22 @@ class PPOLearner:
 
 
 def make_members(
-    obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int], config: PPOConfig, budget_steps: int
+    obs_dim: int,
+    act_dim: int,
+    *,
+    handler: Union[str, Sequence[str]],
+    lam: Union[float, Sequence[float]],
+    seeds: Sequence[int],
+    config: PPOConfig,
+    budget_steps: int,
 ) -> SeedsInTurn:
-    """PPO's :class:`~tdterm.learners.base.LearnerFactory`: one learner per seed, taking turns
-    (a rollout holds ``n_steps`` whatever the budget)."""
-    return SeedsInTurn(
-        [PPOLearner(obs_dim, act_dim, handler=handler, lam=lam, seed=s, config=config) for s in seeds], act_dim
-    )
+    """PPO's :class:`~tdterm.learners.base.LearnerFactory`: one learner per member, taking
+    turns (a rollout holds ``n_steps`` whatever the budget)."""
+    n = len(seeds)
+    handlers = [handler] * n if isinstance(handler, str) else list(handler)
+    lams = [lam] * n if isinstance(lam, (int, float)) else list(lam)
+    learners = [
+        PPOLearner(obs_dim, act_dim, handler=h, lam=lm, seed=s, config=config)
+        for h, lm, s in zip(handlers, lams, seeds)
+    ]
+    return SeedsInTurn(learners, act_dim)

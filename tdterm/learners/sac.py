@@ -27,6 +27,7 @@ from .base import Transitions
 from .common import (
     RewardRange,
     check_divergence,
+    member_exp,
     numpy_rng_state,
     set_numpy_rng_state,
     squashed_gaussian,
@@ -133,8 +134,8 @@ class SACLearner:
         obs_dim: int,
         act_dim: int,
         *,
-        handler: str,
-        lam: float,
+        handler: Union[str, Sequence[str]],
+        lam: Union[float, Sequence[float]],
         seed: Union[int, Sequence[int]],
         config: SACConfig = SACConfig(),
         capacity_hint: Optional[int] = None,
@@ -146,9 +147,27 @@ class SACLearner:
             raise ValueError("a learner needs at least one seed")
         self.n = n = len(self.seeds)
         self.config = c = config
-        self.handler = handler
-        self.uses_value = get_handler(handler).uses_value
-        self.lam = lam
+        # One handler and lambda for every member, or one each (members of several cells).
+        self.handlers = [handler] * n if isinstance(handler, str) else list(handler)
+        self.lams = [float(lam)] * n if isinstance(lam, (int, float)) else [float(x) for x in lam]
+        if len(self.handlers) != n or len(self.lams) != n:
+            raise ValueError(f"{n} seeds but {len(self.handlers)} handlers and {len(self.lams)} lambdas")
+        self.member_uses_value = [get_handler(h).uses_value for h in self.handlers]
+        self.uniform = len(set(zip(self.handlers, self.lams))) == 1
+        self.handler, self.lam = self.handlers[0], self.lams[0]
+        self.uses_value = any(self.member_uses_value)
+        # Mixed stacks: runs of consecutive members that do / do not need V(s) (their target
+        # passes differ in size), and the members of each (handler, lambda).
+        self._segments = []
+        start = 0
+        for m in range(1, n + 1):
+            if m == n or self.member_uses_value[m] != self.member_uses_value[start]:
+                self._segments.append((slice(start, m), self.member_uses_value[start]))
+                start = m
+        groups: dict[tuple[str, float], list[int]] = {}
+        for m, key in enumerate(zip(self.handlers, self.lams)):
+            groups.setdefault(key, []).append(m)
+        self._handler_groups = [(torch.tensor(ms), h, lm) for (h, lm), ms in groups.items()]
         self.obs_dim, self.act_dim = obs_dim, act_dim
         init = [torch.Generator().manual_seed(s) for s in self.seeds]
         self.rngs = [np.random.default_rng(s) for s in self.seeds]
@@ -164,8 +183,12 @@ class SACLearner:
         self.log_alpha = torch.full((n,), math.log(c.init_alpha), requires_grad=True)
         self.alpha_grad = torch.zeros(n)
         self.target_entropy = -float(act_dim) if c.target_entropy is None else c.target_entropy
-        self.critic_opt = MemberAdam([self.critic], n, c.lr)
-        self.actor_opt = MemberAdam([self.actor], n, c.lr, extra=[(self.log_alpha, self.alpha_grad)])
+        # Per-member kernels: a member's updates must not depend on its companions (MemberAdam).
+        self.critic_opt = MemberAdam([self.critic], n, c.lr, per_member=True)
+        self.actor_opt = MemberAdam([self.actor], n, c.lr, extra=[(self.log_alpha, self.alpha_grad)], per_member=True)
+        # The soft update, member by member and block by block, for the same reason.
+        self._target_blocks = [b for m in range(n) for b in self.target.member_blocks(m)]
+        self._critic_blocks = [b for m in range(n) for b in self.critic.member_blocks(m)]
         capacity = c.buffer_size if capacity_hint is None else max(1, min(c.buffer_size, capacity_hint))
         self.buffer = StackedReplay(n, capacity, obs_dim, act_dim)
         self.rewards = [RewardRange() for _ in range(n)]
@@ -240,10 +263,15 @@ class SACLearner:
     def bounds(self, m: int) -> tuple[float, float]:
         return self.rewards[m].bounds(self.config.gamma)
 
-    def _noise(self, rows: int, mask: np.ndarray) -> Tensor:
+    def _noise(self, rows: int, mask: np.ndarray, members: slice = slice(None)) -> Tensor:
+        """Standard normal noise (members, rows, act_dim), each member's from its generator
+        (zeros for a member left out); ``members``: a slice of the members."""
         zeros = torch.zeros(rows, self.act_dim)
         return torch.stack(
-            [torch.randn(rows, self.act_dim, generator=g) if on else zeros for g, on in zip(self.generators, mask)]
+            [
+                torch.randn(rows, self.act_dim, generator=g) if on else zeros
+                for g, on in zip(self.generators[members], mask[members])
+            ]
         )
 
     def _sample(self, states: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
@@ -266,7 +294,7 @@ class SACLearner:
         (:meth:`StackedMLP.backward`); :meth:`reference_update` is the same step through
         autograd, and a test checks one against the other."""
         batch = self.buffer.sample(self.config.batch_size, self.generators, mask)
-        alpha = self.log_alpha.detach().exp().unsqueeze(1)
+        alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
         stats = {} if self.record_diagnostics else None
         target = self._td_targets(batch, alpha, mask, stats)
         critic_loss, q_mean = self._critic_step(batch, target, mask)
@@ -304,7 +332,7 @@ class SACLearner:
         terminals = sums.pop("terminals")
         gap = sums.pop("gap_sum")
         out = {name: value / k for name, value in sums.items()}
-        if not self.uses_value:
+        if not self.member_uses_value[m]:
             out["v_clamped"] = None  # V(s) is never computed: V(s') stands in for it
         out["u_mean"] = gap / terminals if terminals else None
         out["u_max"] = float(self._diag_max[m]) if terminals else None
@@ -319,6 +347,8 @@ class SACLearner:
         - alpha log pi(a|s) of s' (and of s, where the handler reads it), one sampled action
         each: one actor pass and one target-critic pass serve both."""
         c, n, size = self.config, self.n, self.config.batch_size
+        if not self.uniform:
+            return self._mixed_td_targets(batch, alpha, mask, stats)
         states = torch.cat([batch.obs, batch.next_obs], 1) if self.uses_value else batch.next_obs
         sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
         q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
@@ -335,6 +365,46 @@ class SACLearner:
             bounds=self._bounds(),
             stats=stats,
         )
+
+    def _mixed_td_targets(self, batch: "Batch", alpha: Tensor, mask: np.ndarray, stats: Optional[dict]) -> Tensor:
+        """:meth:`_td_targets` for members of several cells: each run of consecutive members
+        that do (or do not) need V(s) takes its own actor and target-critic pass, of the size
+        it would have alone, and each (handler, lambda)'s members get their own targets -- so
+        every member computes exactly what it computes alone."""
+        n, size = self.n, self.config.batch_size
+        value, next_value = torch.empty(n, size), torch.empty(n, size)
+        for rows, uses in self._segments:
+            k = rows.stop - rows.start
+            states = torch.cat([batch.obs[rows], batch.next_obs[rows]], 1) if uses else batch.next_obs[rows]
+            noise = self._noise(states.shape[1], mask, rows)
+            mean, log_std = self.actor(states, rows=rows).float().split(self.act_dim, dim=-1)
+            sample = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)
+            twins = slice(2 * rows.start, 2 * rows.stop)
+            q_target = self.target(_twice(torch.cat([states, sample.action], -1)), rows=twins).float().view(k, 2, -1)
+            soft_value = q_target.amin(1) - alpha[rows] * sample.log_prob
+            if uses:
+                value[rows], next_value[rows] = soft_value.split(size, 1)
+            else:
+                value[rows] = next_value[rows] = soft_value
+        bounds = self._bounds()
+        target = torch.empty(n, size)
+        for members, handler, lam in self._handler_groups:
+            part = {} if stats is not None else None
+            target[members] = td_target(
+                batch.reward[members],
+                value[members],
+                next_value[members],
+                batch.terminated[members],
+                gamma=self.config.gamma,
+                handler=handler,
+                lam=lam,
+                bounds=None if bounds is None else (bounds[0][members], bounds[1][members]),
+                stats=part,
+            )
+            if part is not None:
+                for key, v in part.items():
+                    stats.setdefault(key, torch.zeros(n))[members] = v
+        return target
 
     def _critic_step(self, batch: "Batch", target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
         """Loss 0.5 mean (Q_i - y)^2 per critic, summed over the twins; its gradient by hand,
@@ -383,7 +453,7 @@ class SACLearner:
 
     def _soft_update(self) -> None:
         """Polyak averaging of the target critics: theta' <- theta' + tau (theta - theta')."""
-        self.target.flat.lerp_(self.critic.flat, self.config.tau)
+        torch._foreach_lerp_(self._target_blocks, self._critic_blocks, self.config.tau)
         self.target.refresh()
 
     def reference_update(self, mask: np.ndarray) -> None:
@@ -391,7 +461,7 @@ class SACLearner:
         the reference the hand-written derivatives are tested against."""
         n, size = self.n, self.config.batch_size
         batch = self.buffer.sample(size, self.generators, mask)
-        alpha = self.log_alpha.detach().exp().unsqueeze(1)
+        alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
         with torch.no_grad():
             target = self._td_targets(batch, alpha, mask)
         q = self.critic(_twice(torch.cat([batch.obs, batch.action], -1))).float().view(n, 2, size)
@@ -486,10 +556,18 @@ class SACLearner:
 
 
 def make_members(
-    obs_dim: int, act_dim: int, *, handler: str, lam: float, seeds: Sequence[int], config: SACConfig, budget_steps: int
+    obs_dim: int,
+    act_dim: int,
+    *,
+    handler: Union[str, Sequence[str]],
+    lam: Union[float, Sequence[float]],
+    seeds: Sequence[int],
+    config: SACConfig,
+    budget_steps: int,
 ) -> SACLearner:
-    """SAC's :class:`~tdterm.learners.base.LearnerFactory`: all seeds stacked in one learner,
-    each replay buffer no larger than the budget's env steps."""
+    """SAC's :class:`~tdterm.learners.base.LearnerFactory`: all members stacked in one
+    learner (one handler and lambda, or one each), each replay buffer no larger than the
+    budget's env steps."""
     return SACLearner(
         obs_dim, act_dim, handler=handler, lam=lam, seed=list(seeds), config=config, capacity_hint=budget_steps
     )

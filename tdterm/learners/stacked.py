@@ -251,6 +251,11 @@ class StackedMLP:
             else:
                 g *= h > 0  # relu'(a) = [h > 0]
 
+    def member_blocks(self, m: int, flat: Optional[Tensor] = None) -> list[Tensor]:
+        """Member ``m``'s slice of every block of ``flat`` (default: the fp32 master), as views."""
+        rows = self.member_rows(m)
+        return [block[rows] for block in (self.master if flat is None else self._views(flat))]
+
     def member_state(self, m: int) -> list[Tensor]:
         rows = self.member_rows(m)
         return [block[rows].clone() for block in self.master]
@@ -267,10 +272,14 @@ class MemberAdam:
     """Adam (Kingma & Ba; torch's fused kernel) over the members of some :class:`StackedMLP` s
     and per-member scalars, each member with its own moments and step count.
 
-    Moments live in flat buffers laid out like the parameters. When every member steps and
-    all step counts agree (lockstep, the usual case) one kernel call updates everything; else
-    each stepping member's slices go to the kernel with that member's step count, and a
-    member left out (``mask``) keeps its weights, moments and step count unchanged.
+    Moments live in flat buffers laid out like the parameters. With ``per_member`` (stacked
+    learners), the kernel is always handed each stepping member's own slices, block by block,
+    one call per distinct step count (one, in lockstep): an elementwise kernel's rounding can
+    depend on where an element falls in the tensor it is given (its vectorized body or its
+    scalar tail -- measured: Adam on a whole stacked buffer moved a member's last bias by an
+    ulp against the same member alone), so a member must always be given the same tensors,
+    whatever its companions. Without it (a learner of one member) the whole buffers go to one
+    call. A member left out (``mask``) keeps its weights, moments and step count unchanged.
     """
 
     def __init__(
@@ -281,8 +290,10 @@ class MemberAdam:
         eps: float = 1e-8,
         extra: Optional[Sequence[tuple[Tensor, Tensor]]] = None,  # (members, ...) tensors
         betas: tuple[float, float] = (0.9, 0.999),
+        per_member: bool = False,
     ):
         self.members, self.lr, self.eps, self.betas = members, lr, eps, betas
+        self.per_member_kernels = per_member
         # (parameter, gradient) pairs of whole buffers, and each member's slices of them.
         self.whole: list[tuple[Tensor, Tensor]] = []
         self.per_member: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(members)]
@@ -334,14 +345,25 @@ class MemberAdam:
     @torch.no_grad()
     def step(self, mask: Sequence[bool]) -> None:
         mask = np.asarray(mask, bool)
-        if mask.all() and (self.steps == self.steps[0]).all():
+        if not self.per_member_kernels and mask.all() and (self.steps == self.steps[0]).all():
             self.steps += 1
             self._kernel(self.whole, self.exp_avg, self.exp_avg_sq, int(self.steps[0]))
             return
-        for m in np.flatnonzero(mask):
-            self.steps[m] += 1
-            exp_avg, exp_avg_sq = self._moments_per_member[m]
-            self._kernel(self.per_member[m], exp_avg, exp_avg_sq, int(self.steps[m]))
+        stepping = np.flatnonzero(mask)
+        self.steps[stepping] += 1
+        if not self.per_member_kernels:
+            for m in stepping:
+                exp_avg, exp_avg_sq = self._moments_per_member[m]
+                self._kernel(self.per_member[m], exp_avg, exp_avg_sq, int(self.steps[m]))
+            return
+        for count in np.unique(self.steps[stepping]):
+            members = stepping[self.steps[stepping] == count]
+            pairs, exp_avg, exp_avg_sq = [], [], []
+            for m in members:
+                pairs += self.per_member[m]
+                exp_avg += self._moments_per_member[m][0]
+                exp_avg_sq += self._moments_per_member[m][1]
+            self._kernel(pairs, exp_avg, exp_avg_sq, int(count))
 
     def member_state(self, m: int) -> dict:
         exp_avg, exp_avg_sq = self._moments_per_member[m]

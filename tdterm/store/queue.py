@@ -155,31 +155,51 @@ class RunQueue:
                 return run
             # Another driver took that run between the pick and the write: try the next one.
 
-    def claim_companions(self, run: Run, *, host: str, pid: int, max_attempts: int, limit: int) -> list[Run]:
-        """Take up to ``limit`` more pending runs of ``run``'s grid cell (same algorithm,
-        handler, task, sign and config hash; other seeds), to train with it in one process."""
+    def claim_companions(
+        self, run: Run, *, host: str, pid: int, max_attempts: int, limit: int, across_cells: bool = False
+    ) -> list[Run]:
+        """Take up to ``limit`` more pending runs to train with ``run`` in one process: other
+        seeds of its grid cell (same algorithm, handler, task, sign and config hash), or with
+        ``across_cells`` any run of its algorithm and task with the same learner settings
+        (``overrides`` and plug-in modules of its config): other handlers, signs, lambdas,
+        seeds and budgets. Runs of ``run``'s own cell come first."""
         if limit < 1:
             return []
-        pick = (
-            select(Run.id)
-            .where(
-                *claimable(max_attempts),
-                Run.algorithm == run.algorithm,
-                Run.handler == run.handler,
-                Run.task == run.task,
-                Run.reward_sign == run.reward_sign,
-                Run.config_hash == run.config_hash,
-                Run.id != run.id,
+        if across_cells:
+            same = (Run.algorithm == run.algorithm, Run.task == run.task, Run.id != run.id)
+            with self.session() as s:
+                rows = s.execute(select(Run.id, Run.handler, Run.reward_sign, Run.config_hash, Run.config)
+                                 .where(*claimable(max_attempts), *same).order_by(Run.id)).all()  # fmt: skip
+            mine = run.config or {}
+            stackable = [r for r in rows if _stack_key(r.config or {}) == _stack_key(mine)]
+            own = (run.handler, run.reward_sign, run.config_hash)
+            stackable.sort(key=lambda r: ((r.handler, r.reward_sign, r.config_hash) != own, r.id))
+            chosen = [r.id for r in stackable[:limit]]
+            if not chosen:
+                return []
+            condition = Run.id.in_(chosen)
+        else:
+            condition = Run.id.in_(
+                select(Run.id)
+                .where(
+                    *claimable(max_attempts),
+                    Run.algorithm == run.algorithm,
+                    Run.handler == run.handler,
+                    Run.task == run.task,
+                    Run.reward_sign == run.reward_sign,
+                    Run.config_hash == run.config_hash,
+                    Run.id != run.id,
+                )
+                .order_by(Run.id)
+                .limit(limit)
+                .scalar_subquery()
             )
-            .order_by(Run.id)
-            .limit(limit)
-        )
 
         def take(s: Session) -> list[Run]:
             ids = (
                 s.execute(
                     update(Run)
-                    .where(Run.id.in_(pick.scalar_subquery()), Run.status == "pending")
+                    .where(condition, Run.status == "pending")
                     .values(**self._claimed_values(host, pid))
                     .returning(Run.id)
                 )
@@ -380,6 +400,12 @@ class RunQueue:
                 )
                 or 0
             )
+
+
+def _stack_key(config: dict) -> tuple:
+    """What runs trained in one process must share besides algorithm and task
+    (tdterm.training.STACK_KEYS): the learner's overrides and the plug-in modules."""
+    return (sorted((config.get("overrides") or {}).items()), list(config.get("handler_modules") or ()))
 
 
 def _pid_alive(pid: int) -> bool:
