@@ -17,9 +17,11 @@ A handler of your own (:func:`register_handler`, or a plug-in: :mod:`tdterm.plug
 *rule* ``rule(reward, value, next_value, gamma, lam) -> target``:
 
 * ``reward``, ``value`` = V(s), ``next_value`` = V(s') are tensors of one shape (a batch, or
-  (members, batch) for stacked seeds); ``gamma`` and ``lam`` are floats. The rule returns the
-  target for those transitions as a tensor of that shape: :func:`td_target` calls it on the
-  whole batch and keeps its value only where the transition is terminal.
+  (members, batch) for the members of a stack that use the handler); ``gamma`` and ``lam``
+  are floats. The rule returns the target for those transitions as a tensor of that shape:
+  :func:`td_target` calls it on the whole batch and keeps its value only where the transition
+  is terminal. Each entry must follow from that entry alone (elementwise; no reduction over
+  the batch or the members), so that a run's numbers do not depend on its companions.
 * It is called under ``torch.no_grad()`` on detached inputs: targets carry no gradient.
 * With value bounds on (the default), ``value`` and ``next_value`` arrive clamped into the
   reward-derived range and the returned target is clamped after the rule.

@@ -60,10 +60,15 @@ def compare(run, result) -> list[str]:
         out.append(f"test median {run.test_median!r} then, {result.test_median!r} now")
     if list(result.test_returns or []) != list(run.test_returns or []):
         out.append("test returns differ")
-    curve, stored = list(result.learning_curve), list(run.learning_curve or [])
-    first = _first_difference(stored, curve)
-    if first is not None:
-        out.append(f"learning curve differs from episode {first + 1} ({len(stored)} episodes then, {len(curve)} now)")
+    if run.learning_curve is not None:  # (tdterm db compact drops it; the diagnostics keep its points)
+        curve, stored = list(result.learning_curve), list(run.learning_curve)
+        first = _first_difference(stored, curve)
+        if first is not None:
+            out.append(
+                f"learning curve differs from episode {first + 1} ({len(stored)} episodes then, {len(curve)} now)"
+            )
+    if run.diagnostics is not None and result.diagnostics != run.diagnostics:
+        out.append("diagnostics differ")
     if result.env_steps != run.env_steps:
         out.append(f"env steps {run.env_steps} then, {result.env_steps} now")
     return out

@@ -6,6 +6,7 @@ import contextlib
 import json
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -34,52 +35,63 @@ def _default_checkpoint_dir(store) -> Path:
 WORKERS_PER_CORE = 4
 
 
-def _check_launch_options(
-    workers: Optional[int],
-    max_attempts: int,
-    checkpoint_every: int,
-    seed_batch: int = 1,
-    stale_after: float = 300.0,
-    executor: str = "local",
-    scheduler: Optional[str] = None,
-    local_cluster: Optional[int] = None,
-    stack: int = 1,
-) -> Optional[int]:
-    """Every launch option checked before the database is touched; returns the worker count
-    (capped for the local executor)."""
+@dataclass(frozen=True)
+class Launch:
+    """The launching options `run` and `resume` share, checked (:func:`_check_launch`)."""
+
+    workers: Optional[int]
+    max_attempts: int
+    checkpoint_dir: Optional[Path]
+    checkpoint_every: int
+    executor: str
+    scheduler: Optional[str]
+    local_cluster: Optional[int]
+    stale_after: float
+    seed_batch: int
+    stack: int
+    tensorboard: Optional[Path]
+
+
+def _check_launch(launch: Launch) -> Launch:
+    """Every launch option checked before the database is touched; the workers capped for the
+    local executor."""
+    import dataclasses
     import math
 
-    if seed_batch < 1:
-        raise fail(f"--seed-batch must be at least 1, got {seed_batch}")
-    if stack < 1:
-        raise fail(f"--stack must be at least 1, got {stack}")
-    if workers is not None and workers < 1:
-        raise fail(f"--workers must be at least 1, got {workers}")
-    if max_attempts < 1:
-        raise fail(f"--max-attempts must be at least 1, got {max_attempts}")
-    if checkpoint_every < 0:
-        raise fail(f"--checkpoint-every must be 0 (never) or more, got {checkpoint_every}")
-    if not (math.isfinite(stale_after) and stale_after > 0):
-        raise fail(f"--stale-after must be a positive number of seconds, got {stale_after}")
+    x = launch
+    if x.seed_batch < 1:
+        raise fail(f"--seed-batch must be at least 1, got {x.seed_batch}")
+    if x.stack < 1:
+        raise fail(f"--stack must be at least 1, got {x.stack}")
+    if x.workers is not None and x.workers < 1:
+        raise fail(f"--workers must be at least 1, got {x.workers}")
+    if x.max_attempts < 1:
+        raise fail(f"--max-attempts must be at least 1, got {x.max_attempts}")
+    if x.checkpoint_every < 0:
+        raise fail(f"--checkpoint-every must be 0 (never) or more, got {x.checkpoint_every}")
+    if not (math.isfinite(x.stale_after) and x.stale_after > 0):
+        raise fail(f"--stale-after must be a positive number of seconds, got {x.stale_after}")
     from tdterm.execution.base import EXECUTORS
 
-    if executor not in EXECUTORS:
-        raise fail(f"unknown executor {executor!r}; known: {', '.join(EXECUTORS)}")
-    if executor == "dask":
-        if (scheduler is None) == (local_cluster is None):
+    if x.executor not in EXECUTORS:
+        raise fail(f"unknown executor {x.executor!r}; known: {', '.join(EXECUTORS)}")
+    if x.executor == "dask":
+        if (x.scheduler is None) == (x.local_cluster is None):
             raise fail("--executor dask needs exactly one of --scheduler tcp://HOST:PORT or --local-cluster N")
-        if local_cluster is not None and local_cluster < 1:
-            raise fail(f"--local-cluster must be at least 1, got {local_cluster}")
-    elif scheduler is not None or local_cluster is not None:
+        if x.local_cluster is not None and x.local_cluster < 1:
+            raise fail(f"--local-cluster must be at least 1, got {x.local_cluster}")
+    elif x.scheduler is not None or x.local_cluster is not None:
         raise fail("--scheduler and --local-cluster need --executor dask")
-    if executor == "local" and workers is not None:
+    if x.tensorboard is not None:
+        _check_tensorboard(x.tensorboard)
+    if x.executor == "local" and x.workers is not None:
         cap = WORKERS_PER_CORE * (os.cpu_count() or 1)
-        if workers > cap:
+        if x.workers > cap:
             typer.echo(
-                f"--workers {workers} capped at {cap} ({WORKERS_PER_CORE} per core: each run holds a core)", err=True
+                f"--workers {x.workers} capped at {cap} ({WORKERS_PER_CORE} per core: each run holds a core)", err=True
             )
-            workers = cap
-    return workers
+            return dataclasses.replace(x, workers=cap)
+    return x
 
 
 def _check_checkpoint_dir(path: Path) -> Path:
@@ -99,28 +111,20 @@ def _check_checkpoint_dir(path: Path) -> Path:
 
 
 def _executor_options(executor: str, scheduler: Optional[str], local_cluster: Optional[int]) -> dict:
-    """The command-line options an executor takes (checked in _check_launch_options)."""
+    """The command-line options an executor takes (checked in _check_launch)."""
     return {"scheduler": scheduler, "local_cluster": local_cluster} if executor == "dask" else {}
 
 
-def _make_executor(
-    store,
-    *,
-    checkpoint_dir: Optional[Path],
-    checkpoint_every: int,
-    executor: str,
-    scheduler: Optional[str],
-    local_cluster: Optional[int],
-    tensorboard: Optional[Path] = None,
-):
+def _make_executor(store, launch: Launch):
     from tdterm.execution.base import load_executor
 
-    checkpoint_dir = _check_checkpoint_dir(checkpoint_dir or _default_checkpoint_dir(store))
-    options = _executor_options(executor, scheduler, local_cluster)
-    if tensorboard is not None:
-        options["tensorboard"] = _check_tensorboard(tensorboard)
+    checkpoint_dir = _check_checkpoint_dir(launch.checkpoint_dir or _default_checkpoint_dir(store))
+    scheduler = launch.scheduler
+    options = _executor_options(launch.executor, scheduler, launch.local_cluster)
+    if launch.tensorboard is not None:
+        options["tensorboard"] = launch.tensorboard
     try:
-        return load_executor(executor, checkpoint_dir, checkpoint_every, **options)
+        return load_executor(launch.executor, checkpoint_dir, launch.checkpoint_every, **options)
     except (ImportError, ValueError) as exc:
         raise fail(str(exc))
     except Exception as exc:  # OSError, TimeoutError, distributed's CommClosedError ...
@@ -148,25 +152,23 @@ def _resume_hint(store) -> str:
     return hint
 
 
-def _launch(
-    store, ex, *, workers: Optional[int], max_attempts: int, stale_after: float, seed_batch: int = 1, stack: int = 1
-) -> None:
+def _launch(store, ex, launch: Launch) -> None:
     from tdterm.execution.driver import drive
     from tdterm.store import redact
     from tdterm_cli.progress import GridReporter
 
-    workers = ex.slots(workers)
+    workers = ex.slots(launch.workers)
     try:
         with GridReporter(store) as reporter:
             summary = drive(
                 store,
                 ex,
                 workers=workers,
-                max_attempts=max_attempts,
-                stale_after=stale_after,
+                max_attempts=launch.max_attempts,
+                stale_after=launch.stale_after,
                 reporter=reporter,
-                seed_batch=seed_batch,
-                stack=stack,
+                seed_batch=launch.seed_batch,
+                stack=launch.stack,
             )
     except Exception as exc:
         from sqlalchemy.exc import SQLAlchemyError
@@ -200,11 +202,11 @@ def _launch(
             err=True,
         )
         raise typer.Exit(130)
-    stranded = store.stranded(max_attempts=max_attempts)
+    stranded = store.stranded(max_attempts=launch.max_attempts)
     if stranded:
         typer.echo(
-            f"{stranded} pending runs will not run: they have used their {max_attempts} attempts; "
-            f"give them more with --max-attempts N (N > {max_attempts})",
+            f"{stranded} pending runs will not run: they have used their {launch.max_attempts} attempts; "
+            f"give them more with --max-attempts N (N > {launch.max_attempts})",
             err=True,
         )
         raise typer.Exit(1)
@@ -309,9 +311,8 @@ def run(
             f"rate per algorithm; h, {cores} cores: the same with {cores} runs at once"
         )
         return
-    workers = _check_launch_options(
-        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster, stack
-    )
+    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, executor, scheduler,
+                                  local_cluster, stale_after, seed_batch, stack, tensorboard))  # fmt: skip
     if spec is not None and preset is not None:
         raise fail("give a spec file or --preset, not both")
     try:
@@ -323,29 +324,13 @@ def run(
     for line in budget_warnings(grid.runs()):
         typer.echo(f"warning: {line}", err=True)
     store = open_store(db, must_exist=False, writable=True)
-    ex = _make_executor(
-        store,
-        checkpoint_dir=checkpoint_dir,
-        checkpoint_every=checkpoint_every,
-        executor=executor,
-        scheduler=scheduler,
-        local_cluster=local_cluster,
-        tensorboard=tensorboard,
-    )
+    ex = _make_executor(store, launch)
     # Nothing was written before this point: every bad input above leaves the database as it was.
     upgrade_store(store, db)
     with store_errors(db):
         grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
-    _launch(
-        store,
-        ex,
-        workers=workers,
-        max_attempts=max_attempts,
-        stale_after=stale_after,
-        seed_batch=seed_batch,
-        stack=stack,
-    )
+    _launch(store, ex, launch)
 
 
 def resume(
@@ -363,31 +348,14 @@ def resume(
     tensorboard: TensorBoard = None,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
-    workers = _check_launch_options(
-        workers, max_attempts, checkpoint_every, seed_batch, stale_after, executor, scheduler, local_cluster, stack
-    )
+    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, executor, scheduler,
+                                  local_cluster, stale_after, seed_batch, stack, tensorboard))  # fmt: skip
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
-    ex = _make_executor(
-        store,
-        checkpoint_dir=checkpoint_dir,
-        checkpoint_every=checkpoint_every,
-        executor=executor,
-        scheduler=scheduler,
-        local_cluster=local_cluster,
-        tensorboard=tensorboard,
-    )
+    ex = _make_executor(store, launch)
     upgrade_store(store, db)
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
-    _launch(
-        store,
-        ex,
-        workers=workers,
-        max_attempts=max_attempts,
-        stale_after=stale_after,
-        seed_batch=seed_batch,
-        stack=stack,
-    )
+    _launch(store, ex, launch)
 
 
 def status(

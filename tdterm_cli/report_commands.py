@@ -180,7 +180,9 @@ def plot(
         "--smooth",
         help="Moving-average window in stored points (an episode each up to 250 episodes, else a bin of episodes).",
     ),
-    x: str = typer.Option("env_steps", "--x", help="x axis: env_steps or episodes."),
+    x: Optional[str] = typer.Option(
+        None, "--x", help="x axis: env_steps (default, where runs stored diagnostics) or episodes."
+    ),
     metric: str = typer.Option("return", "--metric", help="return, or a stored diagnostic (q_mean, u_mean, ...)."),
     band: str = typer.Option("sd", "--band", help="sd, or ci (95% bootstrap interval of the mean over seeds)."),
     by: Optional[str] = typer.Option(None, "--by", help="One line per handler and value of a swept key (lam, ...)."),
@@ -203,7 +205,9 @@ def plot(
         raise fail(f"--out must end in .png or .svg, got {out.name!r}")
     if smooth < 1:
         raise fail(f"--smooth must be at least 1, got {smooth}")
-    axis = {"env_steps": "env_steps", "steps": "env_steps", "episodes": "episode", "episode": "episode"}.get(x)
+    axis = {"env_steps": "env_steps", "steps": "env_steps", "episodes": "episode", "episode": "episode"}.get(
+        x or "env_steps"
+    )
     if axis is None:
         raise fail(f"--x must be env_steps or episodes, got {x!r}")
     if band not in ("sd", "ci"):
@@ -216,6 +220,9 @@ def plot(
 
     try:
         check_configurations([r for r in runs if r["status"] == "done"], by=None if profile else by)
+        if x is None and not profile and not any(r.get("diagnostics") for r in runs if r["status"] == "done"):
+            axis = "episode"  # runs stored before diagnostics (schema 0004) know no env steps per episode
+            typer.echo("note: these runs were stored without diagnostics: curves against episodes", err=True)
         if profile:
             plot_profiles(runs, out, table=table)
         else:
