@@ -1,7 +1,7 @@
 """Still frames of `tdterm evaluate --video` films, side by side (the README's picture).
 
 Usage: python docs/frames.py OUT.png LABEL=FILM.mp4 [LABEL=FILM.mp4 ...]
-Each film gives one row: its first frame, its middle one and its last, with the frame numbers.
+Each film gives one row (its label at the left): its first frame, its middle one and its last.
 Needs the 'video' extra (imageio, imageio-ffmpeg) and matplotlib.
 """
 
@@ -29,7 +29,9 @@ def main() -> int:
             ax.imshow(frames[index])
             ax.set_xticks([])
             ax.set_yticks([])
-            ax.set_title(f"{label}: frame {index + 1}/{len(frames)}" if col == 0 else f"frame {index + 1}", fontsize=8)
+            ax.set_title(f"frame {index + 1}/{len(frames)}", fontsize=8)
+            if col == 0:
+                ax.set_ylabel(label, fontsize=8)
     fig.savefig(out, dpi=200)
     return 0
 

@@ -108,6 +108,7 @@ def plot_learning_curves(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     if table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
@@ -165,6 +166,8 @@ def plot_learning_curves(
         title = f"{algorithm_label(algorithm)} · {column.label}"
         ax.set_title(textwrap.fill(title, 26), fontsize=8)
         ax.tick_params(labelsize=8)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_short))
+        ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(3))
         ax.xaxis.get_offset_text().set_fontsize(8)
         ax.yaxis.get_offset_text().set_fontsize(8)
         if k // ncols == nrows - 1 or k + ncols >= len(panels):
@@ -178,12 +181,20 @@ def plot_learning_curves(
     handles = [plt.Line2D([], [], color=c, lw=1.2) for c, _ in seen.values()]
     labels = [f"{h} (n={'/'.join(str(n) for n in sorted(ns))})" for h, (_, ns) in seen.items()]
     what = "SD" if band == "sd" else "95% bootstrap CI of the mean"
-    fig.legend(handles, labels, loc="outside upper center", ncols=min(3, len(labels)), fontsize=8, frameon=False,
+    fig.legend(handles, labels, loc="outside upper center", ncols=min(2, len(labels)), fontsize=8, frameon=False,
                title=f"mean ± {what} over seeds; | a seed's last point", title_fontsize=8)  # fmt: skip
     out = Path(out)
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
+
+
+def _short(value: float, _position=None) -> str:
+    """Tick labels that fit a narrow panel: 0, 50k, 1.5M."""
+    for size, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(value) >= size:
+            return f"{value / size:g}{suffix}"
+    return f"{value:g}"
 
 
 def _handler_rank(label: str) -> int:
