@@ -181,7 +181,9 @@ def plot_learning_curves(
     handles = [plt.Line2D([], [], color=c, lw=1.2) for c, _ in seen.values()]
     labels = [f"{h} (n={'/'.join(str(n) for n in sorted(ns))})" for h, (_, ns) in seen.items()]
     what = "SD" if band == "sd" else "95% bootstrap CI of the mean"
-    fig.legend(handles, labels, loc="outside upper center", ncols=min(2, len(labels)), fontsize=8, frameon=False,
+    # Two entries a row while they fit the column's width at 8 pt (about 24 characters each).
+    ncols = 1 if max((len(t) for t in labels), default=0) > 24 else min(2, len(labels))
+    fig.legend(handles, labels, loc="outside upper center", ncols=ncols, fontsize=8, frameon=False,
                title=f"mean ± {what} over seeds; | a seed's last point", title_fontsize=8)  # fmt: skip
     out = Path(out)
     fig.savefig(out, dpi=dpi)

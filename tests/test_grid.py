@@ -100,9 +100,19 @@ def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     assert not list(checkpoints.glob("*.pt")), "a finished run's checkpoint is removed"
 
 
+# Four small PPO runs: a grid for the tests about drivers and the database, not about learning.
+PPO_GRID = (
+    'algorithms = ["ppo"]\nhandlers = ["zero", "underest"]\ntasks = ["pendulum-mujoco"]\nsigns = ["negative"]\n'
+    "seeds = [0, 1]\nepisodes = 150\ntest_episodes = 3\n[ppo]\nhidden = 16\nn_steps = 64\nminibatch_size = 32\n"
+    "epochs = 2\n"
+)
+
+
 def test_status_while_run_writes_never_sees_a_locked_database(tmp_path):
     db = tmp_path / "busy.db"
-    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2")
+    spec = tmp_path / "ppo.toml"
+    spec.write_text(PPO_GRID)
+    driver = spawn_tdterm("run", spec, "--db", db, "--workers", "2")
     wait_for(lambda: status_when_ready(db), what="the database and its schema")
     errors, reads = [], 0
     while driver.poll() is None:
@@ -120,11 +130,13 @@ def test_status_while_run_writes_never_sees_a_locked_database(tmp_path):
 def test_two_drivers_never_run_the_same_grid_point(tmp_path):
     db = tmp_path / "two.db"
     tdterm("db", "upgrade", "--db", db, check=True)
-    a = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "1")
-    b = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "1")
+    spec = tmp_path / "ppo.toml"
+    spec.write_text(PPO_GRID.replace("episodes = 150", "episodes = 20"))
+    a = spawn_tdterm("run", spec, "--db", db, "--workers", "1")
+    b = spawn_tdterm("run", spec, "--db", db, "--workers", "1")
     assert a.wait(timeout=600) == 0 and b.wait(timeout=600) == 0
     runs = results(db)
-    assert len(runs) == 8
+    assert len(runs) == 4
     assert all(r["status"] == "done" and r["attempts"] == 1 for r in runs.values())
 
 

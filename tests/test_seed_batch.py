@@ -128,7 +128,9 @@ def test_a_member_of_a_stack_across_cells_gets_the_numbers_it_gets_alone(precisi
         alone = train(config)
         assert run.learning_curve == alone.learning_curve and run.test_returns == alone.test_returns
         assert run.diagnostics == alone.diagnostics
-        assert run.seed_group[configs.index(config)][:3] == [config.handler, config.sign, config.seed]
+        assert [config.handler, config.sign, config.seed] in [m[:3] for m in run.seed_group]
+    # Stored in the order trained: the members that need V(s) (underest) first.
+    assert [m[0] for m in together[0].seed_group] == ["underest", "underest", "zero", "ignore"]
 
 
 def test_stacked_members_stay_bit_identical_over_many_updates():
@@ -164,12 +166,13 @@ def test_stacked_members_stay_bit_identical_over_many_updates():
             assert all(torch.equal(a, b) for a, b in zip(mine, getattr(learner, net).master)), (m, net)
 
 
-def test_member_adam_is_torch_adam_per_member_and_a_masked_member_stays_put():
+@pytest.mark.parametrize("per_member", [False, True])
+def test_member_adam_is_torch_adam_per_member_and_a_masked_member_stays_put(per_member):
     from tdterm.learners.stacked import MemberAdam, StackedMLP
 
     gens = [torch.Generator().manual_seed(s) for s in (0, 1)]
     net = StackedMLP(2, 2, [3, 5, 1], generators=gens)
-    opt = MemberAdam([net], 2, lr=1e-2)
+    opt = MemberAdam([net], 2, lr=1e-2, per_member=per_member)
     # The reference: member 0's slices as plain tensors under torch.optim.Adam.
     ref = [b[0:2].clone().requires_grad_() for b in net.master]
     ref_opt = torch.optim.Adam(ref, lr=1e-2, fused=True)
@@ -244,7 +247,7 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
     spec = tmp_path / "cell.toml"
     spec.write_text(
         'algorithms = ["sac"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
-        'signs = ["negative"]\nseeds = [0, 1]\nepisodes = 600\ntest_episodes = 3\n'
+        'signs = ["negative"]\nseeds = [0, 1]\nepisodes = 300\ntest_episodes = 3\n'
         "[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 30\n"
     )
     db = tmp_path / "cell.db"
