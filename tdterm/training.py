@@ -280,6 +280,8 @@ def check_group(configs: Sequence[RunConfig]) -> None:
     first = configs[0].to_dict()
     for config in configs[1:]:
         other = config.to_dict()
+        if stack_key(other) == stack_key(first):
+            continue
         differ = [k for k in STACK_KEYS if first.get(k) != other.get(k)]
         if differ:
             raise ValueError(
@@ -288,6 +290,11 @@ def check_group(configs: Sequence[RunConfig]) -> None:
     keys = [json.dumps(c.to_dict(), sort_keys=True) for c in configs]
     if len(set(keys)) != len(keys):
         raise ValueError(f"a group lists a run twice: seeds {[c.seed for c in configs]}")
+
+
+def stack_key(config: Mapping[str, Any]) -> str:
+    """What a run (a RunConfig as a dict) must share with the runs it is trained with."""
+    return json.dumps({k: config.get(k) for k in STACK_KEYS}, sort_keys=True, default=str)
 
 
 def is_one_cell(configs: Sequence[RunConfig]) -> bool:
@@ -353,7 +360,8 @@ def train_group(
     diagnostics: bool = True,
     tensorboard: Optional[Path] = None,
 ) -> list[RunResult]:
-    """Train and test several seeds of one grid cell in one process, in lockstep.
+    """Train and test several runs in one process, in lockstep: seeds of one grid cell, or
+    runs of one task and learner setting from several cells (:func:`check_group`).
 
     Every member steps its own environment once per iteration and one batched update then
     serves all of them (SAC; PPO's seeds take turns). Each member is checkpointed on its own,

@@ -170,8 +170,10 @@ class RunQueue:
             with self.session() as s:
                 rows = s.execute(select(Run.id, Run.handler, Run.reward_sign, Run.config_hash, Run.config)
                                  .where(*claimable(max_attempts), *same).order_by(Run.id)).all()  # fmt: skip
-            mine = run.config or {}
-            stackable = [r for r in rows if _stack_key(r.config or {}) == _stack_key(mine)]
+            from ..training import stack_key
+
+            mine = stack_key(run.config or {})
+            stackable = [r for r in rows if stack_key(r.config or {}) == mine]
             own = (run.handler, run.reward_sign, run.config_hash)
             stackable.sort(key=lambda r: ((r.handler, r.reward_sign, r.config_hash) != own, r.id))
             chosen = [r.id for r in stackable[:limit]]
@@ -400,12 +402,6 @@ class RunQueue:
                 )
                 or 0
             )
-
-
-def _stack_key(config: dict) -> tuple:
-    """What runs trained in one process must share besides algorithm and task
-    (tdterm.training.STACK_KEYS): the learner's overrides and the plug-in modules."""
-    return (sorted((config.get("overrides") or {}).items()), list(config.get("handler_modules") or ()))
 
 
 def _pid_alive(pid: int) -> bool:
