@@ -153,9 +153,7 @@ class SACLearner:
         if len(self.handlers) != n or len(self.lams) != n:
             raise ValueError(f"{n} seeds but {len(self.handlers)} handlers and {len(self.lams)} lambdas")
         self.member_uses_value = [get_handler(h).uses_value for h in self.handlers]
-        self.uniform = len(set(zip(self.handlers, self.lams))) == 1
         self.handler, self.lam = self.handlers[0], self.lams[0]
-        self.uses_value = any(self.member_uses_value)
         # Mixed stacks: runs of consecutive members that do / do not need V(s) (their target
         # passes differ in size), and the members of each (handler, lambda).
         self._segments = []
@@ -274,9 +272,10 @@ class SACLearner:
             ]
         )
 
-    def _sample(self, states: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
-        """Reparameterized actions in (-1, 1) and their log-probabilities (fp32)."""
-        mean, log_std = self.actor(states).float().split(self.act_dim, dim=-1)
+    def _sample(self, states: Tensor, noise: Tensor, rows: Optional[slice] = None) -> tuple[Tensor, Tensor]:
+        """Reparameterized actions in (-1, 1) and their log-probabilities (fp32), of every
+        member or of the members ``rows``."""
+        mean, log_std = self.actor(states, rows=rows).float().split(self.act_dim, dim=-1)
         sample = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)
         return sample.action, sample.log_prob
 
@@ -345,49 +344,28 @@ class SACLearner:
     def _td_targets(self, batch: "Batch", alpha: Tensor, mask: np.ndarray, stats: Optional[dict] = None) -> Tensor:
         """y from :func:`tdterm.handlers.td_target`, with the soft values V = min_i Q'_i(s, a)
         - alpha log pi(a|s) of s' (and of s, where the handler reads it), one sampled action
-        each: one actor pass and one target-critic pass serve both."""
-        c, n, size = self.config, self.n, self.config.batch_size
-        if not self.uniform:
-            return self._mixed_td_targets(batch, alpha, mask, stats)
-        states = torch.cat([batch.obs, batch.next_obs], 1) if self.uses_value else batch.next_obs
-        sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask))
-        q_target = self.target(_twice(torch.cat([states, sampled], -1))).float().view(n, 2, -1)
-        soft_value = q_target.amin(1) - alpha * log_prob
-        value, next_value = soft_value.split(size, 1) if self.uses_value else (soft_value, soft_value)
-        return td_target(
-            batch.reward,
-            value,
-            next_value,
-            batch.terminated,
-            gamma=c.gamma,
-            handler=self.handler,
-            lam=self.lam,
-            bounds=self._bounds(),
-            stats=stats,
-        )
-
-    def _mixed_td_targets(self, batch: "Batch", alpha: Tensor, mask: np.ndarray, stats: Optional[dict]) -> Tensor:
-        """:meth:`_td_targets` for members of several cells: each run of consecutive members
-        that do (or do not) need V(s) takes its own actor and target-critic pass, of the size
-        it would have alone, and each (handler, lambda)'s members get their own targets -- so
-        every member computes exactly what it computes alone."""
-        n, size = self.n, self.config.batch_size
-        value, next_value = torch.empty(n, size), torch.empty(n, size)
+        each: one actor pass and one target-critic pass serve both. In a stack across cells,
+        each run of consecutive members that do (or do not) need V(s) takes its own passes, of
+        the size it would have alone, and each (handler, lambda) its own targets -- so every
+        member computes exactly what it computes alone (one segment and one group otherwise)."""
+        size = self.config.batch_size
+        values, next_values = [], []
         for rows, uses in self._segments:
-            k = rows.stop - rows.start
             states = torch.cat([batch.obs[rows], batch.next_obs[rows]], 1) if uses else batch.next_obs[rows]
-            noise = self._noise(states.shape[1], mask, rows)
-            mean, log_std = self.actor(states, rows=rows).float().split(self.act_dim, dim=-1)
-            sample = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)
+            sampled, log_prob = self._sample(states, self._noise(states.shape[1], mask, rows), rows)
             twins = slice(2 * rows.start, 2 * rows.stop)
-            q_target = self.target(_twice(torch.cat([states, sample.action], -1)), rows=twins).float().view(k, 2, -1)
-            soft_value = q_target.amin(1) - alpha[rows] * sample.log_prob
-            if uses:
-                value[rows], next_value[rows] = soft_value.split(size, 1)
-            else:
-                value[rows] = next_value[rows] = soft_value
+            q_target = self.target(_twice(torch.cat([states, sampled], -1)), rows=twins).float()
+            soft_value = q_target.view(rows.stop - rows.start, 2, -1).amin(1) - alpha[rows] * log_prob
+            value, next_value = soft_value.split(size, 1) if uses else (soft_value, soft_value)
+            values.append(value)
+            next_values.append(next_value)
+        value, next_value = (x[0] if len(x) == 1 else torch.cat(x) for x in (values, next_values))
         bounds = self._bounds()
-        target = torch.empty(n, size)
+        common = dict(gamma=self.config.gamma)
+        if len(self._handler_groups) == 1:
+            return td_target(batch.reward, value, next_value, batch.terminated, handler=self.handler, lam=self.lam,
+                             bounds=bounds, stats=stats, **common)  # fmt: skip
+        target = torch.empty(self.n, size)
         for members, handler, lam in self._handler_groups:
             part = {} if stats is not None else None
             target[members] = td_target(
@@ -395,15 +373,14 @@ class SACLearner:
                 value[members],
                 next_value[members],
                 batch.terminated[members],
-                gamma=self.config.gamma,
                 handler=handler,
                 lam=lam,
                 bounds=None if bounds is None else (bounds[0][members], bounds[1][members]),
                 stats=part,
+                **common,
             )
-            if part is not None:
-                for key, v in part.items():
-                    stats.setdefault(key, torch.zeros(n))[members] = v
+            for key, v in (part or {}).items():
+                stats.setdefault(key, torch.zeros(self.n))[members] = v
         return target
 
     def _critic_step(self, batch: "Batch", target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
