@@ -121,3 +121,33 @@ def test_numpy_backward_equals_autograd_at_any_depth(activation, depth):
     net.numpy_backward(net.numpy_layers(), cache, weight.numpy(), grads)
     for got, ref in zip(net.grads, want):
         torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+
+
+def test_bf16_relu_on_int16_bits_is_relu_bit_for_bit():
+    """The bf16 ReLU and its mask run on the int16 view of the bits: the same numbers as
+    torch's bf16 kernels, denormals, infinities and signed zeros included."""
+    net = StackedMLP(1, 1, [3, 8, 1], generators=[torch.Generator().manual_seed(0)], precision="bf16")
+    special = torch.tensor([0.0, -0.0, 1e-40, -1e-40, float("inf"), -float("inf"), 3.5, -3.5])
+    x = torch.cat([special, torch.randn(4096) * 10]).to(torch.bfloat16)
+    got = net._activate(x.clone())
+    want = torch.relu(x)
+    assert torch.equal(got, want)  # as numbers (+0 == -0)
+    g = torch.randn(x.shape).to(torch.bfloat16)
+    mask = torch.ops.aten.threshold_backward(g.view(torch.int16), got.view(torch.int16), 0).view(torch.bfloat16)
+    assert torch.equal(mask.view(torch.int16), torch.ops.aten.threshold_backward(g, want, 0.0).view(torch.int16))
+
+
+def test_bf16_backward_equals_bf16_autograd_exactly():
+    """A bf16 net's hand-written backward takes the steps autograd takes on its forward
+    (the fp32 output layer's gradient cast to bf16, then the ReLU mask) -- the same bits."""
+    net = StackedMLP(2, 2, [7, 64, 64, 1], generators=[torch.Generator().manual_seed(s) for s in (0, 1)],
+                     precision="bf16")  # fmt: skip
+    x = torch.randn(4, 32, 7)
+    weight = torch.randn(4, 32, 1)
+    (net(x) * weight).sum().backward()
+    want = [p.grad.float().clone() for p in net.params]
+    _, cache = net.forward_cached(x)
+    net.grad.zero_()
+    net.backward(cache, weight)
+    for got, ref in zip(net.grads, want):
+        assert torch.equal(got, ref)

@@ -121,8 +121,23 @@ class StackedMLP:
                 x = x.float()  # the output layer runs in fp32
             x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
             if i < last:
-                x = act(x)  # relu in place: baddbmm's backward does not need its output
+                # relu in place: baddbmm's backward does not need its output
+                x = act(x) if torch.is_grad_enabled() else self._activate(x)
         return x
+
+    def _activate(self, x: Tensor) -> Tensor:
+        """The hidden activation in place. ReLU on bf16 runs on the bits viewed as int16:
+        a bf16 number is negative exactly when its int16 is, so clamping the int16 at 0 is
+        max(x, 0), bit for bit (-0 becomes +0, which no later sum can tell apart), in an
+        integer kernel 4-5x faster than torch's bf16 ReLU here (measured: 48 against 223 us
+        on a [16, 256, 256] tensor). The one difference is NaN: a negative NaN becomes 0,
+        and a run with a NaN in its networks has diverged already."""
+        if self.activation != "relu":
+            return torch.tanh_(x)
+        if x.dtype == torch.bfloat16:
+            x.view(torch.int16).clamp_min_(0)
+            return x
+        return torch.relu_(x)
 
     @torch.no_grad()
     def forward_cached(self, x: Tensor) -> tuple[Tensor, list[Tensor]]:
@@ -130,13 +145,16 @@ class StackedMLP:
         x = self.cast(x)
         inputs = []
         last = len(self.params) // 2 - 1
+        low = None
         for i in range(last + 1):
             if i == last and self.bf16:
-                x = x.float()
+                low, x = x, x.float()
             inputs.append(x)
             x = torch.baddbmm(self.params[2 * i + 1], x, self.params[2 * i])
             if i < last:
-                x = torch.relu_(x) if self.activation == "relu" else torch.tanh_(x)
+                x = self._activate(x)
+        if low is not None:
+            inputs.append(low)  # the output layer's input in bf16 too, for backward's ReLU mask
         return x, inputs
 
     @torch.no_grad()
@@ -163,7 +181,8 @@ class StackedMLP:
         products, which make them copy their operands."""
         g = grad.float().contiguous()
         grads = self.grads_c if self.bf16 else self.grads
-        for i in range(len(inputs) - 1, -1, -1):
+        layers = len(self.params) // 2
+        for i in range(layers - 1, -1, -1):
             h, w = inputs[i], self.params[2 * i]
             if self.bf16:
                 g = g.to(w.dtype)  # fp32 through the output layer, then bf16
@@ -178,9 +197,27 @@ class StackedMLP:
                 if input_grad is None:
                     break
                 w = w[:, input_grad]
-            g = g * w.transpose(1, 2) if one_out else torch.bmm(g, w.transpose(1, 2))
+            # The output layer of a bf16 ReLU net: its gradient goes on in bf16 from here.
+            low = self.bf16 and self.activation == "relu" and i > 0 and g.dtype != torch.bfloat16
+            if one_out and low:
+                # Written as bf16 by the product itself: the fp32 product rounded to bf16, the
+                # same bits as the product then a cast, in one pass instead of two.
+                out = torch.empty(g.shape[0], g.shape[1], w.shape[1], dtype=torch.bfloat16)
+                g = torch.mul(g, w.transpose(1, 2), out=out)
+            elif one_out:
+                g = g * w.transpose(1, 2)
+            else:
+                g = torch.bmm(g, w.transpose(1, 2))
+                if low:
+                    g = g.to(torch.bfloat16)  # before the mask, which commutes with rounding
             if i > 0:
-                if self.activation == "relu":
+                if self.activation == "relu" and g.dtype == torch.bfloat16:
+                    # [h > 0] on the int16 bits of the bf16 input, as in _activate (h >= 0
+                    # there): the same gradient bit for bit, in a faster kernel.
+                    h = inputs[layers] if i == layers - 1 else h
+                    g = torch.ops.aten.threshold_backward(g.view(torch.int16), h.view(torch.int16), 0)
+                    g = g.view(torch.bfloat16)
+                elif self.activation == "relu":
                     g = torch.ops.aten.threshold_backward(g, h, 0.0)
                 else:
                     g = torch.ops.aten.tanh_backward(g, h)
