@@ -55,7 +55,31 @@ def child(args) -> None:
 
     env = make_env(args.task, "original", truncation="bootstrap")
     steps = args.steps
-    if args.impl == "sb3":
+    if args.impl == "sbx":
+        # JAX's CPU backend: one core (affinity) and one intra-op thread (XLA_FLAGS, set by
+        # measure() before jax is imported).
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        from sbx import SAC as SBXSAC
+
+        model = SBXSAC(
+            "MlpPolicy",
+            env,
+            learning_rate=3e-4,
+            buffer_size=max(steps, 1000),
+            batch_size=256,
+            learning_starts=SAC_WARMUP,
+            train_freq=1,
+            gradient_steps=1,
+            tau=0.005,
+            gamma=0.99,
+            policy_kwargs={"net_arch": [256, 256]},
+            seed=0,
+            verbose=0,
+        )
+        start = time.perf_counter()
+        model.learn(total_timesteps=steps)
+        seconds = time.perf_counter() - start
+    elif args.impl == "sb3":
         from stable_baselines3 import PPO, SAC
 
         if args.algo == "sac":
@@ -153,6 +177,8 @@ def measure(
         *code,
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    if impl == "sbx":
+        env["XLA_FLAGS"] = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
     if out.returncode != 0:
         raise RuntimeError(f"{impl} {algo} failed:\n{out.stderr[-2000:]}")
@@ -161,7 +187,7 @@ def measure(
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--child", choices=["tdterm", "sb3"])
+    parser.add_argument("--child", choices=["tdterm", "sb3", "sbx"])
     parser.add_argument("--algo", default="sac")
     parser.add_argument("--task", default="pendulum-mujoco")
     parser.add_argument("--steps", type=int, default=3000)
@@ -198,6 +224,11 @@ def main() -> int:
     yardstick = "SB3" if args.against is None else f"tdterm at {args.against}"
     if args.against is not None:
         print(f"yardstick: each variant from {args.against}, run alternately with this tree's")
+    import importlib.util
+
+    has_sbx = args.against is None and importlib.util.find_spec("sbx") is not None
+    if args.against is None and not has_sbx:
+        print("sbx-rl is not installed: no sbx row (pip install 'tdterm[bench]')")
     cases = []
     sac_variants = []
     for item in args.sac_variants.split(","):
@@ -215,7 +246,10 @@ def main() -> int:
         # (impl, precision, seeds, handler, code): code None is this tree. The yardstick of a
         # row: SB3's one-seed run, or with --against the same variant from the other tree.
         if args.against is None:
-            keys = [("sb3", "fp32", 1, "zero", None)] + [("tdterm", p, k, h, None) for p, k, h in variants]
+            keys = [("sb3", "fp32", 1, "zero", None)]
+            if algo == "sac" and has_sbx:
+                keys.append(("sbx", "fp32", 1, "zero", None))  # the second yardstick: SB3's JAX port
+            keys += [("tdterm", p, k, h, None) for p, k, h in variants]
         else:
             keys = [("tdterm", p, k, h, code) for p, k, h in variants for code in (args.against, None)]
         runs: dict[tuple, list] = {key: [] for key in keys}
@@ -231,6 +265,12 @@ def main() -> int:
             rate = statistics.median(r["steps_per_s"] for r in rs)
             ratios = [r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, base)]
             yard = impl == "sb3" or code is not None
+            sbx_runs = runs.get(("sbx", "fp32", 1, "zero", None))
+            over_sbx = (
+                statistics.median(r["steps_per_s"] / b["steps_per_s"] for r, b in zip(rs, sbx_runs))
+                if sbx_runs and impl == "tdterm"
+                else None
+            )
             row = {
                 "algo": algo,
                 "task": task,
@@ -246,18 +286,22 @@ def main() -> int:
                 "peak_mb": max(r["peak_mb"] for r in rs),
                 "all": [round(r["steps_per_s"], 1) for r in rs],
             }
+            if over_sbx is not None:
+                row["ratio_vs_sbx"] = over_sbx
             table.append(row)
             label = f"{impl}-{precision}-x{k}" + ("" if handler == "zero" else f"-{handler}")
             if task == "pendulum-mujoco" and code is None:
                 rates.setdefault(label, {})[algo] = rate
             seeds = f"{k} seed{'s' if k > 1 else ''}/process"
-            who = "this tree" if impl == "tdterm" and code is None else ("SB3" if impl == "sb3" else "against")
+            who = "this tree" if impl == "tdterm" and code is None else {"sb3": "SB3", "sbx": "sbx"}.get(impl, "against")
             ratio = (
                 ""
                 if yard
                 else f"ratio over {yardstick} {statistics.median(ratios):.3f} "
                 f"(paired: {', '.join(f'{x:.3f}' for x in ratios)})  "
             )
+            if over_sbx is not None:
+                ratio += f"over sbx {over_sbx:.3f}  "
             print(
                 f"{algo.upper():4s} {task:16s} {who:9s} {precision:5s} {seeds:16s} {handler:8s} "
                 f"{rate:8.1f} env-steps/s per core  {ratio}peak {row['peak_mb']:.0f} MB/process  "
