@@ -152,6 +152,15 @@ class GridSpec:
             d["handler_sources"] = sources
         return d
 
+    def with_precision(self, precision: str) -> "GridSpec":
+        """The grid with every learner's ``precision`` set (tdterm run --precision)."""
+        from .learners.configs import PRECISIONS
+
+        if precision not in PRECISIONS:
+            raise SpecError(f"unknown precision {precision!r}; known: {', '.join(PRECISIONS)}")
+        learners = {algo: {**self.overrides(algo), "precision": precision} for algo in self.algorithms}
+        return dataclasses.replace(self, learners={**self.learners, **learners}).validate()
+
     def validate(self) -> "GridSpec":
         from .handlers import HANDLERS
         from .learners import learner_config
@@ -230,21 +239,18 @@ class GridSpec:
                     raise SpecError(f"[{algo}]: {exc}") from None
         return self
 
-    def core_hours(self) -> float:
-        """A rough upper estimate: every episode at its time limit, at each algorithm's
-        measured rate (:attr:`tdterm.learners.registry.Algorithm.rate`)."""
-        from .task_table import get_task
+    def core_hours(self, workers: int = 1, stack: Optional[int] = None) -> tuple[float, float]:
+        """(core-hours, wall hours with ``workers`` processes) of the grid on this machine's
+        measured rates (:mod:`tdterm.estimate`), SAC stacked ``stack`` to a process (default:
+        what `tdterm run` chooses for these workers)."""
+        from .estimate import grid_seconds
+        from .execution.driver import choose_stack
 
-        total = 0.0
-        for algo, task in itertools.product(self.algorithms, self.tasks):
-            episodes, max_steps, _ = self.budget_for(algo, task)
-            steps = episodes * get_task(task).max_steps
-            if max_steps is not None:
-                steps = min(steps, max_steps)
-            runs = len(self.handlers) * len(self.signs) * len(self.seeds) * len(self.lams) * len(self.truncations)
-            runs *= len(self.learner_settings(algo))
-            total += runs * steps / ALGORITHMS[algo].rate
-        return total / 3600.0
+        runs = self.runs()
+        if stack is None:
+            stack = choose_stack([(c.algorithm, {}) for c in runs], workers)
+        core, wall = grid_seconds(runs, workers, stack)
+        return core / 3600.0, wall / 3600.0
 
 
 def _check_sweep(key: str, values) -> None:
@@ -336,6 +342,7 @@ PRESETS: dict[str, dict] = {
         "episodes": 2000,
         "test_episodes": 100,
         "truncation": "terminal",
+        "sac": {"precision": "bf16"},
     },
     "paper-table2": {
         "name": "paper-table2",
@@ -347,6 +354,38 @@ PRESETS: dict[str, dict] = {
         "episodes": 2000,
         "test_episodes": 100,
         "truncation": "terminal",
+        "sac": {"precision": "bf16"},
+    },
+    # Every cell of the paper's tables on one 2-core machine in at most 4 hours each (tdterm
+    # run --preset table1-lite --workers 2): 5 seeds, the paper's 100 test episodes, the time
+    # limit as a termination, budgets in env steps (README, "The paper's tables, lite").
+    "table1-lite": {
+        "name": "table1-lite",
+        "algorithms": ["ppo", "sac"],
+        "handlers": ALL_HANDLERS,
+        "tasks": TABLE1_TASKS,
+        "signs": ["positive", "negative"],
+        "seeds": list(range(5)),
+        "episodes": 1_000_000,
+        "max_steps": 300_000,
+        "budget": {"sac": {"max_steps": 50_000}},
+        "test_episodes": 100,
+        "truncation": "terminal",
+        "sac": {"precision": "bf16"},
+    },
+    "table2-lite": {
+        "name": "table2-lite",
+        "algorithms": ["ppo", "sac"],
+        "handlers": ALL_HANDLERS,
+        "tasks": TABLE2_TASKS,
+        "signs": ["original"],
+        "seeds": list(range(5)),
+        "episodes": 1_000_000,
+        "max_steps": 300_000,
+        "budget": {"sac": {"max_steps": 50_000}},
+        "test_episodes": 100,
+        "truncation": "terminal",
+        "sac": {"precision": "bf16"},
     },
     # The paper's headline on a laptop: PPO on pendulum-mujoco, every handler, both signs,
     # 200k env steps a run (the budget measured to separate zero from underest). The step

@@ -48,7 +48,7 @@ class Launch:
     local_cluster: Optional[int]
     stale_after: float
     seed_batch: int
-    stack: int
+    stack: Optional[int]  # None: chosen from the grid and the workers (driver.choose_stack)
     tensorboard: Optional[Path]
 
 
@@ -61,8 +61,10 @@ def _check_launch(launch: Launch) -> Launch:
     x = launch
     if x.seed_batch < 1:
         raise fail(f"--seed-batch must be at least 1, got {x.seed_batch}")
-    if x.stack < 1:
+    if x.stack is not None and x.stack < 1:
         raise fail(f"--stack must be at least 1, got {x.stack}")
+    if x.stack is not None and x.stack > 1 and x.seed_batch > 1:
+        raise fail("give --seed-batch (seeds of one cell) or --stack (runs across cells), not both")
     if x.workers is not None and x.workers < 1:
         raise fail(f"--workers must be at least 1, got {x.workers}")
     if x.max_attempts < 1:
@@ -158,6 +160,18 @@ def _launch(store, ex, launch: Launch) -> None:
     from tdterm_cli.progress import GridReporter
 
     workers = ex.slots(launch.workers)
+    stack = launch.stack
+    if stack is None:
+        from tdterm.execution.driver import DEFAULT_STACK, choose_stack
+
+        stack = 1 if launch.seed_batch > 1 else choose_stack(store.claimable_configs(max_attempts=launch.max_attempts),
+                                                               workers)  # fmt: skip
+        if stack > 1:
+            typer.echo(
+                f"stacking up to {stack} SAC runs of one task a process (the default: at most {DEFAULT_STACK}, "
+                f"enough processes for {workers} workers; --stack 1: one run a process)",
+                err=True,
+            )
     try:
         with GridReporter(store) as reporter:
             summary = drive(
@@ -168,7 +182,7 @@ def _launch(store, ex, launch: Launch) -> None:
                 stale_after=launch.stale_after,
                 reporter=reporter,
                 seed_batch=launch.seed_batch,
-                stack=launch.stack,
+                stack=stack,
             )
     except Exception as exc:
         from sqlalchemy.exc import SQLAlchemyError
@@ -238,11 +252,13 @@ SeedBatch = Annotated[
     ),
 ]
 Stack = Annotated[
-    int,
+    Optional[int],
     typer.Option(
         "--stack",
         help="Train up to N SAC runs of one task and learner setting together in one process, across cells "
-        "(handlers, signs, lambdas, seeds, budgets; each run's numbers are unchanged).",
+        "(handlers, signs, lambdas, seeds, budgets; each run's numbers are unchanged). Default: up to 8, "
+        "fewer where the grid would not fill --workers processes; 1: one run a process.",
+        show_default=False,
     ),
 ]
 TensorBoard = Annotated[
@@ -268,8 +284,16 @@ def run(
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
     seed_batch: SeedBatch = 1,
-    stack: Stack = 1,
+    stack: Stack = None,
     tensorboard: TensorBoard = None,
+    precision: Optional[str] = typer.Option(
+        None,
+        "--precision",
+        help="fp32 or bf16 for every learner of the grid, over what the spec or preset sets (the presets "
+        "train SAC in bf16; --precision fp32 --stack 1 is the reference path). Part of each run's "
+        "configuration: fp32 and bf16 runs are different runs.",
+        show_default=False,
+    ),
     list_presets: bool = typer.Option(False, "--list-presets", help="List the presets and exit."),
 ) -> None:
     """Run a method x task x reward-sign x seed grid, storing every result in the database."""
@@ -277,6 +301,7 @@ def run(
     from tdterm.grid import preset as get_preset
 
     if list_presets:
+        from tdterm.execution.driver import DEFAULT_STACK
         from tdterm_cli.progress import short_count
 
         cores = os.cpu_count() or 1
@@ -297,8 +322,8 @@ def run(
                 budget = next(iter(texts[g.algorithms[0]]))
             else:
                 budget = ", ".join(f"{a} {'/'.join(sorted(v))}" for a, v in texts.items())
-            hours = g.core_hours()
-            rows.append((name, str(len(g.runs())), budget, str(len(g.seeds)), f"{hours:.1f}", f"{hours / cores:.1f}",
+            hours, wall = g.core_hours(workers=cores)
+            rows.append((name, str(len(g.runs())), budget, str(len(g.seeds)), f"{hours:.1f}", f"{wall:.1f}",
                          sweeps))  # fmt: skip
         # Plain aligned text: a boxed table cut names and numbers at 80 columns.
         widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
@@ -306,9 +331,14 @@ def run(
         for r in rows:
             cells = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))]
             typer.echo("  ".join(cells) + "  " + r[-1])
+        from tdterm.estimate import rates
+
+        measured = rates()
         typer.echo(
-            "core-h: an upper estimate (every episode at its time limit, or max steps), at one core's measured "
-            f"rate per algorithm; h, {cores} cores: the same with {cores} runs at once"
+            "core-h: the runs' steps (their step budget, else every episode at its time limit) and test episodes "
+            f"at the rates measured per task and learner (SAC in bf16 stacked {DEFAULT_STACK} a process where the "
+            f"preset says bf16), two runs at once, at commit {measured.get('commit', '?')} on "
+            f"{measured.get('cpu', '?')}; h, {cores} cores: wall hours with {cores} workers"
         )
         return
     launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, executor, scheduler,
@@ -317,6 +347,8 @@ def run(
         raise fail("give a spec file or --preset, not both")
     try:
         grid = load_spec(spec) if spec is not None else get_preset(preset or "quick")
+        if precision is not None:
+            grid = grid.with_precision(precision)
     except SpecError as exc:
         raise fail(str(exc))
     from tdterm.training import budget_warnings, code_version
@@ -344,7 +376,7 @@ def resume(
     local_cluster: LocalCluster = None,
     stale_after: StaleAfter = 300.0,
     seed_batch: SeedBatch = 1,
-    stack: Stack = 1,
+    stack: Stack = None,
     tensorboard: TensorBoard = None,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""

@@ -22,11 +22,12 @@ def small():
 
 @pytest.fixture(scope="session")
 def smoke_db(tmp_path_factory):
-    """The smoke preset, run once without interruption: the reference for many tests."""
+    """The smoke preset, run once without interruption, one run a process (the reference
+    path): the reference for many tests."""
     from helpers import tdterm
 
     db = tmp_path_factory.mktemp("smoke") / "smoke.db"
-    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
+    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--stack", "1", check=True)
     assert "8 runs, 8 new" in proc.stderr
     return db
 

@@ -191,9 +191,54 @@ def test_presets_follow_the_papers_protocol():
     for name in ("paper-table1", "paper-table2"):
         g = preset(name)
         assert (g.episodes, len(g.seeds), g.test_episodes, g.truncation) == (2000, 12, 100, "terminal")
+        assert g.overrides("sac")["precision"] == "bf16"  # the fast path by default
     assert len(preset("smoke").runs()) >= 8
     quick = preset("quick")
     assert "negative" in quick.signs and {"zero", "underest"} <= set(quick.handlers)
+
+
+def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
+    from tdterm.grid import ALL_HANDLERS, TABLE1_TASKS, TABLE2_TASKS
+
+    for name, tasks, signs in (("table1-lite", TABLE1_TASKS, {"positive", "negative"}),
+                               ("table2-lite", TABLE2_TASKS, {"original"})):  # fmt: skip
+        g = preset(name)
+        assert set(g.algorithms) == {"ppo", "sac"} and set(g.tasks) == set(tasks) and set(g.signs) == signs
+        assert set(g.handlers) == set(ALL_HANDLERS) and len(g.seeds) >= 5
+        assert (g.test_episodes, g.truncation) == (100, "terminal")
+        for run in g.runs():
+            # Budgets in env steps: the step budget binds, not the episodes.
+            floor = 300_000 if run.algorithm == "ppo" else 50_000
+            assert run.max_steps >= floor and run.episodes * 1000 > run.max_steps
+            if run.algorithm == "sac":
+                assert run.overrides["precision"] == "bf16"
+        core, wall = g.core_hours(workers=2)
+        assert wall <= 4.0 and core > wall  # the estimate at this machine's measured rates
+
+
+def test_the_estimate_uses_each_tasks_measured_rates():
+    from tdterm.estimate import rates, run_seconds
+    from tdterm.training import RunConfig
+
+    measured = rates()["tasks"]
+    assert set(measured) >= {"pendulum-mujoco", "reacher-bullet", "walker-walk", "cartpole-sparse"}
+    ppo = RunConfig("ppo", "zero", "walker-walk", "original", 0, 10**6, 300_000, 100)
+    r = measured["walker-walk"]["ppo"]
+    assert run_seconds(ppo) == pytest.approx(300_000 / r["train_steps_per_s"] + 100 * r["test_s_per_episode"])
+    sac = RunConfig("sac", "zero", "pendulum-mujoco", "negative", 0, 10**6, 50_000, 100,
+                    overrides={"precision": "bf16"})  # fmt: skip
+    fp32 = RunConfig("sac", "zero", "pendulum-mujoco", "negative", 0, 10**6, 50_000, 100)
+    assert run_seconds(sac, stack=8) < run_seconds(fp32)  # stacked bf16 is the fast path
+
+
+def test_precision_option_sets_every_learner_and_is_checked(tmp_path):
+    g = preset("smoke").with_precision("bf16")
+    assert {r.overrides["precision"] for r in g.runs()} == {"bf16"}
+    with pytest.raises(SpecError, match="unknown precision 'fp16'"):
+        preset("smoke").with_precision("fp16")
+    proc = tdterm("run", "--preset", "smoke", "--db", tmp_path / "x.db", "--precision", "fp16")
+    assert proc.returncode == 2 and "unknown precision 'fp16'" in proc.stderr
+    assert not (tmp_path / "x.db").exists()
 
 
 BAD_SPECS = [

@@ -223,6 +223,36 @@ def test_grid_with_seed_batch_matches_the_grid_without(smoke_db, tmp_path):
     assert ppo.fetchone()[0] == 4  # PPO runs one seed per process
 
 
+def test_a_grid_stacks_sac_by_default_with_the_same_numbers(smoke_db, tmp_path):
+    db = tmp_path / "default.db"
+    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
+    # Four SAC runs and two workers: stacks of two, so that both workers have a process.
+    assert "stacking up to 2 SAC runs" in proc.stderr
+    reference, stacked = results(smoke_db), results(db)
+    assert stacked.keys() == reference.keys()
+    for key, run in stacked.items():
+        assert run["test_returns"] == reference[key]["test_returns"] and run["curve"] == reference[key]["curve"], key
+    groups = [json.loads(g) for (g,) in sqlite3.connect(db).execute("select seed_group from runs where algorithm = 'sac'")]
+    assert all(len(g) == 2 for g in groups)
+
+
+def test_the_default_stack_follows_the_grid_and_the_workers():
+    from tdterm.execution.driver import DEFAULT_STACK, choose_stack
+
+    assert DEFAULT_STACK == 8
+    assert choose_stack([("sac", {})] * 240, 2) == 8  # big grids: the fastest size per run
+    assert choose_stack([("sac", {})] * 4, 2) == 2  # small ones: still a process per worker
+    assert choose_stack([("sac", {})] * 3, 2) == 2
+    assert choose_stack([("sac", {})] * 5, 1) == 5
+    assert choose_stack([("ppo", {})] * 50, 2) == 1  # PPO never stacks
+
+
+def test_seed_batch_and_stack_together_are_refused(tmp_path):
+    proc = tdterm("run", "--preset", "smoke", "--db", tmp_path / "x.db", "--stack", "4", "--seed-batch", "2")
+    assert proc.returncode == 2 and "not both" in proc.stderr
+    assert not (tmp_path / "x.db").exists()
+
+
 def test_grid_with_a_stack_across_cells_matches_the_grid_without_and_verifies(smoke_db, tmp_path):
     db = tmp_path / "stacked.db"
     tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--stack", "4", check=True)

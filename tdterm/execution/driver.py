@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional, Protocol
+from typing import Any, Mapping, Optional, Protocol, Sequence
 
 from ..learners.registry import ALGORITHMS
 from ..store import Store
@@ -175,6 +176,23 @@ def drive(
         executor.close()
     reporter.counts(store.counts())
     return summary
+
+
+# The most runs a process stacks by default. Per-member time of one bf16 SAC update at the
+# default sizes (256x256, batch 256) on one core of this CPU (benchmarks/profile_sac.py
+# --seeds N; docs/benchmarks.md): fastest at 8 members; 16 and 36 are slower per member (their
+# activations no longer fit in cache) and hold more runs hostage to one process.
+DEFAULT_STACK = 8
+
+
+def choose_stack(configs: Sequence[tuple[str, Mapping]], workers: int) -> int:
+    """The stack size a grid runs with when none is given: :data:`DEFAULT_STACK`, or fewer
+    where the grid's stackable runs would otherwise fill fewer than ``workers`` processes
+    (``configs``: (algorithm, config) of the runs left to claim)."""
+    stackable = sum(1 for algorithm, _ in configs if stacks_seeds(algorithm))
+    if stackable == 0:
+        return 1
+    return max(1, min(DEFAULT_STACK, math.ceil(stackable / max(1, workers))))
 
 
 def stacks_seeds(algorithm: str) -> bool:

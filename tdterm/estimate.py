@@ -1,0 +1,76 @@
+"""What a run costs on one core: the estimate behind `tdterm run --list-presets`.
+
+A run's seconds on one core, from the per-task rates in ``data/rates.json``
+(``benchmarks/task_rates.py --write``, measured two runs at once as a 2-worker grid runs
+them): PPO's training steps at its rate; SAC's random steps before ``learning_starts`` and
+its update steps after, at the rate of its precision and stacking (bf16 stacked 8 a process,
+the default, or fp32 one a process); and the test episodes at their measured cost. The
+steps are the run's step budget, or its episodes at the task's time limit where no step
+budget is set (an upper bound: episodes that end early are cheaper). A task without measured
+rates falls back to the algorithm's one rate (:attr:`tdterm.learners.registry.Algorithm.rate`).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Optional
+
+from .learners.registry import ALGORITHMS
+
+RATES_FILE = Path(__file__).resolve().parent / "data" / "rates.json"
+
+
+@functools.lru_cache(maxsize=1)
+def rates() -> dict:
+    """The measured rates: {"commit", "cpu", "tasks": {task: {"ppo": ..., "sac-bf16-x8": ...}}}."""
+    try:
+        return json.loads(RATES_FILE.read_text())
+    except (OSError, ValueError):
+        return {"tasks": {}}
+
+
+def run_seconds(config, stack: int = 1) -> float:
+    """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process."""
+    from .learners import learner_config
+    from .task_table import get_task
+
+    task = get_task(config.task)
+    steps = config.episodes * task.max_steps
+    if config.max_steps is not None:
+        steps = min(steps, config.max_steps)
+    measured = rates()["tasks"].get(config.task, {})
+    learner = learner_config(config.algorithm, dict(config.overrides))
+    if config.algorithm == "ppo" and "ppo" in measured:
+        r = measured["ppo"]
+        return steps / r["train_steps_per_s"] + config.test_episodes * r["test_s_per_episode"]
+    if config.algorithm == "sac":
+        r = _sac_rates(measured, learner.precision, stack)
+        if r is not None:
+            random = min(steps, learner.learning_starts)
+            return (
+                random * r["random_s_per_step"]
+                + (steps - random) * r["update_s_per_step"]
+                + config.test_episodes * r["test_s_per_episode"]
+            )
+    return steps / ALGORITHMS[config.algorithm].rate
+
+
+def _sac_rates(measured: dict, precision: str, stack: int) -> Optional[dict]:
+    if precision == "bf16" and stack > 1:
+        return measured.get("sac-bf16-x8")
+    return measured.get("sac-fp32-x1")  # bf16 one a process is measured as fp32's (a bound)
+
+
+def grid_seconds(configs, workers: int, stack: int) -> tuple[float, float]:
+    """(core-seconds, wall seconds) of the runs ``configs`` with ``workers`` processes at once:
+    the core-seconds over the workers, or the longest process where that is longer (a stack
+    of runs ends with its longest)."""
+    per_run, longest = [], 0.0
+    for c in configs:
+        k = stack if ALGORITHMS[c.algorithm].stacks_seeds else 1
+        per_run.append(run_seconds(c, k))
+        longest = max(longest, per_run[-1] * k)  # a process of k such runs
+    total = sum(per_run)
+    return total, max(total / max(1, workers), longest)
