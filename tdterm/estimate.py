@@ -20,6 +20,9 @@ from typing import Optional
 from .learners.registry import ALGORITHMS
 
 RATES_FILE = Path(__file__).resolve().parent / "data" / "rates.json"
+# A worker process's start before its first step: Python, torch, the simulator, the env
+# (measured: 2.9 s wall for those imports and one make_env on this machine, idle).
+PROCESS_SECONDS = 3.0
 
 
 @functools.lru_cache(maxsize=1)
@@ -64,13 +67,14 @@ def _sac_rates(measured: dict, precision: str, stack: int) -> Optional[dict]:
 
 
 def grid_seconds(configs, workers: int, stack: int) -> tuple[float, float]:
-    """(core-seconds, wall seconds) of the runs ``configs`` with ``workers`` processes at once:
-    the core-seconds over the workers, or the longest process where that is longer (a stack
-    of runs ends with its longest)."""
-    per_run, longest = [], 0.0
+    """(core-seconds, wall seconds) of the runs ``configs`` with ``workers`` processes at once,
+    each process's start included: the core-seconds over the workers, or the longest process
+    where that is longer (a stack of runs ends with its longest)."""
+    per_run, longest, processes = [], 0.0, 0.0
     for c in configs:
         k = stack if ALGORITHMS[c.algorithm].stacks_seeds else 1
         per_run.append(run_seconds(c, k))
         longest = max(longest, per_run[-1] * k)  # a process of k such runs
-    total = sum(per_run)
+        processes += 1.0 / k
+    total = sum(per_run) + PROCESS_SECONDS * processes
     return total, max(total / max(1, workers), longest)

@@ -382,7 +382,7 @@ PRESETS: dict[str, dict] = {
         "seeds": list(range(5)),
         "episodes": 1_000_000,
         "max_steps": 300_000,
-        "budget": {"sac": {"max_steps": 50_000}},
+        "budget": {"sac": {"max_steps": 70_000}},
         "test_episodes": 100,
         "truncation": "terminal",
         "sac": {"precision": "bf16"},
