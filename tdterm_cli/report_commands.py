@@ -24,6 +24,9 @@ def report(
     by: Optional[str] = typer.Option(None, "--by", help="Show a swept key's values as rows (lam, sac.hidden, ...)."),
     ci: bool = typer.Option(False, "--ci", help="95% bootstrap intervals per cell, and P(X > Y) per group."),
     stat: str = typer.Option("mean", "--stat", help="What a cell shows over seeds: mean, iqm or median."),
+    claims: bool = typer.Option(
+        False, "--claims", help="Also check the paper's claims about the table one by one (markdown list)."
+    ),
 ) -> None:
     """Render Table I or II: mean (SD) of per-seed test medians, clearly worse handlers underlined.
 
@@ -49,10 +52,14 @@ def report(
 
     options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by}
     try:
-        if fmt == "rich" and out is None:
+        if fmt == "rich" and out is None and not claims:
             _print_rich(runs, table, **options)
             return
         text = render(runs, table, "markdown" if fmt == "rich" else fmt, **options)
+        if claims:
+            from tdterm.claims import render_claims
+
+            text += "\nThe paper's claims, checked on this table:\n\n" + render_claims(runs, table, alpha=alpha)
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     if out is None:

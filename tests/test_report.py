@@ -263,3 +263,43 @@ def test_a_mean_curve_needs_half_the_seeds_and_marks_where_they_drop_out():
     assert np.isnan(mean[7:]).all() and np.isnan(low[7:]).all()  # one seed of three: not a mean
     mean, low, high, _ = seed_curve([long, *short], grid, band="ci")
     assert (low[:7] <= mean[:7]).all() and (mean[:7] <= high[:7]).all()
+
+
+def _records(cells):
+    return [{**r, "status": "done", "episodes_budget": 100, "max_steps": None, "test_episodes": 100,
+             "episodes": 100, "env_steps": 1000} for r in frame(cells)]  # fmt: skip
+
+
+def test_claims_are_checked_group_by_group_from_the_underline_test():
+    from tdterm.claims import FAILS, HOLDS, UNTESTABLE, check
+    from tdterm.report import build_table
+
+    collapse = {"zero": [35.0, 36.0, 35.5, 34.9], "ignore": [8900.0, 8100.0, 9200.0, 8700.0],
+                "underest": [9000.0, 8000.0, 9300.0, 8800.0]}  # fmt: skip
+    nothing = {"zero": [30.0, 31.0, 30.5, 29.0], "ignore": [33.0, 30.0, 31.0, 32.0], "underest": [30.0, 29.0, 31.0, 30.0]}
+    runs = {("sac", h, "pendulum-mujoco", "negative"): v for h, v in collapse.items()}
+    runs.update({("sac", h, "pendulum-bullet", "negative"): v for h, v in nothing.items()})
+    runs.update({("sac", h, "reacher-mujoco", "positive"): [-9.0, -8.0] for h in collapse})
+    runs[("sac", "ignore", "reacher-mujoco", "positive")] = [-9.0]  # one seed: no test
+    verdicts = check(build_table(_records(runs), 1, paper=True))
+    got = {(v.claim.text[:40], v.task, v.sign): v.verdict for v in verdicts}
+    zero_claim = "with the negative reward `zero` does not learn"[:40]
+    assert got[(zero_claim, "pendulum-mujoco", "negative")] == HOLDS
+    # Nothing learned on pendulum-bullet (the paper's means there span 140.5 to ~10k): untestable.
+    assert got[(zero_claim, "pendulum-bullet", "negative")] == UNTESTABLE
+    learns = [v for v in verdicts if "learns Pendulum where" in v.claim.text and v.task == "pendulum-mujoco"]
+    assert [v.verdict for v in learns] == [HOLDS]
+    never = {v.task: v.verdict for v in verdicts if v.claim.text.startswith("`underest` is never")}
+    assert never == {"pendulum-mujoco": HOLDS, "pendulum-bullet": UNTESTABLE, "reacher-mujoco": UNTESTABLE}
+    ignore_fails = {v.task: v.verdict for v in verdicts if "SAC-based learner `ignore` fails" in v.claim.text}
+    assert ignore_fails["pendulum-mujoco"] == HOLDS
+    assert "fewer than 2 seeds for ignore" in next(v.evidence for v in verdicts if v.task == "reacher-mujoco")
+    # Where zero is as good as the others, "zero is clearly worse" does not hold.
+    even = {("sac", h, "pendulum-mujoco", "negative"): [9000.0, 9100.0, 8900.0] for h in collapse}
+    (first,) = [v for v in check(build_table(_records(even), 1, paper=True)) if v.claim.text.startswith(zero_claim)]
+    assert first.verdict == FAILS
+
+
+def test_report_prints_the_claims(smoke_db):
+    out = tdterm("report", "--db", smoke_db, "--table", "1", "--claims", check=True).stdout
+    assert "The paper's claims, checked on this table" in out and "`underest` is never clearly worse" in out
