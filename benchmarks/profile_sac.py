@@ -79,11 +79,26 @@ def main() -> int:
         f"{k} seeds, {args.precision}, handler {args.handler}: one update {blocks[0]:.2f} ms (min), "
         f"{blocks[3]:.2f} ms (median) -> {blocks[0] / k:.2f} ms per seed"
     )
-    with profile() as prof:
+    with profile(with_flops=True) as prof:
         for _ in range(10):
             step()
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
+    products = [e for e in events if e.key in ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm")]
+    flops = sum(e.flops for e in products)  # torch counts 2 per multiply-add
+    seconds = sum(e.self_cpu_time_total for e in products) / 1e6
+    print(f"  matrix products: {flops / 10 / 1e6:.0f} MFLOP an update, at {flops / seconds / 1e9:.0f} GFLOP/s")
+    # The machine's rate for the update's largest product alone, warm in cache: the bound.
+    rows = 2 * k
+    for dtype in (torch.float32, torch.bfloat16):
+        a, b = torch.randn(rows, 256, 256).to(dtype), torch.randn(rows, 256, 256).to(dtype)
+        for _ in range(5):
+            torch.bmm(a, b)
+        start = time.perf_counter()
+        for _ in range(50):
+            torch.bmm(a, b)
+        rate = 50 * 2 * rows * 256**3 / (time.perf_counter() - start) / 1e9
+        print(f"  one [{rows}, 256, 256] x [{rows}, 256, 256] bmm alone in {str(dtype)[6:]}: {rate:.0f} GFLOP/s")
     groups = {
         "matrix products": ("aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"),
         "ReLU forward and backward": ("aten::clamp_min_", "aten::relu_", "aten::threshold_backward"),
