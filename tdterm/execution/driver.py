@@ -180,8 +180,8 @@ def drive(
 
 # The most runs a process stacks by default. Per-member time of one bf16 SAC update at the
 # default sizes (256x256, batch 256) on one core of this CPU (benchmarks/profile_sac.py
-# --seeds N; docs/benchmarks.md): fastest at 8 members; 16 and 36 are slower per member (their
-# activations no longer fit in cache) and hold more runs hostage to one process.
+# --seeds N, 2b50d76, idle): 1: 5.26 ms, 4: 3.06, 8: 2.93, 12: 3.31, 16: 3.43, 36: 3.67 --
+# fastest at 8; larger stacks no longer fit in cache, and hold more runs to one process.
 DEFAULT_STACK = 8
 
 
