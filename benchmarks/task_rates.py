@@ -108,9 +108,9 @@ def main() -> int:
             results[task] = {k: v for k, v in row.items() if k != "task"}
             p, b, f = row["ppo"], row["sac-bf16-x8"], row["sac-fp32-x1"]
             print(f"{task:16s} PPO {p['train_steps_per_s']:7.0f} steps/s, test {p['test_s_per_episode']:.3f} s/ep | "
-                  f"SAC bf16x8 {1 / b['update_s_per_step']:5.0f} upd-steps/s a run, random {1 / b['random_s_per_step']:6.0f}/s, "
-                  f"test {b['test_s_per_episode']:.3f} s/ep | SAC fp32x1 {1 / f['update_s_per_step']:5.0f} upd-steps/s",
-                  flush=True)  # fmt: skip
+                  f"SAC bf16x8 {1 / b['update_s_per_step']:5.0f} upd-steps/s a run, "
+                  f"random {1 / b['random_s_per_step']:6.0f}/s, test {b['test_s_per_episode']:.3f} s/ep | "
+                  f"SAC fp32x1 {1 / f['update_s_per_step']:5.0f} upd-steps/s", flush=True)  # fmt: skip
     print(f"wall {time.perf_counter() - start:.0f} s")
     if args.write:
         import platform

@@ -293,7 +293,9 @@ def main() -> int:
             if task == "pendulum-mujoco" and code is None:
                 rates.setdefault(label, {})[algo] = rate
             seeds = f"{k} seed{'s' if k > 1 else ''}/process"
-            who = "this tree" if impl == "tdterm" and code is None else {"sb3": "SB3", "sbx": "sbx"}.get(impl, "against")
+            who = (
+                "this tree" if impl == "tdterm" and code is None else {"sb3": "SB3", "sbx": "sbx"}.get(impl, "against")
+            )
             ratio = (
                 ""
                 if yard

@@ -2,12 +2,13 @@
 the same numbers bit for bit (``tdterm verify``).
 
 A run trained stacked with other seeds (SAC ``--seed-batch``) is re-executed with the same
-group, in the same order: a stacked seed's rounding depends on its companions' shapes only,
-but tdterm promises its numbers only for the group it ran in.
+group, in the same order (a stacked run computes what it computes alone, and re-running the
+group checks that too).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 from dataclasses import dataclass, field
@@ -27,13 +28,19 @@ class Verdict:
 
 
 def cost(run) -> float:
-    """A run's expected cost in seconds: its env steps at its algorithm's measured rate."""
-    from .learners.registry import ALGORITHMS
+    """A run's expected cost in seconds on one core (:func:`tdterm.estimate.run_seconds` at
+    the env steps it trained), times its group's size: a stacked run re-runs with its group."""
+    from .estimate import run_seconds
+    from .training import RunConfig
 
-    entry = ALGORITHMS.get(run.algorithm)
-    rate = entry.rate if entry is not None else 100.0
-    steps = run.env_steps or (run.max_steps or run.episodes_budget * 1000)
-    return steps / rate * (len(run.seed_group) if run.seed_group else 1)
+    group = len(run.seed_group) if run.seed_group else 1
+    try:
+        config = RunConfig.from_dict(run.config)
+    except (KeyError, TypeError, ValueError):
+        return float("inf")  # not a configuration this code can run: last
+    if run.env_steps:
+        config = dataclasses.replace(config, max_steps=run.env_steps)
+    return run_seconds(config, group) * group
 
 
 def cheapest(runs: Sequence, n: int) -> list:

@@ -276,7 +276,11 @@ def test_claims_are_checked_group_by_group_from_the_underline_test():
 
     collapse = {"zero": [35.0, 36.0, 35.5, 34.9], "ignore": [8900.0, 8100.0, 9200.0, 8700.0],
                 "underest": [9000.0, 8000.0, 9300.0, 8800.0]}  # fmt: skip
-    nothing = {"zero": [30.0, 31.0, 30.5, 29.0], "ignore": [33.0, 30.0, 31.0, 32.0], "underest": [30.0, 29.0, 31.0, 30.0]}
+    nothing = {
+        "zero": [30.0, 31.0, 30.5, 29.0],
+        "ignore": [33.0, 30.0, 31.0, 32.0],
+        "underest": [30.0, 29.0, 31.0, 30.0],
+    }
     runs = {("sac", h, "pendulum-mujoco", "negative"): v for h, v in collapse.items()}
     runs.update({("sac", h, "pendulum-bullet", "negative"): v for h, v in nothing.items()})
     runs.update({("sac", h, "reacher-mujoco", "positive"): [-9.0, -8.0] for h in collapse})

@@ -232,7 +232,9 @@ def test_a_grid_stacks_sac_by_default_with_the_same_numbers(smoke_db, tmp_path):
     assert stacked.keys() == reference.keys()
     for key, run in stacked.items():
         assert run["test_returns"] == reference[key]["test_returns"] and run["curve"] == reference[key]["curve"], key
-    groups = [json.loads(g) for (g,) in sqlite3.connect(db).execute("select seed_group from runs where algorithm = 'sac'")]
+    groups = [
+        json.loads(g) for (g,) in sqlite3.connect(db).execute("select seed_group from runs where algorithm = 'sac'")
+    ]
     assert all(len(g) == 2 for g in groups)
 
 
