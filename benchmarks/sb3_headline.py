@@ -7,7 +7,11 @@ reach >= 5x zero's median. Prints each run's test median (100 deterministic test
 original reward), the verdicts, and the wall time.
 
 Usage: python benchmarks/sb3_headline.py [--seeds 0 1 2 3] [--steps 60000] [--workers 2]
-       [--truncation terminal|bootstrap] [--json-out FILE]
+       [--truncation terminal|bootstrap] [--targets terminal|all] [--handlers zero underest]
+       [--json-out FILE]
+
+``--targets all``: every TD target from tdterm's td_target with the value bounds (as tdterm's own
+SAC), not only the terminal ones.
 """
 
 from __future__ import annotations
@@ -34,11 +38,11 @@ def _run(job):
     from tdterm.integrations.sb3 import HandlerSAC
     from tdterm.tasks import make_env
 
-    handler, seed, steps, truncation = job
+    handler, seed, steps, truncation, targets = job
     started = time.time()
     env = make_env("pendulum-mujoco", "negative", truncation="bootstrap")  # SB3 decides (HandlerSAC's truncation)
     model = HandlerSAC("MlpPolicy", env, handler=handler, lam=0.5, value_bounds=True, truncation=truncation,
-                       learning_starts=5000, device="cpu", seed=seed, verbose=0)  # fmt: skip
+                       targets=targets, learning_starts=5000, device="cpu", seed=seed, verbose=0)  # fmt: skip
     model.learn(steps)
     test = make_env("pendulum-mujoco", "negative", truncation="bootstrap")
     returns = []
@@ -61,9 +65,11 @@ def main() -> int:
     parser.add_argument("--steps", type=int, default=60_000)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--truncation", default="terminal", choices=["terminal", "bootstrap"])
+    parser.add_argument("--targets", default="terminal", choices=["terminal", "all"])
+    parser.add_argument("--handlers", nargs="+", default=["zero", "underest"])
     parser.add_argument("--json-out", type=Path)
     args = parser.parse_args()
-    jobs = [(h, s, args.steps, args.truncation) for s in args.seeds for h in ("zero", "underest")]
+    jobs = [(h, s, args.steps, args.truncation, args.targets) for s in args.seeds for h in args.handlers]
     started = time.time()
     with mp.get_context("spawn").Pool(args.workers) as pool:
         rows = []
@@ -73,10 +79,12 @@ def main() -> int:
                   flush=True)  # fmt: skip
     wall = time.time() - started
     by = {(r["handler"], r["seed"]): r["test_median"] for r in rows}
-    collapsed = sum(by[("zero", s)] < 100 for s in args.seeds)
-    learned = sum(by[("underest", s)] >= 5 * by[("zero", s)] for s in args.seeds)
-    print(f"zero collapses (< 100): {collapsed} of {len(args.seeds)} seeds")
-    print(f"underest >= 5x zero: {learned} of {len(args.seeds)} seeds")
+    if "zero" in args.handlers:
+        collapsed = sum(by[("zero", s)] < 100 for s in args.seeds)
+        print(f"zero collapses (< 100): {collapsed} of {len(args.seeds)} seeds")
+    if {"zero", "underest"} <= set(args.handlers):
+        learned = sum(by[("underest", s)] >= 5 * by[("zero", s)] for s in args.seeds)
+        print(f"underest >= 5x zero: {learned} of {len(args.seeds)} seeds")
     print(f"wall time {wall / 60:.1f} min, {args.workers} workers")
     if args.json_out:
         args.json_out.write_text(json.dumps({"rows": rows, "wall_seconds": wall, "args": vars(args)}, default=str))

@@ -114,6 +114,8 @@ def test_bad_arguments_are_refused():
         HandlerPPO("MlpPolicy", _env(), truncation="never", **small())
     with pytest.raises(ValueError, match="lam must lie"):
         HandlerPPO("MlpPolicy", _env(), lam=2.0, **small())
+    with pytest.raises(ValueError, match="targets must be 'terminal' or 'all'"):
+        HandlerSAC("MlpPolicy", _env(), targets="some", **small())
 
 
 def _learn(model, steps: int) -> None:
@@ -145,3 +147,21 @@ def test_zero_with_bootstrap_is_sb3_itself():
     other = HandlerPPO("MlpPolicy", env(), handler="underest", n_steps=256, batch_size=64, n_epochs=2, **small())
     _learn(other, 512)
     assert not _same_parameters(other, theirs)
+
+
+def test_all_targets_from_tdterm_are_sb3s_when_zero_and_unbounded(tmp_path):
+    """targets='all': every target from td_target. With zero and no bounds that is SB3's own
+    target on SB3's own sampled actions, so training gives SB3's weights exactly; with the
+    bounds on, the non-terminal targets are clamped too and the weights part."""
+    env = lambda: make_env("pendulum-mujoco", "negative", truncation="bootstrap")  # noqa: E731
+    kwargs = dict(learning_starts=50, batch_size=32, **small())
+    ours = HandlerSAC("MlpPolicy", env(), handler="zero", targets="all", value_bounds=False, **kwargs)
+    theirs = sb3.SAC("MlpPolicy", env(), **kwargs)
+    _learn(ours, 300)
+    _learn(theirs, 300)
+    assert _same_parameters(ours, theirs)
+    bounded = HandlerSAC("MlpPolicy", env(), handler="zero", targets="all", value_bounds=True, **kwargs)
+    _learn(bounded, 300)
+    assert not _same_parameters(bounded, theirs)
+    bounded.save(tmp_path / "m.zip")
+    assert HandlerSAC.load(tmp_path / "m.zip").targets == "all"

@@ -16,7 +16,15 @@ rewards seen so far allow, and the terminal target after the rule.
 
 ``truncation``: ``"bootstrap"`` (SB3's default: a time-limit end bootstraps as if the episode
 went on) or ``"terminal"`` (the paper's setting: it is a termination, and the handler applies).
-Only terminal targets are bounded; SB3's non-terminal targets are its own.
+
+``targets`` (SAC): ``"terminal"`` (default) -- only terminal targets are the handler's and
+bounded, SB3's non-terminal targets are its own; ``"all"`` -- every target of a batch is
+:func:`tdterm.handlers.td_target`'s, so the value bounds clamp V(s') and y of every
+transition, as in tdterm's own SAC. The buffer then hands SB3 each target as the reward with
+the done flag set, so that SB3's r + (1 - done) gamma V(s') is exactly it; V(s') is computed
+with the sampled actions SB3 itself would draw (the same generator state, in SB3's order),
+so that with ``handler="zero"`` and ``value_bounds=False`` training is SB3's bit for bit
+(a test checks it).
 
     from tdterm.integrations.sb3 import HandlerSAC
     model = HandlerSAC("MlpPolicy", env, handler="underest", lam=0.5, value_bounds=True)
@@ -81,9 +89,12 @@ class HandlerSAC(SAC):
     target at terminal transitions; every other argument is SAC's."""
 
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
-                 truncation: str = "bootstrap", **kwargs: Any):  # fmt: skip
+                 truncation: str = "bootstrap", targets: str = "terminal", **kwargs: Any):  # fmt: skip
         _check(handler, lam, truncation)
+        if targets not in ("terminal", "all"):
+            raise ValueError(f"targets must be 'terminal' or 'all', got {targets!r}")
         self.handler, self.lam, self.value_bounds, self.truncation = handler, lam, value_bounds, truncation
+        self.targets = targets
         if kwargs.get("replay_buffer_class") not in (None, HandlerReplayBuffer):
             raise ValueError("HandlerSAC brings its own replay buffer (HandlerReplayBuffer)")
         kwargs["replay_buffer_class"] = HandlerReplayBuffer
@@ -107,7 +118,10 @@ class HandlerSAC(SAC):
         return q - alpha * log_prob.reshape(-1)
 
     def handler_targets(self, samples):
-        """``samples`` with each terminal transition's reward replaced by the handler's target."""
+        """``samples`` with each terminal transition's reward replaced by the handler's target
+        (with ``targets="all"``: every transition's reward by its target, done set)."""
+        if getattr(self, "targets", "terminal") == "all":
+            return self._all_targets(samples)
         terminal = samples.dones.reshape(-1) > 0.5
         if not bool(terminal.any()):
             return samples
@@ -126,6 +140,25 @@ class HandlerSAC(SAC):
             rewards = samples.rewards.clone()
             rewards[terminal.nonzero().reshape(-1), 0] = target.to(rewards.dtype)
         return samples._replace(rewards=rewards)
+
+
+    def _all_targets(self, samples):
+        with th.no_grad(), th.random.fork_rng(devices=[]):
+            alpha = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
+            alpha = alpha.reshape(-1)[0]
+            if self.ent_coef_optimizer is not None:
+                # SAC.train draws the policy's actions at s for its temperature loss first, then
+                # those at s' for its target: the same draws here, in that order.
+                self.actor.action_log_prob(samples.observations)
+            next_value = self._soft_value(samples.next_observations, alpha)
+            value = self._soft_value(samples.observations, alpha) if get_handler(self.handler).uses_value \
+                else next_value  # fmt: skip
+            reward = samples.rewards.reshape(-1)
+            bounds = self.replay_buffer.reward_range_seen.bounds(self.gamma) if self.value_bounds else None
+            target = td_target(reward, value, next_value, samples.dones.reshape(-1), gamma=self.gamma,
+                               handler=self.handler, lam=self.lam, bounds=bounds)  # fmt: skip
+        return samples._replace(rewards=target.to(samples.rewards.dtype).reshape(-1, 1),
+                                dones=th.ones_like(samples.dones))  # fmt: skip
 
 
 class _TerminalTargets(BaseCallback):
@@ -168,9 +201,12 @@ class HandlerPPO(PPO):
     one-step TD errors its GAE sums); every other argument is PPO's."""
 
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
-                 truncation: str = "bootstrap", **kwargs: Any):  # fmt: skip
+                 truncation: str = "bootstrap", targets: str = "terminal", **kwargs: Any):  # fmt: skip
         _check(handler, lam, truncation)
+        if targets not in ("terminal", "all"):
+            raise ValueError(f"targets must be 'terminal' or 'all', got {targets!r}")
         self.handler, self.lam, self.value_bounds, self.truncation = handler, lam, value_bounds, truncation
+        self.targets = targets
         self.reward_range_seen = RewardRange()
         super().__init__(policy, env, **kwargs)
 
