@@ -141,7 +141,6 @@ class HandlerSAC(SAC):
             rewards[terminal.nonzero().reshape(-1), 0] = target.to(rewards.dtype)
         return samples._replace(rewards=rewards)
 
-
     def _all_targets(self, samples):
         with th.no_grad(), th.random.fork_rng(devices=[]):
             alpha = th.exp(self.log_ent_coef.detach()) if self.log_ent_coef is not None else self.ent_coef_tensor
