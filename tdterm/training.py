@@ -250,18 +250,21 @@ def train(
     progress: Optional[ProgressFn] = None,
     checkpoint_path: Optional[Path] = None,
     checkpoint_every: int = 0,
+    checkpoint_seconds: float = 0.0,
     diagnostics: bool = True,
     tensorboard: Optional[Path] = None,
 ) -> RunResult:
     """Train and test one run. With ``checkpoint_path``, state is saved every
-    ``checkpoint_every`` episodes and a run finding a checkpoint there continues from it.
-    ``diagnostics`` and ``tensorboard``: as :func:`train_group`."""
+    ``checkpoint_every`` episodes (at most once in ``checkpoint_seconds`` of wall time) and a
+    run finding a checkpoint there continues from it. ``diagnostics`` and ``tensorboard``: as
+    :func:`train_group`."""
     member_progress = None if progress is None else (lambda m, e, s, r: progress(e, s, r))
     return train_group(
         [config],
         progress=member_progress,
         checkpoint_paths=None if checkpoint_path is None else [checkpoint_path],
         checkpoint_every=checkpoint_every,
+        checkpoint_seconds=checkpoint_seconds,
         diagnostics=diagnostics,
         tensorboard=tensorboard,
     )[0]
@@ -359,6 +362,7 @@ def train_group(
     on_result: Optional[Callable[[int, "RunResult"], None]] = None,
     diagnostics: bool = True,
     tensorboard: Optional[Path] = None,
+    checkpoint_seconds: float = 0.0,
 ) -> list[RunResult]:
     """Train and test several runs in one process, in lockstep: seeds of one grid cell, or
     runs of one task and learner setting from several cells (:func:`check_group`).
@@ -367,7 +371,11 @@ def train_group(
     serves all of them (SAC; PPO's seeds take turns). Each member is checkpointed on its own,
     at its own episode boundaries, to its own path, and continues from there: any subset of
     seeds can be resumed together. A member that reaches its budget is tested at once and
-    handed to ``on_result`` while the others go on.
+    handed to ``on_result`` while the others go on. A member due a checkpoint (every
+    ``checkpoint_every`` episodes) skips it while less than ``checkpoint_seconds`` of wall time
+    have passed since its last one: runs of short episodes (an agent that ends each episode at
+    once) would otherwise spend more time saving than training. When a checkpoint is taken
+    changes no number of the run.
 
     ``diagnostics`` records the learner's diagnostics per episode (they change no number of
     the run); ``tensorboard`` (a folder) also writes them live as TensorBoard event files,
@@ -379,13 +387,14 @@ def train_group(
     # Members that need V(s) first: a stack's target passes go by runs of such members.
     order = sorted(range(len(configs)), key=lambda m: not get_handler(configs[m].handler).uses_value)
     if order == list(range(len(configs))):
-        return _train_group(configs, progress, checkpoint_paths, checkpoint_every, on_result, diagnostics, tensorboard)
+        return _train_group(configs, progress, checkpoint_paths, (checkpoint_every, checkpoint_seconds), on_result,
+                            diagnostics, tensorboard)  # fmt: skip
     paths = None if checkpoint_paths is None else [checkpoint_paths[m] for m in order]
     results = _train_group(
         [configs[m] for m in order],
         None if progress is None else (lambda m, *a: progress(order[m], *a)),
         paths,
-        checkpoint_every,
+        (checkpoint_every, checkpoint_seconds),
         None if on_result is None else (lambda m, r: on_result(order[m], r)),
         diagnostics,
         tensorboard,
@@ -396,8 +405,10 @@ def train_group(
     return out
 
 
-def _train_group(configs, progress, checkpoint_paths, checkpoint_every, on_result, diagnostics, tensorboard):
+def _train_group(configs, progress, checkpoint_paths, checkpointing, on_result, diagnostics, tensorboard):
     import torch
+
+    checkpoint_every, checkpoint_seconds = checkpointing
     from threadpoolctl import threadpool_limits
 
     from .learners import Diverged, make_members
@@ -418,6 +429,7 @@ def _train_group(configs, progress, checkpoint_paths, checkpoint_every, on_resul
     paths = list(checkpoint_paths) if checkpoint_paths is not None else [None] * n
     if len(paths) != n:
         raise ValueError(f"{n} runs but {len(paths)} checkpoint paths")
+    last_saved = [time.perf_counter()] * n  # when each member's last checkpoint was written
     c0 = configs[0]
     spec = get_task(c0.task)
     members = [_Member(config, make_env(config.task, config.sign, truncation=config.truncation)) for config in configs]
@@ -533,7 +545,8 @@ def _train_group(configs, progress, checkpoint_paths, checkpoint_every, on_resul
                 finishing.append(m)
                 continue
             path = paths[m]
-            if path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0:
+            due = path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0
+            if due and time.perf_counter() - last_saved[m] >= checkpoint_seconds:
                 saving = time.perf_counter()
                 _save_checkpoint(
                     path,
@@ -546,7 +559,8 @@ def _train_group(configs, progress, checkpoint_paths, checkpoint_every, on_resul
                         "train_seconds": member.train_seconds,
                     },
                 )
-                untimed += time.perf_counter() - saving
+                last_saved[m] = time.perf_counter()
+                untimed += last_saved[m] - saving
             member.reset()
         elapsed = time.perf_counter() - started - untimed
         for m in live:

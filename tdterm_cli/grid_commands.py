@@ -43,6 +43,7 @@ class Launch:
     max_attempts: int
     checkpoint_dir: Optional[Path]
     checkpoint_every: int
+    checkpoint_seconds: float
     executor: str
     scheduler: Optional[str]
     local_cluster: Optional[int]
@@ -71,6 +72,8 @@ def _check_launch(launch: Launch) -> Launch:
         raise fail(f"--max-attempts must be at least 1, got {x.max_attempts}")
     if x.checkpoint_every < 0:
         raise fail(f"--checkpoint-every must be 0 (never) or more, got {x.checkpoint_every}")
+    if not (math.isfinite(x.checkpoint_seconds) and x.checkpoint_seconds >= 0):
+        raise fail(f"--checkpoint-seconds must be 0 or more seconds, got {x.checkpoint_seconds}")
     if not (math.isfinite(x.stale_after) and x.stale_after > 0):
         raise fail(f"--stale-after must be a positive number of seconds, got {x.stale_after}")
     from tdterm.execution.base import EXECUTORS
@@ -125,6 +128,7 @@ def _make_executor(store, launch: Launch):
     options = _executor_options(launch.executor, scheduler, launch.local_cluster)
     if launch.tensorboard is not None:
         options["tensorboard"] = launch.tensorboard
+    options["checkpoint_seconds"] = launch.checkpoint_seconds
     try:
         return load_executor(launch.executor, checkpoint_dir, launch.checkpoint_every, **options)
     except (ImportError, ValueError) as exc:
@@ -235,6 +239,14 @@ CheckpointDir = Annotated[
     Optional[Path], typer.Option("--checkpoint-dir", help="Where runs checkpoint (default: beside the database).")
 ]
 CheckpointEvery = Annotated[int, typer.Option("--checkpoint-every", help="Checkpoint every K episodes (0: never).")]
+CheckpointSeconds = Annotated[
+    float,
+    typer.Option(
+        "--checkpoint-seconds",
+        help="At most one checkpoint a run in this many seconds of wall time (runs of very short episodes "
+        "would otherwise spend their time saving); 0: every K episodes.",
+    ),
+]
 Executor = Annotated[
     str, typer.Option("--executor", help="local (subprocesses on this machine) or dask (a Dask cluster).")
 ]
@@ -279,6 +291,7 @@ def run(
     max_attempts: MaxAttempts = 3,
     checkpoint_dir: CheckpointDir = None,
     checkpoint_every: CheckpointEvery = 25,
+    checkpoint_seconds: CheckpointSeconds = 60.0,
     executor: Executor = "local",
     scheduler: Scheduler = None,
     local_cluster: LocalCluster = None,
@@ -341,8 +354,9 @@ def run(
             f"{measured.get('cpu', '?')}; h, {cores} cores: wall hours with {cores} workers"
         )
         return
-    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, executor, scheduler,
-                                  local_cluster, stale_after, seed_batch, stack, tensorboard))  # fmt: skip
+    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, checkpoint_seconds,
+                                  executor, scheduler, local_cluster, stale_after, seed_batch, stack,
+                                  tensorboard))  # fmt: skip
     if spec is not None and preset is not None:
         raise fail("give a spec file or --preset, not both")
     try:
@@ -371,6 +385,7 @@ def resume(
     max_attempts: MaxAttempts = 3,
     checkpoint_dir: CheckpointDir = None,
     checkpoint_every: CheckpointEvery = 25,
+    checkpoint_seconds: CheckpointSeconds = 60.0,
     executor: Executor = "local",
     scheduler: Scheduler = None,
     local_cluster: LocalCluster = None,
@@ -380,8 +395,9 @@ def resume(
     tensorboard: TensorBoard = None,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
-    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, executor, scheduler,
-                                  local_cluster, stale_after, seed_batch, stack, tensorboard))  # fmt: skip
+    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, checkpoint_seconds,
+                                  executor, scheduler, local_cluster, stale_after, seed_batch, stack,
+                                  tensorboard))  # fmt: skip
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
     ex = _make_executor(store, launch)
     upgrade_store(store, db)

@@ -42,7 +42,8 @@ def test_running_a_grid_again_runs_nothing_twice(smoke_db, fresh_copy):
 
 def test_driver_killed_then_resume_gives_the_uninterrupted_results(smoke_db, tmp_path):
     db = tmp_path / "killed.db"
-    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--checkpoint-every", "2")
+    driver = spawn_tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--checkpoint-every", "2",
+                          "--checkpoint-seconds", "0")  # fmt: skip
     # Polled in-process and killed at once: a `tdterm status` per poll took up to a second on
     # a loaded machine, long enough for the running runs to finish before the kill landed.
     wait_for(
@@ -80,8 +81,9 @@ def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     db = tmp_path / "one.db"
     checkpoints = tmp_path / "ck"
     driver = spawn_tdterm(
-        "run", spec, "--db", db, "--workers", "1", "--checkpoint-every", "50", "--checkpoint-dir", checkpoints
-    )
+        "run", spec, "--db", db, "--workers", "1", "--checkpoint-every", "50", "--checkpoint-seconds", "0",
+        "--checkpoint-dir", checkpoints,
+    )  # fmt: skip
     wait_for(lambda: list(checkpoints.glob("*.pt")), what="a checkpoint")
     (pid,) = wait_for(lambda: worker_pids(tmp_path), what="the worker")
     kill(pid)

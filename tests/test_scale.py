@@ -26,8 +26,9 @@ def test_smoke_grid_through_dask_matches_the_local_executor(local_reference, tmp
 def test_a_dask_worker_killed_mid_grid(local_reference, tmp_path):
     db = tmp_path / "dask-kill.db"
     driver = spawn_tdterm(
-        "run", "--preset", "smoke", "--db", db, "--executor", "dask", "--local-cluster", "2", "--checkpoint-every", "2"
-    )
+        "run", "--preset", "smoke", "--db", db, "--executor", "dask", "--local-cluster", "2", "--checkpoint-every", "2",
+        "--checkpoint-seconds", "0",
+    )  # fmt: skip
     pid = wait_for(lambda: worker_pids(tmp_path) and worker_pids(tmp_path)[0], what="a run on a Dask worker")
     with open(f"/proc/{pid}/stat") as f:
         dask_worker = int(f.read().split(")")[1].split()[1])  # the run's parent: the Dask worker

@@ -295,6 +295,8 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
         "2",
         "--checkpoint-every",
         "40",
+        "--checkpoint-seconds",
+        "0",
         "--checkpoint-dir",
         checkpoints,
     )

@@ -397,3 +397,23 @@ def test_ppo_numpy_gradient_equals_autograd():
     assert got[0].abs().max() > 0.01
     torch.testing.assert_close(got[0], ppo.net.grad, rtol=1e-4, atol=1e-6)
     torch.testing.assert_close(got[1], ppo.log_std_grad, rtol=1e-4, atol=1e-6)
+
+
+def test_checkpoints_are_spaced_in_wall_time_and_change_no_number(small, tmp_path):
+    """Due every episode, a checkpoint is skipped while less than checkpoint_seconds have
+    passed since the last: a run of short episodes does not spend its time saving."""
+    import tdterm.training as training
+
+    config = RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 60, test_episodes=2, overrides=small["ppo"])
+    saved = []
+    real = training._save_checkpoint
+    training._save_checkpoint = lambda path, state: (saved.append(len(state["curve"])), real(path, state))
+    try:
+        every = train(config, checkpoint_path=tmp_path / "a.pt", checkpoint_every=1)
+        n_every = len(saved)
+        saved.clear()
+        spaced = train(config, checkpoint_path=tmp_path / "b.pt", checkpoint_every=1, checkpoint_seconds=3600.0)
+    finally:
+        training._save_checkpoint = real
+    assert n_every == 59 and saved == []  # every episode but the last; none within the hour
+    assert spaced.test_returns == every.test_returns and spaced.learning_curve == every.learning_curve

@@ -30,14 +30,21 @@ def _cancel_event(key: str):
 
 
 def run_on_worker(
-    runs: list, checkpoint_dir: str, checkpoint_every: int, key: Optional[str] = None, tensorboard: Optional[str] = None
+    runs: list,
+    checkpoint_dir: str,
+    checkpoint_every: int,
+    key: Optional[str] = None,
+    tensorboard: Optional[str] = None,
+    checkpoint_seconds: float = 0.0,
 ) -> list[dict]:
     """The Dask task: one run (or seeds of one cell) as a subprocess of this worker. Returns
     one outcome per run (``ok``, ``result``, ``error``, ``retryable``), settled per run as the
     local executor settles them. The driver cancels by setting the task's cancel event: the
     subprocess is then stopped here (``Future.cancel`` alone does not reach a running task)."""
     board = Path(tensorboard) if tensorboard else None
-    handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every, board).submit([tuple(r) for r in runs])
+    handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every, board, checkpoint_seconds).submit(
+        [tuple(r) for r in runs]
+    )
     outcomes: dict[int, Outcome] = {}
     event = _cancel_event(key) if key else None
     try:
@@ -116,9 +123,11 @@ class DaskExecutor:
         scheduler: Optional[str] = None,
         local_cluster: Optional[int] = None,
         tensorboard: Optional[Path] = None,
+        checkpoint_seconds: float = 0.0,
     ):
         self.checkpoint_dir = Path(checkpoint_dir).resolve()
         self.checkpoint_every = checkpoint_every
+        self.checkpoint_seconds = checkpoint_seconds
         # A folder the workers can reach (shared, like the checkpoint folder).
         self.tensorboard = None if tensorboard is None else str(Path(tensorboard).resolve())
         self.cluster = None
@@ -146,6 +155,7 @@ class DaskExecutor:
             self.checkpoint_every,
             key,
             self.tensorboard,
+            self.checkpoint_seconds,
             key=key,
             pure=False,
         )

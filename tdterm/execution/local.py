@@ -198,10 +198,17 @@ class LocalExecutor:
     """Launches ``python -P -m tdterm.execution.worker`` per run (or per group of seeds of one
     cell), each run with its own checkpoint and result file."""
 
-    def __init__(self, checkpoint_dir: Path, checkpoint_every: int, tensorboard: Optional[Path] = None):
+    def __init__(
+        self,
+        checkpoint_dir: Path,
+        checkpoint_every: int,
+        tensorboard: Optional[Path] = None,
+        checkpoint_seconds: float = 0.0,
+    ):
         # Absolute: workers start in this folder, and the paths in their specs must not move.
         self.checkpoint_dir = Path(checkpoint_dir).absolute()
         self.checkpoint_every = checkpoint_every
+        self.checkpoint_seconds = checkpoint_seconds  # the least wall time between two checkpoints
         self.tensorboard = None if tensorboard is None else Path(tensorboard).absolute()
 
     def paths(self, run_id: int, config_hash: str) -> dict[str, Path]:
@@ -244,6 +251,7 @@ class LocalExecutor:
                         for (_, _, config), p in training
                     ],
                     "checkpoint_every": self.checkpoint_every,
+                    "checkpoint_seconds": self.checkpoint_seconds,
                     **({"tensorboard": str(self.tensorboard)} if self.tensorboard is not None else {}),
                 }
             ),

@@ -74,6 +74,7 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
         progress=on_episode,
         checkpoint_paths=checkpoints,
         checkpoint_every=int(spec.get("checkpoint_every") or 0),
+        checkpoint_seconds=float(spec.get("checkpoint_seconds") or 0.0),
         on_result=on_result,
         tensorboard=Path(spec["tensorboard"]) if spec.get("tensorboard") else None,
     )
