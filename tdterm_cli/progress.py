@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Optional
 
 from rich.console import Console
@@ -121,6 +122,12 @@ class GridReporter:
         self.grid_task = None
         self.run_tasks: dict[int, int] = {}
         self.budgets: dict[int, tuple[int, Optional[int], int]] = {}  # episodes, max steps, attempt
+        self.labels: dict[int, str] = {}
+        # Without a terminal (a log file, nohup, a cluster job) the live bars are drawn once at
+        # the end: a line per finished run says how far the grid is meanwhile.
+        self.log_lines = not err_console.is_terminal
+        self.started_at = time.monotonic()
+        self.last_counts: Optional[dict] = None
 
     def __enter__(self):
         self.bars.__enter__()
@@ -135,6 +142,7 @@ class GridReporter:
     def started(self, run) -> None:
         sign = {"positive": "pos", "negative": "neg", "original": "orig"}.get(run.reward_sign, run.reward_sign)
         label = f"  run {run.id} {run.algorithm}/{run.handler} {run.task} {sign} s{run.seed}"
+        self.labels[run.id] = label.strip()
         self.budgets[run.id] = (run.episodes_budget, run.max_steps, run.attempts)
         self.run_tasks[run.id] = self.bars.add_task(label, total=self.SCALE, count="0%", info="")
         self.progress(run.id, 0, 0)
@@ -158,8 +166,20 @@ class GridReporter:
     def finished(self, run_id: int, status: str, detail: str = "") -> None:
         task = self.run_tasks.pop(run_id, None)
         self.budgets.pop(run_id, None)
+        label = self.labels.pop(run_id, f"run {run_id}")
         if task is not None:
             self.bars.remove_task(task)
+        if self.log_lines and status == "done":
+            elapsed = int(time.monotonic() - self.started_at)
+            c = self.store.counts()
+            total = sum(c.values())
+            err_console.print(
+                f"{label}: done · grid {c['done'] + c['failed']}/{total} finished, {c['running']} running, "
+                f"{c['failed']} failed · {elapsed // 3600}:{elapsed // 60 % 60:02d}:{elapsed % 60:02d} elapsed",
+                markup=False,
+                highlight=False,
+                soft_wrap=True,
+            )
         if status != "done":
             err_console.print(
                 f"run {run_id}: {status}" + (f" ({detail})" if detail else ""), markup=False, highlight=False

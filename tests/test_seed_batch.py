@@ -228,6 +228,8 @@ def test_a_grid_stacks_sac_by_default_with_the_same_numbers(smoke_db, tmp_path):
     proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", check=True)
     # Four SAC runs and two workers: stacks of two, so that both workers have a process.
     assert "stacking up to 2 SAC runs" in proc.stderr
+    # Not a terminal: a line per finished run says how far the grid is.
+    assert ": done · grid 1/8 finished" in proc.stderr and "grid 8/8 finished, 0 running, 0 failed" in proc.stderr
     reference, stacked = results(smoke_db), results(db)
     assert stacked.keys() == reference.keys()
     for key, run in stacked.items():
