@@ -42,6 +42,13 @@ sys.path.insert(0, str(ROOT))
 SAC_WARMUP = 1000  # random-action steps before updates (both sides)
 
 
+def sac_settings(steps: int) -> dict:
+    """SB3's and sbx's SAC, set as tdterm's SAC runs (SB3's defaults, which tdterm's follow)."""
+    return dict(learning_rate=3e-4, buffer_size=max(steps, 1000), batch_size=256, learning_starts=SAC_WARMUP,
+                train_freq=1, gradient_steps=1, tau=0.005, gamma=0.99, policy_kwargs={"net_arch": [256, 256]},
+                seed=0, verbose=0)  # fmt: skip
+
+
 def child(args) -> None:
     os.environ["OMP_NUM_THREADS"] = "1"
     if args.code:
@@ -61,21 +68,7 @@ def child(args) -> None:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
         from sbx import SAC as SBXSAC
 
-        model = SBXSAC(
-            "MlpPolicy",
-            env,
-            learning_rate=3e-4,
-            buffer_size=max(steps, 1000),
-            batch_size=256,
-            learning_starts=SAC_WARMUP,
-            train_freq=1,
-            gradient_steps=1,
-            tau=0.005,
-            gamma=0.99,
-            policy_kwargs={"net_arch": [256, 256]},
-            seed=0,
-            verbose=0,
-        )
+        model = SBXSAC("MlpPolicy", env, **sac_settings(steps))
         start = time.perf_counter()
         model.learn(total_timesteps=steps)
         seconds = time.perf_counter() - start
@@ -83,22 +76,7 @@ def child(args) -> None:
         from stable_baselines3 import PPO, SAC
 
         if args.algo == "sac":
-            model = SAC(
-                "MlpPolicy",
-                env,
-                learning_rate=3e-4,
-                buffer_size=max(steps, 1000),
-                batch_size=256,
-                learning_starts=SAC_WARMUP,
-                train_freq=1,
-                gradient_steps=1,
-                tau=0.005,
-                gamma=0.99,
-                policy_kwargs={"net_arch": [256, 256]},
-                device="cpu",
-                seed=0,
-                verbose=0,
-            )
+            model = SAC("MlpPolicy", env, device="cpu", **sac_settings(steps))
         else:
             model = PPO(
                 "MlpPolicy",

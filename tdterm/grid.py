@@ -331,62 +331,50 @@ TABLE1_TASKS = ["pendulum-mujoco", "pendulum-bullet", "reacher-mujoco", "reacher
 TABLE2_TASKS = ["cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"]
 ALL_HANDLERS = ["zero", "ignore", "underest"]
 
+
+def _paper_table(name: str, tasks: list, signs: list, seeds: list, **budget) -> dict:
+    """A preset of every cell of one of the paper's tables: both learners, every handler, the
+    paper's 100 test episodes and time limit as a termination, SAC in bf16."""
+    return {
+        "name": name,
+        "algorithms": ["ppo", "sac"],
+        "handlers": ALL_HANDLERS,
+        "tasks": tasks,
+        "signs": signs,
+        "seeds": seeds,
+        **budget,
+        "test_episodes": 100,
+        "truncation": "terminal",
+        "sac": {"precision": "bf16"},
+    }
+
+
 PRESETS: dict[str, dict] = {
-    "paper-table1": {
-        "name": "paper-table1",
-        "algorithms": ["ppo", "sac"],
-        "handlers": ALL_HANDLERS,
-        "tasks": TABLE1_TASKS,
-        "signs": ["positive", "negative"],
-        "seeds": list(range(12)),
-        "episodes": 2000,
-        "test_episodes": 100,
-        "truncation": "terminal",
-        "sac": {"precision": "bf16"},
-    },
-    "paper-table2": {
-        "name": "paper-table2",
-        "algorithms": ["ppo", "sac"],
-        "handlers": ALL_HANDLERS,
-        "tasks": TABLE2_TASKS,
-        "signs": ["original"],
-        "seeds": list(range(12)),
-        "episodes": 2000,
-        "test_episodes": 100,
-        "truncation": "terminal",
-        "sac": {"precision": "bf16"},
-    },
+    "paper-table1": _paper_table(
+        "paper-table1", TABLE1_TASKS, ["positive", "negative"], list(range(12)), episodes=2000
+    ),
+    "paper-table2": _paper_table("paper-table2", TABLE2_TASKS, ["original"], list(range(12)), episodes=2000),
     # Every cell of the paper's tables on one 2-core machine in at most 4 hours each (tdterm
-    # run --preset table1-lite --workers 2): 5 seeds, the paper's 100 test episodes, the time
-    # limit as a termination, budgets in env steps (README, "The paper's tables, lite").
-    "table1-lite": {
-        "name": "table1-lite",
-        "algorithms": ["ppo", "sac"],
-        "handlers": ALL_HANDLERS,
-        "tasks": TABLE1_TASKS,
-        "signs": ["positive", "negative"],
-        "seeds": list(range(5)),
-        "episodes": 1_000_000,
-        "max_steps": 300_000,
-        "budget": {"sac": {"max_steps": 50_000}},
-        "test_episodes": 100,
-        "truncation": "terminal",
-        "sac": {"precision": "bf16"},
-    },
-    "table2-lite": {
-        "name": "table2-lite",
-        "algorithms": ["ppo", "sac"],
-        "handlers": ALL_HANDLERS,
-        "tasks": TABLE2_TASKS,
-        "signs": ["original"],
-        "seeds": list(range(5)),
-        "episodes": 1_000_000,
-        "max_steps": 300_000,
-        "budget": {"sac": {"max_steps": 70_000}},
-        "test_episodes": 100,
-        "truncation": "terminal",
-        "sac": {"precision": "bf16"},
-    },
+    # run --preset table1-lite --workers 2): 5 seeds, budgets in env steps (README, "The
+    # paper's tables, lite").
+    "table1-lite": _paper_table(
+        "table1-lite",
+        TABLE1_TASKS,
+        ["positive", "negative"],
+        list(range(5)),
+        episodes=1_000_000,
+        max_steps=300_000,
+        budget={"sac": {"max_steps": 50_000}},
+    ),
+    "table2-lite": _paper_table(
+        "table2-lite",
+        TABLE2_TASKS,
+        ["original"],
+        list(range(5)),
+        episodes=1_000_000,
+        max_steps=300_000,
+        budget={"sac": {"max_steps": 70_000}},
+    ),
     # The paper's headline on a laptop: PPO on pendulum-mujoco, every handler, both signs,
     # 200k env steps a run (the budget measured to separate zero from underest). The step
     # budget binds, not the episodes: 2000 episodes of an agent that falls at once are only
