@@ -248,7 +248,7 @@ class GridSpec:
 
         runs = self.runs()
         if stack is None:
-            stack = choose_stack([(c.algorithm, {}) for c in runs], workers)
+            stack = choose_stack([c.algorithm for c in runs], workers)
         core, wall = grid_seconds(runs, workers, stack)
         return core / 3600.0, wall / 3600.0
 

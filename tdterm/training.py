@@ -387,14 +387,15 @@ def train_group(
     # Members that need V(s) first: a stack's target passes go by runs of such members.
     order = sorted(range(len(configs)), key=lambda m: not get_handler(configs[m].handler).uses_value)
     if order == list(range(len(configs))):
-        return _train_group(configs, progress, checkpoint_paths, (checkpoint_every, checkpoint_seconds), on_result,
+        return _train_group(configs, progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result,
                             diagnostics, tensorboard)  # fmt: skip
     paths = None if checkpoint_paths is None else [checkpoint_paths[m] for m in order]
     results = _train_group(
         [configs[m] for m in order],
         None if progress is None else (lambda m, *a: progress(order[m], *a)),
         paths,
-        (checkpoint_every, checkpoint_seconds),
+        checkpoint_every,
+        checkpoint_seconds,
         None if on_result is None else (lambda m, r: on_result(order[m], r)),
         diagnostics,
         tensorboard,
@@ -405,10 +406,10 @@ def train_group(
     return out
 
 
-def _train_group(configs, progress, checkpoint_paths, checkpointing, on_result, diagnostics, tensorboard):
+def _train_group(
+    configs, progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result, diagnostics, tensorboard
+):
     import torch
-
-    checkpoint_every, checkpoint_seconds = checkpointing
     from threadpoolctl import threadpool_limits
 
     from .learners import Diverged, make_members

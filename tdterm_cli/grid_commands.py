@@ -168,8 +168,8 @@ def _launch(store, ex, launch: Launch) -> None:
     if stack is None:
         from tdterm.execution.driver import DEFAULT_STACK, choose_stack
 
-        stack = 1 if launch.seed_batch > 1 else choose_stack(store.claimable_configs(max_attempts=launch.max_attempts),
-                                                               workers)  # fmt: skip
+        pending = store.claimable_algorithms(max_attempts=launch.max_attempts)
+        stack = 1 if launch.seed_batch > 1 else choose_stack(pending, workers)
         if stack > 1:
             typer.echo(
                 f"stacking up to {stack} SAC runs of one task a process (the default: at most {DEFAULT_STACK}, "

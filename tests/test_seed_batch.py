@@ -244,11 +244,11 @@ def test_the_default_stack_follows_the_grid_and_the_workers():
     from tdterm.execution.driver import DEFAULT_STACK, choose_stack
 
     assert DEFAULT_STACK == 8
-    assert choose_stack([("sac", {})] * 240, 2) == 8  # big grids: the fastest size per run
-    assert choose_stack([("sac", {})] * 4, 2) == 2  # small ones: still a process per worker
-    assert choose_stack([("sac", {})] * 3, 2) == 2
-    assert choose_stack([("sac", {})] * 5, 1) == 5
-    assert choose_stack([("ppo", {})] * 50, 2) == 1  # PPO never stacks
+    assert choose_stack(["sac"] * 240, 2) == 8  # big grids: the fastest size per run
+    assert choose_stack(["sac"] * 4, 2) == 2  # small ones: still a process per worker
+    assert choose_stack(["sac"] * 3, 2) == 2
+    assert choose_stack(["sac"] * 5, 1) == 5
+    assert choose_stack(["ppo"] * 50, 2) == 1  # PPO never stacks
 
 
 def test_seed_batch_and_stack_together_are_refused(tmp_path):

@@ -8,7 +8,7 @@ import signal
 import socket
 import time
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional, Protocol, Sequence
+from typing import Any, Optional, Protocol, Sequence
 
 from ..learners.registry import ALGORITHMS
 from ..store import Store
@@ -185,11 +185,11 @@ def drive(
 DEFAULT_STACK = 8
 
 
-def choose_stack(configs: Sequence[tuple[str, Mapping]], workers: int) -> int:
+def choose_stack(algorithms: Sequence[str], workers: int) -> int:
     """The stack size a grid runs with when none is given: :data:`DEFAULT_STACK`, or fewer
     where the grid's stackable runs would otherwise fill fewer than ``workers`` processes
-    (``configs``: (algorithm, config) of the runs left to claim)."""
-    stackable = sum(1 for algorithm, _ in configs if stacks_seeds(algorithm))
+    (``algorithms``: one entry per run left to claim)."""
+    stackable = sum(1 for algorithm in algorithms if stacks_seeds(algorithm))
     if stackable == 0:
         return 1
     return max(1, min(DEFAULT_STACK, math.ceil(stackable / max(1, workers))))

@@ -155,11 +155,10 @@ class RunQueue:
                 return run
             # Another driver took that run between the pick and the write: try the next one.
 
-    def claimable_configs(self, *, max_attempts: int) -> list[tuple[str, dict]]:
-        """(algorithm, config) of every run a claim may take, in claim order."""
+    def claimable_algorithms(self, *, max_attempts: int) -> list[str]:
+        """The algorithm of every run a claim may take."""
         with self.session() as s:
-            rows = s.execute(select(Run.algorithm, Run.config).where(*claimable(max_attempts)).order_by(Run.id)).all()
-        return [(a, c or {}) for a, c in rows]
+            return list(s.scalars(select(Run.algorithm).where(*claimable(max_attempts))))
 
     def claim_companions(
         self, run: Run, *, host: str, pid: int, max_attempts: int, limit: int, across_cells: bool = False
