@@ -27,6 +27,11 @@ def report(
     claims: bool = typer.Option(
         False, "--claims", help="Also check the paper's claims about the table one by one (markdown list)."
     ),
+    disagreements: bool = typer.Option(
+        False,
+        "--disagreements",
+        help="Also list each cell whose underline verdict is not the paper's, with its evidence (markdown list).",
+    ),
 ) -> None:
     """Render Table I or II: mean (SD) of per-seed test medians, clearly worse handlers underlined.
 
@@ -44,7 +49,7 @@ def report(
         raise fail(f"unknown --stat {stat!r}; known: {', '.join(STATS)}")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    runs = selected_records(store, where, grid)
+    runs = selected_records(store, where, grid, diagnostics=disagreements)
     if not runs:
         picked = " matching --where/--grid" if where or grid else ""
         raise fail(f"the database {store.display_url} holds no runs{picked}")
@@ -52,7 +57,7 @@ def report(
 
     options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by}
     try:
-        if fmt == "rich" and out is None and not claims:
+        if fmt == "rich" and out is None and not (claims or disagreements):
             _print_rich(runs, table, **options)
             return
         text = render(runs, table, "markdown" if fmt == "rich" else fmt, **options)
@@ -60,6 +65,11 @@ def report(
             from tdterm.claims import render_claims
 
             text += "\nThe paper's claims, checked on this table:\n\n" + render_claims(runs, table, alpha=alpha)
+        if disagreements:
+            from tdterm.disagreements import render_disagreements
+
+            text += "\nCells whose underline verdict is not the paper's, and why:\n\n"
+            text += render_disagreements(runs, table, alpha=alpha)
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     if out is None:
