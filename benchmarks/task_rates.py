@@ -10,6 +10,15 @@ each other):
   per env step before updates start (random actions) and after (one update a step, per run of
   the stack), and seconds per test episode.
 
+PPO is measured once per reward sign the presets run and averaged (a sign changes how long
+its episodes last). A bf16 stack is mixed as a preset's stacks are (`tdterm run` fills a
+stack with runs of other cells of the task): three `underest`, three `zero`, two `ignore`
+runs, of both signs. `underest` reads V(s) as well as V(s') (a target pass twice the size),
+and each run of consecutive members that do or do not read it takes its own pass. (Until
+this mix, the stack was `zero` alone: table1-lite's stacks at 63bce9b took 4.2 ms a
+member-step against 3.4 calibrated. `python benchmarks/stack_mix.py` times stacks of each
+make-up side by side.)
+
 Usage: python benchmarks/task_rates.py [--tasks pendulum-mujoco,...] [--write]
 With --write the measured rates replace tdterm/data/rates.json (with the commit and the CPU).
 """
@@ -32,6 +41,8 @@ SAC_RANDOM = 1_000  # env steps of random actions (learning_starts) in the calib
 SAC_UPDATES = 2_000  # env steps with one update each, after them
 TEST_EPISODES = 5
 STACK = 8
+# The stack's handlers: a preset's three in about equal shares, those that read V(s) together.
+MIX = ("underest", "underest", "underest", "zero", "zero", "zero", "ignore", "ignore")
 
 
 def child(task: str) -> dict:
@@ -42,7 +53,7 @@ def child(task: str) -> dict:
     from tdterm.task_table import get_task
     from tdterm.training import RunConfig, train, train_group
 
-    sign = get_task(task).signs[-1]  # negative where the task has one: episodes end early
+    signs = tuple(get_task(task).offsets) or ("original",)  # the signs the presets run
     out = {"task": task}
 
     def timed(configs):
@@ -50,16 +61,21 @@ def child(task: str) -> dict:
         results = train_group(configs) if len(configs) > 1 else [train(configs[0])]
         return time.perf_counter() - start, results
 
-    # PPO: training rate, then the test episodes' cost (total minus training).
-    cfg = RunConfig("ppo", "zero", task, sign, 0, 10**9, PPO_STEPS, TEST_EPISODES)
-    wall, (r,) = timed([cfg])
-    out["ppo"] = {"train_steps_per_s": r.env_steps / r.train_seconds,
-                  "test_s_per_episode": (wall - r.train_seconds) / TEST_EPISODES}  # fmt: skip
+    # PPO: training rate, then the test episodes' cost (total minus training), per sign.
+    per_step, per_test = [], []
+    for sign in signs:
+        cfg = RunConfig("ppo", "zero", task, sign, 0, 10**9, PPO_STEPS, TEST_EPISODES)
+        wall, (r,) = timed([cfg])
+        per_step.append(r.train_seconds / r.env_steps)
+        per_test.append((wall - r.train_seconds) / TEST_EPISODES)
+    out["ppo"] = {"train_steps_per_s": len(signs) / sum(per_step), "test_s_per_episode": sum(per_test) / len(signs)}
     for label, precision, k in (("sac-bf16-x8", "bf16", STACK), ("sac-fp32-x1", "fp32", 1)):
         over = {"precision": precision, "learning_starts": SAC_RANDOM}
+        handlers = MIX if k == len(MIX) else ("zero",) * k
 
         def group(steps, tests):
-            return [RunConfig("sac", "zero", task, sign, s, 10**9, steps, tests, overrides=over) for s in range(k)]
+            return [RunConfig("sac", handlers[s], task, signs[s % len(signs)], s, 10**9, steps, tests, overrides=over)
+                    for s in range(k)]  # fmt: skip
 
         # Random steps only, then random steps and updates: the difference is the updates'.
         wall_random, rs = timed(group(SAC_RANDOM, 1))
