@@ -412,8 +412,11 @@ def status(
     run_id: Optional[int] = typer.Option(
         None, "--run", help="One run whole: config, budget, timings, result, provenance (with --json: as JSON)."
     ),
+    workers: Optional[int] = typer.Option(
+        None, "--workers", min=1, help="Workers the time left is estimated for (default: this machine's cores)."
+    ),
 ) -> None:
-    """Counts of runs by status, and the failures with their error tails."""
+    """Counts of runs by status, the failures with their error tails, and the time left."""
     store = open_store(db, must_exist=True, allow_empty=False)
     if run_id is not None:
         from tdterm_cli.run_commands import show_run
@@ -434,6 +437,7 @@ def status(
     table.add_row(*[str(v) for v in counts.values()])
     console.print(table)
     _print_grids_and_configurations(console, store)
+    _print_time_left(console, store.unfinished_configs(), workers or os.cpu_count() or 1)
     for run in store.failures():
         tail = (run.error_tail or "").strip().splitlines()[-6:]
         console.print(
@@ -442,6 +446,30 @@ def status(
         )
         for line in tail:
             console.print("    " + line, markup=False, highlight=False)
+
+
+def _print_time_left(console, configs: list, workers: int) -> None:
+    """What the runs not yet done cost on this machine's measured rates (tdterm/estimate.py),
+    stacked as `tdterm run` would stack them for ``workers``; nothing where a stored
+    configuration is not one this code can estimate (a task or learner it does not know)."""
+    if not configs:
+        return
+    from tdterm.estimate import grid_seconds
+    from tdterm.execution.driver import choose_stack
+    from tdterm.training import RunConfig
+
+    try:
+        runs = [RunConfig.from_dict(c) for c in configs]
+        stack = choose_stack([r.algorithm for r in runs], workers)
+        core, wall = grid_seconds(runs, workers, stack)
+    except (KeyError, TypeError, ValueError):
+        return
+    plural = "s" if workers > 1 else ""
+    console.print(
+        f"left: {len(runs)} runs (running ones counted whole), ≈ {core / 3600:.1f} core-hours on this machine's "
+        f"measured rates, ≈ {wall / 3600:.1f} h of wall time with {workers} worker{plural} (tdterm/estimate.py)",
+        highlight=False,
+    )
 
 
 def _print_grids_and_configurations(console, store) -> None:

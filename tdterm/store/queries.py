@@ -41,6 +41,11 @@ class Queries:
             rows = dict(s.execute(select(Run.status, func.count()).group_by(Run.status)).all())
         return {status: int(rows.get(status, 0)) for status in STATUSES}
 
+    def unfinished_configs(self) -> list[dict]:
+        """The stored configuration of every pending and running run, in id order."""
+        with self.session() as s:
+            return list(s.scalars(select(Run.config).where(Run.status.in_(("pending", "running"))).order_by(Run.id)))
+
     def failures(self) -> list[Run]:
         with self.session() as s:
             return list(s.scalars(select(Run).where(Run.status == "failed").order_by(Run.id)))
