@@ -8,22 +8,24 @@ For every cell with results whose underline verdict is not the paper's (the cell
   group, how its training return moved over the last fifth of its env steps (the mean of the
   stored points there minus that of the fifth before: the median over seeds, and how many
   seeds rose by more than :data:`RISING` of the paper's range of means for that group);
-* a reading, the first rule that applies (a group where a handler has fewer than 2 seeds is
-  only "not tested"):
+* a reading, the first rule that applies, and the cause it puts the disagreement down to (a
+  group where a handler has fewer than 2 seeds is only *not tested*):
 
   1. **nothing learned at this budget**: the group's best mean is below the midpoint of the
-     paper's means there (as :mod:`tdterm.claims` judges it), then "curves still rising" where
-     most of the group's seeds rose in the last fifth (a longer budget may learn it), "curves
-     flat" otherwise (the standard learner does not learn it here);
-  2. **a negligible gap**: underlined here, but its mean lies within :data:`NEGLIGIBLE` of the
-     paper's range of the best one's (both at the task's ceiling; seeds barely vary, so a
-     tiny gap is significant);
-  3. **the paper's reading reversed**: underlined in the paper, here the best of its group;
-  4. **same direction, not significant**: underlined in the paper, here below the group's
-     best but not clearly (seed noise at this many seeds; the two intervals are given);
-  5. **clearly worse here**: not underlined in the paper; "still rising" where most of its
-     seeds rose in the last fifth (the budget is short for it), "flat" otherwise (the
-     standard learner differs from the paper's variant for this handler here).
+     paper's means there (as :mod:`tdterm.claims` judges it); *budget too short* where most
+     of the group's seeds rose in the last fifth ("curves still rising"), else *the learner
+     is the standard one* ("curves flat": the standard PPO/SAC does not learn it here, the
+     author's variants did);
+  2. **a negligible gap**, *at the ceiling*: underlined here, but its mean lies within
+     :data:`NEGLIGIBLE` of the paper's range of the best one's (both solve the task; seeds
+     barely vary, so a tiny gap is significant);
+  3. **the paper's reading reversed**, *the learner is the standard one*: underlined in the
+     paper, here the best of its group;
+  4. **same direction, not significant**, *seed noise*: underlined in the paper, here below
+     the group's best but not clearly at this many seeds (the two intervals are given);
+  5. **clearly worse here**: not underlined in the paper; *budget too short* where most of
+     its seeds rose in the last fifth ("still rising"), else *the learner is the standard
+     one* ("flat").
 
 The reading is mechanical: the evidence is printed beside it to be judged.
 """
@@ -37,6 +39,11 @@ from typing import Optional, Sequence
 
 from .report import CELL, Cell, PaperTable, algorithm_label, build_table, format_number
 
+# What each reading puts a disagreement down to.
+BUDGET, LEARNER, NOISE, CEILING, UNTESTED = (
+    "budget too short", "the learner is the standard one", "seed noise", "at the ceiling", "not tested"
+)  # fmt: skip
+CAUSES = (BUDGET, LEARNER, NOISE, CEILING, UNTESTED)
 RISING = 0.05  # a seed's curve "rose": its last fifth above the fifth before by 5% of the paper's range
 NEGLIGIBLE = 0.01  # a gap within 1% of the paper's range of means is negligible
 
@@ -66,12 +73,13 @@ class Disagreement:
     task: str
     sign: str
     handler: str
+    cause: str  # one of CAUSES
     reading: str
     evidence: str
 
     def line(self) -> str:
         where = f"{algorithm_label(self.algorithm)}, {self.task} {self.sign}, `{self.handler}`"
-        return f"**{where}** — {self.reading}. {self.evidence}"
+        return f"**{where}** — *{self.cause}*: {self.reading}. {self.evidence}"
 
 
 def _interval(c: Cell) -> str:
@@ -121,9 +129,10 @@ def explain(table: PaperTable, trends: dict) -> list[Disagreement]:
         few = sorted(h for h, c in cells.items() if c.n < 2)
         for c in odd:
             if few:
-                reading = f"not tested: fewer than 2 seeds for {', '.join(few)}"
+                cause, reading = UNTESTED, f"fewer than 2 seeds for {', '.join(few)}"
             elif best.mean < (low + high) / 2:
                 still = _mostly(list(rose.values()))
+                cause = BUDGET if still else LEARNER
                 reading = "nothing learned at this budget, " + (
                     "curves still rising (a longer budget may learn it)" if still else "curves flat"
                 )
@@ -132,14 +141,16 @@ def explain(table: PaperTable, trends: dict) -> list[Disagreement]:
                     f"{format_number((low + high) / 2)}, the midpoint of the paper's means"
                 )
             elif c.underline and best.mean - c.mean < NEGLIGIBLE * scale:
+                cause = CEILING
                 reading = (
                     f"a negligible gap: {format_number(best.mean - c.mean)} below {best.handler}, "
                     f"under {NEGLIGIBLE:.0%} of the paper's range of means ({format_number(scale)}): both at the "
                     "task's ceiling, with seeds that barely vary"
                 )
             elif c.paper_underline and c is best:
-                reading = "the paper's reading reversed: here it is the best of its group"
+                cause, reading = LEARNER, "the paper's reading reversed: here it is the best of its group"
             elif c.paper_underline:
+                cause = NOISE
                 reading = (
                     f"same direction, not significant: below {best.handler} {_interval(best)} "
                     f"but not clearly at {c.n} seeds"
@@ -147,6 +158,7 @@ def explain(table: PaperTable, trends: dict) -> list[Disagreement]:
             else:
                 up = rose.get(c.handler)
                 still = up is not None and _mostly([up])
+                cause = BUDGET if still else LEARNER
                 reading = "clearly worse here, " + (
                     "its curves still rising (the budget is short for it)" if still else "its curves flat"
                 )
@@ -157,7 +169,7 @@ def explain(table: PaperTable, trends: dict) -> list[Disagreement]:
             if c.paper_sd is not None:
                 paper_text += f" ({format_number(c.paper_sd)})"
             evidence = f"Here {_interval(c)}, {p}; {paper_text}. {curves}".strip()
-            out.append(Disagreement(algorithm, task, sign, c.handler, reading, evidence))
+            out.append(Disagreement(algorithm, task, sign, c.handler, cause, reading, evidence))
     return out
 
 

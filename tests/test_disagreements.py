@@ -69,15 +69,20 @@ def test_each_disagreement_gets_the_first_reading_that_applies():
         key = f"- **{'SAC' if algorithm == 'sac' else 'PPO'}-based, {task} {sign}, `{handler}`"
         return lines.pop(key).split("** — ")[1]
 
-    assert reading("sac", "pendulum-mujoco", "positive", "zero").startswith("a negligible gap: 5.4 below underest")
-    assert reading("ppo", "pendulum-mujoco", "positive", "ignore").startswith(
-        "nothing learned at this budget, curves still rising"
+    assert reading("sac", "pendulum-mujoco", "positive", "zero").startswith(
+        "*at the ceiling*: a negligible gap: 5.4 below underest"
     )
-    assert reading("ppo", "pendulum-bullet", "negative", "ignore").startswith("the paper's reading reversed")
+    assert reading("ppo", "pendulum-mujoco", "positive", "ignore").startswith(
+        "*budget too short*: nothing learned at this budget, curves still rising"
+    )
+    assert reading("ppo", "pendulum-bullet", "negative", "ignore").startswith(
+        "*the learner is the standard one*: the paper's reading reversed"
+    )
     worse = reading("sac", "reacher-mujoco", "positive", "underest")
-    assert worse.startswith("clearly worse here, its curves flat") and "paper not underlined, -7.2 (0.8)" in worse
+    assert worse.startswith("*the learner is the standard one*: clearly worse here, its curves flat")
+    assert "paper not underlined, -7.2 (0.8)" in worse
     same = reading("sac", "reacher-mujoco", "positive", "zero")
-    assert same.startswith("same direction, not significant: below ignore -6.0")
+    assert same.startswith("*seed noise*: same direction, not significant: below ignore -6.0")
     assert "Last fifth of the budget against the fifth before: zero +0.0 (0 of 4 seeds rising)" in same
     assert lines == {}  # nothing else: the cells that agree are not listed
 
@@ -87,7 +92,9 @@ def test_a_group_with_one_seed_is_only_not_tested():
 
     cells = {("sac", h, "pendulum-mujoco", "negative"): [9000.0] for h in ("zero", "ignore", "underest")}
     text = render_disagreements(_records(cells, {}), 1)
-    assert "`zero`** — not tested: fewer than 2 seeds for ignore, underest, zero. Here 9000.0 (n = 1), untested" in text
+    assert (
+        "`zero`** — *not tested*: fewer than 2 seeds for ignore, underest, zero. Here 9000.0 (n = 1), untested" in text
+    )
 
 
 def test_report_lists_the_disagreements(smoke_db):
