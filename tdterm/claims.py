@@ -9,8 +9,11 @@ marked:
   worse" where it is underlined: one-sided Welch against the group's best, Holm-adjusted);
 * ``not testable``: a handler of the group has fewer than 2 finished seeds, or the group did
   not learn at this budget -- its best mean is below the midpoint of the paper's lowest and
-  highest means for that group (the paper's own scale of what learning the task reaches), so
-  that "no handler is clearly worse" says nothing.
+  highest means for that task and sign, over both algorithms (the paper's own scale of what
+  learning the task reaches: a learner that falls at once near the bottom, one that solves
+  it at the top), so that "no handler is clearly worse" says nothing. (The scale is the
+  column's, not the group's: where every handler of a group learned in the paper, the
+  group's own range is narrow and its midpoint would call real learning "nothing".)
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable, Optional
 
-from .report import PaperTable, algorithm_label, build_table, format_number
+from .report import PaperTable, algorithm_label, build_table, format_number, load_published
 
 HOLDS, FAILS, UNTESTABLE = "holds", "does not hold", "not testable"
 
@@ -121,6 +124,7 @@ def check(table: PaperTable) -> list[Verdict]:
     for (algorithm, handler, j), cell in table.cells.items():
         col = table.columns[j]
         groups.setdefault((algorithm, col.task, col.sign), {})[handler] = cell
+    scales = paper_scales(table)
     for claim in CLAIMS:
         if claim.table != table.number:
             continue
@@ -131,23 +135,35 @@ def check(table: PaperTable) -> list[Verdict]:
                 continue
             if all(c.n == 0 for c in cells.values()):
                 continue  # nothing ran in this group
-            out.append(_judge(claim, algorithm, task, sign, cells))
+            out.append(_judge(claim, algorithm, task, sign, cells, scales.get((task, sign))))
     return out
 
 
-def _judge(claim: Claim, algorithm: str, task: str, sign: str, cells: dict) -> Verdict:
+def paper_scales(table: PaperTable) -> dict[tuple[str, str], tuple[float, float]]:
+    """(task, sign) -> the paper's lowest and highest published mean in each column of
+    ``table``, over every algorithm and handler: the scale "learned" is judged on."""
+    columns = {(c.task, c.sign) for c in table.columns}
+    means: dict[tuple[str, str], list[float]] = {}
+    for row in load_published():
+        key = (row["task"], row["reward_sign"])
+        if key in columns:
+            means.setdefault(key, []).append(row["mean"])
+    return {key: (min(v), max(v)) for key, v in means.items()}
+
+
+def _judge(claim: Claim, algorithm: str, task: str, sign: str, cells: dict, scale) -> Verdict:
     few = [h for h, c in cells.items() if c.n < 2]
     if few:
         return Verdict(claim, algorithm, task, sign, UNTESTABLE, f"fewer than 2 seeds for {', '.join(sorted(few))}")
-    paper = [c.paper_mean for c in cells.values() if c.paper_mean is not None]
     best = _best(cells)
-    if paper:
-        midpoint = (min(paper) + max(paper)) / 2
+    if scale is not None:
+        low, high = scale
+        midpoint = (low + high) / 2
         if best.mean < midpoint:
             return Verdict(claim, algorithm, task, sign, UNTESTABLE,
                            f"nothing learned at this budget: the best mean, {best.handler} {_mean(best)}, is below "
-                           f"{format_number(midpoint)}, the midpoint of the paper's means "
-                           f"{format_number(min(paper))}–{format_number(max(paper))}")  # fmt: skip
+                           f"{format_number(midpoint)}, the midpoint of the paper's means for {task} {sign} "
+                           f"({format_number(low)}–{format_number(high)})")  # fmt: skip
     ok, evidence = claim.rule(cells)
     return Verdict(claim, algorithm, task, sign, HOLDS if ok else FAILS, evidence)
 

@@ -7,12 +7,13 @@ For every cell with results whose underline verdict is not the paper's (the cell
   p against its group's best, the paper's mean (SD) and verdict; and for each handler of the
   group, how its training return moved over the last fifth of its env steps (the mean of the
   stored points there minus that of the fifth before: the median over seeds, and how many
-  seeds rose by more than :data:`RISING` of the paper's range of means for that group);
+  seeds rose by more than :data:`RISING` of the paper's range of means for that task and sign,
+  over both algorithms: :func:`tdterm.claims.paper_scales`);
 * a reading, the first rule that applies, and the cause it puts the disagreement down to (a
   group where a handler has fewer than 2 seeds is only *not tested*):
 
   1. **nothing learned at this budget**: the group's best mean is below the midpoint of the
-     paper's means there (as :mod:`tdterm.claims` judges it); *budget too short* where most
+     paper's means for that task and sign (as :mod:`tdterm.claims` judges it); *budget too short* where most
      of the group's seeds rose in the last fifth ("curves still rising"), else *the learner
      is the standard one* ("curves flat": the standard PPO/SAC does not learn it here, the
      author's variants did);
@@ -37,6 +38,7 @@ import statistics
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+from .claims import paper_scales
 from .report import CELL, Cell, PaperTable, algorithm_label, build_table, format_number
 
 # What each reading puts a disagreement down to.
@@ -115,14 +117,14 @@ def explain(table: PaperTable, trends: dict) -> list[Disagreement]:
     for (algorithm, handler, j), cell in table.cells.items():
         col = table.columns[j]
         groups.setdefault((algorithm, col.task, col.sign), {})[handler] = cell
+    scales = paper_scales(table)
     out = []
     for (algorithm, task, sign), cells in groups.items():
         measured = {h: c for h, c in cells.items() if not c.empty}
         odd = [c for c in measured.values() if c.paper_underline is not None and c.underline != c.paper_underline]
         if not odd:
             continue
-        paper = [c.paper_mean for c in cells.values() if c.paper_mean is not None]
-        low, high = min(paper), max(paper)
+        low, high = scales[(task, sign)]
         scale = (high - low) or max(1.0, abs(high))
         best = max(measured.values(), key=lambda c: c.mean)
         curves, rose = _curves(measured, trends, scale)
@@ -138,7 +140,7 @@ def explain(table: PaperTable, trends: dict) -> list[Disagreement]:
                 )
                 reading += (
                     f": the best mean, {best.handler} {format_number(best.mean)}, is below "
-                    f"{format_number((low + high) / 2)}, the midpoint of the paper's means"
+                    f"{format_number((low + high) / 2)}, the midpoint of the paper's means for {task} {sign}"
                 )
             elif c.underline and best.mean - c.mean < NEGLIGIBLE * scale:
                 cause = CEILING

@@ -307,3 +307,23 @@ def test_claims_are_checked_group_by_group_from_the_underline_test():
 def test_report_prints_the_claims(smoke_db):
     out = tdterm("report", "--db", smoke_db, "--table", "1", "--claims", check=True).stdout
     assert "The paper's claims, checked on this table" in out and "`underest` is never clearly worse" in out
+
+
+def test_learned_is_judged_on_the_papers_scale_for_the_task_and_sign_over_both_algorithms():
+    from tdterm.claims import HOLDS, UNTESTABLE, check, paper_scales
+    from tdterm.report import build_table
+
+    # SAC pendulum-bullet positive: the paper's SAC means there span 6665.9-9043.3 (midpoint
+    # 7854.6); the column's, with PPO's, 1915.8-9043.3 (midpoint 5479.6). 7475 is learning.
+    learned = {"zero": [7400.0, 7500.0, 7450.0], "ignore": [7300.0, 7475.0, 7400.0],
+               "underest": [7475.0, 7480.0, 7470.0]}  # fmt: skip
+    runs = {("sac", h, "pendulum-bullet", "positive"): v for h, v in learned.items()}
+    table = build_table(_records(runs), 1, paper=True)
+    assert paper_scales(table)[("pendulum-bullet", "positive")] == (1915.8, 9043.3)
+    never = [v for v in check(table) if v.claim.text.startswith("`underest` is never")]
+    assert [v.verdict for v in never] == [HOLDS]
+    # Below the column's midpoint: nothing learned, whatever the group's own range.
+    low = {h: [x / 3 for x in v] for h, v in learned.items()}
+    runs = {("sac", h, "pendulum-bullet", "positive"): v for h, v in low.items()}
+    (verdict,) = [v for v in check(build_table(_records(runs), 1, paper=True)) if v.claim.text.startswith("`underest`")]
+    assert verdict.verdict == UNTESTABLE and "pendulum-bullet positive (1915.8–9043.3)" in verdict.evidence
