@@ -19,6 +19,26 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+def random_step(learner, rng, k: int, obs_dim: int, act_dim: int, terminal: float = 0.1) -> None:
+    """One env step of random transitions for every member of ``learner`` (reward -1, a
+    ``terminal`` share of them terminal): the learner stores them and updates as in training."""
+    import numpy as np
+
+    from tdterm.learners.base import Transitions
+
+    learner.observe(
+        Transitions(
+            rng.standard_normal((k, obs_dim)).astype(np.float32),
+            rng.uniform(-1, 1, (k, act_dim)).astype(np.float32),
+            -np.ones(k, np.float32),
+            rng.standard_normal((k, obs_dim)).astype(np.float32),
+            rng.random(k) < terminal,
+            np.zeros(k, bool),
+        ),
+        np.ones(k, bool),
+    )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--seeds", type=int, default=8)
@@ -33,7 +53,6 @@ def main() -> int:
     from torch.profiler import profile
 
     from tdterm.learners import make_learner
-    from tdterm.learners.base import Transitions
     from tdterm.training import tune_malloc
 
     tune_malloc()
@@ -51,20 +70,9 @@ def main() -> int:
         capacity_hint=5000,
     )
     rng = np.random.default_rng(0)
-    everyone = np.ones(k, bool)
 
     def step():
-        learner.observe(
-            Transitions(
-                rng.standard_normal((k, od)).astype(np.float32),
-                rng.uniform(-1, 1, (k, ad)).astype(np.float32),
-                -np.ones(k, np.float32),
-                rng.standard_normal((k, od)).astype(np.float32),
-                rng.random(k) < 0.1,
-                np.zeros(k, bool),
-            ),
-            everyone,
-        )
+        random_step(learner, rng, k, od, ad)
 
     for _ in range(320):
         step()

@@ -36,8 +36,8 @@ def main() -> int:
     import numpy as np
     import torch
 
+    from benchmarks.profile_sac import random_step
     from tdterm.learners import learner_config
-    from tdterm.learners.base import Transitions
     from tdterm.learners.sac import SACLearner
     from tdterm.training import tune_malloc
 
@@ -46,20 +46,9 @@ def main() -> int:
     torch.set_flush_denormal(True)  # as training does
     k, od, ad = 8, args.obs_dim, args.act_dim
     rng = np.random.default_rng(0)
-    everyone = np.ones(k, bool)
 
     def step(learner):
-        learner.observe(
-            Transitions(
-                rng.standard_normal((k, od)).astype(np.float32),
-                rng.uniform(-1, 1, (k, ad)).astype(np.float32),
-                -np.ones(k, np.float32),
-                rng.standard_normal((k, od)).astype(np.float32),
-                rng.random(k) < 0.05,
-                np.zeros(k, bool),
-            ),
-            everyone,
-        )
+        random_step(learner, rng, k, od, ad, terminal=0.05)
 
     config = learner_config("sac", {"precision": "bf16", "learning_starts": 3000})
     learners = {}
