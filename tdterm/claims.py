@@ -120,10 +120,7 @@ def check(table: PaperTable) -> list[Verdict]:
     """Every claim about ``table`` at every group it applies to (a table built with
     ``paper=True``, whose cells carry the paper's means)."""
     out = []
-    groups: dict[tuple, dict] = {}
-    for (algorithm, handler, j), cell in table.cells.items():
-        col = table.columns[j]
-        groups.setdefault((algorithm, col.task, col.sign), {})[handler] = cell
+    groups = table_groups(table)
     scales = paper_scales(table)
     for claim in CLAIMS:
         if claim.table != table.number:
@@ -137,6 +134,15 @@ def check(table: PaperTable) -> list[Verdict]:
                 continue  # nothing ran in this group
             out.append(_judge(claim, algorithm, task, sign, cells, scales.get((task, sign))))
     return out
+
+
+def table_groups(table: PaperTable) -> dict[tuple[str, str, str], dict]:
+    """(algorithm, task, sign) -> {handler: its Cell}: the groups the underline test compares within."""
+    groups: dict[tuple, dict] = {}
+    for (algorithm, handler, j), cell in table.cells.items():
+        col = table.columns[j]
+        groups.setdefault((algorithm, col.task, col.sign), {})[handler] = cell
+    return groups
 
 
 def paper_scales(table: PaperTable) -> dict[tuple[str, str], tuple[float, float]]:

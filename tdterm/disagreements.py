@@ -38,7 +38,7 @@ import statistics
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
-from .claims import paper_scales
+from .claims import paper_scales, table_groups
 from .report import CELL, Cell, PaperTable, algorithm_label, build_table, format_number
 
 # What each reading puts a disagreement down to.
@@ -113,10 +113,7 @@ def explain(table: PaperTable, trends: dict) -> list[Disagreement]:
     """Every cell of ``table`` (built with ``paper=True`` and ``ci=True``) whose underline verdict
     is not the paper's, read by the rules of this module. ``trends``: (algorithm, handler, task,
     sign) -> the :func:`trend` of each of its runs."""
-    groups: dict[tuple, dict] = {}
-    for (algorithm, handler, j), cell in table.cells.items():
-        col = table.columns[j]
-        groups.setdefault((algorithm, col.task, col.sign), {})[handler] = cell
+    groups = table_groups(table)
     scales = paper_scales(table)
     out = []
     for (algorithm, task, sign), cells in groups.items():
