@@ -1,26 +1,36 @@
-"""The shipped experiments.db.example: a real grid made by tdterm, readable on a fresh install."""
+"""The shipped databases: experiments.db.example (the table1-lite grid) and examples/quick.db
+(the quick preset), real grids made by tdterm, readable on a fresh install and reproduced by
+today's code."""
 
 import hashlib
+import shutil
 import sqlite3
 from pathlib import Path
 
+import pytest
+
 from helpers import tdterm
 
-EXAMPLE = Path(__file__).resolve().parent.parent / "experiments.db.example"
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLE = ROOT / "experiments.db.example"
+QUICK = ROOT / "examples" / "quick.db"
+SHIPPED = pytest.mark.parametrize("db", [EXAMPLE, QUICK], ids=["table1-lite", "quick"])
 
 
-def test_example_database_reports_table_1_and_stays_unchanged():
-    assert EXAMPLE.exists(), "experiments.db.example is part of the repository"
-    before = hashlib.sha256(EXAMPLE.read_bytes()).hexdigest()
-    proc = tdterm("report", "--db", EXAMPLE, "--table", "1", check=True)
+@SHIPPED
+def test_a_shipped_database_reports_table_1_and_stays_unchanged(db):
+    assert db.exists(), f"{db.name} is part of the repository"
+    before = hashlib.sha256(db.read_bytes()).hexdigest()
+    proc = tdterm("report", "--db", db, "--table", "1", check=True)
     assert "PPO-based" in proc.stdout and "Pendulum" in proc.stdout
-    md = tdterm("report", "--db", EXAMPLE, "--table", "1", "--format", "markdown", check=True).stdout
+    md = tdterm("report", "--db", db, "--table", "1", "--format", "markdown", check=True).stdout
     assert "| PPO-based | underest |" in md
-    assert hashlib.sha256(EXAMPLE.read_bytes()).hexdigest() == before
+    assert hashlib.sha256(db.read_bytes()).hexdigest() == before
 
 
-def test_example_database_is_a_finished_traceable_grid():
-    con = sqlite3.connect(f"file:{EXAMPLE}?mode=ro", uri=True)
+@SHIPPED
+def test_a_shipped_database_is_a_finished_traceable_grid(db):
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     statuses = dict(con.execute("select status, count(*) from runs group by status").fetchall())
     assert statuses.get("done", 0) >= 18 and set(statuses) == {"done"}
     assert con.execute("select count(*) from grids").fetchone()[0] >= 1
@@ -31,8 +41,9 @@ def test_example_database_is_a_finished_traceable_grid():
     assert missing == 0
 
 
-def test_example_database_keeps_diagnostics_policies_and_provenance_for_every_run():
-    con = sqlite3.connect(f"file:{EXAMPLE}?mode=ro", uri=True)
+@SHIPPED
+def test_a_shipped_database_keeps_diagnostics_policies_and_provenance_for_every_run(db):
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     runs = con.execute("select count(*) from runs").fetchone()[0]
     counts = con.execute(
         "select count(diagnostics), count(provenance), count(handler_source), (select count(*) from policies) from runs"
@@ -40,13 +51,21 @@ def test_example_database_keeps_diagnostics_policies_and_provenance_for_every_ru
     assert counts == (runs, runs, runs, runs)
 
 
-def test_todays_code_reproduces_the_cheapest_run_of_the_example_database(tmp_path):
-    """tdterm verify re-runs the example database's cheapest run from its stored config: the
-    same test median, test returns and learning curve, bit for bit (about 30 s)."""
-    import shutil
+def test_the_example_database_is_every_cell_of_table_1_with_both_learners():
+    con = sqlite3.connect(f"file:{EXAMPLE}?mode=ro", uri=True)
+    cells = con.execute(
+        "select algorithm, task, reward_sign, handler, count(*) from runs group by 1, 2, 3, 4"
+    ).fetchall()
+    assert len(cells) == 2 * 4 * 2 * 3 and all(n >= 5 for *_, n in cells)
+    assert {c[0] for c in cells} == {"ppo", "sac"}
 
-    copy = tmp_path / "example.db"
-    shutil.copy(EXAMPLE, copy)  # verify only reads; the copy keeps the shipped file untouched
+
+@SHIPPED
+def test_todays_code_reproduces_the_cheapest_run_of_a_shipped_database(db, tmp_path):
+    """tdterm verify re-runs a shipped database's cheapest run from its stored config: the
+    same test median, test returns and learning curve, bit for bit (under a minute)."""
+    copy = tmp_path / "shipped.db"
+    shutil.copy(db, copy)  # verify only reads; the copy keeps the shipped file untouched
     proc = tdterm("verify", "--db", copy, "--cheapest", "1")
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "match" in proc.stdout and "DIFFERS" not in proc.stdout

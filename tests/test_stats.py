@@ -190,12 +190,12 @@ def test_improvements_name_the_best_other_handler():
 
 
 def test_report_ci_and_the_profile_plot_on_the_example_database(tmp_path):
-    text = tdterm("report", "--db", "experiments.db.example", "--table", "1", "--ci", "--format", "markdown",
+    text = tdterm("report", "--db", "examples/quick.db", "--table", "1", "--ci", "--format", "markdown",
                   check=True).stdout  # fmt: skip
     assert "[95% CI]" in text and "P(underest > ignore)" in text
     for suffix in (".png", ".svg"):
         out = tmp_path / f"profile{suffix}"
-        tdterm("plot", "--db", "experiments.db.example", "--profile", "--out", out, check=True)
+        tdterm("plot", "--db", "examples/quick.db", "--profile", "--out", out, check=True)
         assert out.stat().st_size > 5000
 
 
