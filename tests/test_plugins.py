@@ -53,7 +53,19 @@ def _spec(tmp_path, handlers, modules=None) -> Path:
     return path
 
 
-@pytest.mark.parametrize("executor", [[], ["--executor", "dask", "--local-cluster", "1"]], ids=["local", "dask"])
+EXECUTORS = pytest.mark.parametrize("executor", [[], ["--executor", "dask", "--local-cluster", "1"]],
+                                    ids=["local", "dask"])  # fmt: skip
+
+
+def _row_sources(db) -> dict:
+    """handler -> the handler_source each of its stored runs records (set by the worker)."""
+    import sqlite3
+
+    rows = sqlite3.connect(db).execute("select handler, handler_source from runs").fetchall()
+    return {handler: json.loads(source) for handler, source in rows}
+
+
+@EXECUTORS
 def test_a_spec_module_handler_runs_in_a_grid_and_its_source_is_recorded(tmp_path, executor):
     if executor:
         pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
@@ -70,12 +82,17 @@ def test_a_spec_module_handler_runs_in_a_grid_and_its_source_is_recorded(tmp_pat
     assert spec["handler_modules"] == ["my_handlers"]
     assert spec["handler_sources"]["halved"]["module"] == "my_handlers"
     assert spec["handler_sources"]["zero"]["module"] == "tdterm.handlers"
+    rows = _row_sources(db)
+    assert rows["halved"]["module"] == "my_handlers" and rows["zero"]["module"] == "tdterm.handlers"
 
 
-def test_an_entry_point_handler_runs_in_a_grid(tmp_path):
+@EXECUTORS
+def test_an_entry_point_handler_runs_in_a_grid(tmp_path, executor):
+    if executor:
+        pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
     site = _distribution(tmp_path / "site", "acme-handlers", "1.2.3", "acme_handlers", "acme")
     db = tmp_path / "g.db"
-    proc = tdterm("run", _spec(tmp_path, ["acme"]), "--db", db, env=_env(site))
+    proc = tdterm("run", _spec(tmp_path, ["acme"]), "--db", db, *executor, env=_env(site))
     assert proc.returncode == 0, proc.stderr
     import sqlite3
 
@@ -84,6 +101,7 @@ def test_an_entry_point_handler_runs_in_a_grid(tmp_path):
     assert spec["handler_sources"]["acme"] == {"module": "acme_handlers", "distribution": "acme-handlers",
                                                "version": "1.2.3"}  # fmt: skip
     assert [r["status"] for r in results(db).values()] == ["done"]
+    assert _row_sources(db)["acme"] == spec["handler_sources"]["acme"]  # the worker found the same one
 
 
 def test_an_entry_point_handler_reaches_train_and_names_its_distribution(tmp_path):
