@@ -26,6 +26,13 @@ def _time(text: str) -> float:
     return datetime.fromisoformat(text).timestamp()
 
 
+def _process(run_id: int, task: str, group):
+    """The process a run trained in: a stack's task and seed group (the group names its members'
+    handler, sign and seed, not the task, so stacks of two tasks can have equal groups), or the
+    run itself."""
+    return (task, group) if group else run_id
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--db", type=Path, required=True)
@@ -43,9 +50,7 @@ def main() -> int:
         "select id, algorithm, task, config, seed_group, started_at, finished_at, status from runs"
     ).fetchall()
     configs, done = [], defaultdict(list)
-    # A process: a stack's task and group (the group names its members' handler, sign and seed,
-    # not the task, so stacks of two tasks can have the same group), or a run's id.
-    processes: dict = defaultdict(list)
+    processes: dict = defaultdict(list)  # _process(...) -> the (start, end) of each of its runs
     for run_id, algorithm, task, config, group, started, finished, status in rows:
         c = RunConfig.from_dict(json.loads(config))
         configs.append(c)
@@ -53,14 +58,14 @@ def main() -> int:
             continue
         k = len(json.loads(group)) if group else 1
         done[(algorithm, task)].append((run_seconds(c, k), k))
-        processes[(task, group) if group else run_id].append((_time(started), _time(finished)))
+        processes[_process(run_id, task, group)].append((_time(started), _time(finished)))
     # Core time per (algorithm, task): a process's span (its first start to its last end),
     # split evenly over its runs.
     spent = defaultdict(float)
     for run_id, algorithm, task, config, group, started, finished, status in rows:
         if status != "done" or not started or not finished:
             continue
-        spans = processes[(task, group) if group else run_id]
+        spans = processes[_process(run_id, task, group)]
         span = max(e for _, e in spans) - min(s for s, _ in spans)
         spent[(algorithm, task)] += span / len(spans)
     print(f"{'algorithm':9s} {'task':16s} {'runs':>4s} {'estimate core-s':>15s} {'spent core-s':>12s} {'ratio':>6s}")
