@@ -1,6 +1,6 @@
-"""The shipped databases: experiments.db.example (the table1-lite grid) and examples/quick.db
-(the quick preset), real grids made by tdterm, readable on a fresh install and reproduced by
-today's code."""
+"""The shipped databases: experiments.db.example (the table1-lite grid), examples/table2-lite.db
+(the table2-lite grid) and examples/quick.db (the quick preset), real grids made by tdterm,
+readable on a fresh install and reproduced by today's code."""
 
 import hashlib
 import shutil
@@ -14,17 +14,20 @@ from helpers import tdterm
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "experiments.db.example"
 QUICK = ROOT / "examples" / "quick.db"
-SHIPPED = pytest.mark.parametrize("db", [EXAMPLE, QUICK], ids=["table1-lite", "quick"])
+TABLE2 = ROOT / "examples" / "table2-lite.db"
+SHIPPED = pytest.mark.parametrize("db", [EXAMPLE, TABLE2, QUICK], ids=["table1-lite", "table2-lite", "quick"])
 
 
 @SHIPPED
-def test_a_shipped_database_reports_table_1_and_stays_unchanged(db):
+def test_a_shipped_database_reports_its_table_and_stays_unchanged(db):
     assert db.exists(), f"{db.name} is part of the repository"
+    table, column = ("2", "CartPole") if db == TABLE2 else ("1", "Pendulum")
     before = hashlib.sha256(db.read_bytes()).hexdigest()
-    proc = tdterm("report", "--db", db, "--table", "1", check=True)
-    assert "PPO-based" in proc.stdout and "Pendulum" in proc.stdout
-    md = tdterm("report", "--db", db, "--table", "1", "--format", "markdown", check=True).stdout
+    proc = tdterm("report", "--db", db, "--table", table, check=True)
+    assert "PPO-based" in proc.stdout and column in proc.stdout
+    md = tdterm("report", "--db", db, "--table", table, "--format", "markdown", check=True).stdout
     assert "| PPO-based | underest |" in md
+    assert ("| SAC-based | zero |" in md) == (db != QUICK)  # the quick preset is PPO alone
     assert hashlib.sha256(db.read_bytes()).hexdigest() == before
 
 
@@ -58,6 +61,16 @@ def test_the_example_database_is_every_cell_of_table_1_with_both_learners():
     ).fetchall()
     assert len(cells) == 2 * 4 * 2 * 3 and all(n >= 5 for *_, n in cells)
     assert {c[0] for c in cells} == {"ppo", "sac"}
+
+
+def test_the_table_2_database_is_every_cell_of_table_2_with_both_learners():
+    con = sqlite3.connect(f"file:{TABLE2}?mode=ro", uri=True)
+    cells = con.execute(
+        "select algorithm, task, reward_sign, handler, count(*) from runs group by 1, 2, 3, 4"
+    ).fetchall()
+    assert len(cells) == 2 * 4 * 3 and all(n >= 5 for *_, n in cells)
+    assert {c[1] for c in cells} == {"cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"}
+    assert {c[2] for c in cells} == {"original"}
 
 
 @SHIPPED
