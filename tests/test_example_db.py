@@ -54,23 +54,22 @@ def test_a_shipped_database_keeps_diagnostics_policies_and_provenance_for_every_
     assert counts == (runs, runs, runs, runs)
 
 
-def test_the_example_database_is_every_cell_of_table_1_with_both_learners():
-    con = sqlite3.connect(f"file:{EXAMPLE}?mode=ro", uri=True)
+@pytest.mark.parametrize(
+    "db, tasks, signs",
+    [
+        (EXAMPLE, {"pendulum-mujoco", "pendulum-bullet", "reacher-mujoco", "reacher-bullet"}, {"positive", "negative"}),
+        (TABLE2, {"cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"}, {"original"}),
+    ],
+    ids=["table1-lite", "table2-lite"],
+)
+def test_a_lite_database_is_every_cell_of_its_table_with_both_learners(db, tasks, signs):
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     cells = con.execute(
         "select algorithm, task, reward_sign, handler, count(*) from runs group by 1, 2, 3, 4"
     ).fetchall()
-    assert len(cells) == 2 * 4 * 2 * 3 and all(n >= 5 for *_, n in cells)
+    assert len(cells) == 2 * len(tasks) * len(signs) * 3 and all(n >= 5 for *_, n in cells)
     assert {c[0] for c in cells} == {"ppo", "sac"}
-
-
-def test_the_table_2_database_is_every_cell_of_table_2_with_both_learners():
-    con = sqlite3.connect(f"file:{TABLE2}?mode=ro", uri=True)
-    cells = con.execute(
-        "select algorithm, task, reward_sign, handler, count(*) from runs group by 1, 2, 3, 4"
-    ).fetchall()
-    assert len(cells) == 2 * 4 * 3 and all(n >= 5 for *_, n in cells)
-    assert {c[1] for c in cells} == {"cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"}
-    assert {c[2] for c in cells} == {"original"}
+    assert {c[1] for c in cells} == tasks and {c[2] for c in cells} == signs
 
 
 @SHIPPED
