@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from helpers import tdterm
+from tdterm.task_table import tasks_of_table
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "experiments.db.example"
@@ -55,14 +56,12 @@ def test_a_shipped_database_keeps_diagnostics_policies_and_provenance_for_every_
 
 
 @pytest.mark.parametrize(
-    "db, tasks, signs",
-    [
-        (EXAMPLE, {"pendulum-mujoco", "pendulum-bullet", "reacher-mujoco", "reacher-bullet"}, {"positive", "negative"}),
-        (TABLE2, {"cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"}, {"original"}),
-    ],
+    "db, table, signs",
+    [(EXAMPLE, 1, {"positive", "negative"}), (TABLE2, 2, {"original"})],
     ids=["table1-lite", "table2-lite"],
 )
-def test_a_lite_database_is_every_cell_of_its_table_with_both_learners(db, tasks, signs):
+def test_a_lite_database_is_every_cell_of_its_table_with_both_learners(db, table, signs):
+    tasks = {t.name for t in tasks_of_table(table)}
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     cells = con.execute(
         "select algorithm, task, reward_sign, handler, count(*) from runs group by 1, 2, 3, 4"
