@@ -33,6 +33,7 @@ from .task_table import TRUNCATION_MODES, get_task, reward_offset
 __all__ = [
     "RunConfig",
     "RunResult",
+    "Stopped",
     "budget_warnings",
     "check_group",
     "code_version",
@@ -253,11 +254,12 @@ def train(
     checkpoint_seconds: float = 0.0,
     diagnostics: bool = True,
     tensorboard: Optional[Path] = None,
+    stop: Optional[Callable[[], bool]] = None,
 ) -> RunResult:
     """Train and test one run. With ``checkpoint_path``, state is saved every
     ``checkpoint_every`` episodes (at most once in ``checkpoint_seconds`` of wall time) and a
-    run finding a checkpoint there continues from it. ``diagnostics`` and ``tensorboard``: as
-    :func:`train_group`."""
+    run finding a checkpoint there continues from it. ``diagnostics``, ``tensorboard`` and
+    ``stop``: as :func:`train_group`."""
     member_progress = None if progress is None else (lambda m, e, s, r: progress(e, s, r))
     return train_group(
         [config],
@@ -267,6 +269,7 @@ def train(
         checkpoint_seconds=checkpoint_seconds,
         diagnostics=diagnostics,
         tensorboard=tensorboard,
+        stop=stop,
     )[0]
 
 
@@ -330,6 +333,16 @@ def tune_malloc() -> None:
         pass
 
 
+class Stopped(Exception):
+    """:func:`train_group` stopped when asked to (its ``stop``): each run not yet done was
+    checkpointed at its episode end and can continue from there (``members``: their places
+    in the group)."""
+
+    def __init__(self, members: Sequence[int]):
+        super().__init__(f"stopped when asked to; members {list(members)} saved at their episode ends")
+        self.members = list(members)
+
+
 class _Member:
     """One seed's bookkeeping in the lockstep loop."""
 
@@ -363,6 +376,7 @@ def train_group(
     diagnostics: bool = True,
     tensorboard: Optional[Path] = None,
     checkpoint_seconds: float = 0.0,
+    stop: Optional[Callable[[], bool]] = None,
 ) -> list[RunResult]:
     """Train and test several runs in one process, in lockstep: seeds of one grid cell, or
     runs of one task and learner setting from several cells (:func:`check_group`).
@@ -380,6 +394,12 @@ def train_group(
     ``diagnostics`` records the learner's diagnostics per episode (they change no number of
     the run); ``tensorboard`` (a folder) also writes them live as TensorBoard event files,
     one subfolder per run (:func:`tdterm.tensorboard.run_folder`).
+
+    ``stop`` (asked at each episode end): once it returns True, each member still training is
+    checkpointed at its next episode end (where it has a checkpoint path), whatever the
+    schedule, and steps no more; when none is left, :class:`Stopped` is raised (members done
+    by then were handed to ``on_result``). A member continues from that checkpoint as from
+    any other, to the numbers of an unbroken run.
     """
     check_group(configs)
     for config in configs:
@@ -388,7 +408,7 @@ def train_group(
     order = sorted(range(len(configs)), key=lambda m: not get_handler(configs[m].handler).uses_value)
     if order == list(range(len(configs))):
         return _train_group(configs, progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result,
-                            diagnostics, tensorboard)  # fmt: skip
+                            diagnostics, tensorboard, stop)  # fmt: skip
     paths = None if checkpoint_paths is None else [checkpoint_paths[m] for m in order]
     results = _train_group(
         [configs[m] for m in order],
@@ -399,6 +419,7 @@ def train_group(
         None if on_result is None else (lambda m, r: on_result(order[m], r)),
         diagnostics,
         tensorboard,
+        stop,
     )
     out: list = [None] * len(configs)
     for position, m in enumerate(order):
@@ -407,7 +428,7 @@ def train_group(
 
 
 def _train_group(
-    configs, progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result, diagnostics, tensorboard
+    configs, progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result, diagnostics, tensorboard, stop
 ):
     import torch
     from threadpoolctl import threadpool_limits
@@ -496,6 +517,7 @@ def _train_group(
     terminated = np.zeros(n, bool)
     truncated = np.zeros(n, bool)
     live = [m for m in range(n) if active[m]]  # the members still training
+    parked: list[int] = []  # members stopped (on ``stop``) at a checkpointed episode end
     while live:
         # Training time: a member's clock runs through every step of the lockstep loop and
         # the episode ends' bookkeeping and env resets; checkpoints and tests stop it.
@@ -547,7 +569,8 @@ def _train_group(
                 continue
             path = paths[m]
             due = path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0
-            if due and time.perf_counter() - last_saved[m] >= checkpoint_seconds:
+            stopping = stop is not None and stop()
+            if (stopping and path is not None) or (due and time.perf_counter() - last_saved[m] >= checkpoint_seconds):
                 saving = time.perf_counter()
                 _save_checkpoint(
                     path,
@@ -562,14 +585,24 @@ def _train_group(
                 )
                 last_saved[m] = time.perf_counter()
                 untimed += last_saved[m] - saving
+            if stopping:
+                active[m] = False
+                parked.append(m)
+                continue
             member.reset()
         elapsed = time.perf_counter() - started - untimed
         for m in live:
             members[m].train_seconds += elapsed
         for m in finishing:
             finish(m)
-        if finishing:
+        if finishing or parked:
             live = [m for m in live if active[m]]
+    if parked:
+        for m in parked:
+            members[m].env.close()
+            if writers is not None:
+                writers.close(m)
+        raise Stopped(parked)
     return results  # type: ignore[return-value]
 
 

@@ -215,7 +215,8 @@ def _launch(store, ex, launch: Launch) -> None:
     )
     if summary.interrupted:
         typer.echo(
-            f"interrupted: {len(summary.released)} running runs went back to pending; "
+            f"interrupted: {len(summary.released)} running runs went back to pending, each to continue from "
+            "its last checkpoint; "
             f"continue with: {_resume_hint(store)}",
             err=True,
         )

@@ -185,6 +185,15 @@ class GridReporter:
                 f"run {run_id}: {status}" + (f" ({detail})" if detail else ""), markup=False, highlight=False
             )
 
+    def stopping(self, grace: float) -> None:
+        err_console.print(
+            f"stopping: each running run saves its checkpoint at its next episode end (at most {grace:.0f} s; "
+            "Ctrl-C again stops at once, losing what each did since its last checkpoint)",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+
     def counts(self, counts: dict) -> None:
         if self.grid_task is None:
             return

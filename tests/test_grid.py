@@ -149,6 +149,7 @@ def test_ctrl_c_sends_running_runs_back_to_pending(tmp_path):
     driver.send_signal(signal.SIGINT)
     out, err = driver.communicate(timeout=60)
     assert driver.returncode == 130
+    assert "stopping: each running run saves its checkpoint at its next episode end" in err
     assert "went back to pending" in err
     counts = status(db)
     assert counts["running"] == 0 and counts["pending"] >= 1
@@ -156,6 +157,57 @@ def test_ctrl_c_sends_running_runs_back_to_pending(tmp_path):
     assert con.execute("select max(attempts) from runs where status = 'pending'").fetchone()[0] == 0
     tdterm("resume", "--db", db, check=True)
     assert status(db)["done"] == 8
+
+
+def test_ctrl_c_saves_each_running_run_at_its_episode_end_and_resume_continues_it_unbroken(tmp_path):
+    """Two SAC runs stacked in one worker, no scheduled checkpoint (checkpoint_every 0): the
+    stop's own checkpoints are all there is, and the runs continue from them to the unbroken
+    numbers. The driver's signal handler gets SIGINT once both runs are 10 episodes in."""
+    import os
+
+    from tdterm.execution.driver import _Quiet, drive
+    from tdterm.execution.local import LocalExecutor
+    from tdterm.store import Store
+    from tdterm.training import train_group
+
+    spec = spec_from_dict(
+        {"algorithms": ["sac"], "handlers": ["underest"], "tasks": ["pendulum-mujoco"], "signs": ["negative"],
+         "seeds": [0, 1], "episodes": 300, "test_episodes": 3,
+         "sac": {"hidden": 16, "batch_size": 16, "learning_starts": 30}}
+    )  # fmt: skip
+    db = tmp_path / "pair.db"
+    tdterm("db", "upgrade", "--db", db, check=True)
+    store = Store(str(db))
+    store.add_grid(spec, code_version="test")
+
+    class Reporter(_Quiet):
+        def __init__(self):
+            self.episodes, self.grace, self.sent = {}, None, False
+
+        def progress(self, run_id, episodes, steps=0):
+            self.episodes[run_id] = episodes
+            if len(self.episodes) == 2 and min(self.episodes.values()) >= 10 and not self.sent:
+                self.sent = True  # once: a second SIGINT means "stop at once"
+                os.kill(os.getpid(), signal.SIGINT)
+
+        def stopping(self, grace):
+            self.grace = grace
+
+    reporter, checkpoints = Reporter(), tmp_path / "ck"
+    executor = LocalExecutor(checkpoints, 0)
+    summary = drive(store, executor, workers=1, stack=2, reporter=reporter, poll_interval=0.05)
+    assert summary.interrupted and reporter.grace == 120.0 and sorted(summary.released) == [1, 2]
+    assert counts_now(db)["pending"] == 2
+    assert len(list(checkpoints.glob("*.pt"))) == 2
+    drive(store, LocalExecutor(checkpoints, 0), workers=1, stack=2, poll_interval=0.05)
+    stored = results(db)
+    configs = spec.runs()
+    for config, whole in zip(configs, train_group(configs)):
+        (run,) = [r for key, r in stored.items() if key[4] == config.seed]
+        assert run["status"] == "done" and run["attempts"] == 1
+        assert run["resumed_from"] is not None and 10 <= run["resumed_from"] < 300
+        assert run["curve"] == whole.learning_curve and run["test_returns"] == whole.test_returns
+    store.dispose()
 
 
 def test_export_csv_and_parquet(smoke_db, tmp_path):

@@ -5,6 +5,7 @@ import json
 import math
 import os
 import shlex
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -377,6 +378,94 @@ def test_cancelling_a_dask_run_stops_its_subprocess(tmp_path):
         wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="the subprocess to stop")
     finally:
         executor.close()
+
+
+def test_stopping_a_dask_run_checkpoints_it_and_ends_its_subprocess(tmp_path):
+    pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
+    from tdterm.execution.dask import DaskExecutor
+    from tdterm.execution.worker import EXIT_STOPPED
+
+    (config,) = spec_from_dict({**ONE_RUN, "episodes": 100_000}).runs()
+    executor = DaskExecutor(tmp_path / "ck", 5, local_cluster=1)
+    try:
+        handle = executor.submit([(1, "h", config.to_dict())])
+        # A scheduled checkpoint on disk: the run is training (its SIGTERM handler is set).
+        wait_for(lambda: (tmp_path / "ck" / "run-1-h.pt").exists(), timeout=120, what="a checkpoint")
+        handle.stop()
+        wait_for(lambda: handle.poll() or handle.done, timeout=60, what="the stopped run's outcome")
+        assert not worker_pids(tmp_path)
+        assert f"exit code {EXIT_STOPPED}" in handle.future.result()[0]["error"]
+        assert torch.load(tmp_path / "ck" / "run-1-h.pt", weights_only=True)["curve"]
+    finally:
+        executor.close()
+
+
+class _Stuck:
+    """A launch that never ends by itself: what stop() and cancel() did to it."""
+
+    def __init__(self, runs):
+        self.run_ids = [r[0] for r in runs]
+        self.open, self.episodes, self.steps = set(self.run_ids), {r: 1 for r in self.run_ids}, {}
+        self.calls = []
+
+    @property
+    def done(self):
+        return "cancel" in self.calls
+
+    def poll(self):
+        return []
+
+    def settle(self, run_id):
+        pass
+
+    def stop(self):
+        self.calls.append("stop")
+
+    def cancel(self):
+        self.calls.append("cancel")
+
+
+class _StuckExecutor:
+    def __init__(self):
+        self.handles = []
+
+    def submit(self, runs):
+        self.handles.append(_Stuck(runs))
+        return self.handles[-1]
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("second_signal", [False, True])
+def test_a_stop_waits_at_most_its_grace_and_a_second_signal_ends_it_at_once(tmp_path, second_signal):
+    """A worker that never ends on the stop: cancelled after ``stop_grace``, or at once on a
+    second SIGINT; its run goes back to pending either way."""
+    from tdterm.execution.driver import _Quiet
+
+    db, store = _db_with_grid(tmp_path)
+
+    class Reporter(_Quiet):
+        sent = False
+
+        def progress(self, run_id, episodes, steps=0):
+            if not self.sent:  # once: progress goes on being reported while it stops
+                self.sent = True
+                os.kill(os.getpid(), signal.SIGINT)
+
+        def stopping(self, grace):
+            if second_signal:
+                os.kill(os.getpid(), signal.SIGINT)
+
+    executor = _StuckExecutor()
+    grace = 60.0 if second_signal else 0.5
+    started = time.monotonic()
+    summary = drive(store, executor, workers=1, reporter=Reporter(), poll_interval=0.05, stop_grace=grace)
+    took = time.monotonic() - started
+    (handle,) = executor.handles
+    assert handle.calls == ["stop", "cancel"] and summary.interrupted and summary.released == [1]
+    assert (took < 10) if second_signal else (took >= 0.5)
+    assert counts_now(db)["pending"] == 1
 
 
 def test_two_copies_of_one_run_writing_the_same_files_both_give_its_result(tmp_path):

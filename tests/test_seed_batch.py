@@ -96,6 +96,48 @@ def test_seeds_resume_from_their_own_checkpoints_in_any_grouping(tmp_path):
         assert again.test_returns == whole.test_returns
 
 
+def test_a_stop_checkpoints_each_member_at_its_episode_end_and_it_continues_unbroken(tmp_path):
+    """``stop`` (what SIGTERM sets in a worker): every member saves at its next episode end,
+    whatever the schedule, then Stopped; each continues to the unbroken numbers."""
+    from tdterm.training import Stopped
+
+    configs = _configs([0, 1, 2], episodes=14)
+    paths = [tmp_path / f"seed{c.seed}.pt" for c in configs]
+    asked = []
+
+    def ask_at_seven(member, episode, steps, ret):
+        if member == 1 and episode == 7:
+            asked.append(True)
+
+    with pytest.raises(Stopped) as stopped:
+        # No scheduled checkpoint: every one on disk was taken on the stop.
+        train_group(configs, checkpoint_paths=paths, progress=ask_at_seven, stop=lambda: bool(asked))
+    assert sorted(stopped.value.members) == [0, 1, 2]
+    saved = [torch.load(p, weights_only=True) for p in paths]
+    assert len(saved[1]["curve"]) == 7 and all(7 <= len(s["curve"]) <= 8 for s in saved)
+    resumed = train_group(configs, checkpoint_paths=paths)
+    for again, whole in zip(resumed, train_group(configs)):
+        assert again.resumed_from_episode in (7, 8)
+        assert again.learning_curve == whole.learning_curve and again.test_returns == whole.test_returns
+        assert again.diagnostics == whole.diagnostics
+
+
+def test_a_stopped_ppo_run_continues_unbroken(tmp_path):
+    from tdterm.training import Stopped
+
+    config = RunConfig("ppo", "underest", "pendulum-mujoco", "negative", 3, 30, test_episodes=3,
+                       overrides={"hidden": 16, "n_steps": 64, "minibatch_size": 32, "epochs": 2})  # fmt: skip
+    path = tmp_path / "ppo.pt"
+    asked = []
+    with pytest.raises(Stopped):
+        train(config, checkpoint_path=path, progress=lambda e, s, r: asked.append(e) if e == 11 else None,
+              checkpoint_every=5, checkpoint_seconds=0, stop=lambda: bool(asked))  # fmt: skip
+    assert len(torch.load(path, weights_only=True)["curve"]) == 11  # not the scheduled one at 10
+    again, whole = train(config, checkpoint_path=path), train(config)
+    assert again.resumed_from_episode == 11
+    assert again.learning_curve == whole.learning_curve and again.test_returns == whole.test_returns
+
+
 def test_only_runs_of_one_task_and_learner_setting_train_together():
     a = _configs([0])[0]
     for other, differ in (

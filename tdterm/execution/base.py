@@ -47,8 +47,12 @@ class Handle(Protocol):
     def settle(self, run_id: int) -> None:
         """The database holds this run's result now: its files may go."""
 
+    def stop(self) -> None:
+        """Ask what is still running to save each run's checkpoint at its next episode end and
+        end (returns at once; :meth:`poll` hands back what finished meanwhile)."""
+
     def cancel(self) -> None:
-        """Stop what is still running (its runs go back to pending, by the driver)."""
+        """Stop what is still running now (its runs go back to pending, by the driver)."""
 
 
 class Executor(Protocol):

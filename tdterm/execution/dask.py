@@ -23,10 +23,12 @@ from .local import LocalExecutor, remove_run_files
 __all__ = ["DaskExecutor", "run_on_worker"]
 
 
-def _cancel_event(key: str):
+def _cancel_event(key: str, what: str = "cancel"):
+    """The task's event the driver sets to stop it: ``cancel`` (now) or ``stop`` (at the runs'
+    next episode ends, checkpointed)."""
     from distributed import Event
 
-    return Event(f"{key}-cancel")
+    return Event(f"{key}-{what}")
 
 
 def run_on_worker(
@@ -40,19 +42,25 @@ def run_on_worker(
     """The Dask task: one run (or seeds of one cell) as a subprocess of this worker. Returns
     one outcome per run (``ok``, ``result``, ``error``, ``retryable``), settled per run as the
     local executor settles them. The driver cancels by setting the task's cancel event: the
-    subprocess is then stopped here (``Future.cancel`` alone does not reach a running task)."""
+    subprocess is then stopped here (``Future.cancel`` alone does not reach a running task);
+    its stop event asks the subprocess to checkpoint its runs and end (LocalHandle.stop)."""
     board = Path(tensorboard) if tensorboard else None
     handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every, board, checkpoint_seconds).submit(
         [tuple(r) for r in runs]
     )
     outcomes: dict[int, Outcome] = {}
     event = _cancel_event(key) if key else None
+    stop = _cancel_event(key, "stop") if key else None
+    stopping = False
     try:
         while not handle.done:
             outcomes.update(handle.poll())
             if event is not None and event.is_set():
                 handle.cancel()
                 raise RunCancelled(f"{key} cancelled by its driver")
+            if stop is not None and not stopping and stop.is_set():
+                handle.stop()
+                stopping = True
             time.sleep(0.2)
         outcomes.update(handle.poll())
     finally:
@@ -104,6 +112,13 @@ class DaskHandle:
             self.client.submit(settle_on_worker, [(run_id, self._digests[run_id])], self.checkpoint_dir, pure=False)
         except Exception:
             pass  # a leftover result file is harmless: the run is done in the database
+
+    def stop(self) -> None:
+        if self.open and not self.future.done():
+            try:
+                _cancel_event(self.future.key, "stop").set()
+            except Exception:
+                pass
 
     def cancel(self) -> None:
         if self.open and not self.future.done():

@@ -21,6 +21,7 @@ class Reporter(Protocol):
     def progress(self, run_id: int, episodes: int, steps: int = 0) -> None: ...
     def finished(self, run_id: int, status: str, detail: str = "") -> None: ...
     def counts(self, counts: dict[str, int]) -> None: ...
+    def stopping(self, grace: float) -> None: ...
 
 
 class _Quiet:
@@ -34,6 +35,9 @@ class _Quiet:
         pass
 
     def counts(self, counts):
+        pass
+
+    def stopping(self, grace):
         pass
 
 
@@ -59,6 +63,7 @@ def drive(
     poll_interval: float = 0.2,
     seed_batch: int = 1,
     stack: int = 1,
+    stop_grace: float = 120.0,
 ) -> DriveSummary:
     """Run every pending run of the database, at most ``workers`` processes at once.
 
@@ -66,7 +71,9 @@ def drive(
     cell together; with ``stack`` > 1, up to that many pending SAC runs of one task and
     learner setting, across cells (tdterm.training.train_group); each still gets its own row,
     checkpoint and result.
-    SIGINT/SIGTERM stop cleanly: running runs are stopped and go back to pending.
+    SIGINT/SIGTERM stop cleanly: each running run saves its checkpoint at its next episode
+    end (:meth:`Handle.stop`; at most ``stop_grace`` seconds, or until a second signal), runs
+    that finish meanwhile are stored, and the others go back to pending.
     """
     if seed_batch < 1:
         raise ValueError(f"seed_batch must be at least 1, got {seed_batch}")
@@ -77,13 +84,64 @@ def drive(
     summary = DriveSummary()
     running: list[Any] = []  # handles, each with run_ids, open (runs still without outcome), done
     tokens: dict[int, Optional[str]] = {}  # run id -> the claim this driver holds on it
-    stop = {"flag": False}
+    stop = {"flag": False, "now": False}
+    returning: list[int] = []  # runs whose process ended on the stop: back to pending
 
     def on_signal(signum, frame):
+        stop["now"] = stop["flag"]  # a second signal: stop at once
         stop["flag"] = True
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    def collect(handle, stopping: bool = False) -> None:
+        """Store the handle's outcomes; when ``stopping``, a run that did not finish is not a
+        failure: it goes back to pending."""
+        settled = handle.poll()
+        for run_id in handle.open:
+            reporter.progress(run_id, handle.episodes.get(run_id, 0), handle.steps.get(run_id, 0))
+        for run_id, outcome in settled:
+            if outcome.ok:
+                store.finish(run_id, outcome.result)
+                # Only now, with the result committed, may its files go.
+                handle.settle(run_id)
+                summary.completed += 1
+                reporter.finished(run_id, "done")
+            elif stopping:
+                returning.append(run_id)
+                continue
+            else:
+                status = store.fail(
+                    run_id,
+                    outcome.error,
+                    max_attempts=max_attempts,
+                    token=tokens.get(run_id),
+                    retryable=outcome.retryable,
+                )
+                summary.retried += status == "pending"
+                summary.failed += status == "failed"
+                detail = (
+                    "" if outcome.retryable else "not retried, the same error would recur: " + _cause(outcome.error)
+                )
+                reporter.finished(run_id, "failed" if status == "failed" else "retry", detail)
+            tokens.pop(run_id, None)
+        if settled:
+            reporter.counts(store.counts())
+        if handle.done:
+            running.remove(handle)
+
     last_beat = 0.0
+
+    def beat() -> None:
+        """The running runs' heartbeat and progress, every ``heartbeat_every`` seconds."""
+        nonlocal last_beat
+        now = time.monotonic()
+        if now - last_beat < heartbeat_every:
+            return
+        store.heartbeat(
+            {rid: h.episodes.get(rid, 0) for h in running for rid in h.open},
+            {rid: tokens.get(rid) for h in running for rid in h.open if tokens.get(rid)},
+        )
+        last_beat = now
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     unwinding = True  # until the loop ends normally: an error is on its way out
     try:
         summary.recovered = store.recover_stale(stale_after=stale_after)
@@ -114,52 +172,28 @@ def drive(
             if launched:
                 reporter.counts(store.counts())
             for handle in list(running):
-                settled = handle.poll()
-                for run_id in handle.open:
-                    reporter.progress(run_id, handle.episodes.get(run_id, 0), handle.steps.get(run_id, 0))
-                for run_id, outcome in settled:
-                    if outcome.ok:
-                        store.finish(run_id, outcome.result)
-                        # Only now, with the result committed, may its files go.
-                        handle.settle(run_id)
-                        summary.completed += 1
-                        reporter.finished(run_id, "done")
-                    else:
-                        status = store.fail(
-                            run_id,
-                            outcome.error,
-                            max_attempts=max_attempts,
-                            token=tokens.get(run_id),
-                            retryable=outcome.retryable,
-                        )
-                        summary.retried += status == "pending"
-                        summary.failed += status == "failed"
-                        detail = (
-                            ""
-                            if outcome.retryable
-                            else "not retried, the same error would recur: " + _cause(outcome.error)
-                        )
-                        reporter.finished(run_id, "failed" if status == "failed" else "retry", detail)
-                    tokens.pop(run_id, None)
-                if settled:
-                    reporter.counts(store.counts())
-                if handle.done:
-                    running.remove(handle)
+                collect(handle)
             if not running and not store.claim_possible(max_attempts=max_attempts):
                 break
-            now = time.monotonic()
-            if now - last_beat >= heartbeat_every:
-                store.heartbeat(
-                    {rid: h.episodes.get(rid, 0) for h in running for rid in h.open},
-                    {rid: tokens.get(rid) for h in running for rid in h.open if tokens.get(rid)},
-                )
-                last_beat = now
+            beat()
             time.sleep(poll_interval)
         if stop["flag"]:
             summary.interrupted = True
+            # Each running run saves its checkpoint at its next episode end and its process
+            # ends; what finishes meanwhile is stored. A second signal, or the grace, ends it.
+            if running:
+                reporter.stopping(stop_grace)
+                for handle in running:
+                    handle.stop()
+                deadline = time.monotonic() + stop_grace
+                while running and not stop["now"] and time.monotonic() < deadline:
+                    for handle in list(running):
+                        collect(handle, stopping=True)
+                    beat()
+                    time.sleep(poll_interval)
         unwinding = False
     finally:
-        unfinished = [rid for h in running for rid in h.open]
+        unfinished = returning + [rid for h in running for rid in h.open]
         for handle in running:
             handle.cancel()
         if unfinished:

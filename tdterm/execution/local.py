@@ -183,14 +183,17 @@ class LocalHandle:
                 pass
             self._fd = -1
 
-    def cancel(self) -> None:
+    def stop(self) -> None:
+        """Ask the worker to checkpoint each unfinished run at its next episode end and exit
+        (SIGTERM; tdterm.execution.worker); :meth:`poll` sees it end."""
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
-            try:
-                self.proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+
+    def cancel(self) -> None:
+        """Stop the worker now (SIGKILL): its runs lose the work since their last checkpoint."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
         self._close_fd()
 
 

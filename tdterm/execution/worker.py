@@ -9,6 +9,10 @@ failure (``{"error": ..., "retryable": ...}``) before the process exits non-zero
 sent to stderr at once, because pybullet's C library writes to file descriptor 1 when it
 loads.
 
+SIGTERM asks the worker to stop without losing work: each run still training saves its
+checkpoint at its next episode end, and the process then exits with :data:`EXIT_STOPPED`
+(tdterm.training.train_group's ``stop``). SIGKILL stops it at once.
+
 The worker writes each run's result file (atomically) and never deletes anything: the
 driver removes a run's result and checkpoint only once the result is committed to the
 database, so no crash between the two loses a finished run.
@@ -19,12 +23,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import traceback
 from pathlib import Path
 
 # Errors that fail the same way on every attempt: retrying them only repeats the cause.
 NOT_RETRYABLE = (ImportError, SyntaxError)
+
+EXIT_STOPPED = 75  # stopped on SIGTERM, every unfinished run checkpointed (EX_TEMPFAIL)
 
 
 class ConfigError(ValueError):
@@ -45,7 +52,7 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
     """Train the spec's runs -- one, or several seeds of one cell together -- writing each
     run's result file the moment that run is done."""
     from tdterm.files import atomic_write_text
-    from tdterm.training import RunConfig, train_group
+    from tdterm.training import RunConfig, Stopped, train_group
 
     members = spec["runs"]
     try:
@@ -69,15 +76,21 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
             atomic_write_text(Path(entry["result"]), json.dumps(result.to_dict()))
 
     checkpoints = [Path(m["checkpoint"]) if m.get("checkpoint") else None for m in members]
-    results = train_group(
-        configs,
-        progress=on_episode,
-        checkpoint_paths=checkpoints,
-        checkpoint_every=int(spec.get("checkpoint_every") or 0),
-        checkpoint_seconds=float(spec.get("checkpoint_seconds") or 0.0),
-        on_result=on_result,
-        tensorboard=Path(spec["tensorboard"]) if spec.get("tensorboard") else None,
-    )
+    asked = []
+    signal.signal(signal.SIGTERM, lambda signum, frame: asked.append(signum))
+    try:
+        results = train_group(
+            configs,
+            progress=on_episode,
+            checkpoint_paths=checkpoints,
+            checkpoint_every=int(spec.get("checkpoint_every") or 0),
+            checkpoint_seconds=float(spec.get("checkpoint_seconds") or 0.0),
+            on_result=on_result,
+            tensorboard=Path(spec["tensorboard"]) if spec.get("tensorboard") else None,
+            stop=lambda: bool(asked),
+        )
+    except Stopped:
+        raise SystemExit(EXIT_STOPPED) from None
     return [r.to_dict() for r in results]
 
 
