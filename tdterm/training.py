@@ -531,7 +531,7 @@ def _train_group(
             next_obs[m], rewards[m], terminated[m], truncated[m] = o, r, te, tr
         learner.observe(Transitions(obs, actions, rewards, next_obs, terminated, truncated), active)
         untimed = 0.0
-        ending = []
+        ending, parking = [], False
         for m in live:
             member = members[m]
             member.episode_return += infos[m]["original_reward"]
@@ -588,6 +588,7 @@ def _train_group(
             if stopping:
                 active[m] = False
                 parked.append(m)
+                parking = True
                 continue
             member.reset()
         elapsed = time.perf_counter() - started - untimed
@@ -595,7 +596,7 @@ def _train_group(
             members[m].train_seconds += elapsed
         for m in finishing:
             finish(m)
-        if finishing or parked:
+        if finishing or parking:
             live = [m for m in live if active[m]]
     if parked:
         for m in parked:

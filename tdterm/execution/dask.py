@@ -23,7 +23,7 @@ from .local import LocalExecutor, remove_run_files
 __all__ = ["DaskExecutor", "run_on_worker"]
 
 
-def _cancel_event(key: str, what: str = "cancel"):
+def _task_event(key: str, what: str = "cancel"):
     """The task's event the driver sets to stop it: ``cancel`` (now) or ``stop`` (at the runs'
     next episode ends, checkpointed)."""
     from distributed import Event
@@ -49,8 +49,8 @@ def run_on_worker(
         [tuple(r) for r in runs]
     )
     outcomes: dict[int, Outcome] = {}
-    event = _cancel_event(key) if key else None
-    stop = _cancel_event(key, "stop") if key else None
+    event = _task_event(key) if key else None
+    stop = _task_event(key, "stop") if key else None
     stopping = False
     try:
         while not handle.done:
@@ -116,14 +116,14 @@ class DaskHandle:
     def stop(self) -> None:
         if self.open and not self.future.done():
             try:
-                _cancel_event(self.future.key, "stop").set()
+                _task_event(self.future.key, "stop").set()
             except Exception:
                 pass
 
     def cancel(self) -> None:
         if self.open and not self.future.done():
             try:
-                _cancel_event(self.future.key).set()
+                _task_event(self.future.key).set()
             except Exception:
                 pass
         self.future.cancel()
