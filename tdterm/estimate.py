@@ -1,10 +1,12 @@
 """What a run costs on one core: the estimate behind `tdterm run --list-presets`.
 
-A run's seconds on one core, from the per-task rates in ``data/rates.json``
-(``benchmarks/task_rates.py --write``, measured two runs at once as a 2-worker grid runs
-them): PPO's training steps at its rate; SAC's random steps before ``learning_starts`` and
-its update steps after, at the rate of its precision and stacking (bf16 stacked 8 a process,
-the default, or fp32 one a process); and the test episodes at their measured cost. The
+A run's seconds on one core, from per-task rates measured two runs at once as a 2-worker grid
+runs them: this machine's own (``tdterm calibrate``, :mod:`tdterm.calibrate`, cached per CPU
+and code version) where they exist, else the shipped table ``data/rates.json``
+(``benchmarks/task_rates.py --write``, another CPU's: :func:`source` says which). PPO's
+training steps at its rate; SAC's random steps before ``learning_starts`` and its update
+steps after, at the rate of its precision and stacking (stacked 8 a process, the default, or
+one a process); and the test episodes at their measured cost. The
 steps are the run's step budget, or its episodes at the task's time limit where no step
 budget is set (an upper bound: episodes that end early are cheaper). A task without measured
 rates falls back to the algorithm's one rate (:attr:`tdterm.learners.registry.Algorithm.rate`).
@@ -27,11 +29,28 @@ PROCESS_SECONDS = 3.0
 
 @functools.lru_cache(maxsize=1)
 def rates() -> dict:
-    """The measured rates: {"commit", "cpu", "tasks": {task: {"ppo": ..., "sac-bf16-x8": ...}}}."""
+    """The rates the estimates use: {"cpu", "tasks": {task: {"ppo": ..., "sac-bf16-x8": ...}},
+    "source": "calibrated" or "shipped"}: this machine's calibration, else the shipped table."""
+    from .calibrate import cached
+
+    doc = cached()
+    if doc is not None:
+        return {**doc, "source": "calibrated"}
     try:
-        return json.loads(RATES_FILE.read_text())
+        return {**json.loads(RATES_FILE.read_text()), "source": "shipped"}
     except (OSError, ValueError):
-        return {"tasks": {}}
+        return {"tasks": {}, "source": "shipped"}
+
+
+def source() -> str:
+    """Where the estimates' rates come from, in words (printed beside every estimate)."""
+    r = rates()
+    if r["source"] == "calibrated":
+        return f"rates measured on this CPU ({r.get('cpu', '?')}) by tdterm calibrate"
+    return (
+        f"the shipped rates, measured on {r.get('cpu', '?')} at commit {r.get('commit', '?')}, not on this "
+        "CPU: run tdterm calibrate (about 2 minutes) for estimates measured here"
+    )
 
 
 def run_seconds(config, stack: int = 1) -> float:
@@ -61,9 +80,19 @@ def run_seconds(config, stack: int = 1) -> float:
 
 
 def _sac_rates(measured: dict, precision: str, stack: int) -> Optional[dict]:
-    if precision == "bf16" and stack > 1:
-        return measured.get("sac-bf16-x8")
-    return measured.get("sac-fp32-x1")  # bf16 one a process is measured as fp32's (a bound)
+    if stack > 1:
+        exact = measured.get(f"sac-{precision}-x8")
+        if exact is not None:
+            return exact
+        if precision == "bf16" and "sac-fp32-x8" in measured:
+            # A bf16 stack where this CPU's calibration is fp32's (bf16 is slow here): fp32's
+            # updates at the bf16 products' measured slow-down.
+            from .machine import bf16_speedup
+
+            r = dict(measured["sac-fp32-x8"])
+            r["update_s_per_step"] /= min(1.0, bf16_speedup())
+            return r
+    return measured.get("sac-fp32-x1")  # one a process (a bound for a stack of fp32 runs)
 
 
 def grid_seconds(configs, workers: int, stack: int) -> tuple[float, float]:

@@ -152,14 +152,16 @@ class GridSpec:
             d["handler_sources"] = sources
         return d
 
-    def with_precision(self, precision: str) -> "GridSpec":
-        """The grid with every learner's ``precision`` set (tdterm run --precision)."""
+    def with_precision(self, precision: str, speedup: Optional[float] = None) -> "GridSpec":
+        """The grid with every learner's ``precision`` set (tdterm run --precision); ``auto``
+        resolved by this CPU (``speedup``: its bf16 speed-up, measured when not given)."""
         from .learners.configs import PRECISIONS
 
-        if precision not in PRECISIONS:
-            raise SpecError(f"unknown precision {precision!r}; known: {', '.join(PRECISIONS)}")
+        if precision not in PRECISIONS + ("auto",):
+            raise SpecError(f"unknown precision {precision!r}; known: {', '.join(PRECISIONS + ('auto',))}")
         learners = {algo: {**self.overrides(algo), "precision": precision} for algo in self.algorithms}
-        return dataclasses.replace(self, learners={**self.learners, **learners}).validate()
+        learners = resolve_precisions({**self.learners, **learners}, self.algorithms, speedup)
+        return dataclasses.replace(self, learners=learners).validate()
 
     def validate(self) -> "GridSpec":
         from .handlers import HANDLERS
@@ -253,6 +255,26 @@ class GridSpec:
         return core / 3600.0, wall / 3600.0
 
 
+def resolve_precisions(learners: Mapping[str, Mapping], algorithms, speedup: Optional[float] = None) -> dict:
+    """The learner tables with every ``precision = "auto"`` -- written, or an algorithm's
+    :attr:`~tdterm.learners.registry.Algorithm.grid_precision` where the table sets none --
+    replaced by what this CPU resolves it to (:func:`tdterm.machine.resolve_precision`;
+    ``speedup`` given: without measuring). A grid is one configuration wherever it is run:
+    its runs are stored with the precision resolved where the grid was created."""
+    from .machine import resolve_precision
+
+    out = {algo: dict(table) for algo, table in learners.items()}
+    for algo in algorithms:
+        entry = ALGORITHMS.get(algo)
+        value = out.get(algo, {}).get("precision", entry.grid_precision if entry else None)
+        if value == "auto":
+            out.setdefault(algo, {})["precision"] = resolve_precision("auto", speedup)
+        elif isinstance(value, (list, tuple)) and "auto" in value:
+            resolved = resolve_precision("auto", speedup)
+            out[algo]["precision"] = [resolved if v == "auto" else v for v in value]
+    return out
+
+
 def _check_sweep(key: str, values) -> None:
     if not values:
         raise SpecError(f"'{key}' lists no values")
@@ -286,7 +308,11 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
         kwargs["budget"] = {k: dict(v) if isinstance(v, dict) else v for k, v in kwargs["budget"].items()}
     if isinstance(kwargs.get("handler_modules"), list):
         kwargs["handler_modules"] = tuple(kwargs["handler_modules"])
-    kwargs["learners"] = {k: dict(data[k]) for k in LEARNER_TABLES if k in data}
+    learners = {k: dict(data[k]) for k in LEARNER_TABLES if k in data}
+    if all(isinstance(a, str) for a in kwargs["algorithms"]):
+        kwargs["learners"] = resolve_precisions(learners, kwargs["algorithms"])
+    else:
+        kwargs["learners"] = learners
     return GridSpec(**kwargs).validate()
 
 
@@ -334,7 +360,8 @@ ALL_HANDLERS = ["zero", "ignore", "underest"]
 
 def _paper_table(name: str, tasks: list, signs: list, seeds: list, **budget) -> dict:
     """A preset of every cell of one of the paper's tables: both learners, every handler, the
-    paper's 100 test episodes and time limit as a termination, SAC in bf16."""
+    paper's 100 test episodes and time limit as a termination, SAC in bf16 where this CPU's
+    bf16 is faster (``auto``: an AMX Xeon), else fp32."""
     return {
         "name": name,
         "algorithms": ["ppo", "sac"],
@@ -345,7 +372,7 @@ def _paper_table(name: str, tasks: list, signs: list, seeds: list, **budget) -> 
         **budget,
         "test_episodes": 100,
         "truncation": "terminal",
-        "sac": {"precision": "bf16"},
+        "sac": {"precision": "auto"},
     }
 
 

@@ -1,12 +1,15 @@
-"""What a run ran on: package versions, Python, CPU and OS (stored with each result)."""
+"""What a run ran on: package versions, Python, CPU and OS, and the CPU's numeric facts
+(:func:`tdterm.machine.numerics`), stored with each result; and what of it must be equal for
+a re-run to give the same bits (:func:`bit_differences`)."""
 
 from __future__ import annotations
 
 import functools
 import platform
 from importlib import metadata
+from typing import Optional
 
-__all__ = ["PACKAGES", "cpu_model", "provenance"]
+__all__ = ["PACKAGES", "bit_differences", "cpu_model", "provenance"]
 
 # The distributions whose versions decide a run's numbers (None where not installed).
 PACKAGES = (
@@ -52,5 +55,33 @@ def _cached() -> tuple:
 
 
 def provenance() -> dict:
+    from .machine import numerics
+
     packages, python, cpu, system = _cached()
-    return {"python": python, "packages": dict(packages), "cpu": cpu, "os": system}
+    return {"python": python, "packages": dict(packages), "cpu": cpu, "os": system, "numerics": numerics()}
+
+
+def bit_differences(then: Optional[dict], now: dict) -> list[str]:
+    """What differs between the provenance a run was made with and ``now`` that can change its
+    numbers: the versions of :data:`PACKAGES` (tdterm's own code is what a re-run checks, so
+    not it) and the CPU's numeric facts. A run stored before those facts were recorded is
+    judged by its CPU's model name. Empty: a re-run here is expected to give the same bits."""
+    if not isinstance(then, dict):
+        return ["no provenance stored"]
+    out = []
+    old, new = then.get("packages") or {}, now.get("packages") or {}
+    for name in PACKAGES:
+        if name != "tdterm" and old.get(name) != new.get(name):
+            out.append(f"{name} {old.get(name)} then, {new.get(name)} now")
+    old_n, new_n = then.get("numerics"), now.get("numerics") or {}
+    if isinstance(old_n, dict):
+        for key in ("torch_cpu_capability", "numpy_blas"):
+            if old_n.get(key) != new_n.get(key):
+                out.append(f"{key} {old_n.get(key)} then, {new_n.get(key)} now")
+        gone = sorted(set(old_n.get("cpu_flags") or []) - set(new_n.get("cpu_flags") or []))
+        added = sorted(set(new_n.get("cpu_flags") or []) - set(old_n.get("cpu_flags") or []))
+        if gone or added:
+            out.append("CPU flags " + ", ".join([f"{f} then only" for f in gone] + [f"{f} now only" for f in added]))
+    elif then.get("cpu") != now.get("cpu"):
+        out.append(f"CPU {then.get('cpu')!r} then, {now.get('cpu')!r} now (no numeric facts stored then)")
+    return out

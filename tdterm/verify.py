@@ -4,6 +4,12 @@ the same numbers bit for bit (``tdterm verify``).
 A run trained stacked with other seeds (SAC ``--seed-batch``) is re-executed with the same
 group, in the same order (a stacked run computes what it computes alone, and re-running the
 group checks that too).
+
+A run made under other package versions or on a CPU with other numeric facts (instruction
+sets, torch's kernels, NumPy's BLAS kernel: :func:`tdterm.provenance.bit_differences`) is not
+expected to give the same bits: its verdict is ``not comparable`` with what differs, and it is
+not re-run (``anyway=True`` re-runs it all the same). Whether such a run *replicates* is a
+question of statistics: :mod:`tdterm.replicate`.
 """
 
 from __future__ import annotations
@@ -14,7 +20,10 @@ import random
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
-__all__ = ["Verdict", "cheapest", "sample", "verify"]
+__all__ = ["EXIT_DIFFERS", "EXIT_NOT_COMPARABLE", "Verdict", "cheapest", "sample", "verify"]
+
+EXIT_DIFFERS = 1  # tdterm verify: some run gave other numbers where it was expected to match
+EXIT_NOT_COMPARABLE = 3  # none differs, but some were made where bits cannot be expected to match
 
 
 @dataclass
@@ -25,6 +34,16 @@ class Verdict:
     matches: bool
     differences: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    # What of its provenance differs from this machine's (empty: bit for bit is expected).
+    not_comparable: list[str] = field(default_factory=list)
+    rerun: bool = True  # False: not re-run, being not comparable
+
+    @property
+    def outcome(self) -> str:
+        """``match``, ``DIFFERS`` or ``not comparable bit for bit``."""
+        if self.not_comparable and not (self.rerun and self.matches):
+            return "not comparable bit for bit"
+        return "match" if self.matches else "DIFFERS"
 
 
 def cost(run) -> float:
@@ -99,17 +118,30 @@ def _member_run(store, run, key: list):
     return member
 
 
-def verify(store, runs: Sequence, *, on_verdict: Optional[Callable[[Verdict], None]] = None) -> list[Verdict]:
-    """Re-execute each of ``runs`` (done rows of ``store``, diverged ones included) and compare."""
+def verify(
+    store, runs: Sequence, *, on_verdict: Optional[Callable[[Verdict], None]] = None, anyway: bool = False
+) -> list[Verdict]:
+    """Re-execute each of ``runs`` (done rows of ``store``, diverged ones included) and compare;
+    a run whose provenance is not comparable with this machine's is not re-run unless ``anyway``."""
     import time
 
     from sqlalchemy import select
 
+    from .provenance import bit_differences, provenance
     from .store import Run
     from .training import RunConfig, train_group
 
+    here = provenance()
     verdicts = []
     for run in runs:
+        label = f"{run.algorithm}/{run.handler} {run.task} {run.reward_sign} seed {run.seed}"
+        apart = bit_differences(run.provenance, here)
+        if apart and not anyway:
+            verdict = Verdict(run.id, label, run.code_version or "?", False, [], 0.0, apart, rerun=False)
+            verdicts.append(verdict)
+            if on_verdict is not None:
+                on_verdict(verdict)
+            continue
         group = [run]
         if run.seed_group and isinstance(run.seed_group[0], list):  # a stack across cells
             group = [_member_run(store, run, key) for key in run.seed_group]
@@ -130,9 +162,8 @@ def verify(store, runs: Sequence, *, on_verdict: Optional[Callable[[Verdict], No
         results = train_group([RunConfig.from_dict(r.config) for r in group])
         result = results[[r.id for r in group].index(run.id)]
         differences = compare(run, result)
-        verdict = Verdict(run.id, f"{run.algorithm}/{run.handler} {run.task} {run.reward_sign} seed {run.seed}",
-                          run.code_version or "?", not differences, differences,
-                          round(time.perf_counter() - started, 1))  # fmt: skip
+        verdict = Verdict(run.id, label, run.code_version or "?", not differences, differences,
+                          round(time.perf_counter() - started, 1), apart)  # fmt: skip
         verdicts.append(verdict)
         if on_verdict is not None:
             on_verdict(verdict)

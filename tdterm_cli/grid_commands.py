@@ -164,6 +164,8 @@ def _launch(store, ex, launch: Launch) -> None:
     from tdterm_cli.progress import GridReporter
 
     workers = ex.slots(launch.workers)
+    _warn_slow_precision(store)
+    _print_estimate(store, workers)
     stack = launch.stack
     if stack is None:
         from tdterm.execution.driver import DEFAULT_STACK, choose_stack
@@ -303,9 +305,10 @@ def run(
     precision: Optional[str] = typer.Option(
         None,
         "--precision",
-        help="fp32 or bf16 for every learner of the grid, over what the spec or preset sets (the presets "
-        "train SAC in bf16; --precision fp32 --stack 1 is the reference path). Part of each run's "
-        "configuration: fp32 and bf16 runs are different runs.",
+        help="fp32, bf16 or auto for every learner of the grid, over what the spec or preset sets (SAC's "
+        "default is auto: bf16 where this CPU's bf16 products are faster than fp32's, else fp32; "
+        "--precision fp32 --stack 1 is the reference path). Part of each run's configuration: fp32 and "
+        "bf16 runs are different runs.",
         show_default=False,
     ),
     list_presets: bool = typer.Option(False, "--list-presets", help="List the presets and exit."),
@@ -316,7 +319,10 @@ def run(
 
     if list_presets:
         from tdterm.execution.driver import DEFAULT_STACK
+        from tdterm_cli.machine_commands import ensure_rates
         from tdterm_cli.progress import short_count
+
+        ensure_rates(reason="--list-presets")
 
         cores = os.cpu_count() or 1
         rows = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
@@ -345,14 +351,14 @@ def run(
         for r in rows:
             cells = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))]
             typer.echo("  ".join(cells) + "  " + r[-1])
-        from tdterm.estimate import rates
+        from tdterm.estimate import source
+        from tdterm.machine import resolve_precision
 
-        measured = rates()
         typer.echo(
             "core-h: the runs' steps (their step budget, else every episode at its time limit) and test episodes "
-            f"at the rates measured per task and learner (SAC in bf16 stacked {DEFAULT_STACK} a process where the "
-            f"preset says bf16), two runs at once, at commit {measured.get('commit', '?')} on "
-            f"{measured.get('cpu', '?')}; h, {cores} cores: wall hours with {cores} workers"
+            f"at the rates measured per task and learner (SAC stacked {DEFAULT_STACK} a process, in "
+            f"{resolve_precision('auto')}: what precision 'auto' resolves to on this CPU), two runs at once; "
+            f"{source()}; h, {cores} cores: wall hours with {cores} workers"
         )
         return
     launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, checkpoint_seconds,
@@ -377,7 +383,24 @@ def run(
     with store_errors(db):
         grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
+    _print_precisions(grid)
     _launch(store, ex, launch)
+
+
+def _print_precisions(grid) -> None:
+    """Say what precision each learner of a new grid trains in, where 'auto' chose it."""
+    from tdterm.learners.registry import ALGORITHMS
+
+    chosen = [f"{a} {grid.overrides(a)['precision']}" for a in grid.algorithms
+              if ALGORITHMS[a].grid_precision == "auto" and "precision" in grid.overrides(a)]  # fmt: skip
+    if chosen:
+        from tdterm.machine import BF16_MIN_SPEEDUP
+
+        typer.echo(
+            f"precision: {', '.join(chosen)} (auto and unset precisions are bf16 only where this CPU's bf16 "
+            f"products are at least {BF16_MIN_SPEEDUP:g}x as fast as fp32's; stored with each run)",
+            err=True,
+        )
 
 
 def resume(
@@ -438,6 +461,10 @@ def status(
     table.add_row(*[str(v) for v in counts.values()])
     console.print(table)
     _print_grids_and_configurations(console, store)
+    if counts.get("pending") or counts.get("running"):
+        from tdterm_cli.machine_commands import ensure_rates
+
+        ensure_rates(reason="the time left")
     _print_time_left(console, store.unfinished_configs(), workers or os.cpu_count() or 1)
     for run in store.failures():
         tail = (run.error_tail or "").strip().splitlines()[-6:]
@@ -449,13 +476,62 @@ def status(
             console.print("    " + line, markup=False, highlight=False)
 
 
+def _warn_slow_precision(store) -> None:
+    """Before training: runs left in bf16 on a CPU whose bf16 is slow (a grid made on an AMX
+    machine, resumed on an AVX2-only one) are said, with the measured factor and what to do."""
+    configs = store.unfinished_configs()
+    bf16 = sum(1 for c in configs if isinstance(c, dict) and (c.get("overrides") or {}).get("precision") == "bf16")
+    if not bf16:
+        return
+    from tdterm.machine import BF16_MIN_SPEEDUP, bf16_speedup
+    from tdterm.provenance import cpu_model
+
+    speedup = bf16_speedup()
+    if speedup >= BF16_MIN_SPEEDUP:
+        return
+    typer.echo(
+        f"warning: {bf16} of the {len(configs)} runs left train in bf16, whose matrix products this CPU "
+        f"({cpu_model()}) does {1 / speedup:.1f}x slower than fp32 (measured; no AMX or AVX512-BF16): they take "
+        "that much longer than where the grid was made. What to do: continue on a CPU with native bf16; or "
+        "run the grid anew in fp32 here (tdterm run SPEC --precision fp32 --db NEW.db: fp32 and bf16 runs are "
+        "different configurations); or let it run (Ctrl-C stops it without losing work).",
+        err=True,
+    )
+
+
+def _print_estimate(store, workers: int) -> None:
+    """The run header's estimate of the runs left, from this CPU's rates (calibrated first
+    where the shipped rates put it over an hour: then 2 minutes of calibration are worth it)."""
+    from tdterm.estimate import grid_seconds, source
+    from tdterm.execution.driver import choose_stack
+    from tdterm.training import RunConfig
+
+    try:
+        runs = [RunConfig.from_dict(c) for c in store.unfinished_configs()]
+        if not runs:
+            return
+        stack = choose_stack([r.algorithm for r in runs], workers)
+        _, wall = grid_seconds(runs, workers, stack)
+        from tdterm.estimate import rates
+
+        if wall > 3600 and rates()["source"] != "calibrated":
+            from tdterm_cli.machine_commands import ensure_rates
+
+            ensure_rates(reason="the estimate of a grid over an hour")
+            _, wall = grid_seconds(runs, workers, stack)
+    except (KeyError, TypeError, ValueError):
+        return
+    typer.echo(f"estimate: {len(runs)} runs left, ≈ {wall / 3600:.2f} h of wall time with {workers} "
+               f"worker{'s' if workers > 1 else ''} ({source()})", err=True)  # fmt: skip
+
+
 def _print_time_left(console, configs: list, workers: int) -> None:
     """What the runs not yet done cost on this machine's measured rates (tdterm/estimate.py),
     stacked as `tdterm run` would stack them for ``workers``; nothing where a stored
     configuration is not one this code can estimate (a task or learner it does not know)."""
     if not configs:
         return
-    from tdterm.estimate import grid_seconds
+    from tdterm.estimate import grid_seconds, source
     from tdterm.execution.driver import choose_stack
     from tdterm.training import RunConfig
 
@@ -467,8 +543,8 @@ def _print_time_left(console, configs: list, workers: int) -> None:
         return
     plural = "s" if workers > 1 else ""
     console.print(
-        f"left: {len(runs)} runs (running ones counted whole), ≈ {core / 3600:.1f} core-hours on this machine's "
-        f"measured rates, ≈ {wall / 3600:.1f} h of wall time with {workers} worker{plural} (tdterm/estimate.py)",
+        f"left: {len(runs)} runs (running ones counted whole), ≈ {core / 3600:.1f} core-hours, "
+        f"≈ {wall / 3600:.1f} h of wall time with {workers} worker{plural} ({source()})",
         highlight=False,
     )
 

@@ -47,8 +47,13 @@ def train(
     from tdterm.training import RunConfig
 
     try:
+        overrides = parse_sets(sets)
+        if overrides.get("precision") == "auto":  # resolved here: the run stores what it trained in
+            from tdterm.machine import resolve_precision
+
+            overrides["precision"] = resolve_precision("auto")
         config = RunConfig(
-            algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, parse_sets(sets),
+            algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, overrides,
             tuple(handler_modules or ()),
         )  # fmt: skip
         config.validate()

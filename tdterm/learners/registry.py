@@ -33,6 +33,9 @@ class Algorithm:
     label: str  # the paper's row label
     rate: float  # env steps per second of one run on one core (benchmarks/throughput.py)
     first_update: str  # the config field: env steps before the learner's first update
+    # The precision of a grid's runs where the spec sets none: "auto" resolves by this CPU
+    # (tdterm.machine.resolve_precision) when the grid is created, and the runs store the result.
+    grid_precision: str = "fp32"
 
     def load_factory(self) -> Callable[..., Any]:
         return _load(self.factory)
@@ -69,6 +72,9 @@ ALGORITHMS: dict[str, Algorithm] = {
             label="SAC-based",
             rate=165.9,
             first_update="learning_starts",
+            # bf16 where this CPU's bf16 products are faster: an AMX Xeon's several times, an
+            # AVX2-only EPYC's 50x slower. PPO keeps fp32: the shipped PPO runs are fp32.
+            grid_precision="auto",
         ),
     ]
 }

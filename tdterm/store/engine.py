@@ -75,6 +75,25 @@ def _sqlite_path(url: str) -> Optional[Path]:
     return Path(u.database)
 
 
+def _connect_read_only(path: Path):
+    """A connection of a command that only reads: ``mode=ro``, so that it can change nothing,
+    and ``immutable=1`` where the file is in WAL mode and has no ``-wal`` beside it (no other
+    connection is open: SQLite would otherwise create ``-wal`` and ``-shm`` files, which a
+    reader cannot remove, beside a database it only read)."""
+    import sqlite3
+    from urllib.parse import quote
+
+    uri = f"file:{quote(str(path.resolve()))}?mode=ro"
+    try:
+        with open(path, "rb") as f:
+            wal_mode = f.read(20)[18:20] == b"\x02\x02"  # the header's write and read versions
+    except OSError:
+        wal_mode = False
+    if wal_mode and not Path(f"{path}-wal").exists():
+        uri += "&immutable=1"
+    return sqlite3.connect(uri, uri=True, timeout=BUSY_TIMEOUT_MS / 1000, check_same_thread=False)
+
+
 def _on_connect_sqlite(dbapi_connection, _record, *, writer: bool) -> None:
     # tdterm issues BEGIN itself (below), so that writers can take the write lock up front.
     dbapi_connection.isolation_level = None
@@ -186,7 +205,10 @@ class Database:
             # Reads and writes use separate engines on SQLite: a write transaction starts with
             # BEGIN IMMEDIATE (it waits for the write lock, never fails half-way with "database
             # is locked"), while readers in WAL mode never wait for writers.
-            self.engine: Engine = create_engine(self.url, **kwargs)
+            read_kwargs = dict(kwargs)
+            if path is not None and not writable:
+                read_kwargs["creator"] = lambda: _connect_read_only(path)
+            self.engine: Engine = create_engine(self.url, **read_kwargs)
             self.write_engine: Engine = create_engine(self.url, **kwargs) if self.is_sqlite else self.engine
         except Exception as exc:  # bad URL, missing driver
             raise DatabaseError(redact(f"cannot open database {self.display_url!r}: {exc}", db)) from None

@@ -1,0 +1,219 @@
+"""This machine's rates, for the estimates (``tdterm calibrate``): what a run of each task costs
+here, measured the way a grid runs it, and cached per CPU and code version.
+
+For each task, short runs through :mod:`tdterm.training` (the code a grid worker runs), two
+processes at once (one a core, as ``--workers 2`` runs them, so that the rates include what
+two busy cores cost each other):
+
+- PPO (fp32): env steps per second of training, and seconds per test episode;
+- SAC stacked 8 a process at the precision ``auto`` resolves to on this CPU (the presets'
+  default): seconds per env step before updates start (random actions) and after (one update
+  a step, per run of the stack: the slope between two update counts), and seconds per test
+  episode; fp32 one run a process measured on the first task, the others at its ratio.
+
+A bf16 stack is mixed as a preset's stacks are (three ``underest``, three ``zero``, two
+``ignore``, both signs): ``underest`` reads V(s) as well as V(s'), a target pass twice the size.
+``benchmarks/task_rates.py`` measures the same at full length and writes the shipped table
+(``tdterm/data/rates.json``), the fallback where this machine has no calibration.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+__all__ = ["FULL", "QUICK", "Sizes", "cache_path", "calibrate", "cached", "measure_task"]
+
+STACK = 8
+# The stack's handlers: a preset's three in about equal shares, those that read V(s) together.
+MIX = ("underest", "underest", "underest", "zero", "zero", "zero", "ignore", "ignore")
+
+
+@dataclass(frozen=True)
+class Sizes:
+    ppo_steps: int  # PPO env steps (rollouts of 2048)
+    sac_random: int  # SAC env steps of random actions (learning_starts)
+    sac_updates: tuple[int, int]  # two runs' update steps after them: the rate is the difference's
+    all_signs: bool  # PPO once per sign the presets run (a sign changes how long episodes last)
+
+
+# tdterm calibrate: about 2 minutes for the eight tasks on two cores. The update rate is the
+# slope between two update counts, so that the first updates' warm-up is not counted in it.
+QUICK = Sizes(ppo_steps=4_096, sac_random=200, sac_updates=(20, 100), all_signs=False)
+FULL = Sizes(ppo_steps=30_720, sac_random=1_000, sac_updates=(200, 2_000), all_signs=True)  # the shipped table
+
+
+def measure_task(task: str, sizes: Sizes = QUICK, precision: Optional[str] = None, single: bool = True) -> dict:
+    """The rates of one task, in this process: {"ppo": ..., "sac-<precision>-x8": ...} and,
+    with ``single``, "sac-fp32-x1" (one run a process)."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+    from .machine import resolve_precision
+    from .task_table import get_task
+    from .training import RunConfig, train, train_group
+
+    precision = precision or resolve_precision("auto")
+    signs = tuple(get_task(task).offsets) or ("original",)
+    out: dict = {}
+
+    def timed(configs):
+        start = time.perf_counter()
+        results = train_group(configs, diagnostics=False) if len(configs) > 1 else [train(configs[0])]
+        return time.perf_counter() - start, results
+
+    per_step, per_test = [], []
+    for sign in signs if sizes.all_signs else signs[-1:]:
+        cfg = RunConfig("ppo", "zero", task, sign, 0, 10**9, sizes.ppo_steps, 1)
+        wall, (r,) = timed([cfg])
+        per_step.append(r.train_seconds / r.env_steps)
+        per_test.append(wall - r.train_seconds)
+    out["ppo"] = {"train_steps_per_s": len(per_step) / sum(per_step), "test_s_per_episode": sum(per_test) / len(per_test)}
+    variants = [(f"sac-{precision}-x{STACK}", precision, STACK)] + ([("sac-fp32-x1", "fp32", 1)] if single else [])
+    for label, prec, k in variants:
+        over = {"precision": prec, "learning_starts": sizes.sac_random}
+        handlers = MIX if k == len(MIX) else ("zero",) * k
+
+        def group(updates, tests):
+            steps = sizes.sac_random + updates
+            return [RunConfig("sac", handlers[s], task, signs[s % len(signs)], s, 10**9, steps, tests, overrides=over)
+                    for s in range(k)]  # fmt: skip
+
+        (few, many) = sizes.sac_updates
+        wall_a, rs = timed(group(few, 1))
+        train_a = max(r.train_seconds for r in rs)
+        wall_b, rs = timed(group(many, 2))
+        train_b = max(r.train_seconds for r in rs)
+        update = (train_b - train_a) / (many - few) / k
+        out[label] = {
+            "random_s_per_step": max(0.0, train_a - few * k * update) / sizes.sac_random / k,
+            "update_s_per_step": update,
+            "test_s_per_episode": max(0.0, (wall_b - train_b) - (wall_a - train_a)) / k,
+        }
+    return out
+
+
+def _key() -> str:
+    """This CPU (model and numeric flags), torch's version and the code's commit."""
+    from importlib import metadata
+
+    from .machine import cpu_flags
+    from .provenance import cpu_model
+    from .training import code_version
+
+    try:
+        torch_version = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch_version = None
+    code = code_version().removesuffix(".dirty")
+    return hashlib.sha256(json.dumps([cpu_model(), list(cpu_flags()), torch_version, code]).encode()).hexdigest()[:16]
+
+
+def cache_path() -> Path:
+    from .machine import cache_dir
+
+    return cache_dir() / f"rates-{_key()}.json"
+
+
+def cached() -> Optional[dict]:
+    """This machine's calibration, where one was made for this CPU and code version."""
+    try:
+        doc = json.loads(cache_path().read_text())
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and isinstance(doc.get("tasks"), dict) else None
+
+
+def calibrate(
+    tasks: Optional[Sequence[str]] = None,
+    *,
+    sizes: Sizes = QUICK,
+    workers: int = 2,
+    on_task: Optional[Callable[[str, dict], None]] = None,
+) -> dict:
+    """Measure ``tasks`` (default: every built-in task whose simulator is installed) ``workers`` at once, each in its own process, and cache the rates for this CPU
+    and code version. Returns the rates document ({"cpu", "code_version", "tasks": ...})."""
+    from .machine import resolve_precision
+    from .provenance import cpu_model
+    from .task_table import TASKS
+    from .training import code_version
+
+    tasks = list(TASKS) if tasks is None else list(tasks)
+    precision = resolve_precision("auto")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    pending, running, results = list(tasks), [], {}
+    start = time.perf_counter()
+    while pending or running:
+        while pending and len(running) < max(1, workers):
+            task = pending.pop(0)
+            # The child writes its rates to a file: pybullet's C library writes to its stdout.
+            fd, result = tempfile.mkstemp(prefix="tdterm-calibrate-", suffix=".json")
+            os.close(fd)
+            single = "1" if task == tasks[0] else ""  # one task measures one run a process; the rest scale it
+            argv = [sys.executable, "-m", "tdterm.calibrate", task, json.dumps(sizes.__dict__), precision, result,
+                    single]  # fmt: skip
+            proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+            running.append((task, proc, Path(result)))
+        time.sleep(0.2)
+        for task, proc, result in list(running):
+            if proc.poll() is None:
+                continue
+            running.remove((task, proc, result))
+            _, err = proc.communicate()
+            try:
+                text = result.read_text()
+            finally:
+                result.unlink(missing_ok=True)
+            if proc.returncode != 0 or not text:
+                for _, other, path in running:
+                    other.kill()
+                    path.unlink(missing_ok=True)
+                tail = (err.strip().splitlines() or ["(no output)"])[-1]
+                raise RuntimeError(f"calibrating {task} failed: {tail}")
+            row = json.loads(text)
+            if "missing" in row:  # the task's simulator is not installed: nothing to measure
+                continue
+            results[task] = row
+            if on_task is not None:
+                on_task(task, results[task])
+    # One run a process, measured on the first task: the other tasks' at its ratio to the stack.
+    first = results.get(tasks[0], {})
+    stacked = f"sac-{precision}-x{STACK}"
+    if "sac-fp32-x1" in first:
+        ratio = {k: first["sac-fp32-x1"][k] / max(first[stacked][k], 1e-12) for k in first["sac-fp32-x1"]}
+        for row in results.values():
+            row.setdefault("sac-fp32-x1", {k: row[stacked][k] * ratio[k] for k in row[stacked]})
+    doc = {
+        "measured_by": "tdterm calibrate (two runs at once, one torch thread each)",
+        "cpu": cpu_model(),
+        "code_version": code_version(),
+        "precision": precision,
+        "seconds": round(time.perf_counter() - start, 1),
+        "sizes": sizes.__dict__,
+        "tasks": results,
+    }
+    from .machine import _write_json
+
+    _write_json(cache_path(), doc)
+    return doc
+
+
+if __name__ == "__main__":  # one task's measurement, as calibrate's child process
+    from .task_table import MissingExtraError
+
+    try:
+        _sizes = json.loads(sys.argv[2])
+        _sizes["sac_updates"] = tuple(_sizes["sac_updates"])
+        _rates = measure_task(sys.argv[1], Sizes(**_sizes), sys.argv[3], single=bool(sys.argv[5]))
+    except MissingExtraError as _exc:
+        _rates = {"missing": str(_exc)}
+    Path(sys.argv[4]).write_text(json.dumps(_rates))
