@@ -5,7 +5,8 @@ For each task, short runs through :mod:`tdterm.training` (the code a grid worker
 processes at once (one a core, as ``--workers 2`` runs them, so that the rates include what
 two busy cores cost each other):
 
-- PPO (fp32): env steps per second of training, and seconds per test episode;
+- PPO (fp32): env steps per second of training, and seconds per test episode (each the
+  difference between two runs, so that a process's set-up is not counted in them);
 - SAC stacked 8 a process at the precision ``auto`` resolves to on this CPU (the presets'
   default): seconds per env step before updates start (random actions) and after (one update
   a step, per run of the stack: the slope between two update counts), and seconds per test
@@ -39,7 +40,7 @@ MIX = ("underest", "underest", "underest", "zero", "zero", "zero", "ignore", "ig
 
 @dataclass(frozen=True)
 class Sizes:
-    ppo_steps: int  # PPO env steps (rollouts of 2048)
+    ppo_steps: int  # PPO env steps (rollouts of 2048) beyond a first rollout: the rate is theirs
     sac_random: int  # SAC env steps of random actions (learning_starts)
     sac_updates: tuple[int, int]  # two runs' update steps after them: the rate is the difference's
     all_signs: bool  # PPO once per sign the presets run (a sign changes how long episodes last)
@@ -71,12 +72,15 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: Optional[str] = Non
         results = train_group(configs, diagnostics=False) if len(configs) > 1 else [train(configs[0])]
         return time.perf_counter() - start, results
 
+    # PPO: two runs, one rollout and one test episode against ppo_steps more and three: the
+    # differences are the training steps' and the test episodes' cost, without the process's
+    # set-up (the env, the networks), which the estimate counts once a process.
     per_step, per_test = [], []
     for sign in signs if sizes.all_signs else signs[-1:]:
-        cfg = RunConfig("ppo", "zero", task, sign, 0, 10**9, sizes.ppo_steps, 1)
-        wall, (r,) = timed([cfg])
-        per_step.append(r.train_seconds / r.env_steps)
-        per_test.append(wall - r.train_seconds)
+        wall_a, (a,) = timed([RunConfig("ppo", "zero", task, sign, 0, 10**9, 2048, 1)])
+        wall_b, (b,) = timed([RunConfig("ppo", "zero", task, sign, 0, 10**9, 2048 + sizes.ppo_steps, 3)])
+        per_step.append((b.train_seconds - a.train_seconds) / (b.env_steps - a.env_steps))
+        per_test.append(max(0.0, (wall_b - b.train_seconds) - (wall_a - a.train_seconds)) / 2)
     out["ppo"] = {"train_steps_per_s": len(per_step) / sum(per_step), "test_s_per_episode": sum(per_test) / len(per_test)}
     variants = [(f"sac-{precision}-x{STACK}", precision, STACK)] + ([("sac-fp32-x1", "fp32", 1)] if single else [])
     for label, prec, k in variants:
@@ -138,17 +142,23 @@ def calibrate(
     *,
     sizes: Sizes = QUICK,
     workers: int = 2,
+    precision: Optional[str] = None,
+    single_everywhere: bool = False,
+    cache: bool = True,
     on_task: Optional[Callable[[str, dict], None]] = None,
 ) -> dict:
     """Measure ``tasks`` (default: every built-in task whose simulator is installed) ``workers`` at once, each in its own process, and cache the rates for this CPU
-    and code version. Returns the rates document ({"cpu", "code_version", "tasks": ...})."""
+    and code version (unless not ``cache``). The stack trains in ``precision`` (default: what
+    ``auto`` resolves to here); one run a process is measured on the first task (the others at
+    its ratio to the stack) or, ``single_everywhere``, on each. Returns the rates document
+    ({"cpu", "code_version", "precision", "tasks": ...})."""
     from .machine import resolve_precision
     from .provenance import cpu_model
     from .task_table import TASKS
     from .training import code_version
 
     tasks = list(TASKS) if tasks is None else list(tasks)
-    precision = resolve_precision("auto")
+    precision = precision or resolve_precision("auto")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     pending, running, results = list(tasks), [], {}
     start = time.perf_counter()
@@ -158,7 +168,7 @@ def calibrate(
             # The child writes its rates to a file: pybullet's C library writes to its stdout.
             fd, result = tempfile.mkstemp(prefix="tdterm-calibrate-", suffix=".json")
             os.close(fd)
-            single = "1" if task == tasks[0] else ""  # one task measures one run a process; the rest scale it
+            single = "1" if single_everywhere or task == tasks[0] else ""
             argv = [sys.executable, "-m", "tdterm.calibrate", task, json.dumps(sizes.__dict__), precision, result,
                     single]  # fmt: skip
             proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
@@ -201,9 +211,10 @@ def calibrate(
         "sizes": sizes.__dict__,
         "tasks": results,
     }
-    from .machine import _write_json
+    if cache:
+        from .machine import _write_json
 
-    _write_json(cache_path(), doc)
+        _write_json(cache_path(), doc)
     return doc
 
 

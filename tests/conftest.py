@@ -2,6 +2,16 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MUJOCO_GL", "disable")
+# The same configurations on every CPU: grids whose SAC precision is 'auto' resolve to fp32
+# (tests of the decision set TDTERM_BF16 themselves, or give the probe's result), and the
+# estimates use the rates at hand without a 2-minute calibration; what tdterm measures about
+# the machine is cached in a folder of this test session's.
+os.environ.setdefault("TDTERM_BF16", "slow")
+os.environ.setdefault("TDTERM_AUTO_CALIBRATE", "0")
+if "TDTERM_CACHE_DIR" not in os.environ:
+    import tempfile
+
+    os.environ["TDTERM_CACHE_DIR"] = tempfile.mkdtemp(prefix="tdterm-test-cache-")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402

@@ -3,6 +3,8 @@
 readable on a fresh install and reproduced by today's code."""
 
 import hashlib
+import json
+import re
 import shutil
 import sqlite3
 from pathlib import Path
@@ -72,11 +74,23 @@ def test_a_lite_database_is_every_cell_of_its_table_with_both_learners(db, table
 
 
 @SHIPPED
-def test_todays_code_reproduces_the_cheapest_run_of_a_shipped_database(db, tmp_path):
-    """tdterm verify re-runs a shipped database's cheapest run from its stored config: the
-    same test median, test returns and learning curve, bit for bit (under a minute)."""
+def test_todays_code_reproduces_the_cheapest_run_of_a_shipped_database_where_its_provenance_allows(db, tmp_path):
+    """tdterm verify re-runs a shipped database's cheapest run from its stored config: where
+    this machine has the versions and CPU facts the run was made with, the same test median,
+    test returns and learning curve, bit for bit (under a minute); elsewhere verify says 'not
+    comparable bit for bit', naming each difference, and exits 3 -- never an unexplained DIFFERS."""
+    from tdterm.provenance import bit_differences, provenance
+
     copy = tmp_path / "shipped.db"
     shutil.copy(db, copy)  # verify only reads; the copy keeps the shipped file untouched
     proc = tdterm("verify", "--db", copy, "--cheapest", "1")
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "match" in proc.stdout and "DIFFERS" not in proc.stdout
+    (run_id,) = re.findall(r"^run (\d+) ", proc.stdout, re.M)
+    stored = sqlite3.connect(copy).execute("select provenance from runs where id = ?", (int(run_id),)).fetchone()[0]
+    differences = bit_differences(json.loads(stored), provenance())
+    assert "DIFFERS" not in proc.stdout, proc.stdout + proc.stderr
+    if not differences:
+        assert proc.returncode == 0 and ": match" in proc.stdout
+    else:
+        assert proc.returncode == 3 and ": not comparable bit for bit" in proc.stdout
+        for line in differences:
+            assert line in proc.stdout

@@ -1,0 +1,146 @@
+"""Can fp32 runs be bit-identical across x86-64 CPUs? Digests of what decides a run's bits,
+under this CPU's default kernels and under settings that pin the kernels to a common
+instruction set, with the time each took, side by side in one run.
+
+Each setting runs in a fresh process (the variables are read when the libraries load):
+
+- ``default``: as tdterm runs;
+- ``portable``: ``ATEN_CPU_CAPABILITY=default`` (torch's ATen kernels without AVX2/AVX-512),
+  ``MKL_CBWR=COMPATIBLE`` (MKL's conditional numerical reproducibility: the same code path on
+  every CPU), ``ONEDNN_MAX_CPU_ISA=AVX2`` (oneDNN no higher than AVX2) and
+  ``OPENBLAS_CORETYPE=Haswell`` (NumPy's OpenBLAS kernel, AVX2).
+
+What is digested (SHA-256 of the bytes, first 12 hex digits):
+
+- ``mujoco``, ``bullet``, ``dmc``: 300 steps of a fixed action sequence in pendulum-mujoco,
+  pendulum-bullet and walker-walk (the observations and rewards);
+- ``matmul``: torch fp32 products of fixed 256x256 and 256x17 matrices, and NumPy's;
+- ``ppo``: a PPO run of pendulum-mujoco (4096 env steps: two updates; learning curve and
+  test returns); ``sac``: a SAC fp32 run (400 env steps, updates from step 100).
+
+Two CPUs give the same bits under a setting where every digest of that setting is equal:
+run this script on each and compare the printed lines. Equal digests on both CPUs under
+``portable`` but not under ``default`` would make a ``--portable`` mode worth offering.
+
+Usage: python benchmarks/portable.py [--settings default,portable]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+
+SETTINGS = {
+    "default": {},
+    "portable": {
+        "ATEN_CPU_CAPABILITY": "default",
+        "MKL_CBWR": "COMPATIBLE",
+        "ONEDNN_MAX_CPU_ISA": "AVX2",
+        "OPENBLAS_CORETYPE": "Haswell",
+    },
+}
+
+
+def _digest(*arrays) -> str:
+    import numpy as np
+
+    h = hashlib.sha256()
+    for a in arrays:
+        h.update(np.ascontiguousarray(np.asarray(a, dtype=np.float64)).tobytes())
+    return h.hexdigest()[:12]
+
+
+def child() -> dict:
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    from tdterm.machine import numerics
+    from tdterm.tasks import make_env
+    from tdterm.training import RunConfig, train
+
+    out, seconds = {"numerics": numerics()}, {}
+    rng = np.random.default_rng(0)
+    for label, task, sign in (("mujoco", "pendulum-mujoco", "positive"), ("bullet", "pendulum-bullet", "positive"),
+                              ("dmc", "walker-walk", "original")):  # fmt: skip
+        start = time.perf_counter()
+        env = make_env(task, sign)
+        obs, _ = env.reset(seed=0)
+        seen = [obs]
+        actions = rng.uniform(-1, 1, size=(300, env.action_space.shape[0])).astype(np.float32)
+        for a in actions:
+            obs, r, terminated, truncated, _ = env.step(a)
+            seen += [obs, [r]]
+            if terminated or truncated:
+                obs, _ = env.reset(seed=1)
+                seen.append(obs)
+        env.close()
+        out[label] = _digest(*seen)
+        seconds[label] = time.perf_counter() - start
+    g = torch.Generator().manual_seed(0)
+    a, b, c = torch.randn(256, 256, generator=g), torch.randn(256, 256, generator=g), torch.randn(256, 17, generator=g)
+    x = np.random.default_rng(1).standard_normal((256, 64)).astype(np.float32)
+    w = np.random.default_rng(2).standard_normal((64, 64)).astype(np.float32)
+    out["matmul"] = _digest((a @ b).numpy(), (torch.tanh(a @ c)).numpy(), x @ w, np.tanh(x @ w))
+    for label, config in (
+        ("ppo", RunConfig("ppo", "underest", "pendulum-mujoco", "negative", 0, 10**9, 4096, 3)),
+        ("sac", RunConfig("sac", "underest", "pendulum-mujoco", "negative", 0, 10**9, 400, 2,
+                          overrides={"learning_starts": 100, "precision": "fp32"})),
+    ):  # fmt: skip
+        start = time.perf_counter()
+        r = train(config, diagnostics=False)
+        out[label] = _digest(r.learning_curve, r.test_returns)
+        seconds[label] = time.perf_counter() - start
+    out["seconds"] = seconds
+    return out
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--child", action="store_true")
+    parser.add_argument("--settings", default=",".join(SETTINGS))
+    args = parser.parse_args()
+    if args.child:
+        sys.stdout.flush()
+        result = child()
+        os.write(3, json.dumps(result).encode())
+        return 0
+    from tdterm.provenance import cpu_model
+
+    print(f"CPU: {cpu_model()}")
+    rows = {}
+    for name in args.settings.split(","):
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore", **SETTINGS[name]}
+        read, write = os.pipe()
+        proc = subprocess.Popen([sys.executable, __file__, "--child"], env=env, pass_fds=(write,),
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                preexec_fn=lambda w=write: os.dup2(w, 3))  # fmt: skip
+        os.close(write)
+        with os.fdopen(read) as f:
+            text = f.read()
+        _, err = proc.communicate()
+        if proc.returncode != 0 or not text:
+            print(f"{name} failed:\n{err.decode()[-2000:]}")
+            return 1
+        rows[name] = json.loads(text)
+    keys = ("mujoco", "bullet", "dmc", "matmul", "ppo", "sac")
+    print(f"{'setting':9s} " + " ".join(f"{k:12s}" for k in keys) + "  torch kernels / NumPy BLAS")
+    for name, r in rows.items():
+        n = r["numerics"]
+        print(f"{name:9s} " + " ".join(f"{r[k]:12s}" for k in keys) + f"  {n['torch_cpu_capability']} / {n['numpy_blas']}")
+    if len(rows) > 1:
+        base = rows[next(iter(rows))]
+        for name, r in list(rows.items())[1:]:
+            same = [k for k in keys if r[k] == base[k]]
+            ratios = ", ".join(f"{k} {r['seconds'][k] / base['seconds'][k]:.2f}x" for k in ("ppo", "sac"))
+            print(f"{name} against {next(iter(rows))}: equal digests {', '.join(same) or 'none'}; time {ratios}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,183 @@
+"""Any machine: the precision 'auto' resolves to, the bf16 probe and its cache, this CPU's
+calibrated rates behind the estimates, provenance that decides whether bits can match (verify's
+'not comparable'), replication, read-only opening, and the locked environment."""
+
+import json
+import re
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from helpers import tdterm
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY_SAC = (
+    'name = "tiny"\nalgorithms = ["sac"]\nhandlers = ["zero"]\ntasks = ["pendulum-mujoco"]\n'
+    'signs = ["negative"]\nseeds = [0]\nepisodes = 2\ntest_episodes = 1\n'
+    "[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 20\n"
+)
+
+
+@pytest.mark.parametrize("speedup, expected", [(6.0, "bf16"), (1.25, "bf16"), (1.1, "fp32"), (0.02, "fp32")])
+def test_auto_is_bf16_only_where_bf16_products_measured_faster(speedup, expected):
+    from tdterm.machine import resolve_precision
+
+    assert resolve_precision("auto", speedup) == expected
+    assert resolve_precision("fp32", 6.0) == "fp32" and resolve_precision("bf16", 0.02) == "bf16"
+
+
+@pytest.mark.parametrize("speedup, sac", [(6.0, "bf16"), (0.02, "fp32")], ids=["amx-like", "avx2-only"])
+def test_a_preset_trains_sac_in_bf16_on_an_amx_like_cpu_and_fp32_on_an_avx2_only_one(speedup, sac):
+    from tdterm.grid import PRESETS, resolve_precisions, spec_from_dict
+
+    data = PRESETS["table1-lite"]
+    assert data["sac"]["precision"] == "auto" and "ppo" not in data
+    learners = resolve_precisions({"sac": dict(data["sac"])}, data["algorithms"], speedup)
+    grid = spec_from_dict({**data, "sac": learners["sac"]})
+    runs = grid.runs()
+    assert {r.overrides.get("precision") for r in runs if r.algorithm == "sac"} == {sac}
+    assert {r.hyperparameters()["precision"] for r in runs if r.algorithm == "ppo"} == {"fp32"}
+    # A grid that sets no precision: SAC's default is auto too, PPO's stays fp32.
+    plain = resolve_precisions({}, ["ppo", "sac"], speedup)
+    assert plain == {"sac": {"precision": sac}}
+
+
+@pytest.mark.parametrize("probe, stored", [("fast", "bf16"), ("slow", "fp32")])
+def test_a_new_grid_stores_the_precision_auto_resolved_to_where_it_was_created(tmp_path, probe, stored):
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(TINY_SAC)
+    db = tmp_path / "tiny.db"
+    env = {**__import__("os").environ, "TDTERM_BF16": probe}
+    proc = tdterm("run", spec, "--db", db, "--workers", "1", env=env, check=True)
+    assert f"precision: sac {stored}" in proc.stderr
+    con = sqlite3.connect(db)
+    (config, hyper), *_ = con.execute("select config, hyperparameters from runs").fetchall()
+    assert json.loads(config)["overrides"]["precision"] == stored and json.loads(hyper)["precision"] == stored
+    # Resumed where bf16 is slow, the bf16 runs left are said before training, with the factor.
+    if stored == "bf16":
+        con.execute("update runs set status = 'pending', test_median = null")
+        con.commit()
+        proc = tdterm("resume", "--db", db, "--workers", "1", env={**env, "TDTERM_BF16": "slow"}, check=True)
+        assert re.search(r"warning: 1 of the 1 runs left train in bf16, .* 10\.0x slower than fp32", proc.stderr)
+        assert "--precision fp32" in proc.stderr
+
+
+def test_the_bf16_probe_measures_once_per_cpu_and_then_answers_from_its_cache(tmp_path, monkeypatch):
+    from tdterm import machine
+
+    monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
+    monkeypatch.delenv("TDTERM_BF16", raising=False)
+    measured = machine.bf16_speedup(refresh=True)
+    assert measured > 0
+    (cached,) = tmp_path.glob("bf16-probe-*.json")
+    assert json.loads(cached.read_text())["speedup"] == measured
+    cached.write_text(json.dumps({"speedup": 123.0}))
+    assert machine.bf16_speedup() == 123.0  # the cache answers: no second measurement
+    monkeypatch.setenv("TDTERM_BF16", "sometimes")
+    with pytest.raises(ValueError, match="TDTERM_BF16 must be 'fast' or 'slow'"):
+        machine.bf16_speedup()
+
+
+def test_calibration_measures_this_cpu_caches_it_and_the_estimates_say_whose_rates_they_use(tmp_path, monkeypatch):
+    from tdterm import calibrate, estimate
+
+    monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
+    estimate.rates.cache_clear()
+    try:
+        assert estimate.rates()["source"] == "shipped" and "not on this CPU" in estimate.source()
+        listed = tdterm("run", "--list-presets", check=True).stdout
+        assert "the shipped rates, measured on" in listed and "tdterm calibrate" in listed
+        tiny = calibrate.Sizes(ppo_steps=64, sac_random=20, sac_updates=(2, 6), all_signs=False)
+        doc = calibrate.calibrate(["reacher-mujoco", "pendulum-mujoco"], sizes=tiny, workers=2)
+        assert set(doc["tasks"]) == {"reacher-mujoco", "pendulum-mujoco"}
+        for row in doc["tasks"].values():
+            assert set(row) == {"ppo", f"sac-{doc['precision']}-x8", "sac-fp32-x1"}
+            assert row["ppo"]["train_steps_per_s"] > 0 and row["sac-fp32-x1"]["update_s_per_step"] > 0
+        assert calibrate.cached() == doc
+        estimate.rates.cache_clear()
+        assert estimate.rates()["source"] == "calibrated" and "measured on this CPU" in estimate.source()
+        listed = tdterm("run", "--list-presets", check=True).stdout
+        assert "rates measured on this CPU" in listed
+    finally:
+        estimate.rates.cache_clear()
+
+
+def test_a_run_stores_the_numeric_facts_that_decide_its_bits(smoke_db):
+    from tdterm.machine import numerics
+
+    con = sqlite3.connect(smoke_db)
+    stored = {json.dumps(json.loads(p)["numerics"], sort_keys=True) for (p,) in con.execute("select provenance from runs")}
+    assert stored == {json.dumps(numerics(), sort_keys=True)}
+    facts = numerics()
+    assert facts["torch_cpu_capability"] and facts["numpy_blas"] and "avx2" in facts["cpu_flags"]
+
+
+def test_verify_names_what_differs_as_not_comparable_and_anyway_reruns_it(smoke_db, fresh_copy):
+    db = fresh_copy(smoke_db)
+    con = sqlite3.connect(db)
+    run_id, provenance = con.execute("select id, provenance from runs where algorithm = 'ppo' order by id").fetchone()
+    other = json.loads(provenance)
+    other["numerics"] = {**other["numerics"], "torch_cpu_capability": "AVX512", "cpu_flags": ["avx2", "amx_bf16"]}
+    other["packages"]["mujoco"] = "0.0.1"
+    con.execute("update runs set provenance = ? where id = ?", (json.dumps(other), run_id))
+    con.commit()
+    proc = tdterm("verify", "--db", db, "--run", run_id)
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    assert ": not comparable bit for bit" in proc.stdout and "DIFFERS" not in proc.stdout
+    for text in ("mujoco 0.0.1 then", "torch_cpu_capability AVX512 then", "amx_bf16 then only"):
+        assert text in proc.stdout
+    assert "0 of 1 runs match bit for bit; 1 not comparable" in proc.stderr
+    proc = tdterm("verify", "--db", db, "--run", run_id, "--anyway")
+    assert proc.returncode == 0 and ": match" in proc.stdout  # made here after all: the bits agree
+
+
+def test_a_run_stored_before_the_numeric_facts_is_judged_by_its_cpu_model():
+    from tdterm.provenance import bit_differences, provenance
+
+    now = provenance()
+    old = {k: v for k, v in now.items() if k != "numerics"}
+    assert bit_differences(old, now) == []
+    assert bit_differences({**old, "cpu": "Another CPU"}, now) == [
+        f"CPU 'Another CPU' then, {now['cpu']!r} now (no numeric facts stored then)"
+    ]
+    assert bit_differences(None, now) == ["no provenance stored"]
+
+
+def test_replicate_reruns_whole_cells_and_compares_intervals_and_verdicts(smoke_db):
+    proc = tdterm("verify", "--db", smoke_db, "--replicate", "--where", "algorithm=ppo", "--workers", "2")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    # Re-run on the machine that made them, the cells reproduce their means exactly.
+    assert proc.stdout.count(" yes") == 3 and "ppo/zero pendulum-mujoco negative" in proc.stdout
+    assert "2 of 2 cells within their interval; 1 of 1 verdicts the same" in proc.stdout
+    proc = tdterm("verify", "--db", smoke_db, "--replicate", "--cheapest", "1", "--seeds", "5")
+    assert proc.returncode in (0, 1), proc.stderr  # a new seed may or may not land inside
+    assert re.search(r"[01] of 1 cells within their interval; no group had every handler re-run", proc.stdout)
+    for args, message in ((["--seeds", "x"], "--seeds must be"), (["--table", "3"], "--table must be 1 or 2"),
+                          (["--where", "task=nothing"], "no finished cell")):  # fmt: skip
+        bad = tdterm("verify", "--db", smoke_db, "--replicate", *args)
+        assert bad.returncode == 2 and message in bad.stderr
+
+
+def test_read_only_commands_leave_no_wal_or_shm_beside_a_database_they_only_read(tmp_path):
+    db = tmp_path / "example.db"
+    shutil.copy(ROOT / "examples" / "quick.db", db)
+    assert db.read_bytes()[18:20] == b"\x02\x02"  # a WAL-mode database, as shipped
+    for args in (["status"], ["report", "--table", "1"], ["export", "--out", tmp_path / "x.csv"]):
+        tdterm(*args, "--db", db, check=True)
+        assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("example.db")) == ["example.db"]
+
+
+def test_the_lock_names_the_versions_the_shipped_databases_were_made_with():
+    pins = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            pins[name.strip().lower()] = version.strip()
+    for db in (ROOT / "experiments.db.example", ROOT / "examples" / "table2-lite.db", ROOT / "examples" / "quick.db"):
+        con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
+        for (text,) in con.execute("select distinct provenance from runs"):
+            for name, version in json.loads(text)["packages"].items():
+                if name != "tdterm" and version is not None:
+                    assert pins[name.lower()] == version.split("+")[0], (db.name, name)
