@@ -132,7 +132,9 @@ def main() -> int:
     print(f"{'setting':9s} " + " ".join(f"{k:12s}" for k in keys) + "  torch kernels / NumPy BLAS")
     for name, r in rows.items():
         n = r["numerics"]
-        print(f"{name:9s} " + " ".join(f"{r[k]:12s}" for k in keys) + f"  {n['torch_cpu_capability']} / {n['numpy_blas']}")
+        print(
+            f"{name:9s} " + " ".join(f"{r[k]:12s}" for k in keys) + f"  {n['torch_cpu_capability']} / {n['numpy_blas']}"
+        )
     if len(rows) > 1:
         base = rows[next(iter(rows))]
         for name, r in list(rows.items())[1:]:

@@ -79,9 +79,14 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: Optional[str] = Non
     for sign in signs if sizes.all_signs else signs[-1:]:
         wall_a, (a,) = timed([RunConfig("ppo", "zero", task, sign, 0, 10**9, 2048, 1)])
         wall_b, (b,) = timed([RunConfig("ppo", "zero", task, sign, 0, 10**9, 2048 + sizes.ppo_steps, 3)])
-        per_step.append((b.train_seconds - a.train_seconds) / (b.env_steps - a.env_steps))
+        # (A difference lost in noise -- tiny sizes -- falls back to the longer run's own rate.)
+        slope = (b.train_seconds - a.train_seconds) / max(1, b.env_steps - a.env_steps)
+        per_step.append(slope if slope > 0 else b.train_seconds / b.env_steps)
         per_test.append(max(0.0, (wall_b - b.train_seconds) - (wall_a - a.train_seconds)) / 2)
-    out["ppo"] = {"train_steps_per_s": len(per_step) / sum(per_step), "test_s_per_episode": sum(per_test) / len(per_test)}
+    out["ppo"] = {
+        "train_steps_per_s": len(per_step) / sum(per_step),
+        "test_s_per_episode": sum(per_test) / len(per_test),
+    }
     variants = [(f"sac-{precision}-x{STACK}", precision, STACK)] + ([("sac-fp32-x1", "fp32", 1)] if single else [])
     for label, prec, k in variants:
         over = {"precision": prec, "learning_starts": sizes.sac_random}
@@ -98,6 +103,8 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: Optional[str] = Non
         wall_b, rs = timed(group(many, 2))
         train_b = max(r.train_seconds for r in rs)
         update = (train_b - train_a) / (many - few) / k
+        if update <= 0:  # lost in noise: the longer run's own time a step, random steps included
+            update = train_b / (sizes.sac_random + many) / k
         out[label] = {
             "random_s_per_step": max(0.0, train_a - few * k * update) / sizes.sac_random / k,
             "update_s_per_step": update,
@@ -147,8 +154,9 @@ def calibrate(
     cache: bool = True,
     on_task: Optional[Callable[[str, dict], None]] = None,
 ) -> dict:
-    """Measure ``tasks`` (default: every built-in task whose simulator is installed) ``workers`` at once, each in its own process, and cache the rates for this CPU
-    and code version (unless not ``cache``). The stack trains in ``precision`` (default: what
+    """Measure ``tasks`` (default: every built-in task whose simulator is installed)
+    ``workers`` at once, each in its own process, and cache the rates for this CPU and code
+    version (unless not ``cache``). The stack trains in ``precision`` (default: what
     ``auto`` resolves to here); one run a process is measured on the first task (the others at
     its ratio to the stack) or, ``single_everywhere``, on each. Returns the rates document
     ({"cpu", "code_version", "precision", "tasks": ...})."""
@@ -208,7 +216,7 @@ def calibrate(
         "code_version": code_version(),
         "precision": precision,
         "seconds": round(time.perf_counter() - start, 1),
-        "sizes": sizes.__dict__,
+        "sizes": {**sizes.__dict__, "sac_updates": list(sizes.sac_updates)},
         "tasks": results,
     }
     if cache:

@@ -172,7 +172,7 @@ class GridSpec:
         if not isinstance(self.handler_modules, (list, tuple)):
             raise SpecError(f"'handler_modules' must be a list of module names, got {self.handler_modules!r}")
         try:
-            load_handler_plugins(self.handler_modules)
+            load_handler_plugins(self.handler_modules, trusted=True)  # a spec the user gave
         except PluginError as exc:
             raise SpecError(str(exc)) from None
 

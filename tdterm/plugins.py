@@ -10,16 +10,27 @@ the same way in the driver (to check a spec) and in every worker (before trainin
 Importing such a module registers its handlers (:func:`tdterm.handlers.register_handler`).
 A module that fails to import, or a handler name two sources define, is a
 :class:`PluginError` naming them. See :mod:`tdterm.handlers` for a rule's contract.
+
+Importing runs code, so a module is imported only where the user named it: in a spec, on
+``tdterm train``'s command line or in their own code (``trusted``), or with ``--allow-plugins``
+for the modules a database's runs name (``resume``, ``verify``, ``evaluate``, ``run`` on a database holding
+other grids). The consent travels to workers in ``$TDTERM_ALLOW_PLUGINS`` and in each
+worker's spec. A module is never imported from the current folder: a ``.py`` file beside a
+database is not code tdterm runs. Installed packages' entry points are imported as before:
+installing a package is the consent.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+import sys
 from typing import Iterable
 
-__all__ = ["ENTRY_POINT_GROUP", "PluginError", "load_handler_plugins"]
+__all__ = ["ALLOW_ENV", "ENTRY_POINT_GROUP", "PluginError", "allow_plugins", "allowed", "load_handler_plugins"]
 
 ENTRY_POINT_GROUP = "tdterm.handlers"
+ALLOW_ENV = "TDTERM_ALLOW_PLUGINS"  # comma-separated module names this process may import
 _LOADED: set[str] = set()  # modules imported by this process (each once)
 _ENTRY_POINTS_LOADED = False
 
@@ -28,9 +39,37 @@ class PluginError(ValueError):
     """A handler plug-in that cannot be used; the message names the module."""
 
 
+def allowed() -> tuple[str, ...]:
+    """The module names this process may import for a run's ``handler_modules``."""
+    return tuple(m for m in os.environ.get(ALLOW_ENV, "").split(",") if m)
+
+
+def allow_plugins(modules: Iterable[str]) -> None:
+    """Consent to importing ``modules`` in this process and the workers it starts."""
+    names = [m.strip() for m in modules if isinstance(m, str) and m.strip()]
+    if names:
+        os.environ[ALLOW_ENV] = ",".join(dict.fromkeys([*allowed(), *names]))
+
+
+def refused(modules: Iterable[str]) -> list[str]:
+    """Which of ``modules`` this process has no consent to import."""
+    ok = set(allowed()) | _LOADED
+    return [m for m in modules if isinstance(m, str) and m.strip() not in ok]
+
+
+def _without_current_folder():
+    """sys.path less the current folder (what ``python -m`` and ``python -c`` put first),
+    unless $PYTHONPATH names it."""
+    explicit = {os.path.abspath(p) for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p}
+    here = os.path.abspath(os.getcwd())
+    return [p for p in sys.path if os.path.abspath(p or ".") != here or os.path.abspath(p or ".") in explicit]
+
+
 def _import(module: str, origin: str) -> None:
     if module in _LOADED:
         return
+    saved = sys.path[:]
+    sys.path[:] = _without_current_folder()
     try:
         importlib.import_module(module)
     except PluginError:
@@ -41,12 +80,30 @@ def _import(module: str, origin: str) -> None:
         raise PluginError(
             f"handler plug-in {module!r} ({origin}) failed to import: {type(exc).__name__}: {exc}"
         ) from None
+    finally:
+        sys.path[:] = saved
     _LOADED.add(module)
 
 
-def load_handler_plugins(modules: Iterable[str] = ()) -> None:
+def load_handler_plugins(modules: Iterable[str] = (), *, trusted: bool = True) -> None:
     """Import the handler modules of every installed ``tdterm.handlers`` entry point (once a
-    process) and then ``modules``."""
+    process) and then ``modules``: names the caller gives (``trusted``: a spec, a command line,
+    a library user's own RunConfig), or, with ``trusted=False``, names read from a database or
+    a worker's spec, which this process must have been allowed to import
+    (:func:`allow_plugins`, ``--allow-plugins``)."""
+    modules = list(modules)
+    for module in modules:
+        if not isinstance(module, str) or not module.strip():
+            raise PluginError(f"handler_modules must list module names, got {module!r}")
+    if trusted:
+        allow_plugins(modules)
+    else:
+        denied = refused(modules)
+        if denied:
+            raise PluginError(
+                f"a stored run names handler modules to import ({', '.join(denied)}); tdterm imports code a "
+                f"database names only with your consent: --allow-plugins {','.join(denied)}"
+            )
     global _ENTRY_POINTS_LOADED
     if not _ENTRY_POINTS_LOADED:
         from importlib.metadata import entry_points
@@ -55,6 +112,4 @@ def load_handler_plugins(modules: Iterable[str] = ()) -> None:
         for ep in entry_points(group=ENTRY_POINT_GROUP):
             _import(ep.value.split(":")[0], f"entry point {ep.name!r} of {ep.dist.name if ep.dist else 'a package'}")
     for module in modules:
-        if not isinstance(module, str) or not module.strip():
-            raise PluginError(f"handler_modules must list module names, got {module!r}")
         _import(module.strip(), "handler_modules")

@@ -696,7 +696,7 @@ def _save_checkpoint(path: Path, state: dict) -> None:
     import torch
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(exist_ok=True)  # its folder, never a chain of them
     # A kill mid-write leaves the previous checkpoint intact (and a temporary file that the
     # next load clears).
     atomic_write(path, lambda f: torch.save(state, f))

@@ -135,3 +135,33 @@ def selected_records(store, where: Optional[List[str]], grid: Optional[str], **o
         return select_runs(store.run_records(**options), parse_where(where), grid)
     except ValueError as exc:
         raise fail(str(exc))
+
+
+AllowPlugins = Annotated[
+    Optional[List[str]],
+    typer.Option(
+        "--allow-plugins",
+        help="Handler modules that the database's runs name and that you consent to import (comma-separated or "
+        "repeated): importing a module runs its code, so tdterm imports none a database names without this.",
+    ),
+]
+
+
+def consent_to_plugins(allow: Optional[List[str]], configs) -> None:
+    """Allow the modules named on the command line; refuse, with one line and exit 2, a run
+    configuration among ``configs`` that names modules not allowed (a spec's own modules were
+    allowed when it was read)."""
+    from tdterm.plugins import allow_plugins, refused
+
+    allow_plugins([name for item in allow or [] for name in item.split(",")])
+    asked: dict = {}
+    for config in configs:
+        modules = config.get("handler_modules") if isinstance(config, dict) else None
+        for module in modules if isinstance(modules, list) else []:
+            asked[str(module)] = None
+    denied = refused(asked)
+    if denied:
+        raise fail(
+            f"the database's runs name handler modules to import ({', '.join(denied)}): tdterm imports code a "
+            f"database names only with your consent: add --allow-plugins {','.join(denied)}"
+        )

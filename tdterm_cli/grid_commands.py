@@ -13,10 +13,12 @@ from typing import Annotated, Optional
 import typer
 
 from tdterm_cli.common import (
+    AllowPlugins,
     Db,
     GridName,
     Where,
     check_out,
+    consent_to_plugins,
     fail,
     open_store,
     selected_records,
@@ -302,6 +304,7 @@ def run(
     seed_batch: SeedBatch = 1,
     stack: Stack = None,
     tensorboard: TensorBoard = None,
+    allow_plugins: AllowPlugins = None,
     precision: Optional[str] = typer.Option(
         None,
         "--precision",
@@ -384,6 +387,7 @@ def run(
         grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
     _print_precisions(grid)
+    consent_to_plugins(allow_plugins, store.unfinished_configs())  # other grids' runs of this database
     _launch(store, ex, launch)
 
 
@@ -417,6 +421,7 @@ def resume(
     seed_batch: SeedBatch = 1,
     stack: Stack = None,
     tensorboard: TensorBoard = None,
+    allow_plugins: AllowPlugins = None,
 ) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
     launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, checkpoint_seconds,
@@ -425,6 +430,7 @@ def resume(
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
     ex = _make_executor(store, launch)
     upgrade_store(store, db)
+    consent_to_plugins(allow_plugins, store.unfinished_configs() + [r.config for r in store.failures()])
     retried = store.retry_failed(max_attempts=max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
     _launch(store, ex, launch)

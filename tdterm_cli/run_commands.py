@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from tdterm_cli.common import Db, fail, open_store
+from tdterm_cli.common import AllowPlugins, Db, consent_to_plugins, fail, open_store
 
 VIDEO_FPS = 30
 VIDEO_HINT = "--video needs the 'video' extra: pip install 'tdterm[video]' (imageio with imageio-ffmpeg)"
@@ -98,6 +98,7 @@ def evaluate(
         True, "--deterministic/--stochastic", help="The mean action (as the test) or samples of the policy."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    allow_plugins: AllowPlugins = None,
 ) -> None:
     """Rerun a stored run's saved policy: its returns and their median (on the run's own test
     seeds it gives the stored test median exactly), optionally filmed."""
@@ -126,6 +127,7 @@ def evaluate(
     from tdterm.task_table import MissingExtraError
     from tdterm.training import RunConfig, rollout
 
+    consent_to_plugins(allow_plugins, [run.config])
     policy = Policy.load(data)
     config = RunConfig.from_dict(run.config)
     try:
@@ -139,8 +141,8 @@ def evaluate(
             film=video is not None,
             max_frames=frames,
         )
-    except MissingExtraError as exc:
-        raise fail(str(exc))
+    except (MissingExtraError, ValueError) as exc:  # a plug-in that fails to import, a config this code refuses
+        raise fail(f"run {run_id}: {exc}")
     median = statistics.median(returns)
     if video is not None:
         _write_video(video, shots, fps=VIDEO_FPS)

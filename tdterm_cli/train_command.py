@@ -43,9 +43,11 @@ def train(
     """Train one run, test its deterministic policy and print the result."""
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from tdterm.plugins import allow_plugins
     from tdterm.task_table import MissingExtraError
     from tdterm.training import RunConfig
 
+    allow_plugins(handler_modules or ())  # named on this command line: the user's consent
     try:
         overrides = parse_sets(sets)
         if overrides.get("precision") == "auto":  # resolved here: the run stores what it trained in

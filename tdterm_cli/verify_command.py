@@ -8,7 +8,7 @@ from typing import List, Optional
 
 import typer
 
-from tdterm_cli.common import Db, GridName, Where, fail, open_store, selected_records
+from tdterm_cli.common import AllowPlugins, Db, GridName, Where, consent_to_plugins, fail, open_store, selected_records
 
 
 def verify(
@@ -36,6 +36,7 @@ def verify(
     workers: Optional[int] = typer.Option(
         None, "--workers", min=1, help="With --replicate: processes at once (default: this machine's cores)."
     ),
+    allow_plugins: AllowPlugins = None,
 ) -> None:
     """Re-execute stored runs from their stored configuration (a stacked SAC run with its seed
     group) and report whether test median, test returns and learning curve match bit for bit.
@@ -46,7 +47,7 @@ def verify(
     verdict is the same, else 1."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     if replicate:
-        _replicate(db, cheapest_n, where, grid, table, seeds, workers)
+        _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins)
         return
     for name, value in (("--where", where), ("--grid", grid), ("--table", table), ("--seeds", seeds),
                         ("--workers", workers)):  # fmt: skip
@@ -78,6 +79,7 @@ def verify(
         raise fail(f"the database {store.display_url} holds no finished runs")
     else:
         runs = cheapest(finished, cheapest_n) if cheapest_n else sample(finished, sample_n)
+    consent_to_plugins(allow_plugins, [r.config for r in runs])
     now = code_version()
     typer.echo(f"verifying {len(runs)} runs of {store.display_url} with code {now}", err=True)
 
@@ -108,7 +110,7 @@ def verify(
         raise typer.Exit(EXIT_NOT_COMPARABLE)
 
 
-def _replicate(db, cheapest_n, where, grid, table, seeds, workers) -> None:
+def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins) -> None:
     if cheapest_n is not None and cheapest_n < 1:
         raise fail(f"--cheapest must be at least 1, got {cheapest_n}")
     if table is not None and table not in (1, 2):
@@ -147,6 +149,7 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers) -> None:
     if cheapest_n:
         chosen = sorted(cells, key=lambda k: (sum(cost(r) for r in cells[k]), k))[:cheapest_n]
         cells = {k: cells[k] for k in chosen}
+    consent_to_plugins(allow_plugins, [v[0].config for v in cells.values()])
     n_runs = sum(len(seed_list) if seed_list else len(v) for v in cells.values())
     workers = workers or os.cpu_count() or 1
     typer.echo(f"replicating {len(cells)} cells ({n_runs} runs, {workers} at once) of {store.display_url}", err=True)

@@ -9,6 +9,7 @@ import pytest
 
 from helpers import counts_now, kill, results, spawn_tdterm, status, status_when_ready, tdterm, wait_for, worker_pids
 from tdterm.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
+from tdterm.machine import resolve_precision
 
 
 def test_smoke_preset_completes_every_run(smoke_db):
@@ -245,7 +246,9 @@ def test_presets_follow_the_papers_protocol():
     for name in ("paper-table1", "paper-table2"):
         g = preset(name)
         assert (g.episodes, len(g.seeds), g.test_episodes, g.truncation) == (2000, 12, 100, "terminal")
-        assert g.overrides("sac")["precision"] == "bf16"  # the fast path by default
+        # SAC's precision is 'auto', resolved by this CPU when the grid is read: bf16 where bf16 is fast.
+        assert PRESETS[name]["sac"]["precision"] == "auto"
+        assert g.overrides("sac")["precision"] == resolve_precision("auto")
     assert len(preset("smoke").runs()) >= 8
     quick = preset("quick")
     assert "negative" in quick.signs and {"zero", "underest"} <= set(quick.handlers)
@@ -256,7 +259,8 @@ def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
 
     for name, tasks, signs in (("table1-lite", TABLE1_TASKS, {"positive", "negative"}),
                                ("table2-lite", TABLE2_TASKS, {"original"})):  # fmt: skip
-        g = preset(name)
+        # As on the AMX Xeon whose rates the shipped table holds: SAC resolves to bf16 there.
+        g = spec_from_dict({**PRESETS[name], "sac": {"precision": "bf16"}})
         assert set(g.algorithms) == {"ppo", "sac"} and set(g.tasks) == set(tasks) and set(g.signs) == signs
         assert set(g.handlers) == set(ALL_HANDLERS) and len(g.seeds) >= 5
         assert (g.test_episodes, g.truncation) == (100, "terminal")
@@ -267,7 +271,7 @@ def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
             if run.algorithm == "sac":
                 assert run.overrides["precision"] == "bf16"
         core, wall = g.core_hours(workers=2)
-        assert wall <= 4.0 and core > wall  # the estimate at this machine's measured rates
+        assert wall <= 4.0 and core > wall  # the estimate at the shipped table's rates
 
 
 def test_the_estimate_uses_each_tasks_measured_rates():
@@ -520,4 +524,4 @@ def test_status_estimates_the_time_left_of_the_runs_not_done(tmp_path):
     assert f"left: 240 runs (running ones counted whole), ≈ {core / 3600:.1f} core-hours" in " ".join(out.split())
     assert f"≈ {wall / 3600:.1f} h of wall time with 2 workers" in " ".join(out.split())
     one = " ".join(tdterm("status", "--db", db, "--workers", "1", check=True).stdout.split())
-    assert "with 1 worker (tdterm/estimate.py)" in one
+    assert "with 1 worker (the shipped rates, measured on" in one

@@ -108,7 +108,9 @@ def test_a_run_stores_the_numeric_facts_that_decide_its_bits(smoke_db):
     from tdterm.machine import numerics
 
     con = sqlite3.connect(smoke_db)
-    stored = {json.dumps(json.loads(p)["numerics"], sort_keys=True) for (p,) in con.execute("select provenance from runs")}
+    stored = {
+        json.dumps(json.loads(p)["numerics"], sort_keys=True) for (p,) in con.execute("select provenance from runs")
+    }
     assert stored == {json.dumps(numerics(), sort_keys=True)}
     facts = numerics()
     assert facts["torch_cpu_capability"] and facts["numpy_blas"] and "avx2" in facts["cpu_flags"]

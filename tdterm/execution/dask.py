@@ -17,6 +17,7 @@ from typing import Optional
 
 from distributed import Client, LocalCluster
 
+from ..plugins import allowed
 from .base import Outcome, RunSpec
 from .local import LocalExecutor, remove_run_files
 
@@ -38,12 +39,16 @@ def run_on_worker(
     key: Optional[str] = None,
     tensorboard: Optional[str] = None,
     checkpoint_seconds: float = 0.0,
+    allow_plugins: Optional[list] = None,
 ) -> list[dict]:
     """The Dask task: one run (or seeds of one cell) as a subprocess of this worker. Returns
     one outcome per run (``ok``, ``result``, ``error``, ``retryable``), settled per run as the
     local executor settles them. The driver cancels by setting the task's cancel event: the
     subprocess is then stopped here (``Future.cancel`` alone does not reach a running task);
     its stop event asks the subprocess to checkpoint its runs and end (LocalHandle.stop)."""
+    from ..plugins import allow_plugins as allow
+
+    allow(allow_plugins or [])  # the driver's consent, which this worker's environment lacks
     board = Path(tensorboard) if tensorboard else None
     handle = LocalExecutor(Path(checkpoint_dir), checkpoint_every, board, checkpoint_seconds).submit(
         [tuple(r) for r in runs]
@@ -171,6 +176,7 @@ class DaskExecutor:
             key,
             self.tensorboard,
             self.checkpoint_seconds,
+            list(allowed()),
             key=key,
             pure=False,
         )

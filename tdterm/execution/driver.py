@@ -158,6 +158,18 @@ def drive(
                     group += store.claim_companions(
                         run, host=host, pid=pid, max_attempts=max_attempts, limit=size - 1, across_cells=stack > 1
                     )
+                # A row whose identity is not its config's (a crafted or damaged database) is
+                # failed once, with the reason: its hash never names a file.
+                refused = {r.id: why for r in group if (why := identity_error(r)) is not None}
+                for r in group:
+                    if r.id in refused:
+                        store.fail(r.id, refused[r.id], max_attempts=max_attempts, token=r.claim_token, retryable=False)
+                        summary.failed += 1
+                        reporter.finished(r.id, "failed", "not run: " + refused[r.id])
+                group = [r for r in group if r.id not in refused]
+                if not group:
+                    launched = True
+                    continue
                 try:
                     handle = executor.submit([(r.id, r.config_hash, r.config) for r in group])
                 except BaseException:
@@ -210,6 +222,29 @@ def drive(
         executor.close()
     reporter.counts(store.counts())
     return summary
+
+
+def identity_error(run) -> Optional[str]:
+    """Why a claimed row cannot be run as it stands, or None: its id must be an integer and
+    its config hash the hash this code computes from its stored config (16 hex digits), the
+    two things a run's file names are built from."""
+    import re
+
+    from ..grid import run_key
+    from ..training import RunConfig
+
+    if isinstance(run.id, bool) or not isinstance(run.id, int):
+        return f"run id {run.id!r} is not an integer"
+    digest = run.config_hash
+    if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{16}", digest):
+        return f"stored config hash {digest!r} is not a config hash (16 hex digits): the database is damaged or crafted"
+    try:
+        expected = run_key(RunConfig.from_dict(run.config))[5]
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        return f"its stored config cannot be read: {exc}"
+    if expected != digest:
+        return f"stored config hash {digest} is not its config's ({expected}): the database is damaged or crafted"
+    return None
 
 
 # The most runs a process stacks by default. Per-member time of one bf16 SAC update at the

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -12,6 +13,7 @@ from pathlib import Path
 from typing import Optional
 
 from ..files import atomic_write_text, fsync_dir, remove_stale_temps
+from ..plugins import allowed
 from .base import Outcome, RunSpec
 
 __all__ = ["LocalExecutor", "Outcome", "LocalHandle", "read_result", "remove_run_files"]
@@ -36,6 +38,9 @@ def _tail(path: Path, limit: int = 4000) -> str:
             return f.read().decode(errors="replace")
     except OSError:
         return ""
+
+
+_HASH = re.compile(r"[0-9a-f]{16}")
 
 
 def read_result(path: Path, config: dict) -> Optional[dict]:
@@ -215,6 +220,9 @@ class LocalExecutor:
         self.tensorboard = None if tensorboard is None else Path(tensorboard).absolute()
 
     def paths(self, run_id: int, config_hash: str) -> dict[str, Path]:
+        # Built only from checked values: a file name of a run never leaves the folder.
+        if isinstance(run_id, bool) or not isinstance(run_id, int) or not _HASH.fullmatch(str(config_hash)):
+            raise ValueError(f"not a run's identity: id {run_id!r}, config hash {config_hash!r}")
         stem = self.checkpoint_dir / f"run-{run_id}-{config_hash}"
         return {
             "checkpoint": stem.with_suffix(".pt"),
@@ -255,6 +263,7 @@ class LocalExecutor:
                     ],
                     "checkpoint_every": self.checkpoint_every,
                     "checkpoint_seconds": self.checkpoint_seconds,
+                    "allow_plugins": list(allowed()),  # the consent this driver was given
                     **({"tensorboard": str(self.tensorboard)} if self.tensorboard is not None else {}),
                 }
             ),

@@ -52,9 +52,11 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
     """Train the spec's runs -- one, or several seeds of one cell together -- writing each
     run's result file the moment that run is done."""
     from tdterm.files import atomic_write_text
+    from tdterm.plugins import allow_plugins
     from tdterm.training import RunConfig, Stopped, train_group
 
     members = spec["runs"]
+    allow_plugins(spec.get("allow_plugins") or [])  # the modules its driver was allowed to import
     try:
         configs = [RunConfig.from_dict(m["config"]) for m in members]
         for config in configs:
