@@ -5,6 +5,10 @@ instruction set, with the time each took, side by side in one run.
 Each setting runs in a fresh process (the variables are read when the libraries load):
 
 - ``default``: as tdterm runs;
+- ``avx2``: every library asked for its AVX2 path (``ATEN_CPU_CAPABILITY=avx2``,
+  ``MKL_CBWR=AVX2``, ``ONEDNN_MAX_CPU_ISA=AVX2``, ``OPENBLAS_CORETYPE=Haswell``): on an AVX2-only
+  CPU what it runs anyway, on an AVX-512/AMX one the same instructions -- if the libraries
+  keep their word;
 - ``portable``: ``ATEN_CPU_CAPABILITY=default`` (torch's ATen kernels without AVX2/AVX-512),
   ``MKL_CBWR=COMPATIBLE`` (MKL's conditional numerical reproducibility: the same code path on
   every CPU), ``ONEDNN_MAX_CPU_ISA=AVX2`` (oneDNN no higher than AVX2) and
@@ -22,7 +26,7 @@ Two CPUs give the same bits under a setting where every digest of that setting i
 run this script on each and compare the printed lines. Equal digests on both CPUs under
 ``portable`` but not under ``default`` would make a ``--portable`` mode worth offering.
 
-Usage: python benchmarks/portable.py [--settings default,portable]
+Usage: python benchmarks/portable.py [--settings default,avx2,portable]
 """
 
 from __future__ import annotations
@@ -33,10 +37,20 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 SETTINGS = {
     "default": {},
+    # Every library on its AVX2 path: what an AVX2-only CPU runs by default, asked of an
+    # AVX-512/AMX one (MKL's AVX2 code path, torch's AVX2 kernels).
+    "avx2": {
+        "ATEN_CPU_CAPABILITY": "avx2",
+        "MKL_CBWR": "AVX2",
+        "ONEDNN_MAX_CPU_ISA": "AVX2",
+        "OPENBLAS_CORETYPE": "Haswell",
+    },
     "portable": {
         "ATEN_CPU_CAPABILITY": "default",
         "MKL_CBWR": "COMPATIBLE",
@@ -102,13 +116,11 @@ def child() -> dict:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--child", action="store_true")
+    parser.add_argument("--child", help="(internal) write this process's digests to this file")
     parser.add_argument("--settings", default=",".join(SETTINGS))
     args = parser.parse_args()
     if args.child:
-        sys.stdout.flush()
-        result = child()
-        os.write(3, json.dumps(result).encode())
+        Path(args.child).write_text(json.dumps(child()))  # a file: pybullet writes to stdout
         return 0
     from tdterm.provenance import cpu_model
 
@@ -116,18 +128,14 @@ def main() -> int:
     rows = {}
     for name in args.settings.split(","):
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore", **SETTINGS[name]}
-        read, write = os.pipe()
-        proc = subprocess.Popen([sys.executable, __file__, "--child"], env=env, pass_fds=(write,),
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                preexec_fn=lambda w=write: os.dup2(w, 3))  # fmt: skip
-        os.close(write)
-        with os.fdopen(read) as f:
-            text = f.read()
-        _, err = proc.communicate()
-        if proc.returncode != 0 or not text:
-            print(f"{name} failed:\n{err.decode()[-2000:]}")
-            return 1
-        rows[name] = json.loads(text)
+        with tempfile.TemporaryDirectory() as folder:
+            out = Path(folder) / "digests.json"
+            proc = subprocess.run([sys.executable, __file__, "--child", str(out)], env=env,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)  # fmt: skip
+            if proc.returncode != 0 or not out.exists():
+                print(f"{name} failed:\n{proc.stderr[-2000:]}")
+                return 1
+            rows[name] = json.loads(out.read_text())
     keys = ("mujoco", "bullet", "dmc", "matmul", "ppo", "sac")
     print(f"{'setting':9s} " + " ".join(f"{k:12s}" for k in keys) + "  torch kernels / NumPy BLAS")
     for name, r in rows.items():
