@@ -115,6 +115,12 @@ def select_runs(runs: Iterable[Record], where: Sequence[tuple[str, str]] = (), g
     return runs
 
 
+def check_key(runs: Sequence[Record], key: str, option: str = "--by") -> None:
+    """Refuse a key no run has (ValueError naming the keys that exist)."""
+    if not any(_value(r, key)[0] for r in runs):
+        raise ValueError(f"{option} {key}: no run has that key; known keys: {', '.join(_known_keys(runs))}")
+
+
 def by_value(run: Record, key: str) -> Any:
     has, value = _value(run, key)
     return value if has else None

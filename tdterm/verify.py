@@ -144,6 +144,8 @@ def verify(
             continue
         group = [run]
         if run.seed_group and isinstance(run.seed_group[0], list):  # a stack across cells
+            if not all(isinstance(key, list) and len(key) == 4 for key in run.seed_group):
+                raise LookupError(f"run {run.id}: its stored seed_group is not a list of [handler, sign, seed, hash]")
             group = [_member_run(store, run, key) for key in run.seed_group]
         elif run.seed_group:
             with store.session() as s:
@@ -159,7 +161,13 @@ def verify(
                 )
             group = [by_seed[s] for s in run.seed_group]
         started = time.perf_counter()
-        results = train_group([RunConfig.from_dict(r.config) for r in group])
+        try:
+            configs = [RunConfig.from_dict(r.config) for r in group]
+            for config in configs:
+                config.validate()
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            raise LookupError(f"run {run.id}: its stored configuration cannot be re-run: {exc}") from None
+        results = train_group(configs)
         result = results[[r.id for r in group].index(run.id)]
         differences = compare(run, result)
         verdict = Verdict(run.id, label, run.code_version or "?", not differences, differences,

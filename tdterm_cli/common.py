@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Annotated, List, Optional
@@ -128,13 +129,31 @@ GridName = Annotated[Optional[str], typer.Option("--grid", help="Only the runs o
 
 def selected_records(store, where: Optional[List[str]], grid: Optional[str], **options) -> list:
     """The store's run records picked by ``--where`` and ``--grid`` (one line, exit 2, on a
-    key or grid that is not there)."""
+    key or grid that is not there), their names made printable."""
     from tdterm.selection import parse_where, select_runs
 
+    records = [
+        {k: printable(v) if isinstance(v, str) else [printable(x) for x in v] if k == "grids" else v
+         for k, v in r.items()}
+        for r in store.run_records(**options)
+    ]  # fmt: skip
+    for line in getattr(store, "malformed", []):
+        typer.echo(f"warning: {printable(line)}", err=True)
     try:
-        return select_runs(store.run_records(**options), parse_where(where), grid)
+        return select_runs(records, parse_where(where), grid)
     except ValueError as exc:
         raise fail(str(exc))
+
+
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f]")
+
+
+def printable(text):
+    """``text`` with control characters (a terminal's escape sequences among them) written as
+    ``\\xNN``: a name or error stored in a database never reaches the terminal raw."""
+    if not isinstance(text, str):
+        return text
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
 
 
 AllowPlugins = Annotated[

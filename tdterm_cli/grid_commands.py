@@ -21,6 +21,7 @@ from tdterm_cli.common import (
     consent_to_plugins,
     fail,
     open_store,
+    printable,
     selected_records,
     store_errors,
     upgrade_store,
@@ -148,6 +149,18 @@ def _check_tensorboard(path: Path) -> Path:
         raise fail(EXTRA_HINT)
     if path.exists() and not path.is_dir():
         raise fail(f"--tensorboard {str(path)!r} is a file, not a folder")
+    # The folder, or the folder it goes in, must exist and be writable: checked before the
+    # database is written, so that a bad path is one line, not a run failed in every attempt.
+    folder = path if path.exists() else path.absolute().parent
+    if not folder.is_dir():
+        raise fail(f"--tensorboard {str(path)!r}: the folder {str(folder)!r} does not exist")
+    try:
+        path.mkdir(exist_ok=True)  # the folder itself, never a chain of them
+        probe = path / f".tdterm-write-check-{os.getpid()}"
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise fail(f"--tensorboard {str(path)!r} cannot be written: {exc.strerror}")
     return path
 
 
@@ -467,6 +480,8 @@ def status(
     table.add_row(*[str(v) for v in counts.values()])
     console.print(table)
     _print_grids_and_configurations(console, store)
+    for line in getattr(store, "malformed", []):
+        console.print("warning: " + printable(line), markup=False, highlight=False)
     if counts.get("pending") or counts.get("running"):
         from tdterm_cli.machine_commands import ensure_rates
 
@@ -474,12 +489,10 @@ def status(
     _print_time_left(console, store.unfinished_configs(), workers or os.cpu_count() or 1)
     for run in store.failures():
         tail = (run.error_tail or "").strip().splitlines()[-6:]
-        console.print(
-            f"[red]failed[/red] run {run.id} {run.algorithm}/{run.handler} {run.task} "
-            f"{run.reward_sign} seed {run.seed} after {run.attempts} attempts:"
-        )
+        label = printable(f"{run.algorithm}/{run.handler} {run.task} {run.reward_sign}").replace("[", "\\[")
+        console.print(f"[red]failed[/red] run {run.id} {label} seed {run.seed} after {run.attempts} attempts:")
         for line in tail:
-            console.print("    " + line, markup=False, highlight=False)
+            console.print("    " + printable(line), markup=False, highlight=False)
 
 
 def _warn_slow_precision(store) -> None:
@@ -568,7 +581,9 @@ def _print_grids_and_configurations(console, store) -> None:
         grids.add_column(col, justify=justify, overflow="fold")
     for g in store.grid_summaries():
         created = g["created_at"].strftime("%Y-%m-%d %H:%M") if g["created_at"] else "—"
-        grids.add_row(str(g["id"]), g["name"], str(g["runs"]), str(g["done"] or 0), created, g["code_version"] or "—")
+        grids.add_row(
+            str(g["id"]), printable(g["name"]), str(g["runs"]), str(g["done"] or 0), created, g["code_version"] or "—"
+        )
     console.print(grids)
     found = configurations(store.run_records())
     if not found:
@@ -579,7 +594,7 @@ def _print_grids_and_configurations(console, store) -> None:
         table.add_column(col, justify=justify, overflow="fold")
     for c in found:
         table.add_row(c["config_hash"][:8], ", ".join(c["algorithms"]), str(c["runs"]), str(c["done"]),
-                      ", ".join(c["grids"]) or "—", c["settings"] or "—")  # fmt: skip
+                      printable(", ".join(c["grids"])) or "—", printable(c["settings"]) or "—")  # fmt: skip
     console.print(table)
 
 
@@ -669,6 +684,14 @@ def db_compact(db: Db = "experiments.db") -> None:
     finished runs whose diagnostics keep their compacted curve (what `plot` draws), then
     VACUUM. Results, test returns, diagnostics and policies are kept."""
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
+    from tdterm.store.engine import head_revision
+
+    with store_errors(db):
+        if store.current_revision() != head_revision():
+            raise fail(f"the database's schema is older than this tdterm's: run 'tdterm db upgrade --db {db}' first")
+        running = store.counts().get("running", 0)
+    if running:
+        raise fail(f"{running} runs of the database are running: compact it once its grid has stopped")
     before = store.path.stat().st_size if store.path is not None else None
     with store_errors(db):
         dropped = store.drop_learning_curves()

@@ -53,6 +53,7 @@ def report(
     if not runs:
         picked = " matching --where/--grid" if where or grid else ""
         raise fail(f"the database {store.display_url} holds no runs{picked}")
+    _check_by(runs, by)
     from tdterm.report import render
 
     options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by}
@@ -77,6 +78,18 @@ def report(
     else:
         out.write_text(text)
         typer.echo(f"wrote Table {table} to {out}", err=True)
+
+
+def _check_by(runs, by: Optional[str]) -> None:
+    """One line, exit 2, for a --by key no selected run has."""
+    if by is None:
+        return
+    from tdterm.selection import check_key
+
+    try:
+        check_key(runs, by)
+    except ValueError as exc:
+        raise fail(str(exc))
 
 
 UNDERLINE_MARK = "_"  # _26.9_: underlined, visible without a terminal's styles (a pipe, a log)
@@ -229,9 +242,12 @@ def plot(
         raise fail(f"--x must be env_steps or episodes, got {x!r}")
     if band not in ("sd", "ci"):
         raise fail(f"--band must be sd or ci, got {band!r}")
+    if profile and (by is not None or metric != "return"):
+        raise fail("--profile plots the runs' test medians: --by and --metric do not apply to it")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
     runs = selected_records(store, where, grid, curves=not profile, diagnostics=not profile)
+    _check_by(runs, by)
     from tdterm.plot import plot_learning_curves, plot_profiles
     from tdterm.selection import check_configurations
 

@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from tdterm_cli.common import AllowPlugins, Db, consent_to_plugins, fail, open_store
+from tdterm_cli.common import AllowPlugins, Db, consent_to_plugins, fail, open_store, printable
 
 VIDEO_FPS = 30
 VIDEO_HINT = "--video needs the 'video' extra: pip install 'tdterm[video]' (imageio with imageio-ffmpeg)"
@@ -81,7 +81,7 @@ def show_run(store, run_id: int, *, as_json: bool) -> None:
             if key == "provenance" and value:
                 text += "\n" + ", ".join(f"{k} {v}" for k, v in value.get("packages", {}).items() if v)
             value = text
-        table.add_row(key, "" if value is None else str(value))
+        table.add_row(key, "" if value is None else printable(str(value)))
     Console().print(table)
 
 
@@ -106,7 +106,15 @@ def evaluate(
         raise fail(f"--episodes must be at least 1, got {episodes}")
     if frames is not None and frames < 1:
         raise fail(f"--frames must be at least 1, got {frames}")
+    if seed is not None:
+        from tdterm.store.models import MAX_SEED
+
+        if not 0 <= seed <= MAX_SEED:
+            raise fail(f"--seed must be an integer in [0, {MAX_SEED}] (what a run's seed can be), got {seed}")
     if video is not None:
+        # Checked before any episode runs: a name that cannot take an MP4 fails at once.
+        if str(video) in ("", ".") or video.is_dir() or video.suffix.lower() != ".mp4":
+            raise fail(f"--video must name an .mp4 file, got {str(video)!r}")
         import importlib.util
 
         if importlib.util.find_spec("imageio") is None or importlib.util.find_spec("imageio_ffmpeg") is None:
@@ -129,8 +137,8 @@ def evaluate(
 
     consent_to_plugins(allow_plugins, [run.config])
     policy = Policy.load(data)
-    config = RunConfig.from_dict(run.config)
     try:
+        config = RunConfig.from_dict(run.config)
         config.validate()
         returns, shots = rollout(
             policy if deterministic else None,
@@ -141,7 +149,7 @@ def evaluate(
             film=video is not None,
             max_frames=frames,
         )
-    except (MissingExtraError, ValueError) as exc:  # a plug-in that fails to import, a config this code refuses
+    except (MissingExtraError, ValueError, TypeError, KeyError) as exc:  # a plug-in, a config this code refuses
         raise fail(f"run {run_id}: {exc}")
     median = statistics.median(returns)
     if video is not None:

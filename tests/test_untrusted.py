@@ -121,3 +121,109 @@ def test_resume_refuses_pending_runs_naming_modules_without_consent_before_train
     proc = tdterm("resume", "--db", db, "--workers", "1", "--allow-plugins", "evilmod", cwd=tmp_path, env=env)
     assert not marker.exists()  # allowed, but not importable from the current folder: the run fails, says why
     assert "evilmod" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "command",
+    [["report", "--table", "1", "--ci", "--by", "bogus"], ["report", "--table", "1", "--by", "bogus"],
+     ["plot", "--by", "bogus", "--out", "{tmp}/c.png"]],
+)  # fmt: skip
+def test_an_unknown_by_key_is_one_line_naming_the_keys_that_exist(smoke_db, tmp_path, command):
+    proc = tdterm(*[c.format(tmp=tmp_path) for c in command], "--db", smoke_db)
+    assert proc.returncode == 2 and "--by bogus: no run has that key; known keys:" in proc.stderr
+    assert "lam" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("extra", [["--by", "lam"], ["--metric", "bogus"]])
+def test_plot_profile_refuses_the_options_it_would_ignore(smoke_db, tmp_path, extra):
+    proc = tdterm("plot", "--profile", "--out", tmp_path / "p.png", *extra, "--db", smoke_db)
+    assert proc.returncode == 2 and "--by and --metric do not apply" in proc.stderr
+    assert not (tmp_path / "p.png").exists()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [(["--seed", "-1"], "--seed must be an integer in [0, 2147483647]"),
+     (["--seed", "99999999999999999999"], "--seed must be an integer in [0, 2147483647]"),
+     (["--video", "{tmp}"], "--video must name an .mp4 file"), (["--video", "{tmp}/out.txt"], "--video must name"),
+     (["--video", ""], "--video must name an .mp4 file")],
+)  # fmt: skip
+def test_evaluate_checks_its_seed_and_video_before_any_episode(smoke_db, tmp_path, args, message):
+    proc = tdterm("evaluate", "--run", "1", "--db", smoke_db, *[a.format(tmp=tmp_path) for a in args])
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert "returns:" not in proc.stdout
+
+
+def test_escape_sequences_stored_in_a_database_never_reach_the_terminal_raw(smoke_db, fresh_copy):
+    db = fresh_copy(smoke_db)
+    con = sqlite3.connect(db)
+    evil = "\x1b]0;pwned\x07\x1b[2J"
+    con.execute("update grids set name = ?", ("smoke" + evil,))
+    con.execute("update runs set status = 'failed', error_tail = ?, handler = ? where id = 1", (evil, "zero" + evil))
+    con.execute("update runs set handler = ? where id = 2", ("underest" + evil,))
+    con.commit()
+    con.close()
+    for args in (["status"], ["status", "--run", "1"], ["report", "--table", "1"], ["report", "--table", "1",
+                 "--format", "markdown"]):  # fmt: skip
+        proc = tdterm(*args, "--db", db)
+        assert proc.returncode == 0, proc.stderr
+        assert "\x1b" not in proc.stdout and "\x07" not in proc.stdout, args
+    assert "\\x1b]0;pwned\\x07" in tdterm("status", "--db", db).stdout
+
+
+@pytest.mark.parametrize("board", ["/proc/tbx", "{tmp}/missing/deep/tb"])
+def test_a_tensorboard_folder_that_cannot_be_made_is_refused_before_the_database_is_written(tmp_path, board):
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(TINY_PPO)
+    db = tmp_path / "tb.db"
+    proc = tdterm("run", spec, "--db", db, "--tensorboard", board.format(tmp=tmp_path))
+    assert proc.returncode == 2 and "--tensorboard" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not db.exists() and not (tmp_path / "missing").exists()
+
+
+def test_db_compact_refuses_an_old_schema_and_a_running_grid(tiny_db, tmp_path):
+    db = _copy(tiny_db, tmp_path)
+    con = sqlite3.connect(db)
+    con.execute("update runs set status = 'running' where id = 1")
+    con.commit()
+    before = db.read_bytes()
+    proc = tdterm("db", "compact", "--db", db)
+    assert proc.returncode == 2 and "1 runs of the database are running" in proc.stderr
+    con.execute("update runs set status = 'done' where id = 1")
+    con.execute("update alembic_version set version_num = '0003'")
+    con.commit()
+    con.close()
+    proc = tdterm("db", "compact", "--db", db)
+    assert proc.returncode == 2 and "run 'tdterm db upgrade" in proc.stderr
+    assert len(before) > 0
+
+
+@pytest.mark.parametrize("field, value", [("config", "[1, 2]"), ("hyperparameters", "[1]")])
+def test_a_malformed_row_is_named_and_left_out_while_read_only_commands_show_the_rest(
+    smoke_db, fresh_copy, tmp_path, field, value
+):
+    db = fresh_copy(smoke_db)
+    con = sqlite3.connect(db)
+    con.execute(f"update runs set {field} = ? where id = 1", (value,))
+    con.commit()
+    con.close()
+    for args in (["status"], ["report", "--table", "1"], ["export", "--out", tmp_path / "x.csv"]):
+        proc = tdterm(*args, "--db", db)
+        assert proc.returncode == 0, (args, proc.stderr[-2000:])
+        assert f"run 1: its stored {field} is not a JSON object; left out" in proc.stdout + proc.stderr
+        assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "column, value, message",
+    [("config", '{"algorithm": "ppo", "bogus_key": 1}', "its stored configuration cannot be re-run"),
+     ("seed_group", '[["zero", "negative", 0]]', "its stored seed_group is not a list")],
+)  # fmt: skip
+def test_verify_names_the_run_and_field_of_a_malformed_config_in_one_line(smoke_db, fresh_copy, column, value, message):
+    db = fresh_copy(smoke_db)
+    con = sqlite3.connect(db)
+    con.execute(f"update runs set {column} = ? where id = 1", (value,))
+    con.commit()
+    con.close()
+    proc = tdterm("verify", "--db", db, "--run", "1", "--anyway")
+    assert proc.returncode == 2 and f"run 1: {message}" in proc.stderr and "Traceback" not in proc.stderr

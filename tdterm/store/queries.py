@@ -101,10 +101,17 @@ class Queries:
                 if name not in names:
                     names.append(name)
         out = []
+        self.malformed: list[str] = []  # what run_records left out, a line each
         n = len(RECORD_COLUMNS)
         for row in rows:
             record = dict(zip(RECORD_COLUMNS, row[:n]))
             config, hyper = row[n] or {}, row[n + 1] or {}
+            bad = [
+                name for name, value in (("config", config), ("hyperparameters", hyper)) if not isinstance(value, dict)
+            ]
+            if bad:  # a damaged or crafted row: left out, and said, rather than a crash of every report
+                self.malformed.append(f"run {record['id']}: its stored {bad[0]} is not a JSON object; left out")
+                continue
             record["lam"] = config.get("lam")
             record["truncation"] = config.get("truncation")
             record["hyperparameters"] = dict(hyper)
