@@ -7,6 +7,7 @@ import contextlib
 import os
 import re
 import sys
+import tempfile
 from pathlib import Path
 from typing import Annotated, List, Optional
 
@@ -35,10 +36,13 @@ def fail(message: str) -> "typer.Exit":
     return typer.Exit(code=2)
 
 
-def check_out(path: Optional[Path]) -> Optional[Path]:
-    """An --out file that can be written: not a folder, in a folder that exists."""
+def check_out(path: Optional[Path], option: str = "--out") -> Optional[Path]:
+    """An --out file that can be written: not a folder, not a symbolic link (tdterm never
+    writes through one), in a folder that exists."""
     if path is None:
         return None
+    if path.is_symlink():
+        raise fail(f"{option} {str(path)!r} is a symbolic link: tdterm does not write through one")
     if path.is_dir():
         raise fail(f"--out {str(path)!r} is a folder; give a file name")
     parent = path.parent
@@ -47,6 +51,24 @@ def check_out(path: Optional[Path]) -> Optional[Path]:
     if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise fail(f"--out {str(path)!r} cannot be written (permission denied)")
     return path
+
+
+@contextlib.contextmanager
+def replacing(path: Path):
+    """Write an output file whole or not at all: yields a temporary path in the same folder
+    with the same suffix (what pandas, matplotlib and imageio read the format from), renamed
+    over ``path`` when the block ends without error; says so when a file was replaced."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    existed = path.exists()
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    if existed:
+        typer.echo(f"replaced {path}", err=True)
 
 
 def parse_sets(pairs: Optional[List[str]]) -> dict:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import sys
@@ -22,6 +21,7 @@ from tdterm_cli.common import (
     fail,
     open_store,
     printable,
+    replacing,
     selected_records,
     store_errors,
     upgrade_store,
@@ -658,10 +658,16 @@ def export(
                 return ""
             return json.dumps(value) if isinstance(value, (list, dict)) else value
 
-        with open(out, "w", newline="") if out is not None else contextlib.nullcontext(sys.stdout) as stream:
+        def write(stream) -> None:
             writer = csv.writer(stream, lineterminator="\n")
             writer.writerow(columns)
             writer.writerows([text(r[c]) for c in columns] for r in rows)
+
+        if out is None:
+            write(sys.stdout)
+        else:
+            with replacing(out) as tmp, open(tmp, "w", newline="") as stream:
+                write(stream)
     else:
         try:
             import pandas as pd
@@ -672,7 +678,8 @@ def export(
                     frame[column] = frame[column].astype("Int64")
                 elif column not in ("grids", "test_returns"):
                     frame[column] = frame[column].astype(_nullable_dtype(frame[column]))
-            frame.to_parquet(out, index=False)
+            with replacing(out) as tmp:
+                frame.to_parquet(tmp, index=False)
         except ImportError as exc:
             raise fail(f"--format parquet needs the 'parquet' extra: pip install 'tdterm[parquet]' ({exc})")
     if out is not None:

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from tdterm_cli.common import Db, GridName, Where, check_out, fail, open_store, selected_records
+from tdterm_cli.common import Db, GridName, Where, check_out, fail, open_store, replacing, selected_records
 
 FORMATS = ("rich", "markdown", "latex", "csv")
 
@@ -76,7 +76,8 @@ def report(
     if out is None:
         typer.echo(text, nl=False)
     else:
-        out.write_text(text)
+        with replacing(out) as tmp:
+            tmp.write_text(text)
         typer.echo(f"wrote Table {table} to {out}", err=True)
 
 
@@ -256,10 +257,11 @@ def plot(
         if x is None and not profile and not any(r.get("diagnostics") for r in runs if r["status"] == "done"):
             axis = "episode"  # runs stored before diagnostics (schema 0004) know no env steps per episode
             typer.echo("note: these runs were stored without diagnostics: curves against episodes", err=True)
-        if profile:
-            plot_profiles(runs, out, table=table)
-        else:
-            plot_learning_curves(runs, out, table=table, smooth=smooth, x=axis, metric=metric, band=band, by=by)
+        with replacing(out) as tmp:
+            if profile:
+                plot_profiles(runs, tmp, table=table)
+            else:
+                plot_learning_curves(runs, tmp, table=table, smooth=smooth, x=axis, metric=metric, band=band, by=by)
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     typer.echo(f"wrote {out}", err=True)

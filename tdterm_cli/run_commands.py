@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from tdterm_cli.common import AllowPlugins, Db, consent_to_plugins, fail, open_store, printable
+from tdterm_cli.common import AllowPlugins, Db, check_out, consent_to_plugins, fail, open_store, printable, replacing
 
 VIDEO_FPS = 30
 VIDEO_HINT = "--video needs the 'video' extra: pip install 'tdterm[video]' (imageio with imageio-ffmpeg)"
@@ -115,6 +115,7 @@ def evaluate(
         # Checked before any episode runs: a name that cannot take an MP4 fails at once.
         if str(video) in ("", ".") or video.is_dir() or video.suffix.lower() != ".mp4":
             raise fail(f"--video must name an .mp4 file, got {str(video)!r}")
+        check_out(video, "--video")
         import importlib.util
 
         if importlib.util.find_spec("imageio") is None or importlib.util.find_spec("imageio_ffmpeg") is None:
@@ -153,7 +154,8 @@ def evaluate(
         raise fail(f"run {run_id}: {exc}")
     median = statistics.median(returns)
     if video is not None:
-        _write_video(video, shots, fps=VIDEO_FPS)
+        with replacing(video) as tmp:
+            _write_video(tmp, shots, fps=VIDEO_FPS)
     same = seed is None and episodes in (None, config.test_episodes) and deterministic
     if as_json:
         out = {"run": run_id, "returns": returns, "median": median, "stored_test_median": run.test_median}

@@ -227,3 +227,25 @@ def test_verify_names_the_run_and_field_of_a_malformed_config_in_one_line(smoke_
     con.close()
     proc = tdterm("verify", "--db", db, "--run", "1", "--anyway")
     assert proc.returncode == 2 and f"run 1: {message}" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "command, name",
+    [(["export"], "x.csv"), (["report", "--table", "1"], "t.md"), (["plot"], "c.png"),
+     (["evaluate", "--run", "1"], "v.mp4")],
+)  # fmt: skip
+def test_an_output_is_never_written_through_a_symlink_and_a_replaced_file_is_said(smoke_db, tmp_path, command, name):
+    target = tmp_path / "precious"
+    target.write_text("keep me")
+    link = tmp_path / name
+    link.symlink_to(target)
+    option = "--video" if command[0] == "evaluate" else "--out"
+    proc = tdterm(*command, option, link, "--db", smoke_db)
+    assert proc.returncode == 2 and "is a symbolic link" in proc.stderr and target.read_text() == "keep me"
+    if command[0] == "evaluate":
+        return  # (filming needs a renderer: the video's own test makes one)
+    link.unlink()
+    link.write_text("old")
+    proc = tdterm(*command, option, link, "--db", smoke_db)
+    assert proc.returncode == 0 and f"replaced {link}" in proc.stderr and link.read_bytes() != b"old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, "precious"])  # no temporary left
