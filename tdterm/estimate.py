@@ -92,7 +92,14 @@ def _sac_rates(measured: dict, precision: str, stack: int) -> Optional[dict]:
             r = dict(measured["sac-fp32-x8"])
             r["update_s_per_step"] /= min(1.0, bf16_speedup())
             return r
-    return measured.get("sac-fp32-x1")  # one a process (a bound for a stack of fp32 runs)
+    single = measured.get("sac-fp32-x1")  # one a process (a bound for a stack of fp32 runs)
+    if single is not None and precision == "bf16" and rates()["source"] == "calibrated":
+        from .machine import bf16_speedup
+
+        speedup = bf16_speedup()
+        if speedup < 1.0:  # bf16 one a process where bf16 is slow: fp32's updates at its slow-down
+            single = {**single, "update_s_per_step": single["update_s_per_step"] / speedup}
+    return single
 
 
 def grid_seconds(configs, workers: int, stack: int) -> tuple[float, float]:
