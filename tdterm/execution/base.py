@@ -10,11 +10,16 @@ entry in :data:`EXECUTORS`, and its options in the CLI's ``_executor_options``.
 from __future__ import annotations
 
 import importlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Protocol
 
-__all__ = ["EXECUTORS", "Executor", "Handle", "Outcome", "RunSpec", "load_executor"]
+__all__ = ["CONFIG_HASH", "EXECUTORS", "Executor", "Handle", "Outcome", "RunSpec", "load_executor"]
+
+# What a run's config hash is (tdterm.training.config_hash): the one pattern the driver checks
+# a stored hash against and an executor builds file names from.
+CONFIG_HASH = re.compile(r"[0-9a-f]{16}")
 
 RunSpec = tuple[int, str, dict]  # (run id, config hash, RunConfig.to_dict())
 

@@ -228,15 +228,14 @@ def identity_error(run) -> Optional[str]:
     """Why a claimed row cannot be run as it stands, or None: its id must be an integer and
     its config hash the hash this code computes from its stored config (16 hex digits), the
     two things a run's file names are built from."""
-    import re
-
     from ..grid import run_key
     from ..training import RunConfig
+    from .base import CONFIG_HASH
 
     if isinstance(run.id, bool) or not isinstance(run.id, int):
         return f"run id {run.id!r} is not an integer"
     digest = run.config_hash
-    if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{16}", digest):
+    if not isinstance(digest, str) or not CONFIG_HASH.fullmatch(digest):
         return f"stored config hash {digest!r} is not a config hash (16 hex digits): the database is damaged or crafted"
     try:
         expected = run_key(RunConfig.from_dict(run.config))[5]

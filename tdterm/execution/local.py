@@ -5,7 +5,6 @@ from __future__ import annotations
 import ctypes
 import json
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -14,7 +13,7 @@ from typing import Optional
 
 from ..files import atomic_write_text, fsync_dir, remove_stale_temps
 from ..plugins import allowed
-from .base import Outcome, RunSpec
+from .base import CONFIG_HASH, Outcome, RunSpec
 
 __all__ = ["LocalExecutor", "Outcome", "LocalHandle", "read_result", "remove_run_files"]
 
@@ -38,9 +37,6 @@ def _tail(path: Path, limit: int = 4000) -> str:
             return f.read().decode(errors="replace")
     except OSError:
         return ""
-
-
-_HASH = re.compile(r"[0-9a-f]{16}")
 
 
 def read_result(path: Path, config: dict) -> Optional[dict]:
@@ -221,7 +217,7 @@ class LocalExecutor:
 
     def paths(self, run_id: int, config_hash: str) -> dict[str, Path]:
         # Built only from checked values: a file name of a run never leaves the folder.
-        if isinstance(run_id, bool) or not isinstance(run_id, int) or not _HASH.fullmatch(str(config_hash)):
+        if isinstance(run_id, bool) or not isinstance(run_id, int) or not CONFIG_HASH.fullmatch(str(config_hash)):
             raise ValueError(f"not a run's identity: id {run_id!r}, config hash {config_hash!r}")
         stem = self.checkpoint_dir / f"run-{run_id}-{config_hash}"
         return {
