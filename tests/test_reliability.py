@@ -23,6 +23,8 @@ from tdterm.grid import run_key, spec_from_dict
 from tdterm.store import Store
 from tdterm.training import RunConfig, train
 
+# A run's sealing as a driver gives it (tdterm.execution.seal): its key and its claim.
+SEALING = {"key": "ab" * 32, "attempt": "0" * 32}
 SMALL_PPO = {"hidden": 16, "n_steps": 32, "minibatch_size": 16, "epochs": 2}
 ONE_RUN = {
     "name": "one",
@@ -372,7 +374,7 @@ def test_cancelling_a_dask_run_stops_its_subprocess(tmp_path):
     (config,) = spec_from_dict({**ONE_RUN, "episodes": 100_000}).runs()
     executor = DaskExecutor(tmp_path / "ck", 0, local_cluster=1)
     try:
-        handle = executor.submit([(1, "0123456789abcdef", config.to_dict())])
+        handle = executor.submit([(1, "0123456789abcdef", config.to_dict(), SEALING)])
         wait_for(lambda: worker_pids(tmp_path), timeout=120, what="the run's subprocess")
         handle.cancel()
         wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="the subprocess to stop")
@@ -388,7 +390,7 @@ def test_stopping_a_dask_run_checkpoints_it_and_ends_its_subprocess(tmp_path):
     (config,) = spec_from_dict({**ONE_RUN, "episodes": 100_000}).runs()
     executor = DaskExecutor(tmp_path / "ck", 5, local_cluster=1)
     try:
-        handle = executor.submit([(1, "0123456789abcdef", config.to_dict())])
+        handle = executor.submit([(1, "0123456789abcdef", config.to_dict(), SEALING)])
         # A scheduled checkpoint on disk: the run is training (its SIGTERM handler is set).
         wait_for(lambda: (tmp_path / "ck" / "run-1-0123456789abcdef.pt").exists(), timeout=120, what="a checkpoint")
         handle.stop()
@@ -471,7 +473,7 @@ def test_a_stop_waits_at_most_its_grace_and_a_second_signal_ends_it_at_once(tmp_
 def test_two_copies_of_one_run_writing_the_same_files_both_give_its_result(tmp_path):
     (config,) = spec_from_dict({**ONE_RUN, "episodes": 40}).runs()
     executor = LocalExecutor(tmp_path / "ck", 1)
-    handles = [executor.submit([(1, "0123456789abcdef", config.to_dict())]) for _ in range(2)]
+    handles = [executor.submit([(1, "0123456789abcdef", config.to_dict(), SEALING)]) for _ in range(2)]
     outcomes = []
     for handle in handles:
         while not handle.done:

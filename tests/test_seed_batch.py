@@ -377,10 +377,11 @@ def test_an_older_schema_is_upgraded_by_resume_and_named_by_reads(tmp_path):
     for column in ("seed_group", "claim_token", "diagnostics", "handler_source", "provenance"):
         con.execute(f"alter table runs drop column {column}")
     con.execute("drop table policies")
+    con.execute("drop table keys")
     con.execute("update alembic_version set version_num = '0001'")
     con.commit()
     con.close()
     proc = tdterm("status", "--db", db)
     assert proc.returncode == 2 and "older than this tdterm" in proc.stderr and "tdterm db upgrade" in proc.stderr
     tdterm("resume", "--db", db, check=True)
-    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0004",)
+    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0005",)

@@ -249,3 +249,87 @@ def test_an_output_is_never_written_through_a_symlink_and_a_replaced_file_is_sai
     proc = tdterm(*command, option, link, "--db", smoke_db)
     assert proc.returncode == 0 and f"replaced {link}" in proc.stderr and link.read_bytes() != b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, "precious"])  # no temporary left
+
+
+# -- item 4: a result file is stored only with its run's seal ------------------------------------
+
+
+def _reopen_run(db, run_id):
+    """The copy's run ``run_id`` pending again; returns its config and config hash."""
+    con = sqlite3.connect(db)
+    config, digest = con.execute("select config, config_hash from runs where id = ?", (run_id,)).fetchone()
+    con.execute("update runs set status = 'pending', test_median = null, code_version = null where id = ?", (run_id,))
+    con.commit()
+    con.close()
+    return json.loads(config), digest
+
+
+def test_a_result_file_planted_in_the_checkpoint_folder_is_refused_and_the_run_trains(tiny_db, tmp_path):
+    db = _copy(tiny_db, tmp_path)
+    config, digest = _reopen_run(db, 1)
+    folder = tmp_path / "copy.db.checkpoints"
+    folder.mkdir()
+    planted = folder / f"run-1-{digest}.result.json"
+    forged = {"config": config, "test_median": 12345.0, "test_returns": [12345.0], "learning_curve": [1.0],
+              "episodes": 3, "env_steps": 3, "train_seconds": 0.1, "code_version": "forged",
+              "attempt": "0" * 32, "seal": "00" * 32}  # fmt: skip
+    planted.write_text(json.dumps(forged))
+    proc = tdterm("resume", "--db", db, "--workers", "1")
+    assert proc.returncode == 0, proc.stderr
+    median, version = sqlite3.connect(db).execute("select test_median, code_version from runs where id = 1").fetchone()
+    expected = sqlite3.connect(tiny_db).execute("select test_median from runs where id = 1").fetchone()[0]
+    assert version != "forged" and median == expected  # trained again, to the run's own result
+    assert json.loads((folder / (planted.name + ".refused")).read_text())["test_median"] == 12345.0
+
+
+def test_a_result_sealed_for_another_run_database_or_median_is_refused(tmp_path):
+    from tdterm.execution.local import read_result
+    from tdterm.execution.seal import is_sealed, run_key, seal
+
+    secret, other = "11" * 32, "22" * 32
+    key = run_key(secret, 1, "0123456789abcdef")
+    result = {"config": {"seed": 0}, "test_median": -3.5, "curve": [1.0, float("nan")], "by_id": {1: 2}}
+    sealed = seal(result, key, "a" * 32)
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(sealed))
+    assert read_result(path, {"seed": 0}, key)["test_median"] == -3.5  # the run's own: accepted
+    assert read_result(path, {"seed": 1}, key) is None  # another config
+    for wrong in (run_key(secret, 2, "0123456789abcdef"), run_key(secret, 1, "fedcba9876543210"),
+                  run_key(other, 1, "0123456789abcdef")):  # fmt: skip
+        assert read_result(path, {"seed": 0}, wrong) is None
+    for edit in ({"test_median": 12345.0}, {"attempt": "b" * 32}, {"seal": None}):
+        path.write_text(json.dumps({**sealed, **edit}))
+        assert read_result(path, {"seed": 0}, key) is None
+    unsealed = dict(sealed)
+    del unsealed["seal"]
+    assert not is_sealed(unsealed, key) and not is_sealed([sealed], key)
+
+
+def test_a_copied_database_gets_its_own_result_secret_at_its_first_resume_and_no_file_holds_it(tiny_db, tmp_path):
+    from tdterm.store import Store
+
+    first = _copy(tiny_db, tmp_path)
+    maker = Store(str(tiny_db)).result_secret()
+    assert Store(str(first)).result_secret() == maker and len(maker) == 64  # a copy carries its maker's
+    _reopen_run(first, 1)
+    proc = tdterm("resume", "--db", first, "--workers", "1", "--checkpoint-every", "1", "--checkpoint-seconds", "0")
+    assert proc.returncode == 0, proc.stderr
+    mine = Store(str(first)).result_secret()
+    assert mine != maker and len(mine) == 64
+    for path in tmp_path.rglob("*"):
+        if path.is_file() and not path.name.startswith("copy.db"):
+            assert mine not in path.read_bytes().decode(errors="replace"), path
+
+
+def test_a_running_run_keeps_the_secret_its_waiting_result_file_was_sealed_with(tiny_db, tmp_path):
+    from tdterm.store import Store
+
+    db = _copy(tiny_db, tmp_path)
+    store = Store(str(db))
+    before = store.result_secret()
+    sqlite3.connect(db).execute("update runs set status = 'running' where id = 1").connection.commit()
+    assert store.result_secret(renew=True) == before
+    sqlite3.connect(db).execute("update runs set status = 'done' where id = 1").connection.commit()
+    assert store.result_secret(renew=True) != before
+    sqlite3.connect(db).execute("delete from keys").connection.commit()
+    assert len(store.result_secret()) == 64  # a damaged database gets a new one

@@ -21,7 +21,9 @@ __all__ = ["CONFIG_HASH", "EXECUTORS", "Executor", "Handle", "Outcome", "RunSpec
 # a stored hash against and an executor builds file names from.
 CONFIG_HASH = re.compile(r"[0-9a-f]{16}")
 
-RunSpec = tuple[int, str, dict]  # (run id, config hash, RunConfig.to_dict())
+# (run id, config hash, RunConfig.to_dict(), sealing): sealing is {"key": the run's key,
+# "attempt": the claim token} (tdterm.execution.seal), with which its result file is sealed.
+RunSpec = tuple[int, str, dict, dict]
 
 
 @dataclass

@@ -12,6 +12,8 @@ from typing import Any, Optional, Protocol, Sequence
 
 from ..learners.registry import ALGORITHMS
 from ..store import Store
+from .base import Outcome
+from .seal import is_sealed, run_key
 
 __all__ = ["DriveSummary", "Reporter", "drive"]
 
@@ -84,6 +86,9 @@ def drive(
     summary = DriveSummary()
     running: list[Any] = []  # handles, each with run_ids, open (runs still without outcome), done
     tokens: dict[int, Optional[str]] = {}  # run id -> the claim this driver holds on it
+    keys: dict[int, str] = {}  # run id -> the key its result must be sealed with
+    # Read before stale runs are taken back: renewed only where no run is running.
+    secret = store.result_secret(renew=True)
     stop = {"flag": False, "now": False}
     returning: list[int] = []  # runs whose process ended on the stop: back to pending
 
@@ -98,6 +103,9 @@ def drive(
         for run_id in handle.open:
             reporter.progress(run_id, handle.episodes.get(run_id, 0), handle.steps.get(run_id, 0))
         for run_id, outcome in settled:
+            if outcome.ok and not is_sealed(outcome.result, keys.get(run_id, "")):
+                # An executor handed back a result no worker of this run sealed: never stored.
+                outcome = Outcome(False, error="its result was not sealed with this run's key: refused, not stored")
             if outcome.ok:
                 store.finish(run_id, outcome.result)
                 # Only now, with the result committed, may its files go.
@@ -122,6 +130,7 @@ def drive(
                 )
                 reporter.finished(run_id, "failed" if status == "failed" else "retry", detail)
             tokens.pop(run_id, None)
+            keys.pop(run_id, None)
         if settled:
             reporter.counts(store.counts())
         if handle.done:
@@ -170,8 +179,10 @@ def drive(
                 if not group:
                     launched = True
                     continue
+                keys.update({r.id: run_key(secret, r.id, r.config_hash) for r in group})
+                sealing = {r.id: {"key": keys[r.id], "attempt": r.claim_token} for r in group}
                 try:
-                    handle = executor.submit([(r.id, r.config_hash, r.config) for r in group])
+                    handle = executor.submit([(r.id, r.config_hash, r.config, sealing[r.id]) for r in group])
                 except BaseException:
                     # Not launched: the claim goes back untouched (no attempt counted).
                     store.release([(r.id, r.claim_token) for r in group])

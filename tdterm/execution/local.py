@@ -14,6 +14,7 @@ from typing import Optional
 from ..files import atomic_write_text, fsync_dir, remove_stale_temps
 from ..plugins import allowed
 from .base import CONFIG_HASH, Outcome, RunSpec
+from .seal import is_sealed
 
 __all__ = ["LocalExecutor", "Outcome", "LocalHandle", "read_result", "remove_run_files"]
 
@@ -39,16 +40,25 @@ def _tail(path: Path, limit: int = 4000) -> str:
         return ""
 
 
-def read_result(path: Path, config: dict) -> Optional[dict]:
-    """The result stored at ``path`` if it is a complete result of ``config`` (a run that
-    finished but whose result never reached the database), else None."""
+def read_result(path: Path, config: dict, key: str) -> Optional[dict]:
+    """The result stored at ``path`` if it is a complete result of ``config`` sealed with the
+    run's ``key`` (tdterm.execution.seal: a run that finished, but whose result never reached
+    the database), else None."""
     try:
         result = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None  # results are written atomically, so only a missing or foreign file lands here
     if not isinstance(result, dict) or result.get("config") != config or "test_median" not in result:
         return None
-    return result
+    return result if is_sealed(result, key) else None
+
+
+def refuse_foreign_result(path: Path, config: dict, key: str) -> None:
+    """A result file at ``path`` that is not this run's sealed result (planted, from another
+    database, or from a tdterm before seals) is moved aside to ``NAME.refused``, never read."""
+    if path.is_symlink() or path.exists():
+        if read_result(path, config, key) is None:
+            os.replace(path, path.with_name(path.name + ".refused"))
 
 
 def remove_run_files(paths: dict[str, Path]) -> None:
@@ -81,6 +91,7 @@ class LocalHandle:
         progress_fd: int,
         paths: list[dict[str, Path]],
         configs: list[dict],
+        keys: list[str],
         log: Path,
         spec: Path,
         ready: Optional[dict[int, dict]] = None,
@@ -96,6 +107,7 @@ class LocalHandle:
         self._buffer = b""
         self._paths = dict(zip(self.run_ids, paths))
         self._configs = dict(zip(self.run_ids, configs))
+        self._keys = dict(zip(self.run_ids, keys))
         self._log, self._spec = log, spec
         self._ready = dict(ready or {})  # results found on disk at submit: no training needed
         self._error: Optional[dict] = None  # the failure the worker reported, if any
@@ -136,7 +148,7 @@ class LocalHandle:
     def _take_result(self, run_id: int) -> Optional[Outcome]:
         if run_id in self._ready:
             return Outcome(True, self._ready.pop(run_id))
-        result = read_result(self._paths[run_id]["result"], self._configs[run_id])
+        result = read_result(self._paths[run_id]["result"], self._configs[run_id], self._keys[run_id])
         return None if result is None else Outcome(True, result)
 
     def poll(self) -> list[tuple[int, Outcome]]:
@@ -228,34 +240,45 @@ class LocalExecutor:
         }
 
     def submit(self, runs: list[RunSpec]) -> LocalHandle:
-        """runs: (run id, config hash, config) of one run, or of seeds of one grid cell.
+        """runs: (run id, config hash, config, sealing) of one run, or of seeds of one grid
+        cell; sealing: {"key", "attempt"} (tdterm.execution.seal), given to the worker on its
+        standard input, never written to the folder.
 
         A run whose complete result is already on disk (it finished, but the database never
         got it: a failed commit, a driver killed in between) is handed back from that file,
-        not trained again."""
+        not trained again -- if the file is sealed with the run's key; any other file there
+        is moved aside (``.refused``) and the run trains."""
         self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
-        paths = [self.paths(run_id, digest) for run_id, digest, _ in runs]
-        configs = [config for _, _, config in runs]
+        paths = [self.paths(run_id, digest) for run_id, digest, _, _ in runs]
+        configs = [config for _, _, config, _ in runs]
+        keys = [str(sealing["key"]) for _, _, _, sealing in runs]
         ready = {}
-        for (run_id, _, config), p in zip(runs, paths):
-            for key in ("checkpoint", "result", "spec"):
-                remove_stale_temps(p[key])  # left by a killed writer
-            result = read_result(p["result"], config)
+        for (run_id, _, config, sealing), p in zip(runs, paths):
+            for name in ("checkpoint", "result", "spec"):
+                remove_stale_temps(p[name])  # left by a killed writer
+            result = read_result(p["result"], config, sealing["key"])
             if result is not None:
                 ready[run_id] = result
+            else:
+                refuse_foreign_result(p["result"], config, sealing["key"])
         training = [(r, p) for r, p in zip(runs, paths) if r[0] not in ready]
         run_ids = [r[0] for r in runs]
         if not training:
             first = paths[0]
-            return LocalHandle(run_ids, None, -1, paths, configs, first["log"], first["spec"], ready)
+            return LocalHandle(run_ids, None, -1, paths, configs, keys, first["log"], first["spec"], ready)
         first = training[0][1]  # the group's log and spec are named after its first run trained
         atomic_write_text(
             first["spec"],
             json.dumps(
                 {
                     "runs": [
-                        {"config": config, "result": str(p["result"]), "checkpoint": str(p["checkpoint"])}
-                        for (_, _, config), p in training
+                        {
+                            "config": config,
+                            "result": str(p["result"]),
+                            "checkpoint": str(p["checkpoint"]),
+                            "attempt": sealing.get("attempt"),
+                        }
+                        for (_, _, config, sealing), p in training
                     ],
                     "checkpoint_every": self.checkpoint_every,
                     "checkpoint_seconds": self.checkpoint_seconds,
@@ -271,8 +294,8 @@ class LocalExecutor:
         try:
             with open(first["log"], "ab") as log:
                 proc = subprocess.Popen(
-                    [*worker_command(), str(first["spec"]), "--progress-fd", str(write_fd)],
-                    stdin=subprocess.DEVNULL,
+                    [*worker_command(), str(first["spec"]), "--progress-fd", str(write_fd), "--keys-on-stdin"],
+                    stdin=subprocess.PIPE,
                     stdout=log,
                     stderr=log,
                     pass_fds=(write_fd,),
@@ -285,7 +308,12 @@ class LocalExecutor:
             raise
         finally:
             os.close(write_fd)
-        return LocalHandle(run_ids, proc, read_fd, paths, configs, first["log"], first["spec"], ready)
+        try:  # the keys of the runs it trains, in the spec's order (a few hundred bytes)
+            proc.stdin.write(json.dumps([s["key"] for (_, _, _, s), _ in training]).encode())
+            proc.stdin.close()
+        except OSError:
+            pass  # the worker is already gone: poll reports how it ended
+        return LocalHandle(run_ids, proc, read_fd, paths, configs, keys, first["log"], first["spec"], ready)
 
     def slots(self, requested: Optional[int]) -> int:
         return requested if requested is not None else (os.cpu_count() or 1)

@@ -1,8 +1,10 @@
 """Runs in their own process: ``python -P -m tdterm.execution.worker SPEC.json``.
 
 SPEC.json holds ``runs`` -- one entry per run, each with ``config`` (a RunConfig as a dict),
-``result`` (where to write its result) and ``checkpoint`` -- ``checkpoint_every``, and
-``tensorboard`` (a folder for live event files, or absent).
+``result`` (where to write its result), ``checkpoint`` and ``attempt`` (the claim it trains
+under) -- ``checkpoint_every``, and ``tensorboard`` (a folder for live event files, or absent).
+With ``--keys-on-stdin`` the runs' keys come as a JSON list on standard input, never in a
+file: each result file is sealed with its run's key (tdterm.execution.seal).
 Several runs in one spec are seeds of one grid cell, trained together (stacked SAC).
 Progress goes as JSON lines to the file descriptor named by ``--progress-fd``, and so does a
 failure (``{"error": ..., "retryable": ...}``) before the process exits non-zero; stdout is
@@ -48,14 +50,18 @@ def is_retryable(exc: BaseException) -> bool:
     return not isinstance(exc, MissingExtraError)
 
 
-def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
+def run_spec(spec: dict, progress_fd: int | None = None, keys: list | None = None) -> list[dict]:
     """Train the spec's runs -- one, or several seeds of one cell together -- writing each
-    run's result file the moment that run is done."""
+    run's result file the moment that run is done, sealed with that run's key (``keys``, in
+    the order of the spec's runs; tdterm.execution.seal)."""
     from tdterm.files import atomic_write_text
+    from tdterm.execution.seal import seal
     from tdterm.plugins import allow_plugins
     from tdterm.training import RunConfig, Stopped, train_group
 
     members = spec["runs"]
+    if not isinstance(keys, list) or len(keys) != len(members) or not all(isinstance(k, str) for k in keys):
+        raise ConfigError("the worker needs one key per run on its standard input (tdterm.execution.seal)")
     allow_plugins(spec.get("allow_plugins") or [])  # the modules its driver was allowed to import
     try:
         configs = [RunConfig.from_dict(m["config"]) for m in members]
@@ -75,7 +81,8 @@ def run_spec(spec: dict, progress_fd: int | None = None) -> list[dict]:
     def on_result(member: int, result) -> None:
         entry = members[member]
         if entry.get("result"):
-            atomic_write_text(Path(entry["result"]), json.dumps(result.to_dict()))
+            sealed = seal(result.to_dict(), keys[member], str(entry.get("attempt") or ""))
+            atomic_write_text(Path(entry["result"]), json.dumps(sealed))
 
     checkpoints = [Path(m["checkpoint"]) if m.get("checkpoint") else None for m in members]
     asked = []
@@ -100,12 +107,19 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("spec", type=Path)
     parser.add_argument("--progress-fd", type=int)
+    parser.add_argument("--keys-on-stdin", action="store_true", help="read the runs' keys (JSON) from stdin")
     args = parser.parse_args()
+    keys = None
+    if args.keys_on_stdin:
+        try:
+            keys = json.loads(sys.stdin.read() or "null")
+        except ValueError:
+            keys = None
     sys.stdout.flush()
     os.dup2(2, 1)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        run_spec(json.loads(args.spec.read_text()), args.progress_fd)
+        run_spec(json.loads(args.spec.read_text()), args.progress_fd, keys)
     except SystemExit:
         raise
     except BaseException as exc:

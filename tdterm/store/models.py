@@ -126,3 +126,14 @@ class Policy(Base):
 
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
     data: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class Key(Base):
+    """A secret of this database, made when its schema is (``result``: the key that seals its
+    runs' result files, tdterm.execution.seal). Never printed, exported or sent to a worker:
+    a worker gets only its run's own key, derived from it."""
+
+    __tablename__ = "keys"
+
+    name: Mapped[str] = mapped_column(String(50), primary_key=True)
+    value: Mapped[str] = mapped_column(String(128))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import base64
 import math
 import os
+import secrets
 import socket
 import uuid
 from datetime import timedelta
@@ -21,7 +22,7 @@ from sqlalchemy import case, delete, func, insert, null, select, tuple_, update
 from sqlalchemy.orm import Session
 
 from .engine import utcnow
-from .models import Grid, GridRun, Policy, Run
+from .models import Grid, GridRun, Key, Policy, Run
 
 __all__ = ["RunQueue", "claimable", "held"]
 
@@ -384,6 +385,36 @@ class RunQueue:
             return recovered
 
         return self._write(take_back)
+
+    def result_secret(self, *, renew: bool = False) -> str:
+        """This database's secret for sealing result files (tdterm.execution.seal), made by
+        its migration (or here, where the row is missing or damaged).
+
+        ``renew`` (each driver, as it starts): a new secret, in the same statement that
+        checks no run is running -- only a running run can have a result file waiting to be
+        committed, so no sealed file of value is lost, while a copy of a database (one
+        shipped, one someone else made) stops carrying its maker's secret at its first
+        resume."""
+
+        def fresh_or_kept(s: Session) -> str:
+            value = s.scalar(select(Key.value).where(Key.name == "result"))
+            valid = isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+            if valid and not renew:
+                return value
+            new = secrets.token_hex(32)
+            if not valid:
+                s.execute(delete(Key).where(Key.name == "result"))
+                s.add(Key(name="result", value=new))
+                return new
+            nothing_running = ~select(Run.id).where(Run.status == "running").exists()
+            changed = s.execute(update(Key).where(Key.name == "result", nothing_running).values(value=new)).rowcount
+            return new if changed else value
+
+        with self.session() as s:
+            value = s.scalar(select(Key.value).where(Key.name == "result"))
+        if not renew and isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value):
+            return value  # a read: no write lock taken
+        return self._write(fresh_or_kept)
 
     def retry_failed(self, *, max_attempts: int) -> int:
         return self._write(
