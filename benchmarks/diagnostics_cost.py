@@ -34,7 +34,8 @@ VARIANTS = {
 def child(variant: str, steps: int, diagnostics: bool, core: int) -> dict:
     os.sched_setaffinity(0, {core % (os.cpu_count() or 1)})
     os.environ["OMP_NUM_THREADS"] = "1"
-    from tdterm.training import RunConfig, train_group
+    from tdterm.runs import RunConfig
+    from tdterm.training import train_group
 
     algorithm, seeds, overrides = VARIANTS[variant]
     configs = [

@@ -43,7 +43,7 @@ def main() -> int:
     import json
 
     from tdterm.estimate import grid_seconds, run_seconds
-    from tdterm.training import RunConfig
+    from tdterm.runs import RunConfig
 
     con = sqlite3.connect(f"file:{args.db}?mode=ro", uri=True)
     rows = con.execute(

@@ -75,8 +75,9 @@ def child() -> dict:
 
     torch.set_num_threads(1)
     from tdterm.machine import numerics
+    from tdterm.runs import RunConfig
     from tdterm.tasks import make_env
-    from tdterm.training import RunConfig, train
+    from tdterm.training import train
 
     out, seconds = {"numerics": numerics()}, {}
     rng = np.random.default_rng(0)
@@ -122,7 +123,7 @@ def main() -> int:
     if args.child:
         Path(args.child).write_text(json.dumps(child()))  # a file: pybullet writes to stdout
         return 0
-    from tdterm.provenance import cpu_model
+    from tdterm.machine import cpu_model
 
     print(f"CPU: {cpu_model()}")
     rows = {}

@@ -40,8 +40,9 @@ def child(task: str, k: int, random_steps: int, updates: int, slot: int) -> dict
     import torch
 
     torch.set_num_threads(1)
+    from tdterm.runs import RunConfig
     from tdterm.task_table import get_task
-    from tdterm.training import RunConfig, train_group
+    from tdterm.training import train_group
 
     signs = tuple(get_task(task).offsets) or ("original",)
     # A preset's share of each handler; those that read V(s) first, as train_group orders them.
@@ -72,7 +73,7 @@ def main() -> int:
     if args.child:
         print(json.dumps(child(args.task, args.child[0], args.random, args.updates, args.child[1])))
         return 0
-    from tdterm.execution.driver import DEFAULT_STACK
+    from tdterm.estimate import DEFAULT_STACK
 
     sizes = [int(s) for s in args.sizes.split(",")]
     order = [k for r in range(args.repeats) for k in (sizes if r % 2 == 0 else sizes[::-1])]

@@ -96,7 +96,12 @@ def child(args) -> None:
         model.learn(total_timesteps=steps)
         seconds = time.perf_counter() - start
     else:
-        from tdterm.training import RunConfig, train_group
+        from tdterm.training import train_group
+
+        try:
+            from tdterm.runs import RunConfig
+        except ImportError:  # a checkout from before tdterm.runs (--against an older tree)
+            from tdterm.training import RunConfig
 
         overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
         if args.precision != "fp32":
@@ -290,7 +295,7 @@ def main() -> int:
             )
 
     from tdterm.grid import preset
-    from tdterm.tasks import get_task
+    from tdterm.task_table import get_task
 
     if args.against is not None:
         if args.json_out:

@@ -31,6 +31,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
+from .machine import cache_dir, cpu_flags, cpu_model, resolve_precision, write_json
+from .provenance import code_version
+from .runs import RunConfig
+from .task_table import TASKS, MissingExtraError, get_task
+
 __all__ = ["FULL", "QUICK", "Sizes", "cache_path", "calibrate", "cached", "measure_task"]
 
 STACK = 8
@@ -59,9 +64,7 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: Optional[str] = Non
     import torch
 
     torch.set_num_threads(1)
-    from .machine import resolve_precision
-    from .task_table import get_task
-    from .training import RunConfig, train, train_group
+    from .training import train, train_group
 
     precision = precision or resolve_precision("auto")
     signs = tuple(get_task(task).offsets) or ("original",)
@@ -117,10 +120,6 @@ def _key() -> str:
     """This CPU (model and numeric flags), torch's version and the code's commit."""
     from importlib import metadata
 
-    from .machine import cpu_flags
-    from .provenance import cpu_model
-    from .training import code_version
-
     try:
         torch_version = metadata.version("torch")
     except metadata.PackageNotFoundError:
@@ -130,7 +129,6 @@ def _key() -> str:
 
 
 def cache_path() -> Path:
-    from .machine import cache_dir
 
     return cache_dir() / f"rates-{_key()}.json"
 
@@ -160,10 +158,6 @@ def calibrate(
     ``auto`` resolves to here); one run a process is measured on the first task (the others at
     its ratio to the stack) or, ``single_everywhere``, on each. Returns the rates document
     ({"cpu", "code_version", "precision", "tasks": ...})."""
-    from .machine import resolve_precision
-    from .provenance import cpu_model
-    from .task_table import TASKS
-    from .training import code_version
 
     tasks = list(TASKS) if tasks is None else list(tasks)
     precision = precision or resolve_precision("auto")
@@ -220,15 +214,11 @@ def calibrate(
         "tasks": results,
     }
     if cache:
-        from .machine import _write_json
-
-        _write_json(cache_path(), doc)
+        write_json(cache_path(), doc)
     return doc
 
 
 if __name__ == "__main__":  # one task's measurement, as calibrate's child process
-    from .task_table import MissingExtraError
-
     try:
         _sizes = json.loads(sys.argv[2])
         _sizes["sac_updates"] = tuple(_sizes["sac_updates"])

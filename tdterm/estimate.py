@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
-from .learners.registry import ALGORITHMS
+from .learners.registry import ALGORITHMS, learner_config
+from .task_table import get_task
 
 RATES_FILE = Path(__file__).resolve().parent / "data" / "rates.json"
 # A worker process's start before its first step: Python, torch, the simulator, the env
@@ -55,8 +57,6 @@ def source() -> str:
 
 def run_seconds(config, stack: int = 1) -> float:
     """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process."""
-    from .learners import learner_config
-    from .task_table import get_task
 
     task = get_task(config.task)
     steps = config.episodes * task.max_steps
@@ -114,3 +114,26 @@ def grid_seconds(configs, workers: int, stack: int) -> tuple[float, float]:
         processes += 1.0 / k
     total = sum(per_run) + PROCESS_SECONDS * processes
     return total, max(total / max(1, workers), longest)
+
+
+# The most runs a process stacks by default. Per-member time of one bf16 SAC update at the
+# default sizes (256x256, batch 256) on one core of this CPU (benchmarks/profile_sac.py
+# --seeds N, 2b50d76, idle): 1: 5.26 ms, 4: 3.06, 8: 2.93, 12: 3.31, 16: 3.43, 36: 3.67 --
+# fastest at 8; larger stacks no longer fit in cache, and hold more runs to one process.
+DEFAULT_STACK = 8
+
+
+def choose_stack(algorithms: Sequence[str], workers: int) -> int:
+    """The stack size a grid runs with when none is given: :data:`DEFAULT_STACK`, or fewer
+    where the grid's stackable runs would otherwise fill fewer than ``workers`` processes
+    (``algorithms``: one entry per run left to claim)."""
+    stackable = sum(1 for algorithm in algorithms if stacks_seeds(algorithm))
+    if stackable == 0:
+        return 1
+    return max(1, min(DEFAULT_STACK, math.ceil(stackable / max(1, workers))))
+
+
+def stacks_seeds(algorithm: str) -> bool:
+    """Whether seeds of one cell of ``algorithm`` can train together in one process."""
+    entry = ALGORITHMS.get(algorithm)
+    return entry is not None and entry.stacks_seeds

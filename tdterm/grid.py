@@ -27,10 +27,23 @@ from typing import Any, Mapping, Optional
 
 import tomllib
 
+from .handlers import PAPER_HANDLERS
 from .learners.registry import ALGORITHMS
-from .training import RunConfig, config_hash
+from .runs import RunConfig, check_count, check_lam, check_seed, check_truncation
+from .task_table import tasks_of_table
 
-__all__ = ["GridSpec", "PRESETS", "SpecError", "load_spec", "preset", "run_key"]
+__all__ = [
+    "GridSpec",
+    "PRESETS",
+    "SpecError",
+    "TABLE1_TASKS",
+    "TABLE2_TASKS",
+    "load_spec",
+    "preset",
+    "presets_table",
+    "resolve_precisions",
+    "spec_from_dict",
+]
 
 AXES = ("algorithms", "handlers", "tasks", "signs", "seeds")
 SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name", "handler_modules", "budget")
@@ -167,7 +180,7 @@ class GridSpec:
         from .handlers import HANDLERS
         from .learners import learner_config
         from .plugins import PluginError, load_handler_plugins
-        from .task_table import TASKS, TRUNCATION_MODES, get_task
+        from .task_table import TASKS, get_task
 
         if not isinstance(self.handler_modules, (list, tuple)):
             raise SpecError(f"'handler_modules' must be a list of module names, got {self.handler_modules!r}")
@@ -187,14 +200,13 @@ class GridSpec:
                 raise SpecError(f"'{axis}' must list at least one value")
             if len(set(values)) != len(values):
                 raise SpecError(f"'{axis}' lists a value twice: {list(values)}")
-        from .store.models import MAX_GRID_NAME, MAX_SEED
+        from .store.models import MAX_GRID_NAME
 
-        for seed in self.seeds:
-            if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
-                raise SpecError(
-                    f"seeds must be integers in [0, {MAX_SEED}] (2**31 - 1, what every results "
-                    f"database stores), got {seed!r}"
-                )
+        try:
+            for seed in self.seeds:
+                check_seed(seed, "each of 'seeds'")
+        except ValueError as exc:
+            raise SpecError(str(exc)) from None
         if not isinstance(self.name, str) or not self.name.strip():
             raise SpecError(f"'name' must be a non-empty string, got {self.name!r}")
         if len(self.name) > MAX_GRID_NAME:
@@ -215,21 +227,19 @@ class GridSpec:
             if not isinstance(table, Mapping) or set(table) - set(BUDGET_KEYS):
                 raise SpecError(f"[budget.{scope!r}] may set {', '.join(BUDGET_KEYS)}, got {table!r}")
             budgets.append((f"[budget.{scope!r}] ", table))
-        for where, table in budgets:
-            for key in ("episodes", "test_episodes", "max_steps"):
-                if key not in table or (key == "max_steps" and table[key] is None):
-                    continue
-                value = table[key]
-                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                    raise SpecError(f"{where}'{key}' must be a positive integer, got {value!r}")
         _check_sweep("lam", self.lams)
-        for lam in self.lams:
-            if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 <= lam <= 1:
-                raise SpecError(f"'lam' must lie in [0, 1], got {lam!r}")
         _check_sweep("truncation", self.truncations)
-        for truncation in self.truncations:
-            if truncation not in TRUNCATION_MODES:
-                raise SpecError(f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
+        try:
+            for where, table in budgets:
+                for key in BUDGET_KEYS:
+                    if key in table:
+                        check_count(f"{where}'{key}'", table[key], optional=key == "max_steps")
+            for lam in self.lams:
+                check_lam(lam, "'lam'")
+            for truncation in self.truncations:
+                check_truncation(truncation)
+        except ValueError as exc:
+            raise SpecError(str(exc)) from None
         for algo in LEARNER_TABLES:
             for key, value in self.overrides(algo).items():
                 if isinstance(value, (list, tuple)):
@@ -245,8 +255,7 @@ class GridSpec:
         """(core-hours, wall hours with ``workers`` processes) of the grid on this machine's
         measured rates (:mod:`tdterm.estimate`), SAC stacked ``stack`` to a process (default:
         what `tdterm run` chooses for these workers)."""
-        from .estimate import grid_seconds
-        from .execution.driver import choose_stack
+        from .estimate import choose_stack, grid_seconds
 
         runs = self.runs()
         if stack is None:
@@ -353,9 +362,8 @@ def spec_from_dict(data: Mapping[str, Any]) -> GridSpec:
     return _from_mapping(data, "grid spec")
 
 
-TABLE1_TASKS = ["pendulum-mujoco", "pendulum-bullet", "reacher-mujoco", "reacher-bullet"]
-TABLE2_TASKS = ["cartpole-sparse", "finger-spin", "cheetah-run", "walker-walk"]
-ALL_HANDLERS = ["zero", "ignore", "underest"]
+TABLE1_TASKS = [t.name for t in tasks_of_table(1)]
+TABLE2_TASKS = [t.name for t in tasks_of_table(2)]
 
 
 def _paper_table(name: str, tasks: list, signs: list, seeds: list, **budget) -> dict:
@@ -365,7 +373,7 @@ def _paper_table(name: str, tasks: list, signs: list, seeds: list, **budget) -> 
     return {
         "name": name,
         "algorithms": ["ppo", "sac"],
-        "handlers": ALL_HANDLERS,
+        "handlers": list(PAPER_HANDLERS),
         "tasks": tasks,
         "signs": signs,
         "seeds": seeds,
@@ -409,7 +417,7 @@ PRESETS: dict[str, dict] = {
     "quick": {
         "name": "quick",
         "algorithms": ["ppo"],
-        "handlers": ALL_HANDLERS,
+        "handlers": list(PAPER_HANDLERS),
         "tasks": ["pendulum-mujoco"],
         "signs": ["positive", "negative"],
         "seeds": [0, 1, 2],
@@ -441,7 +449,7 @@ PRESETS: dict[str, dict] = {
     "truncation": {
         "name": "truncation",
         "algorithms": ["ppo", "sac"],
-        "handlers": ALL_HANDLERS,
+        "handlers": list(PAPER_HANDLERS),
         "tasks": ["reacher-mujoco"],
         "signs": ["negative"],
         "seeds": [0, 1],
@@ -476,14 +484,37 @@ def preset(name: str) -> GridSpec:
     return _from_mapping(data, f"preset {name!r}")
 
 
-def run_key(config: RunConfig) -> tuple[str, str, str, str, int, str]:
-    """(algorithm, handler, task, sign, seed, hash of everything else that changes the result)."""
-    rest = {
-        "episodes": config.episodes,
-        "max_steps": config.max_steps,
-        "test_episodes": config.test_episodes,
-        "truncation": config.truncation,
-        "lam": config.lam,
-        "hyperparameters": config.hyperparameters(),
-    }
-    return (config.algorithm, config.handler, config.task, config.sign, config.seed, config_hash(rest))
+def presets_table(cores: int) -> tuple[list[tuple[str, ...]], str]:
+    """`tdterm run --list-presets`: a header row and one row per preset (name, runs, budget,
+    seeds, core-hours, wall hours on ``cores`` workers, sweeps), and the note saying where the
+    hours come from."""
+    from .estimate import DEFAULT_STACK, source
+    from .machine import resolve_precision
+    from .report import short_count
+
+    rows = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
+    for name in PRESETS:
+        g = preset(name)
+        sweeps = "; ".join(f"{k} {'/'.join(f'{v:g}' if isinstance(v, float) else str(v) for v in vs)}"
+                           for k, vs in g.sweeps().items()) or "—"  # fmt: skip
+        # The binding budget: a step budget where one is set (the episodes then never bind).
+        texts: dict[str, set] = {}
+        for algo in g.algorithms:
+            for task in g.tasks:
+                episodes, max_steps, _ = g.budget_for(algo, task)
+                texts.setdefault(algo, set()).add(
+                    f"{short_count(max_steps)} steps" if max_steps else f"{episodes} episodes"
+                )
+        if len({t for v in texts.values() for t in v}) == 1:
+            budget = next(iter(texts[g.algorithms[0]]))
+        else:
+            budget = ", ".join(f"{a} {'/'.join(sorted(v))}" for a, v in texts.items())
+        hours, wall = g.core_hours(workers=cores)
+        rows.append((name, str(len(g.runs())), budget, str(len(g.seeds)), f"{hours:.1f}", f"{wall:.1f}", sweeps))
+    note = (
+        "core-h: the runs' steps (their step budget, else every episode at its time limit) and test episodes "
+        f"at the rates measured per task and learner (SAC stacked {DEFAULT_STACK} a process, in "
+        f"{resolve_precision('auto')}: what precision 'auto' resolves to on this CPU), two runs at once; "
+        f"{source()}; h, {cores} cores: wall hours with {cores} workers"
+    )
+    return rows, note

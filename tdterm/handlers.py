@@ -43,6 +43,7 @@ if TYPE_CHECKING:  # torch loads with the learners: checking a grid's handler na
 
 __all__ = [
     "HANDLERS",
+    "PAPER_HANDLERS",
     "TerminalHandler",
     "get_handler",
     "kappa_max",
@@ -174,6 +175,9 @@ register_handler(
     uses_value=True,
     description="y = r + gamma V(s') - U~: the paper's always-underestimating correction",
 )
+
+# The paper's three handlers, in the order its tables list them (grids' default, report rows).
+PAPER_HANDLERS = ("zero", "ignore", "underest")
 
 
 def td_target(

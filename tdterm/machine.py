@@ -13,6 +13,7 @@ import functools
 import hashlib
 import json
 import os
+import platform
 import time
 from pathlib import Path
 from typing import Optional
@@ -23,8 +24,10 @@ __all__ = [
     "bf16_speedup",
     "cache_dir",
     "cpu_flags",
+    "cpu_model",
     "numerics",
     "resolve_precision",
+    "write_json",
 ]
 
 # The CPU flags that pick a kernel somewhere below torch, NumPy or a simulator: a run made
@@ -47,6 +50,18 @@ NUMERIC_FLAGS = (
 BF16_MIN_SPEEDUP = 1.2
 # TDTERM_BF16=fast|slow decides without the probe (a cluster whose nodes are known, tests).
 BF16_ENV = "TDTERM_BF16"
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo on Linux; else what platform says)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def cache_dir() -> Path:
@@ -104,8 +119,6 @@ def _numpy_blas() -> Optional[str]:
 def _probe_key() -> str:
     from importlib import metadata
 
-    from .provenance import cpu_model
-
     try:
         torch_version = metadata.version("torch")  # torch-free: a cached answer imports nothing
     except metadata.PackageNotFoundError:
@@ -154,9 +167,7 @@ def bf16_speedup(*, refresh: bool = False) -> float:
         except (OSError, ValueError, KeyError, TypeError):
             pass
     speedup = _measure()
-    from .provenance import cpu_model
-
-    _write_json(path, {"speedup": speedup, "cpu": cpu_model(), "cpu_flags": list(cpu_flags())})
+    write_json(path, {"speedup": speedup, "cpu": cpu_model(), "cpu_flags": list(cpu_flags())})
     return speedup
 
 
@@ -171,7 +182,7 @@ def resolve_precision(requested: str, speedup: Optional[float] = None) -> str:
     return "bf16" if speedup >= BF16_MIN_SPEEDUP else "fp32"
 
 
-def _write_json(path: Path, doc: dict) -> None:
+def write_json(path: Path, doc: dict) -> None:
     """Write atomically (a temporary file renamed over the target); a cache that cannot be
     written is only not cached."""
     try:

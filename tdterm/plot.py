@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .handlers import PAPER_HANDLERS
 from .learners.registry import ALGORITHMS
-from .report import HANDLER_ORDER, PAPER_TABLES, algorithm_label
+from .report import PAPER_TABLES, algorithm_label
 
 
 def _smooth(curve: np.ndarray, window: int) -> np.ndarray:
@@ -201,7 +202,7 @@ def _short(value: float, _position=None) -> str:
 
 def _handler_rank(label: str) -> int:
     name = label.split(" ", 1)[0]
-    return HANDLER_ORDER.index(name) if name in HANDLER_ORDER else len(HANDLER_ORDER)
+    return PAPER_HANDLERS.index(name) if name in PAPER_HANDLERS else len(PAPER_HANDLERS)
 
 
 def _metrics(diagnostics: dict) -> list[str]:
@@ -245,7 +246,7 @@ def plot_profiles(runs, out: Path, *, table: int = 1, thresholds: int = 101) -> 
     frame = normalized_scores(runs, table)
     taus = np.linspace(0.0, 1.0, thresholds)
     algorithms = [a for a in ALGORITHMS if a in set(frame["algorithm"])]
-    handlers = sorted(set(frame["handler"]), key=lambda h: (HANDLER_ORDER + [h]).index(h))
+    handlers = sorted(set(frame["handler"]), key=lambda h: (list(PAPER_HANDLERS) + [h]).index(h))
     plt.rcParams.update({"font.size": 8})
     fig, axes = plt.subplots(len(algorithms), 2, figsize=(6.4, 2.6 * len(algorithms)), squeeze=False,
                              gridspec_kw={"width_ratios": [1.6, 1]})  # fmt: skip

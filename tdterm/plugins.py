@@ -27,7 +27,15 @@ import os
 import sys
 from typing import Iterable
 
-__all__ = ["ALLOW_ENV", "ENTRY_POINT_GROUP", "PluginError", "allow_plugins", "allowed", "load_handler_plugins"]
+__all__ = [
+    "ALLOW_ENV",
+    "ENTRY_POINT_GROUP",
+    "PluginError",
+    "allow_plugins",
+    "allowed",
+    "load_handler_plugins",
+    "refused",
+]
 
 ENTRY_POINT_GROUP = "tdterm.handlers"
 ALLOW_ENV = "TDTERM_ALLOW_PLUGINS"  # comma-separated module names this process may import

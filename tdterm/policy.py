@@ -21,7 +21,7 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 
@@ -57,6 +57,25 @@ def policy_bytes(*, algorithm: str, config: dict, layers: list, activation: str,
     buffer = io.BytesIO()
     torch.save(state, buffer)
     return buffer.getvalue()
+
+
+def numpy_mlp(
+    layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, cache: Optional[list] = None
+) -> np.ndarray:
+    """An MLP's forward pass in NumPy fp32: ``x @ W + b`` a layer, ``activation`` between them
+    (:meth:`StackedMLP.numpy_forward`, and a saved policy's :class:`tdterm.policy.Policy`)."""
+    x = np.asarray(x, np.float32)
+    last = len(layers) - 1
+    for i, (weight, bias) in enumerate(layers):
+        if cache is not None:
+            cache.append(x)
+        x = x @ weight + bias
+        if i < last:
+            if activation == "relu":
+                np.maximum(x, 0.0, out=x)
+            else:
+                np.tanh(x, out=x)
+    return x
 
 
 @dataclass
@@ -95,8 +114,6 @@ class Policy:
         )
 
     def _output(self, obs: np.ndarray) -> np.ndarray:
-        from .learners.stacked import numpy_mlp
-
         return numpy_mlp(self.layers, obs, self.activation)[0]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:

@@ -6,10 +6,15 @@ from __future__ import annotations
 
 import functools
 import platform
+import subprocess
 from importlib import metadata
+from pathlib import Path
 from typing import Optional
 
-__all__ = ["PACKAGES", "bit_differences", "cpu_model", "provenance"]
+from . import __version__
+from .machine import cpu_model, numerics
+
+__all__ = ["PACKAGES", "bit_differences", "code_version", "provenance"]
 
 # The distributions whose versions decide a run's numbers (None where not installed).
 PACKAGES = (
@@ -23,18 +28,6 @@ PACKAGES = (
     "dm-control",
     "shimmy",
 )
-
-
-def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo on Linux; else what platform says)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _version(name: str):
@@ -55,8 +48,6 @@ def _cached() -> tuple:
 
 
 def provenance() -> dict:
-    from .machine import numerics
-
     packages, python, cpu, system = _cached()
     return {"python": python, "packages": dict(packages), "cpu": cpu, "os": system, "numerics": numerics()}
 
@@ -85,3 +76,40 @@ def bit_differences(then: Optional[dict], now: dict) -> list[str]:
     elif then.get("cpu") != now.get("cpu"):
         out.append(f"CPU {then.get('cpu')!r} then, {now.get('cpu')!r} now (no numeric facts stored then)")
     return out
+
+
+def code_version() -> str:
+    """The package version and, where the source is a git checkout, its commit (``.dirty``
+    when tracked code -- the packages, migrations, pyproject.toml -- differs from it), so that
+    every stored result names its code. Data files (a results database in the tree) do not
+    count."""
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return __version__
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, timeout=5
+        ).stdout.strip()
+        dirty = subprocess.run(
+            [
+                "git",
+                "-C",
+                str(root),
+                "status",
+                "--porcelain",
+                "--untracked-files=no",
+                "--",
+                "tdterm",
+                "tdterm_cli",
+                "migrations",
+                "pyproject.toml",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    if not commit:
+        return __version__
+    return f"{__version__}+{commit}" + (".dirty" if dirty else "")

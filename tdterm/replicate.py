@@ -103,7 +103,8 @@ def _worker_init() -> None:
 
 
 def _train_one(config: dict) -> Optional[float]:
-    from .training import RunConfig, train
+    from .runs import RunConfig
+    from .training import train
 
     return train(RunConfig.from_dict(config), diagnostics=False).test_median
 

@@ -18,24 +18,36 @@ import math
 import statistics
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any, Iterable, Mapping, Optional, Sequence
+from typing import Any, Iterable, Mapping, Optional
+
+from .handlers import PAPER_HANDLERS
+from .stats import holm, one_sided_welch
 
 # Plain Python throughout -- no pandas, no NumPy: `tdterm report` starts in a fraction of the
 # time those imports take (pandas alone was most of its start-up).
 Record = Mapping[str, Any]
 
 __all__ = [
-    "PAPER_TABLES",
+    "CELL",
     "Cell",
     "CellText",
     "Column",
+    "PAPER_TABLES",
     "PaperTable",
+    "STATS",
     "UNDERLINE_RULE",
+    "agreement_line",
+    "algorithm_label",
+    "budget_line",
     "build_table",
+    "cell_text",
     "format_cell",
-    "holm",
+    "format_number",
+    "improvement_lines",
+    "interval_line",
     "load_published",
     "render",
+    "short_count",
     "summarize",
 ]
 
@@ -45,8 +57,6 @@ UNDERLINE_RULE = (
     "reference's), p-values Holm-adjusted within the group, underlined where adjusted p < {alpha:g}. "
     "Groups where a handler has fewer than 2 seeds are not tested."
 )
-
-HANDLER_ORDER = ["zero", "ignore", "underest"]
 
 
 def algorithm_label(algorithm: str) -> str:
@@ -83,70 +93,6 @@ PAPER_TABLES: dict[int, list[Column]] = {n: _paper_columns(n) for n in (1, 2)}
 
 GROUP = ["algorithm", "task", "reward_sign"]
 CELL = ["algorithm", "handler", "task", "reward_sign"]
-
-
-def holm(p_values: list[float]) -> list[float]:
-    """Holm-Bonferroni adjusted p-values, in the input order."""
-    m = len(p_values)
-    order = sorted(range(m), key=lambda i: p_values[i])
-    adjusted = [0.0] * m
-    running = 0.0
-    for rank, i in enumerate(order):
-        running = max(running, min(1.0, (m - rank) * p_values[i]))
-        adjusted[i] = running
-    return adjusted
-
-
-def _incomplete_beta(a: float, b: float, x: float) -> float:
-    """The regularized incomplete beta function I_x(a, b), by its continued fraction
-    (modified Lentz), on the side of x where it converges fast."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    if x > (a + 1.0) / (a + b + 2.0):
-        return 1.0 - _incomplete_beta(b, a, 1.0 - x)
-    log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    tiny, eps = 1e-300, 1e-16
-    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
-    d = 1.0 / (d if abs(d) > tiny else tiny)
-    f = d
-    for m in range(1, 500):
-        for numerator in (
-            m * (b - m) * x / ((a + 2 * m - 1) * (a + 2 * m)),
-            -(a + m) * (a + b + m) * x / ((a + 2 * m) * (a + 2 * m + 1)),
-        ):
-            d = 1.0 + numerator * d
-            d = 1.0 / (d if abs(d) > tiny else tiny)
-            c = 1.0 + numerator / c
-            c = c if abs(c) > tiny else tiny
-            f *= c * d
-        if abs(c * d - 1.0) < eps:
-            break
-    return math.exp(log_front) * f / a
-
-
-def student_t_cdf(dof: float, t: float) -> float:
-    """P(T <= t) for Student's t with ``dof`` (real, > 0) degrees of freedom."""
-    tail = 0.5 * _incomplete_beta(dof / 2.0, 0.5, dof / (dof + t * t))
-    return tail if t < 0 else 1.0 - tail
-
-
-def _one_sided_welch(sample: Sequence[float], reference: Sequence[float]) -> float:
-    """p of Welch's t-test, alternative: mean(sample) < mean(reference).
-
-    The same as scipy.stats.ttest_ind(sample, reference, equal_var=False, alternative="less")
-    (the tests check it), with the t CDF computed here: importing SciPy would take a fifth of
-    `tdterm report`'s start-up."""
-    sample, reference = [float(x) for x in sample], [float(x) for x in reference]
-    mean_s, mean_r = statistics.fmean(sample), statistics.fmean(reference)
-    var_s, var_r = statistics.variance(sample, mean_s), statistics.variance(reference, mean_r)
-    if var_s == 0 and var_r == 0:
-        return 0.0 if mean_s < mean_r else 1.0
-    a, b = var_s / len(sample), var_r / len(reference)
-    t = (mean_s - mean_r) / math.sqrt(a + b)
-    dof = (a + b) ** 2 / (a**2 / (len(sample) - 1) + b**2 / (len(reference) - 1))
-    return student_t_cdf(float(dof), float(t))
 
 
 def _missing(value: Any) -> bool:
@@ -216,7 +162,7 @@ def summarize(
         reference = max(members, key=lambda i: out[i]["mean"])  # the first of equal means
         others = [i for i in members if i != reference]
         ref_values = values[tuple(out[reference][c] for c in CELL)]
-        raw = [_one_sided_welch(values[tuple(out[i][c] for c in CELL)], ref_values) for i in others]
+        raw = [one_sided_welch(values[tuple(out[i][c] for c in CELL)], ref_values) for i in others]
         for i, p in zip(others, holm(raw)):
             out[i]["p_value"] = p
             out[i]["underline"] = bool(p < alpha)
@@ -362,7 +308,7 @@ def build_table(
     # With no runs at all (and --paper), the rows are the paper's.
     present = {r["algorithm"] for r in runs} or set(ALGORITHMS)
     algorithms = [a for a in ALGORITHMS if a in present] + sorted(present - set(ALGORITHMS))
-    present = {r["handler"] for r in runs} or set(HANDLER_ORDER)
+    present = {r["handler"] for r in runs} or set(PAPER_HANDLERS)
     handlers = sorted(present, key=_handler_order)
     cells: dict[tuple[str, str, int], Cell] = {}
     for algorithm in algorithms:
@@ -412,7 +358,7 @@ def _handler_order(label: str) -> tuple:
     """zero, ignore, underest, then other handlers by name; a --by row after its handler's
     others, by its value (numbers in numeric order)."""
     handler, _, variant = label.partition(" ")
-    rank = HANDLER_ORDER.index(handler) if handler in HANDLER_ORDER else len(HANDLER_ORDER)
+    rank = PAPER_HANDLERS.index(handler) if handler in PAPER_HANDLERS else len(PAPER_HANDLERS)
     value = variant.partition("=")[2]
     try:
         number = float(value)
@@ -424,6 +370,15 @@ def _handler_order(label: str) -> tuple:
 def table_name(table: int) -> str:
     """The paper's name of a table, the same in every title, header and message."""
     return f"Table {'I' * table}" if table in (1, 2) else f"Table {table}"
+
+
+def short_count(n: int) -> str:
+    """12345 -> '12.3k', 200000 -> '200k': budgets stay short enough for 80 columns."""
+    if n < 10_000:
+        return str(n)
+    if n < 1_000_000:
+        return f"{n / 1000:.3g}k" if n < 100_000 else f"{n // 1000}k"
+    return f"{n / 1e6:.3g}M"
 
 
 def format_number(x: Optional[float], digits: int = 1) -> str:

@@ -17,6 +17,7 @@ __all__ = [
     "MixedConfigurations",
     "by_value",
     "check_configurations",
+    "check_key",
     "configuration",
     "configurations",
     "parse_where",

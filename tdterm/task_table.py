@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 __all__ = [
+    "BACKEND_EXTRAS",
     "MissingExtraError",
     "SIGNS",
     "TASKS",
@@ -91,7 +92,8 @@ TASKS: dict[str, TaskSpec] = {
     ]
 }
 
-_EXTRA = {"mujoco": "mujoco", "bullet": "bullet", "dmc": "dmc"}
+# The pip extra each simulator backend comes with (MissingExtraError names it).
+BACKEND_EXTRAS = {"mujoco": "mujoco", "bullet": "bullet", "dmc": "dmc"}
 
 
 def get_task(name: str) -> TaskSpec:

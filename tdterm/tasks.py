@@ -18,19 +18,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from . import task_table as _task_table
-from .task_table import (  # noqa: F401  (the task table, re-exported)
-    _EXTRA,
-    SIGNS,
-    TASKS,
-    TRUNCATION_MODES,
-    MissingExtraError,
-    TaskSpec,
-    get_task,
-    reward_offset,
-)
+from .task_table import BACKEND_EXTRAS, TRUNCATION_MODES, MissingExtraError, TaskSpec, get_task, reward_offset
 
-__all__ = ["make_env", *_task_table.__all__]
+__all__ = ["make_env"]
 
 
 class RewardOffset(gym.Wrapper):
@@ -137,7 +127,7 @@ def _register_backend(spec: TaskSpec) -> None:
 
             gym.register_envs(shimmy)
     except ImportError as exc:
-        extra = _EXTRA[spec.backend]
+        extra = BACKEND_EXTRAS[spec.backend]
         raise MissingExtraError(
             f"task {spec.name!r} needs the '{extra}' extra: pip install 'tdterm[{extra}]' ({exc})"
         ) from None

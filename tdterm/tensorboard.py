@@ -13,7 +13,12 @@ import re
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["RunWriters", "available", "run_folder"]
+__all__ = [
+    "EXTRA_HINT",
+    "RunWriters",
+    "available",
+    "run_folder",
+]
 
 EXTRA_HINT = "TensorBoard logs need the 'tensorboard' extra: pip install 'tdterm[tensorboard]'"
 
@@ -28,7 +33,7 @@ def available() -> bool:
 def run_folder(config) -> str:
     """``ALGO-TASK-SIGN-HANDLER-seedN-HASH``: one grid point; HASH, the first 8 characters of
     its stored ``config_hash``, tells sweeps apart."""
-    from .grid import run_key
+    from .runs import run_key
 
     name = f"{config.algorithm}-{config.task}-{config.sign}-{config.handler}-seed{config.seed}"
     return re.sub(r"[^A-Za-z0-9_.=-]", "_", name) + "-" + run_key(config)[-1][:8]

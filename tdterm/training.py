@@ -9,188 +9,26 @@ episode boundary ends with the result an uninterrupted run gives.
 
 from __future__ import annotations
 
-import base64
 import dataclasses
-import hashlib
 import json
-import os
 import statistics
-import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
-from . import __version__
+from .checkpoints import load_checkpoint, save_checkpoint
 from .diagnostics import compact
-from .files import atomic_write, remove_stale_temps
+from .evaluation import evaluate
 from .handlers import get_handler
-from .provenance import provenance
-from .task_table import TRUNCATION_MODES, get_task, reward_offset
+from .learners.registry import get_algorithm, learner_config
+from .provenance import code_version, provenance
+from .runs import RunConfig, RunResult, check_group, episode_seed, is_one_cell, member_key
+from .task_table import get_task
 
-__all__ = [
-    "RunConfig",
-    "RunResult",
-    "Stopped",
-    "budget_warnings",
-    "check_group",
-    "code_version",
-    "is_one_cell",
-    "load_checkpoint",
-    "train",
-    "train_group",
-]
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """Everything that decides a run's result."""
-
-    algorithm: str
-    handler: str
-    task: str
-    sign: str
-    seed: int
-    episodes: int
-    max_steps: Optional[int] = None  # stop training early at this many env steps
-    test_episodes: int = 100
-    truncation: str = "terminal"
-    lam: float = 0.5
-    overrides: Mapping[str, Any] = field(default_factory=dict)  # learner hyperparameters
-    handler_modules: tuple[str, ...] = ()  # plug-in modules to import for the handler (tdterm.plugins)
-
-    def validate(self) -> None:
-        from .learners import learner_config
-        from .store.models import MAX_SEED
-
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed <= MAX_SEED:
-            raise ValueError(
-                f"seed must be an integer in [0, {MAX_SEED}] (2**31 - 1, what every results "
-                f"database stores), got {self.seed!r}"
-            )
-        for key in ("episodes", "test_episodes"):
-            value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ValueError(f"{key} must be an integer, got {value!r}")
-        if self.max_steps is not None and (isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int)):
-            raise ValueError(f"max_steps must be an integer, got {self.max_steps!r}")
-        if isinstance(self.lam, bool) or not isinstance(self.lam, (int, float)) or self.lam != self.lam:
-            raise ValueError(f"lam must be a number in [0, 1], got {self.lam!r}")
-        from .plugins import load_handler_plugins
-
-        load_handler_plugins(self.handler_modules)
-        get_handler(self.handler)
-        get_task(self.task)
-        reward_offset(self.task, self.sign)
-        learner_config(self.algorithm, self.overrides)
-        if self.truncation not in TRUNCATION_MODES:
-            raise ValueError(f"unknown truncation {self.truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
-        if self.episodes < 1:
-            raise ValueError(f"episodes must be at least 1, got {self.episodes}")
-        if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max_steps must be at least 1, got {self.max_steps}")
-        if self.test_episodes < 1:
-            raise ValueError(f"test_episodes must be at least 1, got {self.test_episodes}")
-        if not 0.0 <= self.lam <= 1.0:
-            raise ValueError(f"lam must lie in [0, 1], got {self.lam}")
-
-    def hyperparameters(self) -> dict:
-        """The learner's full hyperparameters after overrides."""
-        from .learners import learner_config
-
-        return dataclasses.asdict(learner_config(self.algorithm, self.overrides))
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["overrides"] = dict(self.overrides)
-        if self.handler_modules:
-            d["handler_modules"] = list(self.handler_modules)
-        else:
-            del d["handler_modules"]  # a run without plug-ins keeps the config it always had
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
-        return cls(**{**d, "overrides": dict(d.get("overrides") or {}),
-                      "handler_modules": tuple(d.get("handler_modules") or ())})  # fmt: skip
-
-
-@dataclass
-class RunResult:
-    config: dict
-    hyperparameters: dict
-    code_version: str
-    status: str  # "done" or "diverged"
-    test_median: Optional[float]
-    test_returns: list[float]
-    episodes: int
-    env_steps: int
-    train_seconds: float
-    learning_curve: list[float]
-    diverged_episode: Optional[int] = None
-    diverged_reason: Optional[str] = None
-    resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
-    # What was trained with it in one process, if anything: the seeds of its cell, or (a stack
-    # across cells) each member's [handler, sign, seed, config hash].
-    seed_group: Optional[list] = None
-    handler_source: Optional[dict] = None  # where its handler came from: module, distribution, version
-    diagnostics: Optional[dict] = None  # per-episode diagnostics, compacted (tdterm.diagnostics)
-    provenance: Optional[dict] = None  # the versions, CPU and OS it ran with (tdterm.provenance)
-    policy: Optional[bytes] = None  # the final policy (tdterm.policy), a torch.save file
-
-    def to_dict(self) -> dict:
-        """JSON-able: the policy's bytes as base64 text."""
-        d = dataclasses.asdict(self)
-        if self.policy is not None:
-            d["policy"] = base64.b64encode(self.policy).decode("ascii")
-        return d
-
-    @staticmethod
-    def policy_bytes(d: Mapping[str, Any]) -> Optional[bytes]:
-        """The policy of a result dict (:meth:`to_dict`), as bytes."""
-        text = d.get("policy")
-        return None if text is None else base64.b64decode(text)
-
-
-def code_version() -> str:
-    """The package version and, where the source is a git checkout, its commit (``.dirty``
-    when tracked code -- the packages, migrations, pyproject.toml -- differs from it), so that
-    every stored result names its code. Data files (a results database in the tree) do not
-    count."""
-    import subprocess
-
-    root = Path(__file__).resolve().parent.parent
-    if not (root / ".git").exists():
-        return __version__
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, timeout=5
-        ).stdout.strip()
-        dirty = subprocess.run(
-            [
-                "git",
-                "-C",
-                str(root),
-                "status",
-                "--porcelain",
-                "--untracked-files=no",
-                "--",
-                "tdterm",
-                "tdterm_cli",
-                "migrations",
-                "pyproject.toml",
-            ],
-            capture_output=True,
-            text=True,
-            timeout=5,
-        ).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return __version__
-    if not commit:
-        return __version__
-    return f"{__version__}+{commit}" + (".dirty" if dirty else "")
+__all__ = ["Stopped", "budget_warnings", "train", "train_group", "tune_malloc"]
 
 
 def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] = None) -> list[str]:
@@ -198,8 +36,6 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
     would end as the untrained initial policy): PPO's first update waits for ``n_steps``
     env steps, SAC's for ``learning_starts``. Before a run the budget's most steps are
     checked; with ``result`` (one run), the steps it took."""
-    from .learners import get_algorithm, learner_config
-
     lines, seen = [], set()
     for c in configs:
         # One check per distinct budget and learner (a grid repeats them over seeds and handlers).
@@ -227,18 +63,6 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
                 f"({name}): the run tests an untrained policy"
             )
     return lines
-
-
-def _seed(*parts: int) -> int:
-    return int(np.random.SeedSequence(list(parts)).generate_state(1)[0])
-
-
-def _episode_seed(seed: int, episode: int) -> int:
-    return _seed(seed, 0, episode)
-
-
-def _test_seed(seed: int, index: int) -> int:
-    return _seed(seed, 1, index)
 
 
 ProgressFn = Callable[[int, int, float], None]  # (episodes done, env steps, last return)
@@ -271,42 +95,6 @@ def train(
         tensorboard=tensorboard,
         stop=stop,
     )[0]
-
-
-# What runs trained in one process must share: the networks' shapes and every learner setting
-# (a stack's members differ in seed, handler, sign, lambda, truncation and budget).
-STACK_KEYS = ("algorithm", "task", "overrides", "handler_modules")
-
-
-def check_group(configs: Sequence[RunConfig]) -> None:
-    """Runs trained together share their algorithm, task, learner settings and plug-ins; each
-    run at most once."""
-    if not configs:
-        raise ValueError("a group needs at least one run")
-    first = configs[0].to_dict()
-    for config in configs[1:]:
-        other = config.to_dict()
-        if stack_key(other) == stack_key(first):
-            continue
-        differ = [k for k in STACK_KEYS if first.get(k) != other.get(k)]
-        if differ:
-            raise ValueError(
-                f"runs trained together must share {', '.join(STACK_KEYS)}; these differ in {', '.join(differ)}"
-            )
-    keys = [json.dumps(c.to_dict(), sort_keys=True) for c in configs]
-    if len(set(keys)) != len(keys):
-        raise ValueError(f"a group lists a run twice: seeds {[c.seed for c in configs]}")
-
-
-def stack_key(config: Mapping[str, Any]) -> str:
-    """What a run (a RunConfig as a dict) must share with the runs it is trained with."""
-    return json.dumps({k: config.get(k) for k in STACK_KEYS}, sort_keys=True, default=str)
-
-
-def is_one_cell(configs: Sequence[RunConfig]) -> bool:
-    """Whether the runs are seeds of one grid cell (equal but for the seed)."""
-    first = {k: v for k, v in configs[0].to_dict().items() if k != "seed"}
-    return all({k: v for k, v in c.to_dict().items() if k != "seed"} == first for c in configs[1:])
 
 
 _MALLOC_TUNED = False
@@ -361,7 +149,7 @@ class _Member:
         return self.config.max_steps is None or self.env_steps < self.config.max_steps
 
     def reset(self) -> None:
-        self.obs, _ = self.env.reset(seed=_episode_seed(self.config.seed, len(self.curve)))
+        self.obs, _ = self.env.reset(seed=episode_seed(self.config.seed, len(self.curve)))
         self.episode_return = 0.0
         self.episode_steps = 0
 
@@ -404,32 +192,44 @@ def train_group(
     check_group(configs)
     for config in configs:
         config.validate()
+    options = GroupOptions(progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result,
+                           diagnostics, tensorboard, stop)  # fmt: skip
     # Members that need V(s) first: a stack's target passes go by runs of such members.
     order = sorted(range(len(configs)), key=lambda m: not get_handler(configs[m].handler).uses_value)
     if order == list(range(len(configs))):
-        return _train_group(configs, progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result,
-                            diagnostics, tensorboard, stop)  # fmt: skip
-    paths = None if checkpoint_paths is None else [checkpoint_paths[m] for m in order]
-    results = _train_group(
-        [configs[m] for m in order],
-        None if progress is None else (lambda m, *a: progress(order[m], *a)),
-        paths,
-        checkpoint_every,
-        checkpoint_seconds,
-        None if on_result is None else (lambda m, r: on_result(order[m], r)),
-        diagnostics,
-        tensorboard,
-        stop,
+        return _train_group(configs, options)
+    reordered = dataclasses.replace(
+        options,
+        progress=None if progress is None else (lambda m, *a: progress(order[m], *a)),
+        checkpoint_paths=None if checkpoint_paths is None else [checkpoint_paths[m] for m in order],
+        on_result=None if on_result is None else (lambda m, r: on_result(order[m], r)),
     )
+    results = _train_group([configs[m] for m in order], reordered)
     out: list = [None] * len(configs)
     for position, m in enumerate(order):
         out[m] = results[position]
     return out
 
 
-def _train_group(
-    configs, progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result, diagnostics, tensorboard, stop
-):
+@dataclass(frozen=True)
+class GroupOptions:
+    """How :func:`train_group` trains a group (its keyword arguments, as documented there)."""
+
+    progress: Optional[GroupProgressFn] = None
+    checkpoint_paths: Optional[Sequence[Optional[Path]]] = None
+    checkpoint_every: int = 0
+    checkpoint_seconds: float = 0.0
+    on_result: Optional[Callable[[int, RunResult], None]] = None
+    diagnostics: bool = True
+    tensorboard: Optional[Path] = None
+    stop: Optional[Callable[[], bool]] = None
+
+
+def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[RunResult]:
+    o = options
+    progress, checkpoint_paths, checkpoint_every, checkpoint_seconds = (
+        o.progress, o.checkpoint_paths, o.checkpoint_every, o.checkpoint_seconds)  # fmt: skip
+    on_result, diagnostics, tensorboard, stop = o.on_result, o.diagnostics, o.tensorboard, o.stop
     import torch
     from threadpoolctl import threadpool_limits
 
@@ -572,7 +372,7 @@ def _train_group(
             stopping = stop is not None and stop()
             if (stopping and path is not None) or (due and time.perf_counter() - last_saved[m] >= checkpoint_seconds):
                 saving = time.perf_counter()
-                _save_checkpoint(
+                save_checkpoint(
                     path,
                     {
                         "config": member.config.to_dict(),
@@ -607,15 +407,6 @@ def _train_group(
     return results  # type: ignore[return-value]
 
 
-def member_key(config: RunConfig) -> list:
-    """A member of a stack across cells, as its result records it: [handler, sign, seed,
-    config hash] -- with the algorithm and task the stack shares, a run's key."""
-    from .grid import run_key
-
-    _, handler, _, sign, seed, digest = run_key(config)
-    return [handler, sign, seed, digest]
-
-
 def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: list) -> RunResult:
     config = member.config
     test_returns: list[float] = []
@@ -643,101 +434,3 @@ def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: 
         diagnostics=compact(member.diagnostics),
         provenance=provenance(),
     )
-
-
-def evaluate(policy: Callable[[np.ndarray], np.ndarray], config: RunConfig) -> list[float]:
-    """Returns (original reward) of a deterministic policy on separately seeded episodes."""
-    return rollout(policy, config)[0]
-
-
-def rollout(
-    policy: Optional[Callable[[np.ndarray], np.ndarray]],
-    config: RunConfig,
-    *,
-    episodes: Optional[int] = None,
-    seed: Optional[int] = None,
-    sample: Any = None,
-    film: bool = False,
-    max_frames: Optional[int] = None,
-) -> tuple[list[float], list]:
-    """Test episodes of a policy: their returns on the original reward and, with ``film``, the
-    first episode's frames (``render_mode="rgb_array"``; at most ``max_frames``). The episodes are seeded as a run's
-    test episodes are, from ``seed`` (default: the run's): with the run's own seed and test
-    episodes, a run's deterministic policy gives its test returns. ``sample`` (a
-    :class:`tdterm.policy.Policy`) acts stochastically instead, its noise seeded from the seed."""
-    from .tasks import make_env
-
-    env = make_env(
-        config.task, config.sign, truncation=config.truncation, **({"render_mode": "rgb_array"} if film else {})
-    )
-    base = config.seed if seed is None else seed
-    rng = np.random.default_rng(base)
-    act = policy if sample is None else (lambda o: sample.sample(o, rng))
-    returns, frames = [], []
-    for i in range(config.test_episodes if episodes is None else episodes):
-        obs, _ = env.reset(seed=_test_seed(base, i))
-        filming = film and i == 0
-        if filming:
-            frames.append(env.render())
-        total = 0.0
-        while True:
-            obs, _, terminated, truncated, info = env.step(act(obs))
-            total += info["original_reward"]
-            if filming and (max_frames is None or len(frames) < max_frames):
-                frames.append(env.render())
-            if terminated or truncated:
-                break
-        returns.append(total)
-    env.close()
-    return returns, frames
-
-
-def _save_checkpoint(path: Path, state: dict) -> None:
-    import torch
-
-    path = Path(path)
-    path.parent.mkdir(exist_ok=True)  # its folder, never a chain of them
-    # A kill mid-write leaves the previous checkpoint intact (and a temporary file that the
-    # next load clears).
-    atomic_write(path, lambda f: torch.save(state, f))
-
-
-def load_checkpoint(path: Path, config: RunConfig) -> Optional[dict]:
-    """The state saved at ``path`` for ``config``, or None: no checkpoint there, or one that is
-    refused, with one line on stderr (the run then starts from scratch, which gives the result
-    of an uninterrupted run).
-
-    Checkpoints are loaded with ``weights_only=True``: tensors, numbers, strings and plain
-    containers only, so a crafted file in a shared checkpoint folder cannot run code. A refused
-    file is renamed to ``NAME.refused`` for inspection, so it is read once, not every attempt.
-    """
-    import torch
-
-    path = Path(path)
-    remove_stale_temps(path)
-    if not path.exists():
-        return None
-    reason = None
-    try:
-        state = torch.load(path, weights_only=True)
-    except Exception as exc:  # an UnpicklingError for anything but plain data, or a corrupt file
-        reason = f"not a tdterm checkpoint that loads without running code ({type(exc).__name__})"
-    else:
-        if not isinstance(state, dict) or state.get("config") != config.to_dict():
-            reason = "it belongs to another run"
-    if reason is None:
-        return state
-    refused = path.with_name(path.name + ".refused")
-    try:
-        os.replace(path, refused)
-    except OSError:
-        refused = path
-    sys.stderr.write(f"tdterm: refused checkpoint {path}: {reason}; moved to {refused.name}, starting from scratch\n")
-    sys.stderr.flush()
-    return None
-
-
-def config_hash(config: Mapping[str, Any]) -> str:
-    """A short stable hash of a JSON-able mapping."""
-    blob = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]

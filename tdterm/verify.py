@@ -20,7 +20,15 @@ import random
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
-__all__ = ["EXIT_DIFFERS", "EXIT_NOT_COMPARABLE", "Verdict", "cheapest", "sample", "verify"]
+__all__ = [
+    "EXIT_DIFFERS",
+    "EXIT_NOT_COMPARABLE",
+    "Verdict",
+    "cheapest",
+    "cost",
+    "sample",
+    "verify",
+]
 
 EXIT_DIFFERS = 1  # tdterm verify: some run gave other numbers where it was expected to match
 EXIT_NOT_COMPARABLE = 3  # none differs, but some were made where bits cannot be expected to match
@@ -50,7 +58,7 @@ def cost(run) -> float:
     """A run's expected cost in seconds on one core (:func:`tdterm.estimate.run_seconds` at
     the env steps it trained), times its group's size: a stacked run re-runs with its group."""
     from .estimate import run_seconds
-    from .training import RunConfig
+    from .runs import RunConfig
 
     group = len(run.seed_group) if run.seed_group else 1
     try:
@@ -128,8 +136,9 @@ def verify(
     from sqlalchemy import select
 
     from .provenance import bit_differences, provenance
+    from .runs import RunConfig
     from .store import Run
-    from .training import RunConfig, train_group
+    from .training import train_group
 
     here = provenance()
     verdicts = []

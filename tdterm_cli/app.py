@@ -4,7 +4,8 @@ answers at once.
 
 Commands live in ``train_command`` (one run), ``grid_commands`` (run, resume, status,
 export, db upgrade), ``report_commands`` (report, plot), ``verify_command`` (verify) and
-``run_commands`` (evaluate, status --run), ``machine_commands`` (calibrate); what they share is in ``common``.
+``run_commands`` (evaluate, status --run), ``machine_commands`` (calibrate), ``config_command``
+(config); what they share is in ``common``.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import typer
 
 from tdterm_cli import (
+    config_command,
     grid_commands,
     machine_commands,
     report_commands,
@@ -43,6 +45,7 @@ for command in (grid_commands.run, grid_commands.resume, grid_commands.status, g
 for command in (report_commands.report, report_commands.plot, verify_command.verify, run_commands.evaluate):
     app.command()(command)
 app.command()(machine_commands.calibrate)
+app.command()(config_command.config)
 db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
 db_app.command("upgrade")(grid_commands.db_upgrade)
 db_app.command("compact")(grid_commands.db_compact)

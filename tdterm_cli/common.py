@@ -14,13 +14,20 @@ from typing import Annotated, List, Optional
 import typer
 
 __all__ = [
+    "AllowPlugins",
     "DB_HELP",
     "Db",
+    "GridName",
     "UsageError",
+    "Where",
     "check_out",
+    "consent_to_plugins",
     "fail",
     "open_store",
     "parse_sets",
+    "printable",
+    "replacing",
+    "selected_records",
     "stdout_for_results",
     "store_errors",
     "upgrade_store",

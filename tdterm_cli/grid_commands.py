@@ -5,12 +5,12 @@ from __future__ import annotations
 import json
 import os
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Optional
 
 import typer
 
+from tdterm.launch import Launch
 from tdterm_cli.common import (
     AllowPlugins,
     Db,
@@ -26,142 +26,16 @@ from tdterm_cli.common import (
     store_errors,
     upgrade_store,
 )
+from tdterm_cli.launch_options import launch_options
 
 
-def _default_checkpoint_dir(store) -> Path:
-    if store.path is not None:
-        return store.path.with_name(store.path.name + ".checkpoints")
-    return Path("tdterm-checkpoints")
+def _make_executor(store, launch):
+    from tdterm.launch import LaunchError, make_executor
 
-
-# More processes than this per core only thrash: each run holds one core (torch, one thread).
-WORKERS_PER_CORE = 4
-
-
-@dataclass(frozen=True)
-class Launch:
-    """The launching options `run` and `resume` share, checked (:func:`_check_launch`)."""
-
-    workers: Optional[int]
-    max_attempts: int
-    checkpoint_dir: Optional[Path]
-    checkpoint_every: int
-    checkpoint_seconds: float
-    executor: str
-    scheduler: Optional[str]
-    local_cluster: Optional[int]
-    stale_after: float
-    seed_batch: int
-    stack: Optional[int]  # None: chosen from the grid and the workers (driver.choose_stack)
-    tensorboard: Optional[Path]
-
-
-def _check_launch(launch: Launch) -> Launch:
-    """Every launch option checked before the database is touched; the workers capped for the
-    local executor."""
-    import dataclasses
-    import math
-
-    x = launch
-    if x.seed_batch < 1:
-        raise fail(f"--seed-batch must be at least 1, got {x.seed_batch}")
-    if x.stack is not None and x.stack < 1:
-        raise fail(f"--stack must be at least 1, got {x.stack}")
-    if x.stack is not None and x.stack > 1 and x.seed_batch > 1:
-        raise fail("give --seed-batch (seeds of one cell) or --stack (runs across cells), not both")
-    if x.workers is not None and x.workers < 1:
-        raise fail(f"--workers must be at least 1, got {x.workers}")
-    if x.max_attempts < 1:
-        raise fail(f"--max-attempts must be at least 1, got {x.max_attempts}")
-    if x.checkpoint_every < 0:
-        raise fail(f"--checkpoint-every must be 0 (never) or more, got {x.checkpoint_every}")
-    if not (math.isfinite(x.checkpoint_seconds) and x.checkpoint_seconds >= 0):
-        raise fail(f"--checkpoint-seconds must be 0 or more seconds, got {x.checkpoint_seconds}")
-    if not (math.isfinite(x.stale_after) and x.stale_after > 0):
-        raise fail(f"--stale-after must be a positive number of seconds, got {x.stale_after}")
-    from tdterm.execution.base import EXECUTORS
-
-    if x.executor not in EXECUTORS:
-        raise fail(f"unknown executor {x.executor!r}; known: {', '.join(EXECUTORS)}")
-    if x.executor == "dask":
-        if (x.scheduler is None) == (x.local_cluster is None):
-            raise fail("--executor dask needs exactly one of --scheduler tcp://HOST:PORT or --local-cluster N")
-        if x.local_cluster is not None and x.local_cluster < 1:
-            raise fail(f"--local-cluster must be at least 1, got {x.local_cluster}")
-    elif x.scheduler is not None or x.local_cluster is not None:
-        raise fail("--scheduler and --local-cluster need --executor dask")
-    if x.tensorboard is not None:
-        _check_tensorboard(x.tensorboard)
-    if x.executor == "local" and x.workers is not None:
-        cap = WORKERS_PER_CORE * (os.cpu_count() or 1)
-        if x.workers > cap:
-            typer.echo(
-                f"--workers {x.workers} capped at {cap} ({WORKERS_PER_CORE} per core: each run holds a core)", err=True
-            )
-            return dataclasses.replace(x, workers=cap)
-    return x
-
-
-def _check_checkpoint_dir(path: Path) -> Path:
-    """The checkpoint folder exists (or can be made) and takes files, checked before any run
-    is claimed: a run must never be left 'running' because its folder was unusable."""
-    import tempfile
-
-    if path.exists() and not path.is_dir():
-        raise fail(f"--checkpoint-dir {str(path)!r} is a file, not a folder")
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=path):
-            pass
-    except OSError as exc:
-        raise fail(f"cannot write checkpoints to {str(path)!r}: {exc.strerror or exc}")
-    return path
-
-
-def _executor_options(executor: str, scheduler: Optional[str], local_cluster: Optional[int]) -> dict:
-    """The command-line options an executor takes (checked in _check_launch)."""
-    return {"scheduler": scheduler, "local_cluster": local_cluster} if executor == "dask" else {}
-
-
-def _make_executor(store, launch: Launch):
-    from tdterm.execution.base import load_executor
-
-    checkpoint_dir = _check_checkpoint_dir(launch.checkpoint_dir or _default_checkpoint_dir(store))
-    scheduler = launch.scheduler
-    options = _executor_options(launch.executor, scheduler, launch.local_cluster)
-    if launch.tensorboard is not None:
-        options["tensorboard"] = launch.tensorboard
-    options["checkpoint_seconds"] = launch.checkpoint_seconds
-    try:
-        return load_executor(launch.executor, checkpoint_dir, launch.checkpoint_every, **options)
-    except (ImportError, ValueError) as exc:
+        return make_executor(store, launch)
+    except LaunchError as exc:
         raise fail(str(exc))
-    except Exception as exc:  # OSError, TimeoutError, distributed's CommClosedError ...
-        where = scheduler if scheduler is not None else "a local cluster"
-        first = str(exc).splitlines()[0] if str(exc) else ""
-        raise fail(f"cannot reach the Dask scheduler {where}: {type(exc).__name__}: {first}")
-
-
-def _check_tensorboard(path: Path) -> Path:
-    from tdterm.tensorboard import EXTRA_HINT, available
-
-    if not available():
-        raise fail(EXTRA_HINT)
-    if path.exists() and not path.is_dir():
-        raise fail(f"--tensorboard {str(path)!r} is a file, not a folder")
-    # The folder, or the folder it goes in, must exist and be writable: checked before the
-    # database is written, so that a bad path is one line, not a run failed in every attempt.
-    folder = path if path.exists() else path.absolute().parent
-    if not folder.is_dir():
-        raise fail(f"--tensorboard {str(path)!r}: the folder {str(folder)!r} does not exist")
-    try:
-        path.mkdir(exist_ok=True)  # the folder itself, never a chain of them
-        probe = path / f".tdterm-write-check-{os.getpid()}"
-        probe.touch()
-        probe.unlink()
-    except OSError as exc:
-        raise fail(f"--tensorboard {str(path)!r} cannot be written: {exc.strerror}")
-    return path
 
 
 def _resume_hint(store) -> str:
@@ -183,7 +57,7 @@ def _launch(store, ex, launch: Launch) -> None:
     _print_estimate(store, workers)
     stack = launch.stack
     if stack is None:
-        from tdterm.execution.driver import DEFAULT_STACK, choose_stack
+        from tdterm.estimate import DEFAULT_STACK, choose_stack
 
         pending = store.claimable_algorithms(max_attempts=launch.max_attempts)
         stack = 1 if launch.seed_batch > 1 else choose_stack(pending, workers)
@@ -250,73 +124,11 @@ def _launch(store, ex, launch: Launch) -> None:
         raise typer.Exit(1)
 
 
-# The launching options shared by `run` and `resume`.
-Workers = Annotated[Optional[int], typer.Option("--workers", help="Runs at once (default: the core count).")]
-MaxAttempts = Annotated[int, typer.Option("--max-attempts", help="Attempts per run before it stays failed.")]
-CheckpointDir = Annotated[
-    Optional[Path], typer.Option("--checkpoint-dir", help="Where runs checkpoint (default: beside the database).")
-]
-CheckpointEvery = Annotated[int, typer.Option("--checkpoint-every", help="Checkpoint every K episodes (0: never).")]
-CheckpointSeconds = Annotated[
-    float,
-    typer.Option(
-        "--checkpoint-seconds",
-        help="At most one checkpoint a run in this many seconds of wall time (runs of very short episodes "
-        "would otherwise spend their time saving); 0: every K episodes.",
-    ),
-]
-Executor = Annotated[
-    str, typer.Option("--executor", help="local (subprocesses on this machine) or dask (a Dask cluster).")
-]
-Scheduler = Annotated[Optional[str], typer.Option("--scheduler", help="Dask scheduler address tcp://HOST:PORT.")]
-LocalCluster = Annotated[Optional[int], typer.Option("--local-cluster", help="Start a Dask LocalCluster of N workers.")]
-StaleAfter = Annotated[
-    float, typer.Option("--stale-after", help="Seconds without a heartbeat before a running run is taken back.")
-]
-SeedBatch = Annotated[
-    int,
-    typer.Option(
-        "--seed-batch",
-        help="Train up to N seeds of one SAC grid cell together in one process (stacked "
-        "networks: faster per seed, most with precision=bf16; each seed's numbers are unchanged).",
-    ),
-]
-Stack = Annotated[
-    Optional[int],
-    typer.Option(
-        "--stack",
-        help="Train up to N SAC runs of one task and learner setting together in one process, across cells "
-        "(handlers, signs, lambdas, seeds, budgets; each run's numbers are unchanged). Default: up to 8, "
-        "fewer where the grid would not fill --workers processes; 1: one run a process.",
-        show_default=False,
-    ),
-]
-TensorBoard = Annotated[
-    Optional[Path],
-    typer.Option(
-        "--tensorboard",
-        help="Also write each run's per-episode diagnostics live as TensorBoard event files under this "
-        "folder, one subfolder per run (the 'tensorboard' extra).",
-    ),
-]
-
-
+@launch_options
 def run(
     spec: Optional[Path] = typer.Argument(None, help="Grid spec (TOML); default: the quick preset."),
     preset: Optional[str] = typer.Option(None, "--preset", help="A preset grid by name (see --list-presets)."),
     db: Db = "experiments.db",
-    workers: Workers = None,
-    max_attempts: MaxAttempts = 3,
-    checkpoint_dir: CheckpointDir = None,
-    checkpoint_every: CheckpointEvery = 25,
-    checkpoint_seconds: CheckpointSeconds = 60.0,
-    executor: Executor = "local",
-    scheduler: Scheduler = None,
-    local_cluster: LocalCluster = None,
-    stale_after: StaleAfter = 300.0,
-    seed_batch: SeedBatch = 1,
-    stack: Stack = None,
-    tensorboard: TensorBoard = None,
     allow_plugins: AllowPlugins = None,
     precision: Optional[str] = typer.Option(
         None,
@@ -328,58 +140,27 @@ def run(
         show_default=False,
     ),
     list_presets: bool = typer.Option(False, "--list-presets", help="List the presets and exit."),
+    *,
+    launch: Launch,
 ) -> None:
     """Run a method x task x reward-sign x seed grid, storing every result in the database."""
-    from tdterm.grid import PRESETS, SpecError, load_spec
+    from tdterm.grid import SpecError, load_spec
     from tdterm.grid import preset as get_preset
 
     if list_presets:
-        from tdterm.execution.driver import DEFAULT_STACK
+        from tdterm.grid import presets_table
         from tdterm_cli.machine_commands import ensure_rates
-        from tdterm_cli.progress import short_count
 
         ensure_rates(reason="--list-presets")
-
-        cores = os.cpu_count() or 1
-        rows = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
-        for name in PRESETS:
-            g = get_preset(name)
-            sweeps = "; ".join(f"{k} {'/'.join(f'{v:g}' if isinstance(v, float) else str(v) for v in vs)}"
-                               for k, vs in g.sweeps().items()) or "—"  # fmt: skip
-            # The binding budget: a step budget where one is set (the episodes then never bind).
-            texts = {}
-            for algo in g.algorithms:
-                for task in g.tasks:
-                    episodes, max_steps, _ = g.budget_for(algo, task)
-                    texts.setdefault(algo, set()).add(
-                        f"{short_count(max_steps)} steps" if max_steps else f"{episodes} episodes"
-                    )
-            if len({t for v in texts.values() for t in v}) == 1:
-                budget = next(iter(texts[g.algorithms[0]]))
-            else:
-                budget = ", ".join(f"{a} {'/'.join(sorted(v))}" for a, v in texts.items())
-            hours, wall = g.core_hours(workers=cores)
-            rows.append((name, str(len(g.runs())), budget, str(len(g.seeds)), f"{hours:.1f}", f"{wall:.1f}",
-                         sweeps))  # fmt: skip
+        rows, note = presets_table(os.cpu_count() or 1)
         # Plain aligned text: a boxed table cut names and numbers at 80 columns.
         widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
         right = {1, 3, 4, 5}
         for r in rows:
             cells = [c.rjust(w) if i in right else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))]
             typer.echo("  ".join(cells) + "  " + r[-1])
-        from tdterm.estimate import source
-        from tdterm.machine import resolve_precision
-
-        typer.echo(
-            "core-h: the runs' steps (their step budget, else every episode at its time limit) and test episodes "
-            f"at the rates measured per task and learner (SAC stacked {DEFAULT_STACK} a process, in "
-            f"{resolve_precision('auto')}: what precision 'auto' resolves to on this CPU), two runs at once; "
-            f"{source()}; h, {cores} cores: wall hours with {cores} workers"
-        )
+        typer.echo(note)
         return
-    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, checkpoint_seconds,
-                                  executor, scheduler, local_cluster, stale_after, seed_batch, stack,
-                                  tensorboard))  # fmt: skip
     if spec is not None and preset is not None:
         raise fail("give a spec file or --preset, not both")
     try:
@@ -388,7 +169,8 @@ def run(
             grid = grid.with_precision(precision)
     except SpecError as exc:
         raise fail(str(exc))
-    from tdterm.training import budget_warnings, code_version
+    from tdterm.provenance import code_version
+    from tdterm.training import budget_warnings
 
     for line in budget_warnings(grid.runs()):
         typer.echo(f"warning: {line}", err=True)
@@ -420,31 +202,14 @@ def _print_precisions(grid) -> None:
         )
 
 
-def resume(
-    db: Db = "experiments.db",
-    workers: Workers = None,
-    max_attempts: MaxAttempts = 3,
-    checkpoint_dir: CheckpointDir = None,
-    checkpoint_every: CheckpointEvery = 25,
-    checkpoint_seconds: CheckpointSeconds = 60.0,
-    executor: Executor = "local",
-    scheduler: Scheduler = None,
-    local_cluster: LocalCluster = None,
-    stale_after: StaleAfter = 300.0,
-    seed_batch: SeedBatch = 1,
-    stack: Stack = None,
-    tensorboard: TensorBoard = None,
-    allow_plugins: AllowPlugins = None,
-) -> None:
+@launch_options
+def resume(db: Db = "experiments.db", allow_plugins: AllowPlugins = None, *, launch: Launch) -> None:
     """Continue the grid stored in the database after a crash; done runs are never run again."""
-    launch = _check_launch(Launch(workers, max_attempts, checkpoint_dir, checkpoint_every, checkpoint_seconds,
-                                  executor, scheduler, local_cluster, stale_after, seed_batch, stack,
-                                  tensorboard))  # fmt: skip
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
     ex = _make_executor(store, launch)
     upgrade_store(store, db)
     consent_to_plugins(allow_plugins, store.unfinished_configs() + [r.config for r in store.failures()])
-    retried = store.retry_failed(max_attempts=max_attempts)
+    retried = store.retry_failed(max_attempts=launch.max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
     _launch(store, ex, launch)
 
@@ -502,8 +267,7 @@ def _warn_slow_precision(store) -> None:
     bf16 = sum(1 for c in configs if isinstance(c, dict) and (c.get("overrides") or {}).get("precision") == "bf16")
     if not bf16:
         return
-    from tdterm.machine import BF16_MIN_SPEEDUP, bf16_speedup
-    from tdterm.provenance import cpu_model
+    from tdterm.machine import BF16_MIN_SPEEDUP, bf16_speedup, cpu_model
 
     speedup = bf16_speedup()
     if speedup >= BF16_MIN_SPEEDUP:
@@ -521,9 +285,8 @@ def _warn_slow_precision(store) -> None:
 def _print_estimate(store, workers: int) -> None:
     """The run header's estimate of the runs left, from this CPU's rates (calibrated first
     where the shipped rates put it over an hour: then 2 minutes of calibration are worth it)."""
-    from tdterm.estimate import grid_seconds, source
-    from tdterm.execution.driver import choose_stack
-    from tdterm.training import RunConfig
+    from tdterm.estimate import choose_stack, grid_seconds, source
+    from tdterm.runs import RunConfig
 
     try:
         runs = [RunConfig.from_dict(c) for c in store.unfinished_configs()]
@@ -550,9 +313,8 @@ def _print_time_left(console, configs: list, workers: int) -> None:
     configuration is not one this code can estimate (a task or learner it does not know)."""
     if not configs:
         return
-    from tdterm.estimate import grid_seconds, source
-    from tdterm.execution.driver import choose_stack
-    from tdterm.training import RunConfig
+    from tdterm.estimate import choose_stack, grid_seconds, source
+    from tdterm.runs import RunConfig
 
     try:
         runs = [RunConfig.from_dict(c) for c in configs]
@@ -598,41 +360,6 @@ def _print_grids_and_configurations(console, store) -> None:
     console.print(table)
 
 
-# Export columns whose values are whole numbers or missing: nullable integers in parquet.
-INTEGER_COLUMNS = ("seed", "episodes", "env_steps", "attempts", "episodes_budget", "max_steps", "test_episodes",
-                   "diverged_episode")  # fmt: skip
-
-
-def _nullable_dtype(series) -> str:
-    """A column's type in parquet where some runs lack the field (a hyperparameter of the
-    other algorithm): pandas' nullable Int64, Float64 or boolean, else what it holds."""
-    values = [v for v in series if v is not None and v == v]
-    if values and all(isinstance(v, bool) for v in values):
-        return "boolean"
-    if values and all(isinstance(v, int) and not isinstance(v, bool) for v in values):
-        return "Int64"
-    if values and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-        return "Float64"
-    return "object" if any(not isinstance(v, str) for v in values) else "string"
-
-
-def export_rows(records: list) -> tuple[list[str], list[dict]]:
-    """(columns, rows): every run's record, its lambda and truncation, each hyperparameter in
-    a column of its own (empty where the run's algorithm has no such field), its grids and
-    its test returns."""
-    from tdterm.store import RECORD_COLUMNS
-
-    hyper = sorted({k for r in records for k in r["hyperparameters"]})
-    columns = [c for c in RECORD_COLUMNS if c != "id"] + ["lam", "truncation"] + hyper + ["grids", "test_returns"]
-    rows = []
-    for r in records:
-        row = {c: r.get(c) for c in RECORD_COLUMNS if c != "id"}
-        row.update(lam=r["lam"], truncation=r["truncation"], grids=list(r["grids"]), test_returns=r["test_returns"])
-        row.update({k: r["hyperparameters"].get(k) for k in hyper})
-        rows.append(row)
-    return columns, rows
-
-
 def export(
     db: Db = "experiments.db",
     fmt: str = typer.Option("csv", "--format", help="csv or parquet."),
@@ -649,37 +376,19 @@ def export(
         raise fail("--format parquet needs --out FILE")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
+    from tdterm.export import export_rows, write_csv, write_parquet
+
     columns, rows = export_rows(selected_records(store, where, grid, test_returns=True))
-    if fmt == "csv":  # the csv module: pandas would be most of this command's start-up
-        import csv
-
-        def text(value):
-            if value is None:
-                return ""
-            return json.dumps(value) if isinstance(value, (list, dict)) else value
-
-        def write(stream) -> None:
-            writer = csv.writer(stream, lineterminator="\n")
-            writer.writerow(columns)
-            writer.writerows([text(r[c]) for c in columns] for r in rows)
-
+    if fmt == "csv":
         if out is None:
-            write(sys.stdout)
+            write_csv(sys.stdout, columns, rows)
         else:
             with replacing(out) as tmp, open(tmp, "w", newline="") as stream:
-                write(stream)
+                write_csv(stream, columns, rows)
     else:
         try:
-            import pandas as pd
-
-            frame = pd.DataFrame(rows, columns=columns)
-            for column in columns:
-                if column in INTEGER_COLUMNS:
-                    frame[column] = frame[column].astype("Int64")
-                elif column not in ("grids", "test_returns"):
-                    frame[column] = frame[column].astype(_nullable_dtype(frame[column]))
             with replacing(out) as tmp:
-                frame.to_parquet(tmp, index=False)
+                write_parquet(tmp, columns, rows)
         except ImportError as exc:
             raise fail(f"--format parquet needs the 'parquet' extra: pip install 'tdterm[parquet]' ({exc})")
     if out is not None:
@@ -691,10 +400,10 @@ def db_compact(db: Db = "experiments.db") -> None:
     finished runs whose diagnostics keep their compacted curve (what `plot` draws), then
     VACUUM. Results, test returns, diagnostics and policies are kept."""
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
-    from tdterm.store.engine import head_revision
+    from tdterm.store.engine import readable_revisions
 
     with store_errors(db):
-        if store.current_revision() != head_revision():
+        if store.current_revision() not in readable_revisions():
             raise fail(f"the database's schema is older than this tdterm's: run 'tdterm db upgrade --db {db}' first")
         running = store.counts().get("running", 0)
     if running:

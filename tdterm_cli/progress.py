@@ -8,6 +8,8 @@ from typing import Optional
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from tdterm.report import short_count
+
 err_console = Console(stderr=True)
 
 
@@ -97,15 +99,6 @@ def print_result(result) -> None:
     table.add_row(f"training returns (last {len(tail)} of {len(curve)})", ", ".join(f"{r:.1f}" for r in tail))
     table.add_row("code version", result.code_version)
     console.print(table)
-
-
-def short_count(n: int) -> str:
-    """12345 -> '12.3k', 200000 -> '200k': budgets stay short enough for 80 columns."""
-    if n < 10_000:
-        return str(n)
-    if n < 1_000_000:
-        return f"{n / 1000:.3g}k" if n < 100_000 else f"{n // 1000}k"
-    return f"{n / 1e6:.3g}M"
 
 
 class GridReporter:

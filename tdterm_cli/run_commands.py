@@ -107,7 +107,7 @@ def evaluate(
     if frames is not None and frames < 1:
         raise fail(f"--frames must be at least 1, got {frames}")
     if seed is not None:
-        from tdterm.store.models import MAX_SEED
+        from tdterm.runs import MAX_SEED
 
         if not 0 <= seed <= MAX_SEED:
             raise fail(f"--seed must be an integer in [0, {MAX_SEED}] (what a run's seed can be), got {seed}")
@@ -132,9 +132,10 @@ def evaluate(
     if data is None:
         why = "it has not finished" if run.status != "done" else "it was stored before policies were saved"
         raise fail(f"run {run_id} has no saved policy ({why})")
+    from tdterm.evaluation import rollout
     from tdterm.policy import Policy
+    from tdterm.runs import RunConfig
     from tdterm.task_table import MissingExtraError
-    from tdterm.training import RunConfig, rollout
 
     consent_to_plugins(allow_plugins, [run.config])
     policy = Policy.load(data)

@@ -26,7 +26,9 @@ def train(
         "terminal", "--truncation", help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation."
     ),
     lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
-    sets: Optional[List[str]] = typer.Option(None, "--set", help="Learner hyperparameter field=value (repeatable)."),
+    sets: Optional[List[str]] = typer.Option(
+        None, "--set", help="Learner hyperparameter field=value (repeatable; tdterm config ALGO lists the fields)."
+    ),
     as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
     handler_modules: Optional[List[str]] = typer.Option(
         None, "--handler-module", help="Import this module for its handlers (repeatable; see tdterm.plugins)."
@@ -44,8 +46,8 @@ def train(
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from tdterm.plugins import allow_plugins
+    from tdterm.runs import RunConfig
     from tdterm.task_table import MissingExtraError
-    from tdterm.training import RunConfig
 
     allow_plugins(handler_modules or ())  # named on this command line: the user's consent
     try:

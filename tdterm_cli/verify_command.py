@@ -62,8 +62,8 @@ def verify(
     store = open_store(db, must_exist=True, allow_empty=False)
     from sqlalchemy import select
 
+    from tdterm.provenance import code_version
     from tdterm.store import Run
-    from tdterm.training import code_version
     from tdterm.verify import EXIT_DIFFERS, EXIT_NOT_COMPARABLE, cheapest, sample
     from tdterm.verify import verify as verify_runs
 
@@ -117,7 +117,7 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
         raise fail(f"--table must be 1 or 2, got {table}")
     seed_list = None
     if seeds is not None:
-        from tdterm.store.models import MAX_SEED
+        from tdterm.runs import MAX_SEED
 
         try:
             seed_list = [int(s) for s in seeds.split(",") if s.strip()]

@@ -69,7 +69,7 @@ def test_checking_a_grid_loads_no_torch():
     probe = """
 import sys
 from tdterm.grid import preset
-from tdterm.training import RunConfig
+from tdterm.runs import RunConfig
 preset("paper-table1")
 overrides = {"hidden": "32", "precision": "bf16"}
 RunConfig("sac", "underest", "walker-walk", "original", 0, 5, overrides=overrides).validate()

@@ -255,14 +255,15 @@ def test_presets_follow_the_papers_protocol():
 
 
 def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
-    from tdterm.grid import ALL_HANDLERS, TABLE1_TASKS, TABLE2_TASKS
+    from tdterm.grid import TABLE1_TASKS, TABLE2_TASKS
+    from tdterm.handlers import PAPER_HANDLERS
 
     for name, tasks, signs in (("table1-lite", TABLE1_TASKS, {"positive", "negative"}),
                                ("table2-lite", TABLE2_TASKS, {"original"})):  # fmt: skip
         # As on the AMX Xeon whose rates the shipped table holds: SAC resolves to bf16 there.
         g = spec_from_dict({**PRESETS[name], "sac": {"precision": "bf16"}})
         assert set(g.algorithms) == {"ppo", "sac"} and set(g.tasks) == set(tasks) and set(g.signs) == signs
-        assert set(g.handlers) == set(ALL_HANDLERS) and len(g.seeds) >= 5
+        assert set(g.handlers) == set(PAPER_HANDLERS) and len(g.seeds) >= 5
         assert (g.test_episodes, g.truncation) == (100, "terminal")
         for run in g.runs():
             # Budgets in env steps: the step budget binds, not the episodes.
@@ -276,7 +277,7 @@ def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
 
 def test_the_estimate_uses_each_tasks_measured_rates():
     from tdterm.estimate import rates, run_seconds
-    from tdterm.training import RunConfig
+    from tdterm.runs import RunConfig
 
     measured = rates()["tasks"]
     assert set(measured) >= {"pendulum-mujoco", "reacher-bullet", "walker-walk", "cartpole-sparse"}
@@ -422,7 +423,7 @@ def test_a_sweep_spec_expands_to_the_product_of_its_axes():
     assert all(r.overrides == {} for r in runs if r.algorithm == "ppo")
     assert all(r.overrides["batch_size"] == 16 for r in runs if r.algorithm == "sac")
     assert spec.sweeps() == {"lam": [0.0, 0.5, 1.0], "truncation": ["terminal", "bootstrap"], "sac.hidden": [16, 32]}
-    from tdterm.grid import run_key
+    from tdterm.runs import run_key
 
     assert len({run_key(r) for r in runs}) == len(runs)  # every combination its own configuration
     # Without sweeps, the order of a grid's runs is what it always was.

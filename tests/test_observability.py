@@ -61,7 +61,8 @@ def test_diagnostics_are_stored_for_every_learner_and_handler_and_are_finite(tin
 
 
 def test_diagnostics_change_no_number_of_a_run(small):
-    from tdterm.training import RunConfig, train, train_group
+    from tdterm.runs import RunConfig
+    from tdterm.training import train, train_group
 
     for algorithm, overrides in (
         ("sac", small["sac"]),

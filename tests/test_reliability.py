@@ -19,9 +19,10 @@ import torch
 from helpers import counts_now, results, status, tdterm, wait_for, worker_pids
 from tdterm.execution.driver import drive
 from tdterm.execution.local import LocalExecutor
-from tdterm.grid import run_key, spec_from_dict
+from tdterm.grid import spec_from_dict
+from tdterm.runs import RunConfig, run_key
 from tdterm.store import Store
-from tdterm.training import RunConfig, train
+from tdterm.training import train
 
 # A run's sealing as a driver gives it (tdterm.execution.seal): its key and its claim.
 SEALING = {"key": "ab" * 32, "attempt": "0" * 32}
@@ -346,8 +347,8 @@ def test_a_driver_whose_claim_was_taken_back_cannot_fail_the_new_claim(any_db):
 @pytest.mark.parametrize(
     "change,message",
     [
-        ({"seeds": [2**31]}, "seeds must be integers in [0, 2147483647]"),
-        ({"seeds": [2**40]}, "seeds must be integers in [0, 2147483647]"),
+        ({"seeds": [2**31]}, "each of 'seeds' must be an integer in [0, 2147483647]"),
+        ({"seeds": [2**40]}, "each of 'seeds' must be an integer in [0, 2147483647]"),
         ({"name": "g" * 201}, "'name' must be at most 200 characters"),
     ],
 )
@@ -642,14 +643,16 @@ def test_a_bad_hyperparameter_is_refused_at_spec_time(smoke_db, tmp_path, table,
     assert smoke_db.read_bytes() == before
 
 
-def test_every_hyperparameter_has_a_checked_range():
+def test_every_hyperparameter_has_a_checked_range_and_a_doc():
     import dataclasses
 
-    from tdterm.learners.configs import _DOMAINS
+    from tdterm.learners.configs import Domain, check_config
     from tdterm.learners.registry import ALGORITHMS
 
     for cls in (a.config for a in ALGORITHMS.values()):
-        assert {f.name for f in dataclasses.fields(cls)} <= set(_DOMAINS), cls
+        for f in dataclasses.fields(cls):
+            assert isinstance(f.metadata.get("domain"), Domain) and f.metadata.get("doc"), (cls, f.name)
+        check_config(cls())  # every default within its own range
 
 
 # -- 10. deterministic errors are not retried ---------------------------------------------------

@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from helpers import tdterm
-from tdterm.report import holm, load_published, summarize
+from tdterm.report import load_published, summarize
+from tdterm.stats import holm
 
 
 def frame(cells):
@@ -220,18 +221,18 @@ def test_report_on_a_file_that_is_not_a_database_and_on_an_empty_one(tmp_path):
 def test_welch_matches_scipy_stats(seed):
     from scipy import stats
 
-    from tdterm.report import _one_sided_welch
+    from tdterm.stats import one_sided_welch
 
     rng = np.random.default_rng(seed)
     a, b = rng.normal(0, 1 + seed, 3 + seed), rng.normal(0.5, 1, 12)
     expected = stats.ttest_ind(a, b, equal_var=False, alternative="less").pvalue
-    assert _one_sided_welch(a, b) == pytest.approx(expected, rel=1e-9)
+    assert one_sided_welch(a, b) == pytest.approx(expected, rel=1e-9)
 
 
 def test_student_t_cdf_matches_scipy():
     from scipy.special import stdtr
 
-    from tdterm.report import student_t_cdf
+    from tdterm.stats import student_t_cdf
 
     for dof in (1.0, 1.3, 2.0, 5.5, 11.7, 30.0, 200.0):
         for t in (-40.0, -8.0, -3.0, -1.0, -0.1, 0.0, 0.5, 2.0, 6.0, 25.0):

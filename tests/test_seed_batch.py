@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from helpers import kill, results, spawn_tdterm, tdterm, wait_for, worker_pids
-from tdterm.training import RunConfig, train, train_group
+from tdterm.runs import RunConfig
+from tdterm.training import train, train_group
 
 SAC = {"hidden": 16, "batch_size": 16, "learning_starts": 30}
 
@@ -283,7 +284,7 @@ def test_a_grid_stacks_sac_by_default_with_the_same_numbers(smoke_db, tmp_path):
 
 
 def test_the_default_stack_follows_the_grid_and_the_workers():
-    from tdterm.execution.driver import DEFAULT_STACK, choose_stack
+    from tdterm.estimate import DEFAULT_STACK, choose_stack
 
     assert DEFAULT_STACK == 8
     assert choose_stack(["sac"] * 240, 2) == 8  # big grids: the fastest size per run

@@ -3,7 +3,8 @@ import sys
 import numpy as np
 import pytest
 
-from tdterm.tasks import TASKS, MissingExtraError, make_env, reward_offset
+from tdterm.task_table import TASKS, MissingExtraError, reward_offset
+from tdterm.tasks import make_env
 
 TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.signs]
 

@@ -7,8 +7,9 @@ import pytest
 
 from tdterm.handlers import HANDLERS, register_handler
 from tdterm.learners import SACConfig, learner_config
-from tdterm.tasks import TASKS
-from tdterm.training import RunConfig, train
+from tdterm.runs import RunConfig
+from tdterm.task_table import TASKS
+from tdterm.training import train
 
 TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.signs]
 
@@ -161,7 +162,7 @@ def test_overrides_are_parsed_by_type_and_unknown_fields_fail():
         (["--task", "moon-lander"], "unknown task 'moon-lander'"),
         (["--sign", "positive", "--task", "walker-walk"], "offers the signs original"),
         (["--set", "hidden"], "--set expects field=value"),
-        (["--episodes", "0"], "episodes must be at least 1"),
+        (["--episodes", "0"], "episodes must be a positive integer"),
     ],
 )
 def test_cli_bad_input_is_one_line_and_exit_2(args, message):
@@ -406,14 +407,14 @@ def test_checkpoints_are_spaced_in_wall_time_and_change_no_number(small, tmp_pat
 
     config = RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 60, test_episodes=2, overrides=small["ppo"])
     saved = []
-    real = training._save_checkpoint
-    training._save_checkpoint = lambda path, state: (saved.append(len(state["curve"])), real(path, state))
+    real = training.save_checkpoint
+    training.save_checkpoint = lambda path, state: (saved.append(len(state["curve"])), real(path, state))
     try:
         every = train(config, checkpoint_path=tmp_path / "a.pt", checkpoint_every=1)
         n_every = len(saved)
         saved.clear()
         spaced = train(config, checkpoint_path=tmp_path / "b.pt", checkpoint_every=1, checkpoint_seconds=3600.0)
     finally:
-        training._save_checkpoint = real
+        training.save_checkpoint = real
     assert n_every == 59 and saved == []  # every episode but the last; none within the hour
     assert spaced.test_returns == every.test_returns and spaced.learning_curve == every.learning_curve

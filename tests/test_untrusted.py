@@ -284,18 +284,18 @@ def test_a_result_file_planted_in_the_checkpoint_folder_is_refused_and_the_run_t
 
 def test_a_result_sealed_for_another_run_database_or_median_is_refused(tmp_path):
     from tdterm.execution.local import read_result
-    from tdterm.execution.seal import is_sealed, run_key, seal
+    from tdterm.execution.seal import is_sealed, result_key, seal
 
     secret, other = "11" * 32, "22" * 32
-    key = run_key(secret, 1, "0123456789abcdef")
+    key = result_key(secret, 1, "0123456789abcdef")
     result = {"config": {"seed": 0}, "test_median": -3.5, "curve": [1.0, float("nan")], "by_id": {1: 2}}
     sealed = seal(result, key, "a" * 32)
     path = tmp_path / "r.json"
     path.write_text(json.dumps(sealed))
     assert read_result(path, {"seed": 0}, key)["test_median"] == -3.5  # the run's own: accepted
     assert read_result(path, {"seed": 1}, key) is None  # another config
-    for wrong in (run_key(secret, 2, "0123456789abcdef"), run_key(secret, 1, "fedcba9876543210"),
-                  run_key(other, 1, "0123456789abcdef")):  # fmt: skip
+    for wrong in (result_key(secret, 2, "0123456789abcdef"), result_key(secret, 1, "fedcba9876543210"),
+                  result_key(other, 1, "0123456789abcdef")):  # fmt: skip
         assert read_result(path, {"seed": 0}, wrong) is None
     for edit in ({"test_median": 12345.0}, {"attempt": "b" * 32}, {"seal": None}):
         path.write_text(json.dumps({**sealed, **edit}))

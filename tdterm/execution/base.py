@@ -3,8 +3,9 @@ launches runs and hands back a :class:`Handle` per launch, whose :meth:`Handle.p
 :class:`Outcome` per run.
 
 Executors are named in :data:`EXECUTORS` (``tdterm run --executor NAME``). Adding one: a module
-with a class implementing :class:`Executor` (its handles implementing :class:`Handle`), one
-entry in :data:`EXECUTORS`, and its options in the CLI's ``_executor_options``.
+with a class implementing :class:`Executor` (its handles implementing :class:`Handle`) and one
+entry in :data:`EXECUTORS`, whose ``options`` become the command line's options of `run` and
+`resume` (``--NAME VALUE``) and reach the class as keyword arguments; nothing else to edit.
 """
 
 from __future__ import annotations
@@ -13,11 +14,21 @@ import importlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Protocol
+from typing import Any, Callable, Mapping, Optional, Protocol
 
-__all__ = ["CONFIG_HASH", "EXECUTORS", "Executor", "Handle", "Outcome", "RunSpec", "load_executor"]
+__all__ = [
+    "CONFIG_HASH",
+    "EXECUTORS",
+    "Executor",
+    "ExecutorEntry",
+    "ExecutorOption",
+    "Handle",
+    "Outcome",
+    "RunSpec",
+    "load_executor",
+]
 
-# What a run's config hash is (tdterm.training.config_hash): the one pattern the driver checks
+# What a run's config hash is (tdterm.runs.config_hash): the one pattern the driver checks
 # a stored hash against and an executor builds file names from.
 CONFIG_HASH = re.compile(r"[0-9a-f]{16}")
 
@@ -74,11 +85,36 @@ class Executor(Protocol):
 
 
 @dataclass(frozen=True)
+class ExecutorOption:
+    """An executor's own option: ``--NAME`` (underscores as dashes) on `run` and `resume`."""
+
+    name: str
+    type: type
+    help: str
+
+
+@dataclass(frozen=True)
 class ExecutorEntry:
     name: str
     factory: str  # "module:Class", called as Class(checkpoint_dir, checkpoint_every, **options)
     extra: Optional[str]  # the optional dependency group it needs, for the error message
     help: str
+    options: tuple[ExecutorOption, ...] = ()
+    # Checks the options given (those not None) before any database is touched: ValueError.
+    check: Optional[Callable[[Mapping[str, Any]], None]] = None
+    # What could not be reached, in words, for the options given.
+    where: Callable[[Mapping[str, Any]], str] = lambda options: "the executor's machines"
+
+    @property
+    def option_names(self) -> tuple[str, ...]:
+        return tuple(o.name for o in self.options)
+
+
+def _check_dask(options: Mapping[str, Any]) -> None:
+    if ("scheduler" in options) == ("local_cluster" in options):
+        raise ValueError("--executor dask needs exactly one of --scheduler tcp://HOST:PORT or --local-cluster N")
+    if options.get("local_cluster") is not None and options["local_cluster"] < 1:
+        raise ValueError(f"--local-cluster must be at least 1, got {options['local_cluster']}")
 
 
 EXECUTORS: dict[str, ExecutorEntry] = {
@@ -90,6 +126,12 @@ EXECUTORS: dict[str, ExecutorEntry] = {
             "tdterm.execution.dask:DaskExecutor",
             "dist",
             "a Dask cluster (--scheduler tcp://HOST:PORT or --local-cluster N)",
+            options=(
+                ExecutorOption("scheduler", str, "Dask scheduler address tcp://HOST:PORT (--executor dask)."),
+                ExecutorOption("local_cluster", int, "Start a Dask LocalCluster of N workers (--executor dask)."),
+            ),
+            check=_check_dask,
+            where=lambda o: f"the Dask scheduler {o.get('scheduler') or 'a local cluster'}",
         ),
     ]
 }

@@ -2,18 +2,18 @@
 
 from __future__ import annotations
 
-import math
 import os
 import signal
 import socket
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional, Protocol, Sequence
+from typing import Any, Optional, Protocol
 
-from ..learners.registry import ALGORITHMS
+from ..estimate import stacks_seeds
+from ..runs import RunConfig, run_key
 from ..store import Store
-from .base import Outcome
-from .seal import is_sealed, run_key
+from .base import CONFIG_HASH, Outcome
+from .seal import is_sealed, result_key
 
 __all__ = ["DriveSummary", "Reporter", "drive"]
 
@@ -179,7 +179,7 @@ def drive(
                 if not group:
                     launched = True
                     continue
-                keys.update({r.id: run_key(secret, r.id, r.config_hash) for r in group})
+                keys.update({r.id: result_key(secret, r.id, r.config_hash) for r in group})
                 sealing = {r.id: {"key": keys[r.id], "attempt": r.claim_token} for r in group}
                 try:
                     handle = executor.submit([(r.id, r.config_hash, r.config, sealing[r.id]) for r in group])
@@ -239,10 +239,6 @@ def identity_error(run) -> Optional[str]:
     """Why a claimed row cannot be run as it stands, or None: its id must be an integer and
     its config hash the hash this code computes from its stored config (16 hex digits), the
     two things a run's file names are built from."""
-    from ..grid import run_key
-    from ..training import RunConfig
-    from .base import CONFIG_HASH
-
     if isinstance(run.id, bool) or not isinstance(run.id, int):
         return f"run id {run.id!r} is not an integer"
     digest = run.config_hash
@@ -255,29 +251,6 @@ def identity_error(run) -> Optional[str]:
     if expected != digest:
         return f"stored config hash {digest} is not its config's ({expected}): the database is damaged or crafted"
     return None
-
-
-# The most runs a process stacks by default. Per-member time of one bf16 SAC update at the
-# default sizes (256x256, batch 256) on one core of this CPU (benchmarks/profile_sac.py
-# --seeds N, 2b50d76, idle): 1: 5.26 ms, 4: 3.06, 8: 2.93, 12: 3.31, 16: 3.43, 36: 3.67 --
-# fastest at 8; larger stacks no longer fit in cache, and hold more runs to one process.
-DEFAULT_STACK = 8
-
-
-def choose_stack(algorithms: Sequence[str], workers: int) -> int:
-    """The stack size a grid runs with when none is given: :data:`DEFAULT_STACK`, or fewer
-    where the grid's stackable runs would otherwise fill fewer than ``workers`` processes
-    (``algorithms``: one entry per run left to claim)."""
-    stackable = sum(1 for algorithm in algorithms if stacks_seeds(algorithm))
-    if stackable == 0:
-        return 1
-    return max(1, min(DEFAULT_STACK, math.ceil(stackable / max(1, workers))))
-
-
-def stacks_seeds(algorithm: str) -> bool:
-    """Whether seeds of one cell of ``algorithm`` can train together in one process."""
-    entry = ALGORITHMS.get(algorithm)
-    return entry is not None and entry.stacks_seeds
 
 
 def _cause(error: str) -> str:

@@ -4,7 +4,7 @@ A finished run's result file waits in the checkpoint folder until the driver has
 (so that a driver killed in between loses nothing), and a checkpoint folder may be shared. A
 file planted there must not become a result. Each database holds a secret (the ``keys`` table,
 made with its schema); a run's key is derived from it, the run's id and its config hash
-(:func:`run_key`); the worker that trains the run gets that key on its standard input, never in
+(:func:`result_key`); the worker that trains the run gets that key on its standard input, never in
 a file, and seals the result with it, naming the claim (``attempt``) it trained under
 (:func:`seal`). The driver accepts a result file only with a seal of that run's key
 (:func:`is_sealed`): a file from another database, another run or config, a hand-edited median,
@@ -21,10 +21,10 @@ import hmac
 import json
 from typing import Any
 
-__all__ = ["is_sealed", "run_key", "seal"]
+__all__ = ["is_sealed", "result_key", "seal"]
 
 
-def run_key(secret: str, run_id: int, config_hash: str) -> str:
+def result_key(secret: str, run_id: int, config_hash: str) -> str:
     """The key of run ``run_id`` with ``config_hash`` of the database whose secret this is."""
     message = f"tdterm result of run {int(run_id)} with config {config_hash}".encode()
     return hmac.new(bytes.fromhex(secret), message, hashlib.sha256).hexdigest()

@@ -54,10 +54,11 @@ def run_spec(spec: dict, progress_fd: int | None = None, keys: list | None = Non
     """Train the spec's runs -- one, or several seeds of one cell together -- writing each
     run's result file the moment that run is done, sealed with that run's key (``keys``, in
     the order of the spec's runs; tdterm.execution.seal)."""
-    from tdterm.files import atomic_write_text
     from tdterm.execution.seal import seal
+    from tdterm.files import atomic_write_text
     from tdterm.plugins import allow_plugins
-    from tdterm.training import RunConfig, Stopped, train_group
+    from tdterm.runs import RunConfig
+    from tdterm.training import Stopped, train_group
 
     members = spec["runs"]
     if not isinstance(keys, list) or len(keys) != len(members) or not all(isinstance(k, str) for k in keys):

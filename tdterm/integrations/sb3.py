@@ -44,20 +44,23 @@ from stable_baselines3.common.utils import obs_as_tensor
 
 from ..handlers import get_handler, td_target
 from ..learners.common import RewardRange
-from ..task_table import TRUNCATION_MODES
 
 __all__ = ["HandlerPPO", "HandlerReplayBuffer", "HandlerSAC"]
 
 
-def _check(handler: str, lam: float, truncation: str) -> None:
+def _set_handler(model, handler: str, lam: float, value_bounds: bool, truncation: str, targets: str) -> None:
+    """Check the handler's settings (as a run's are checked) and keep them on ``model``."""
     from ..plugins import load_handler_plugins
+    from ..runs import check_lam, check_truncation
 
     load_handler_plugins()
     get_handler(handler)
-    if not 0.0 <= lam <= 1.0:
-        raise ValueError(f"lam must lie in [0, 1], got {lam}")
-    if truncation not in TRUNCATION_MODES:
-        raise ValueError(f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
+    check_lam(lam)
+    check_truncation(truncation)
+    if targets not in ("terminal", "all"):
+        raise ValueError(f"targets must be 'terminal' or 'all', got {targets!r}")
+    model.handler, model.lam, model.value_bounds, model.truncation = handler, lam, value_bounds, truncation
+    model.targets = targets
 
 
 class HandlerReplayBuffer(ReplayBuffer):
@@ -90,11 +93,7 @@ class HandlerSAC(SAC):
 
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
                  truncation: str = "bootstrap", targets: str = "terminal", **kwargs: Any):  # fmt: skip
-        _check(handler, lam, truncation)
-        if targets not in ("terminal", "all"):
-            raise ValueError(f"targets must be 'terminal' or 'all', got {targets!r}")
-        self.handler, self.lam, self.value_bounds, self.truncation = handler, lam, value_bounds, truncation
-        self.targets = targets
+        _set_handler(self, handler, lam, value_bounds, truncation, targets)
         if kwargs.get("replay_buffer_class") not in (None, HandlerReplayBuffer):
             raise ValueError("HandlerSAC brings its own replay buffer (HandlerReplayBuffer)")
         kwargs["replay_buffer_class"] = HandlerReplayBuffer
@@ -201,11 +200,7 @@ class HandlerPPO(PPO):
 
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
                  truncation: str = "bootstrap", targets: str = "terminal", **kwargs: Any):  # fmt: skip
-        _check(handler, lam, truncation)
-        if targets not in ("terminal", "all"):
-            raise ValueError(f"targets must be 'terminal' or 'all', got {targets!r}")
-        self.handler, self.lam, self.value_bounds, self.truncation = handler, lam, value_bounds, truncation
-        self.targets = targets
+        _set_handler(self, handler, lam, value_bounds, truncation, targets)
         self.reward_range_seen = RewardRange()
         super().__init__(policy, env, **kwargs)
 

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Optional, Sequence, Union
 
-from .configs import Diverged, PPOConfig, SACConfig, apply_overrides, learner_config
-from .registry import ALGORITHMS, Algorithm, get_algorithm
+from .configs import Diverged, PPOConfig, SACConfig, apply_overrides
+from .registry import ALGORITHMS, Algorithm, get_algorithm, learner_config
 
 __all__ = [
     "ALGORITHMS",

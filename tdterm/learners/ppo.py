@@ -27,7 +27,7 @@ from .common import (
     numpy_rng_state,
     set_numpy_rng_state,
 )
-from .configs import PRECISIONS, PPOConfig
+from .configs import PPOConfig, check_config
 from .stacked import MemberAdam, StackedMLP
 
 
@@ -88,8 +88,7 @@ class PPOLearner:
     def __init__(
         self, obs_dim: int, act_dim: int, *, handler: str, lam: float, seed: int, config: PPOConfig = PPOConfig()
     ):
-        if config.precision not in PRECISIONS:
-            raise ValueError(f"unknown precision {config.precision!r}; known: {', '.join(PRECISIONS)}")
+        check_config(config)  # every field in its range (a learner built without learner_config too)
         self.config = c = config
         self.handler = handler
         self.lam = lam

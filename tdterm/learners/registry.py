@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Mapping, Optional
 
-from .configs import PPOConfig, SACConfig
+from .configs import PPOConfig, SACConfig, apply_overrides, check_config
 
-__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm"]
+__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm", "learner_config"]
 
 
 @dataclass(frozen=True)
@@ -85,3 +85,8 @@ def get_algorithm(name: str) -> Algorithm:
         return ALGORITHMS[name]
     except KeyError:
         raise ValueError(f"unknown algorithm {name!r}; known algorithms: {', '.join(ALGORITHMS)}") from None
+
+
+def learner_config(algo: str, overrides: Optional[Mapping[str, Any]] = None):
+    """The algorithm's default hyperparameters with ``overrides`` applied, every field checked."""
+    return check_config(apply_overrides(get_algorithm(algo).config(), overrides))

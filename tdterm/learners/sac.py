@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 
 from ..handlers import get_handler, td_target
+from ..policy import LOG_STD_MAX, LOG_STD_MIN  # the clamp a saved policy applies too
 from .base import Transitions
 from .common import (
     RewardRange,
@@ -32,10 +33,8 @@ from .common import (
     set_numpy_rng_state,
     squashed_gaussian,
 )
-from .configs import PRECISIONS, SACConfig
+from .configs import SACConfig, check_config
 from .stacked import MemberAdam, StackedMLP
-
-LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
 class StackedReplay:
@@ -140,8 +139,7 @@ class SACLearner:
         config: SACConfig = SACConfig(),
         capacity_hint: Optional[int] = None,
     ):
-        if config.precision not in PRECISIONS:
-            raise ValueError(f"unknown precision {config.precision!r}; known: {', '.join(PRECISIONS)}")
+        check_config(config)  # every field in its range (a learner built without learner_config too)
         self.seeds = [int(seed)] if isinstance(seed, (int, np.integer)) else [int(s) for s in seed]
         if not self.seeds:
             raise ValueError("a learner needs at least one seed")
@@ -259,6 +257,7 @@ class SACLearner:
 
     # -- learning ------------------------------------------------------------------------
     def bounds(self, m: int) -> tuple[float, float]:
+        """Member ``m``'s value bounds (from the rewards it has seen)."""
         return self.rewards[m].bounds(self.config.gamma)
 
     def _noise(self, rows: int, mask: np.ndarray, members: slice = slice(None)) -> Tensor:
@@ -279,7 +278,7 @@ class SACLearner:
         sample = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)
         return sample.action, sample.log_prob
 
-    def _bounds(self) -> Optional[tuple[Tensor, Tensor]]:
+    def bounds_tensors(self) -> Optional[tuple[Tensor, Tensor]]:
         """Every member's value bounds as (members, 1) tensors, or None without value bounds."""
         if not self.config.value_bounds:
             return None
@@ -360,7 +359,7 @@ class SACLearner:
             values.append(value)
             next_values.append(next_value)
         value, next_value = (x[0] if len(x) == 1 else torch.cat(x) for x in (values, next_values))
-        bounds = self._bounds()
+        bounds = self.bounds_tensors()
         common = dict(gamma=self.config.gamma)
         if len(self._handler_groups) == 1:
             return td_target(batch.reward, value, next_value, batch.terminated, handler=self.handler, lam=self.lam,

@@ -1,7 +1,7 @@
 """Several networks of one shape -- the seeds of a grid cell, the twin critics -- as one.
 
-A :class:`StackedMLP` holds ``rows`` ReLU MLPs of one shape, layer by layer in one flat fp32
-buffer, so each layer of every row is one batched matrix product. Rows belong to
+A :class:`StackedMLP` holds ``rows`` MLPs of one shape (ReLU for SAC, tanh for PPO), layer
+by layer in one flat fp32 buffer, so each layer of every row is one batched matrix product. Rows belong to
 *members* (``rows_per_member`` each: 1 for an actor, 2 for twin critics); a member is one
 seed's learner. Members never mix: each is initialised from its own generator, the batched
 products compute each row on its own, and each member has its own Adam state and step count
@@ -18,28 +18,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-
-def numpy_mlp(
-    layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, cache: Optional[list] = None
-) -> np.ndarray:
-    """An MLP's forward pass in NumPy fp32: ``x @ W + b`` a layer, ``activation`` between them
-    (:meth:`StackedMLP.numpy_forward`, and a saved policy's :class:`tdterm.policy.Policy`)."""
-    x = np.asarray(x, np.float32)
-    last = len(layers) - 1
-    for i, (weight, bias) in enumerate(layers):
-        if cache is not None:
-            cache.append(x)
-        x = x @ weight + bias
-        if i < last:
-            if activation == "relu":
-                np.maximum(x, 0.0, out=x)
-            else:
-                np.tanh(x, out=x)
-    return x
+from ..policy import numpy_mlp
 
 
 class StackedMLP:
-    """``rows`` ReLU MLPs of the layer sizes ``sizes``; compute in fp32 or on bf16 copies."""
+    """``rows`` MLPs (ReLU or tanh between layers) of the layer sizes ``sizes``; compute in fp32 or
+    on bf16 copies."""
 
     def __init__(
         self,

@@ -11,7 +11,7 @@ opened with WAL, ``synchronous=FULL``, a busy timeout and foreign keys on; any S
 from __future__ import annotations
 
 from .engine import Database, DatabaseError, database_url, head_revision, known_revisions, utcnow
-from .models import MAX_GRID_NAME, MAX_NAME, MAX_SEED, STATUSES, Base, Grid, GridRun, Run
+from .models import MAX_GRID_NAME, MAX_NAME, STATUSES, Base, Grid, GridRun, Run
 from .queries import RECORD_COLUMNS, Queries
 from .queue import RunQueue
 from .secrets import redact, strip_password
@@ -23,7 +23,6 @@ __all__ = [
     "GridRun",
     "MAX_GRID_NAME",
     "MAX_NAME",
-    "MAX_SEED",
     "RECORD_COLUMNS",
     "Run",
     "STATUSES",

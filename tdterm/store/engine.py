@@ -21,7 +21,16 @@ from .secrets import redact, strip_password
 
 T = TypeVar("T")
 
-__all__ = ["Database", "DatabaseError", "database_url", "head_revision", "known_revisions", "utcnow"]
+__all__ = [
+    "Database",
+    "DatabaseError",
+    "READABLE_FROM",
+    "database_url",
+    "head_revision",
+    "known_revisions",
+    "readable_revisions",
+    "utcnow",
+]
 
 MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"
 SQLITE_HEADER = b"SQLite format 3\x00"
@@ -142,6 +151,24 @@ def known_revisions() -> set[str]:
     return set(_revisions())
 
 
+# The oldest schema whose runs and policies tables are this code's: reads (report, status,
+# export, evaluate, verify) take a database from it on as it is. 0005 added only the keys table,
+# which only a driver reads (and a driver's first write upgrades to it).
+READABLE_FROM = "0004"
+
+
+def readable_revisions() -> set[str]:
+    """The revisions a read-only command takes as they are: :data:`READABLE_FROM` to the head."""
+    graph = _revisions()
+    chain, revision = set(), head_revision()
+    while revision is not None:
+        chain.add(revision)
+        if revision == READABLE_FROM:
+            return chain
+        revision = graph.get(revision)
+    return {head_revision()}
+
+
 def head_revision() -> str:
     """The newest revision: the one no other migration builds on."""
     graph = _revisions()
@@ -240,7 +267,8 @@ class Database:
             ) from None
 
     def check_schema(self, *, allow_empty: bool = True) -> Optional[str]:
-        """Refuse a schema newer than this code (or, with ``allow_empty=False``, none at all)."""
+        """Refuse a schema newer than this code; with ``allow_empty=False`` (reads), none at all
+        or one older than reads can take (:func:`readable_revisions`)."""
         current = self.current_revision()
         known = known_revisions()
         if current is not None and current not in known:
@@ -252,7 +280,7 @@ class Database:
             raise DatabaseError(
                 f"{self.display_url!r} holds no tdterm results (run 'tdterm db upgrade' or 'tdterm run')"
             )
-        if current is not None and not allow_empty and current != head_revision():
+        if current is not None and not allow_empty and current not in readable_revisions():
             raise DatabaseError(
                 f"the database schema ({current}) is older than this tdterm's ({head_revision()}): "
                 f"run 'tdterm db upgrade --db {self.display_url}' (keeps every result)"

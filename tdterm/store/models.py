@@ -33,7 +33,6 @@ STATUSES = ("pending", "running", "done", "failed")
 
 # Limits every backend enforces alike (SQLite would store more; PostgreSQL would refuse):
 # checked when a grid or run is checked, so no run fails on one backend only.
-MAX_SEED = 2**31 - 1  # runs.seed is a 32-bit INTEGER on PostgreSQL
 MAX_GRID_NAME = 200  # grids.name
 MAX_NAME = 50  # runs.handler, runs.task
 

@@ -74,10 +74,6 @@ class Queries:
         with self.session() as s:
             return s.scalar(select(Policy.data).where(Policy.run_id == run_id))
 
-    def policy_ids(self) -> set[int]:
-        with self.session() as s:
-            return set(s.scalars(select(Policy.run_id)))
-
     def run_records(self, *, curves: bool = False, test_returns: bool = False, diagnostics: bool = False) -> list[dict]:
         """One dict per run, in id order: the keys of :data:`RECORD_COLUMNS`, and what tells
         its configuration apart (``lam``, ``truncation``, ``hyperparameters``: a dict) and the
@@ -136,9 +132,3 @@ class Queries:
             ).all()  # fmt: skip
         keys = ("id", "name", "created_at", "code_version", "runs", "done")
         return [dict(zip(keys, row)) for row in rows]
-
-    def runs_frame(self):
-        """One row per run, as a pandas DataFrame (pandas is imported here only)."""
-        import pandas as pd
-
-        return pd.DataFrame(self.run_records())

@@ -21,6 +21,7 @@ from typing import Iterable, Optional
 from sqlalchemy import case, delete, func, insert, null, select, tuple_, update
 from sqlalchemy.orm import Session
 
+from ..runs import run_key, stack_key
 from .engine import utcnow
 from .models import Grid, GridRun, Key, Policy, Run
 
@@ -28,6 +29,10 @@ __all__ = ["RunQueue", "claimable", "held"]
 
 # Runs a grid inserts per transaction: each holds the write lock for milliseconds.
 INSERT_CHUNK = 500
+
+
+# A claim's pick was taken by another driver between the pick and the write: pick again.
+_RACED = object()
 
 
 def claimable(max_attempts: int) -> tuple:
@@ -70,7 +75,6 @@ class RunQueue:
         the shared runs (insert-or-ignore on the run key). Runs go in chunks of
         ``INSERT_CHUNK``, each its own short transaction, so a large grid never holds the
         write lock for long; a grid cut off half-way is completed by adding it again."""
-        from ..grid import run_key
 
         key_columns = (Run.algorithm, Run.handler, Run.task, Run.reward_sign, Run.seed, Run.config_hash)
         rows = []
@@ -149,12 +153,11 @@ class RunQueue:
                 if claimed is not None:
                     return s.get(Run, claimed)
                 left = s.scalar(select(func.count()).select_from(Run).where(*claimable(max_attempts)))
-                return None if not left else False
+                return _RACED if left else None
 
             run = self._write(take)
-            if run is not False:
-                return run
-            # Another driver took that run between the pick and the write: try the next one.
+            if run is not _RACED:
+                return run  # the run taken, or None: none is left
 
     def claimable_algorithms(self, *, max_attempts: int) -> list[str]:
         """The algorithm of every run a claim may take."""
@@ -176,8 +179,6 @@ class RunQueue:
             with self.session() as s:
                 rows = s.execute(select(Run.id, Run.handler, Run.reward_sign, Run.config_hash, Run.config)
                                  .where(*claimable(max_attempts), *same).order_by(Run.id)).all()  # fmt: skip
-            from ..training import stack_key
-
             mine = stack_key(run.config or {})
             stackable = [r for r in rows if stack_key(r.config or {}) == mine]
             own = (run.handler, run.reward_sign, run.config_hash)

@@ -1,0 +1,233 @@
+"""A run's identity: what decides its result (:class:`RunConfig`), the record it ends with
+(:class:`RunResult`), the key and hash a results database knows it by (:func:`run_key`,
+:func:`config_hash`), what runs trained in one process share (:data:`STACK_KEYS`), and the
+seeds of its episodes. Imports no torch, no simulator, no database: everything above it --
+the training loop, grids, the store, executors, reports -- reads a run from here.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Optional, Sequence
+
+from .handlers import get_handler
+from .learners.registry import learner_config
+from .plugins import load_handler_plugins
+from .task_table import TRUNCATION_MODES, get_task, reward_offset
+
+__all__ = [
+    "MAX_SEED",
+    "STACK_KEYS",
+    "RunConfig",
+    "RunResult",
+    "check_count",
+    "check_group",
+    "check_lam",
+    "check_seed",
+    "check_truncation",
+    "config_hash",
+    "episode_seed",
+    "is_one_cell",
+    "member_key",
+    "run_key",
+    "stack_key",
+    "test_seed",
+]
+
+# Seeds every results backend stores alike: runs.seed is a 32-bit INTEGER on PostgreSQL.
+MAX_SEED = 2**31 - 1
+
+
+def check_seed(seed: Any, name: str = "seed") -> None:
+    """A run's seed: what every results database stores."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ValueError(
+            f"{name} must be an integer in [0, {MAX_SEED}] (2**31 - 1, what every results "
+            f"database stores), got {seed!r}"
+        )
+
+
+def check_count(name: str, value: Any, *, optional: bool = False) -> None:
+    """A budget: episodes, test episodes or env steps (``optional``: None means no limit)."""
+    if optional and value is None:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
+
+def check_lam(lam: Any, name: str = "lam") -> None:
+    """The underest handler's lambda."""
+    if isinstance(lam, bool) or not isinstance(lam, (int, float)) or not 0 <= lam <= 1:
+        raise ValueError(f"{name} must lie in [0, 1], got {lam!r}")
+
+
+def check_truncation(truncation: Any) -> None:
+    if truncation not in TRUNCATION_MODES:
+        raise ValueError(f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything that decides a run's result."""
+
+    algorithm: str
+    handler: str
+    task: str
+    sign: str
+    seed: int
+    episodes: int
+    max_steps: Optional[int] = None  # stop training early at this many env steps
+    test_episodes: int = 100
+    truncation: str = "terminal"
+    lam: float = 0.5
+    overrides: Mapping[str, Any] = field(default_factory=dict)  # learner hyperparameters
+    handler_modules: tuple[str, ...] = ()  # plug-in modules to import for the handler (tdterm.plugins)
+
+    def validate(self) -> None:
+        check_seed(self.seed)
+        for key in ("episodes", "test_episodes", "max_steps"):
+            check_count(key, getattr(self, key), optional=key == "max_steps")
+        check_lam(self.lam)
+        load_handler_plugins(self.handler_modules)
+        get_handler(self.handler)
+        get_task(self.task)
+        reward_offset(self.task, self.sign)
+        learner_config(self.algorithm, self.overrides)
+        check_truncation(self.truncation)
+
+    def hyperparameters(self) -> dict:
+        """The learner's full hyperparameters after overrides."""
+        return dataclasses.asdict(learner_config(self.algorithm, self.overrides))
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["overrides"] = dict(self.overrides)
+        if self.handler_modules:
+            d["handler_modules"] = list(self.handler_modules)
+        else:
+            del d["handler_modules"]  # a run without plug-ins keeps the config it always had
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
+        return cls(**{**d, "overrides": dict(d.get("overrides") or {}),
+                      "handler_modules": tuple(d.get("handler_modules") or ())})  # fmt: skip
+
+
+@dataclass
+class RunResult:
+    config: dict
+    hyperparameters: dict
+    code_version: str
+    status: str  # "done" or "diverged"
+    test_median: Optional[float]
+    test_returns: list[float]
+    episodes: int
+    env_steps: int
+    train_seconds: float
+    learning_curve: list[float]
+    diverged_episode: Optional[int] = None
+    diverged_reason: Optional[str] = None
+    resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
+    # What was trained with it in one process, if anything: the seeds of its cell, or (a stack
+    # across cells) each member's [handler, sign, seed, config hash].
+    seed_group: Optional[list] = None
+    handler_source: Optional[dict] = None  # where its handler came from: module, distribution, version
+    diagnostics: Optional[dict] = None  # per-episode diagnostics, compacted (tdterm.diagnostics)
+    provenance: Optional[dict] = None  # the versions, CPU and OS it ran with (tdterm.provenance)
+    policy: Optional[bytes] = None  # the final policy (tdterm.policy), a torch.save file
+
+    def to_dict(self) -> dict:
+        """JSON-able: the policy's bytes as base64 text."""
+        d = dataclasses.asdict(self)
+        if self.policy is not None:
+            d["policy"] = base64.b64encode(self.policy).decode("ascii")
+        return d
+
+    @staticmethod
+    def policy_bytes(d: Mapping[str, Any]) -> Optional[bytes]:
+        """The policy of a result dict (:meth:`to_dict`), as bytes."""
+        text = d.get("policy")
+        return None if text is None else base64.b64decode(text)
+
+
+def run_key(config: RunConfig) -> tuple[str, str, str, str, int, str]:
+    """(algorithm, handler, task, sign, seed, hash of everything else that changes the result)."""
+    rest = {
+        "episodes": config.episodes,
+        "max_steps": config.max_steps,
+        "test_episodes": config.test_episodes,
+        "truncation": config.truncation,
+        "lam": config.lam,
+        "hyperparameters": config.hyperparameters(),
+    }
+    return (config.algorithm, config.handler, config.task, config.sign, config.seed, config_hash(rest))
+
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    """A short stable hash of a JSON-able mapping."""
+    blob = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+# What runs trained in one process must share: the networks' shapes and every learner setting
+# (a stack's members differ in seed, handler, sign, lambda, truncation and budget).
+STACK_KEYS = ("algorithm", "task", "overrides", "handler_modules")
+
+
+def check_group(configs: Sequence[RunConfig]) -> None:
+    """Runs trained together share their algorithm, task, learner settings and plug-ins; each
+    run at most once."""
+    if not configs:
+        raise ValueError("a group needs at least one run")
+    first = configs[0].to_dict()
+    for config in configs[1:]:
+        other = config.to_dict()
+        if stack_key(other) == stack_key(first):
+            continue
+        differ = [k for k in STACK_KEYS if first.get(k) != other.get(k)]
+        if differ:
+            raise ValueError(
+                f"runs trained together must share {', '.join(STACK_KEYS)}; these differ in {', '.join(differ)}"
+            )
+    keys = [json.dumps(c.to_dict(), sort_keys=True) for c in configs]
+    if len(set(keys)) != len(keys):
+        raise ValueError(f"a group lists a run twice: seeds {[c.seed for c in configs]}")
+
+
+def stack_key(config: Mapping[str, Any]) -> str:
+    """What a run (a RunConfig as a dict) must share with the runs it is trained with."""
+    return json.dumps({k: config.get(k) for k in STACK_KEYS}, sort_keys=True, default=str)
+
+
+def is_one_cell(configs: Sequence[RunConfig]) -> bool:
+    """Whether the runs are seeds of one grid cell (equal but for the seed)."""
+    first = {k: v for k, v in configs[0].to_dict().items() if k != "seed"}
+    return all({k: v for k, v in c.to_dict().items() if k != "seed"} == first for c in configs[1:])
+
+
+def member_key(config: RunConfig) -> list:
+    """A member of a stack across cells, as its result records it: [handler, sign, seed,
+    config hash] -- with the algorithm and task the stack shares, a run's key."""
+    _, handler, _, sign, seed, digest = run_key(config)
+    return [handler, sign, seed, digest]
+
+
+def _seed(*parts: int) -> int:
+    import numpy as np  # NumPy loads with the first episode: a read-only command reads no seed
+
+    return int(np.random.SeedSequence(list(parts)).generate_state(1)[0])
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of a run's training episode ``episode``'s env reset."""
+    return _seed(seed, 0, episode)
+
+
+def test_seed(seed: int, index: int) -> int:
+    """The seed of a run's test episode ``index``'s env reset."""
+    return _seed(seed, 1, index)

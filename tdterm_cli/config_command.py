@@ -1,0 +1,57 @@
+"""``tdterm config ALGORITHM``: a learner's hyperparameters -- field, default, range and what
+each does -- from the one place they are written (tdterm.learners.configs)."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+import typer
+
+from tdterm_cli.common import fail
+
+
+class ConfigFormat(str, Enum):
+    text = "text"
+    markdown = "markdown"
+
+
+def config(
+    algorithm: str = typer.Argument(..., help="An algorithm of the registry: sac or ppo."),
+    format: ConfigFormat = typer.Option(ConfigFormat.text, "--format", help="text, or a markdown table."),
+) -> None:
+    """Show an algorithm's hyperparameters: each field's default, the values it may take, and
+    what it does. Set one with `--set FIELD=VALUE` (tdterm train) or a [sac]/[ppo] table of a grid."""
+    typer.echo(config_text(algorithm, format.value))
+
+
+def config_text(algorithm: str, format: str = "text") -> str:
+    from tdterm.learners.configs import fields_table
+    from tdterm.learners.registry import ALGORITHMS
+
+    entry = ALGORITHMS.get(algorithm)
+    if entry is None:
+        raise fail(f"unknown algorithm {algorithm!r}; known: {', '.join(ALGORITHMS)}")
+    rows = fields_table(entry.config())
+    defaults = [_default(r["default"]) for r in rows]
+    if format == "markdown":
+        lines = ["| field | default | values | what it does |", "| --- | --- | --- | --- |"]
+        cell = lambda text: text.replace("|", "\\|")  # noqa: E731  (a table cell's own bars)
+        lines += [f"| `{r['field']}` | `{d}` | {cell(r['range'])} | {cell(r['doc'])} |" for r, d in zip(rows, defaults)]
+        return "\n".join(lines)
+    name_w = max(len(r["field"]) for r in rows)
+    value_w = max(len(d) for d in defaults)
+    lines = [f"{entry.config.__name__}: one set of defaults for every task, handler and sign"]
+    for r, d in zip(rows, defaults):
+        lines.append(f"  {r['field']:<{name_w}}  {d:<{value_w}}  {r['doc']}")
+        lines.append(f"  {'':<{name_w}}  {'':<{value_w}}  values: {r['range']}")
+    return "\n".join(lines)
+
+
+def _default(value) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    return repr(value)
