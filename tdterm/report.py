@@ -35,6 +35,7 @@ __all__ = [
     "PAPER_TABLES",
     "PaperTable",
     "STATS",
+    "UNDERLINE_MARK",
     "UNDERLINE_RULE",
     "agreement_line",
     "algorithm_label",
@@ -504,6 +505,102 @@ def improvement_lines(table: PaperTable) -> list[str]:
     return out
 
 
+UNDERLINE_MARK = "_"  # _26.9_: underlined, visible without a terminal's styles (a pipe, a log)
+
+
+def _rich(paper_table: PaperTable, *, alpha: float, paper: bool, ci: bool, width: int, styles: bool) -> str:
+    """The table for a terminal (rich): columns where nothing ran are hidden (listed below
+    it); a number is never cut: when the columns do not fit ``width``, the table is printed in
+    blocks of columns, each with its method and handler. ``styles``: with the terminal's
+    styles (an underline in red and bold), else plain text with the marks alone."""
+    from rich.console import Console
+    from rich.table import Table
+    from rich.text import Text
+
+    rows, cells, columns = paper_table.rows, paper_table.cells, paper_table.columns
+    console = Console(width=width, record=True, file=io.StringIO(), force_terminal=styles,
+                      color_system="standard" if styles else None)  # fmt: skip
+
+    def marked(value: str, underline: bool) -> str:
+        return f"{UNDERLINE_MARK}{value}{UNDERLINE_MARK}" if underline else value
+
+    def styled(c) -> Text:
+        t = cell_text(c, paper, ci)
+        text = Text()
+        text.append(marked(t.mean, t.underline), style="underline bold red" if t.underline else "")
+        if t.sd is not None:
+            text.append(f"\n{t.sd}")
+        if t.short:
+            text.append(f" {t.short}", style="yellow")
+        if t.paper is not None:
+            mean, underlined, sd = t.paper
+            text.append("\npaper ", style="dim")
+            text.append(marked(mean, underlined), style="dim underline" if underlined else "dim")
+            if sd is not None:
+                text.append(f"\n{sd}", style="dim")
+        return text
+
+    measured = [j for j in range(len(columns)) if any(not cells[(a, h, j)].empty for (a, h) in rows)]
+    shown = measured or list(range(len(columns)))  # nothing ran: the published table alone (--paper)
+    texts = {(a, h, j): styled(cells[(a, h, j)]) for (a, h) in rows for j in shown}
+
+    def need(j: int) -> int:  # the widest line of the column (numbers are never cut) + padding
+        lines = [line for (a, h) in rows for line in texts[(a, h, j)].plain.split("\n")]
+        label = max(len(w) for w in columns[j].label.split())
+        return max([label] + [len(x) for x in lines]) + 3
+
+    fixed = max(len(algorithm_label(a)) for a, _ in rows) + max(len(h) for _, h in rows) + 8
+    blocks, block, used = [], [], fixed
+    for j in shown:
+        if block and used + need(j) > console.width:
+            blocks.append(block)
+            block, used = [], fixed
+        block.append(j)
+        used += need(j)
+    blocks.append(block)
+    name = paper_table.name
+    for k, block in enumerate(blocks):
+        part = f" ({k + 1} of {len(blocks)})" if len(blocks) > 1 else ""
+        t = Table(title=f"{name}: {paper_table.heading}{part}")
+        t.add_column("method", no_wrap=True)
+        t.add_column("handler", no_wrap=True)
+        for j in block:
+            t.add_column(columns[j].label.replace(" ", "\n"), justify="right", no_wrap=True, min_width=need(j) - 3)
+        previous = None
+        for i, (a, h) in enumerate(rows):
+            last_of_algorithm = i + 1 < len(rows) and rows[i + 1][0] != a
+            t.add_row(
+                algorithm_label(a) if a != previous else "",
+                h,
+                *[texts[(a, h, j)] for j in block],
+                end_section=last_of_algorithm,
+            )
+            previous = a
+        console.print(t)
+    if measured:
+        console.print(budget_line(paper_table), highlight=False)
+    hidden = [columns[j].label for j in range(len(columns)) if j not in shown]
+    if hidden:
+        console.print(f"Not shown, no runs: {', '.join(hidden)}.", style="dim", highlight=False)
+    if not measured:
+        console.print(
+            f"The database holds no runs for {name}: the paper's published values only.", style="dim", highlight=False
+        )
+    console.print(
+        UNDERLINE_RULE.format(alpha=alpha) + f" An underlined value is also marked "
+        f"{UNDERLINE_MARK}like this{UNDERLINE_MARK}.",
+        style="dim",
+        highlight=False,
+    )
+    if paper and measured:
+        console.print(agreement_line(cells), highlight=False)
+    if ci and measured:
+        console.print(interval_line(paper_table), style="dim", highlight=False)
+        for line in improvement_lines(paper_table):
+            console.print(line, highlight=False)
+    return console.export_text(styles=styles)
+
+
 def render(
     runs: Iterable[Record],
     table: int,
@@ -514,18 +611,22 @@ def render(
     stat: str = "mean",
     ci: bool = False,
     by: Optional[str] = None,
+    width: int = 120,
+    styles: bool = False,
 ) -> str:
-    """The table as text in ``fmt`` (markdown, latex, csv); ``rich`` returns a markdown fallback
-    here (the CLI renders Rich tables itself via :func:`build_table`). ``stat``, ``ci`` and
-    ``by`` as in :func:`build_table`."""
+    """The table as text in ``fmt``: ``rich`` (a terminal's table, ``width`` columns wide,
+    with its ``styles`` or without), markdown, latex or csv. ``stat``, ``ci`` and ``by`` as in
+    :func:`build_table`."""
     if fmt not in ("markdown", "latex", "csv", "rich"):
         raise ValueError(f"unknown format {fmt!r}; known formats: rich, markdown, latex, csv")
     t = build_table(runs, table, alpha=alpha, paper=paper, stat=stat, ci=ci, by=by)
     if fmt == "csv":
         return _csv(t)
+    if fmt == "rich":
+        return _rich(t, alpha=alpha, paper=paper, ci=ci, width=width, styles=styles)
     head, rule = budget_line(t), UNDERLINE_RULE.format(alpha=alpha)
     lines = []
-    if fmt in ("markdown", "rich"):
+    if fmt == "markdown":
         lines += [head, ""]
         lines.append("| method | handler | " + " | ".join(c.label for c in t.columns) + " |")
         lines.append("| --- | --- | " + " | ".join("---" for _ in t.columns) + " |")

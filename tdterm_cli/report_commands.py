@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -59,7 +60,13 @@ def report(
     options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by}
     try:
         if fmt == "rich" and out is None and not (claims or disagreements):
-            _print_rich(runs, table, **options)
+            import shutil
+            import sys
+
+            columns = os.environ.get("COLUMNS", "")
+            tty = sys.stdout.isatty()
+            width = int(columns) if columns.isdigit() else (shutil.get_terminal_size().columns if tty else 120)
+            typer.echo(render(runs, table, "rich", width=width, styles=tty, **options), nl=False)
             return
         text = render(runs, table, "markdown" if fmt == "rich" else fmt, **options)
         if claims:
@@ -91,115 +98,6 @@ def _check_by(runs, by: Optional[str]) -> None:
         check_key(runs, by)
     except ValueError as exc:
         raise fail(str(exc))
-
-
-UNDERLINE_MARK = "_"  # _26.9_: underlined, visible without a terminal's styles (a pipe, a log)
-
-
-def _print_rich(runs, table: int, *, alpha: float, paper: bool, stat: str, ci: bool, by: Optional[str]) -> None:
-    """The table for a terminal. Columns where nothing ran are hidden (listed below it); a
-    number is never cut: when the columns do not fit the width, the table is printed in
-    blocks of columns, each with its method and handler."""
-    import os
-    import sys
-
-    from rich.console import Console
-    from rich.table import Table
-    from rich.text import Text
-
-    from tdterm.report import (
-        UNDERLINE_RULE,
-        agreement_line,
-        algorithm_label,
-        budget_line,
-        build_table,
-        cell_text,
-        improvement_lines,
-        interval_line,
-    )
-
-    paper_table = build_table(runs, table, alpha=alpha, paper=paper, stat=stat, ci=ci, by=by)
-    rows, cells, columns = paper_table.rows, paper_table.cells, paper_table.columns
-    width = int(os.environ["COLUMNS"]) if os.environ.get("COLUMNS", "").isdigit() else None
-    console = Console(width=width) if sys.stdout.isatty() or width else Console(width=120)
-
-    def marked(value: str, underline: bool) -> str:
-        return f"{UNDERLINE_MARK}{value}{UNDERLINE_MARK}" if underline else value
-
-    def styled(c) -> Text:
-        t = cell_text(c, paper, ci)
-        text = Text()
-        text.append(marked(t.mean, t.underline), style="underline bold red" if t.underline else "")
-        if t.sd is not None:
-            text.append(f"\n{t.sd}")
-        if t.short:
-            text.append(f" {t.short}", style="yellow")
-        if t.paper is not None:
-            mean, underlined, sd = t.paper
-            text.append("\npaper ", style="dim")
-            text.append(marked(mean, underlined), style="dim underline" if underlined else "dim")
-            if sd is not None:
-                text.append(f"\n{sd}", style="dim")
-        return text
-
-    measured = [j for j in range(len(columns)) if any(not cells[(a, h, j)].empty for (a, h) in rows)]
-    shown = measured or list(range(len(columns)))  # nothing ran: the published table alone (--paper)
-    texts = {(a, h, j): styled(cells[(a, h, j)]) for (a, h) in rows for j in shown}
-
-    def need(j: int) -> int:  # the widest line of the column (numbers are never cut) + padding
-        lines = [line for (a, h) in rows for line in texts[(a, h, j)].plain.split("\n")]
-        label = max(len(w) for w in columns[j].label.split())
-        return max([label] + [len(x) for x in lines]) + 3
-
-    fixed = max(len(algorithm_label(a)) for a, _ in rows) + max(len(h) for _, h in rows) + 8
-    blocks, block, used = [], [], fixed
-    for j in shown:
-        if block and used + need(j) > console.width:
-            blocks.append(block)
-            block, used = [], fixed
-        block.append(j)
-        used += need(j)
-    blocks.append(block)
-    name = paper_table.name
-    for k, block in enumerate(blocks):
-        part = f" ({k + 1} of {len(blocks)})" if len(blocks) > 1 else ""
-        t = Table(title=f"{name}: {paper_table.heading}{part}")
-        t.add_column("method", no_wrap=True)
-        t.add_column("handler", no_wrap=True)
-        for j in block:
-            t.add_column(columns[j].label.replace(" ", "\n"), justify="right", no_wrap=True, min_width=need(j) - 3)
-        previous = None
-        for i, (a, h) in enumerate(rows):
-            last_of_algorithm = i + 1 < len(rows) and rows[i + 1][0] != a
-            t.add_row(
-                algorithm_label(a) if a != previous else "",
-                h,
-                *[texts[(a, h, j)] for j in block],
-                end_section=last_of_algorithm,
-            )
-            previous = a
-        console.print(t)
-    if measured:
-        console.print(budget_line(paper_table), highlight=False)
-    hidden = [columns[j].label for j in range(len(columns)) if j not in shown]
-    if hidden:
-        console.print(f"Not shown, no runs: {', '.join(hidden)}.", style="dim", highlight=False)
-    if not measured:
-        console.print(
-            f"The database holds no runs for {name}: the paper's published values only.", style="dim", highlight=False
-        )
-    console.print(
-        UNDERLINE_RULE.format(alpha=alpha) + f" An underlined value is also marked "
-        f"{UNDERLINE_MARK}like this{UNDERLINE_MARK}.",
-        style="dim",
-        highlight=False,
-    )
-    if paper and measured:
-        console.print(agreement_line(cells), highlight=False)
-    if ci and measured:
-        console.print(interval_line(paper_table), style="dim", highlight=False)
-        for line in improvement_lines(paper_table):
-            console.print(line, highlight=False)
 
 
 def plot(
