@@ -53,7 +53,7 @@ def main() -> int:
     from torch.profiler import profile
 
     from tdterm.learners import make_learner
-    from tdterm.training import tune_malloc
+    from tdterm.process import tune_malloc
 
     tune_malloc()
     torch.set_num_threads(1)

@@ -75,8 +75,8 @@ def run(tree: Path, configs: list) -> dict:
     return out
 
 
-def differences(a: dict, b: dict) -> list[str]:
-    keys = (set(a) | set(b)) - IGNORED
+def differences(a: dict, b: dict, ignored: frozenset = frozenset()) -> list[str]:
+    keys = (set(a) | set(b)) - IGNORED - ignored
     return sorted(k for k in keys if a.get(k) != b.get(k))
 
 
@@ -84,7 +84,9 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--against", type=Path, required=True, help="another checkout of tdterm")
     parser.add_argument("--only", help="comma-separated run sets: " + ",".join(SETS))
+    parser.add_argument("--ignore", default="", help="comma-separated result fields not compared (said in the output)")
     args = parser.parse_args()
+    ignored = {f for f in args.ignore.split(",") if f}
     names = args.only.split(",") if args.only else list(SETS)
     import platform
 
@@ -93,12 +95,14 @@ def main() -> int:
     flags = next((line.split(":", 1)[1].split() for line in open("/proc/cpuinfo") if line.startswith("flags")), [])
     wide = [f for f in ("avx512f", "amx_bf16") if f in flags]
     print(f"CPU: {cpu} ({', '.join(wide) or 'no AVX-512, no AMX'}); this tree {ROOT}, against {args.against}")
+    if ignored:
+        print(f"not compared: {', '.join(sorted(ignored))} (besides {', '.join(sorted(IGNORED))})")
     unequal = 0
     for name in names:
         configs = SETS[name]
         t = time.perf_counter()
         mine, theirs = run(ROOT, configs), run(args.against.resolve(), configs)
-        diffs = [differences(a, b) for a, b in zip(mine["results"], theirs["results"])]
+        diffs = [differences(a, b, frozenset(ignored)) for a, b in zip(mine["results"], theirs["results"])]
         same = all(not d for d in diffs) and len(mine["results"]) == len(theirs["results"])
         unequal += not same
         medians = ", ".join(f"{r['test_median']:.6g}" for r in mine["results"])

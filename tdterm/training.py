@@ -9,7 +9,6 @@ episode boundary ends with the result an uninterrupted run gives.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import statistics
 import time
@@ -24,11 +23,12 @@ from .diagnostics import compact
 from .evaluation import evaluate
 from .handlers import get_handler
 from .learners.registry import get_algorithm, learner_config
+from .process import prepare_process
 from .provenance import code_version, provenance
 from .runs import RunConfig, RunResult, check_group, episode_seed, is_one_cell, member_key
 from .task_table import get_task
 
-__all__ = ["Stopped", "budget_warnings", "train", "train_group", "tune_malloc"]
+__all__ = ["GroupOptions", "Stopped", "budget_warnings", "train", "train_group"]
 
 
 def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] = None) -> list[str]:
@@ -95,30 +95,6 @@ def train(
         tensorboard=tensorboard,
         stop=stop,
     )[0]
-
-
-_MALLOC_TUNED = False
-
-
-def tune_malloc() -> None:
-    """Keep freed memory in the process instead of returning it to the kernel (glibc).
-
-    An update allocates and frees activation tensors of a few MB each; above glibc's default
-    mmap threshold each one is a fresh mmap whose pages fault in again on first touch.
-    Measured on one SAC update: 15% of its time. A no-op where glibc is absent."""
-    global _MALLOC_TUNED
-    if _MALLOC_TUNED:
-        return
-    _MALLOC_TUNED = True
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: glibc's largest (32 MiB on 64-bit)
-        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
-        libc.mallopt(-2, 64 << 20)  # M_TOP_PAD
-    except (OSError, AttributeError):
-        pass
 
 
 class Stopped(Exception):
@@ -194,21 +170,7 @@ def train_group(
         config.validate()
     options = GroupOptions(progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result,
                            diagnostics, tensorboard, stop)  # fmt: skip
-    # Members that need V(s) first: a stack's target passes go by runs of such members.
-    order = sorted(range(len(configs)), key=lambda m: not get_handler(configs[m].handler).uses_value)
-    if order == list(range(len(configs))):
-        return _train_group(configs, options)
-    reordered = dataclasses.replace(
-        options,
-        progress=None if progress is None else (lambda m, *a: progress(order[m], *a)),
-        checkpoint_paths=None if checkpoint_paths is None else [checkpoint_paths[m] for m in order],
-        on_result=None if on_result is None else (lambda m, r: on_result(order[m], r)),
-    )
-    results = _train_group([configs[m] for m in order], reordered)
-    out: list = [None] * len(configs)
-    for position, m in enumerate(order):
-        out[m] = results[position]
-    return out
+    return _train_group(configs, options)
 
 
 @dataclass(frozen=True)
@@ -231,21 +193,12 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
         o.progress, o.checkpoint_paths, o.checkpoint_every, o.checkpoint_seconds)  # fmt: skip
     on_result, diagnostics, tensorboard, stop = o.on_result, o.diagnostics, o.tensorboard, o.stop
     import torch
-    from threadpoolctl import threadpool_limits
 
     from .learners import Diverged, make_members
     from .learners.base import Transitions
     from .tasks import make_env
 
-    tune_malloc()
-    torch.set_num_threads(1)
-    # NumPy's BLAS (acting, PPO's minibatches) too: by default it keeps a thread per core.
-    # (Start the process with OMP_NUM_THREADS=1 as well, as the CLI and the grid's workers
-    # do: a SAC update ran 8-12% slower without it, even with both limits set here.)
-    threadpool_limits(1, user_api="blas")
-    # Subnormal floats (Adam's second moments of tiny gradients) cost x86 cores a microcode
-    # assist per operation: measured, fused Adam took 4x longer on a SAC run. Flush them to 0.
-    torch.set_flush_denormal(True)
+    prepare_process()  # one thread, malloc kept, subnormals flushed: every training process alike
     torch.manual_seed(configs[0].seed)
     n = len(configs)
     paths = list(checkpoint_paths) if checkpoint_paths is not None else [None] * n
@@ -288,8 +241,10 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
 
     results: list[Optional[RunResult]] = [None] * n
     active = np.ones(n, bool)
-    # What each result records of its group: the seeds (one cell), or each member's key.
-    group: list = [c.seed for c in configs] if one_cell else [member_key(c) for c in configs]
+    # What each result records of its group: the seeds (one cell), or each member's key, in the
+    # order the learner holds its members (a Reordered learner's inner order).
+    held = [configs[m] for m in getattr(learner, "order", range(n))]
+    group: list = [c.seed for c in held] if one_cell else [member_key(c) for c in held]
 
     def finish(m: int) -> None:
         member = members[m]

@@ -180,14 +180,15 @@ def test_stacked_members_stay_bit_identical_over_many_updates():
     """Hundreds of updates on synthetic transitions: every member of a stack of five, mixed
     handlers, against itself alone (an Adam step over the whole stacked buffer once moved a
     member's last bias by an ulp after about a hundred updates)."""
-    from tdterm.learners import make_members
+    from tdterm.learners import SACLearner, learner_config, make_members
     from tdterm.learners.base import Transitions
 
     o = {"hidden": 16, "batch_size": 16, "learning_starts": 20}
     handlers = ["underest", "zero", "underest", "ignore", "underest"]
     k = len(handlers)
-    stack = make_members("sac", 11, 2, handler=handlers, lam=[0.5] * k, seeds=list(range(k)), overrides=o,
-                         budget_steps=1000)  # fmt: skip
+    # The stacked learner itself, its members unsorted (make_members would put underest first).
+    stack = SACLearner(11, 2, handler=handlers, lam=[0.5] * k, seed=list(range(k)), config=learner_config("sac", o),
+                       capacity_hint=1000)  # fmt: skip
     alone = [make_members("sac", 11, 2, handler=h, lam=0.5, seeds=[m], overrides=o, budget_steps=1000)
              for m, h in enumerate(handlers)]  # fmt: skip
     rng = np.random.default_rng(0)
@@ -203,6 +204,9 @@ def test_stacked_members_stay_bit_identical_over_many_updates():
                 Transitions(obs[one], act[one], rew[one], nxt[one], term[one], trunc[one]), np.ones(1, bool)
             )
     assert stack.updates[0] == 401
+    reordered = make_members("sac", 11, 2, handler=handlers, lam=[0.5] * k, seeds=list(range(k)), overrides=o,
+                             budget_steps=1000)  # fmt: skip
+    assert reordered.order == [0, 2, 4, 1, 3]  # what the training loop gets: the V(s) readers grouped inside
     for m, learner in enumerate(alone):
         for net in ("actor", "critic", "target"):
             mine = getattr(stack, net).member_blocks(m)

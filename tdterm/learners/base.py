@@ -154,3 +154,47 @@ class SeedsInTurn:
 
     def load_member(self, m: int, state: dict) -> None:
         self.learners[m].load_state_dict(state)
+
+
+class Reordered:
+    """A :class:`Learner` whose members sit in another order inside: member ``m`` outside is
+    member ``position[m]`` of ``inner``. A factory uses it where its learner works best with
+    its members grouped (SAC: members that read V(s) together, one target pass each group),
+    while the training loop keeps its runs in their own order."""
+
+    def __init__(self, inner: Learner, order: Sequence[int]):
+        self.inner, self.order = inner, list(order)  # inner member i is outside member order[i]
+        self.position = [0] * len(self.order)
+        for i, m in enumerate(self.order):
+            self.position[m] = i
+        self.n = inner.n
+
+    def act(self, obs: np.ndarray, active: np.ndarray) -> np.ndarray:
+        return self.inner.act(obs[self.order], active[self.order])[self.position]
+
+    def act_member(self, m: int, obs: np.ndarray) -> np.ndarray:
+        return self.inner.act_member(self.position[m], obs)
+
+    def observe(self, step: Transitions, active: np.ndarray) -> None:
+        self.inner.observe(Transitions(*(field[self.order] for field in step)), active[self.order])
+
+    def retire(self, m: int) -> None:
+        self.inner.retire(self.position[m])
+
+    def check_divergence(self, m: int) -> None:
+        self.inner.check_divergence(self.position[m])
+
+    def episode_diagnostics(self, m: int) -> dict:
+        return self.inner.episode_diagnostics(self.position[m])
+
+    def set_diagnostics(self, on: bool) -> None:
+        self.inner.set_diagnostics(on)
+
+    def member_policy(self, m: int, env, config: dict) -> bytes:
+        return self.inner.member_policy(self.position[m], env, config)
+
+    def member_state(self, m: int) -> dict:
+        return self.inner.member_state(self.position[m])
+
+    def load_member(self, m: int, state: dict) -> None:
+        self.inner.load_member(self.position[m], state)

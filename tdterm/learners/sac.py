@@ -24,7 +24,7 @@ from torch import Tensor
 
 from ..handlers import get_handler, td_target
 from ..policy import LOG_STD_MAX, LOG_STD_MIN  # the clamp a saved policy applies too
-from .base import Transitions
+from .base import Reordered, Transitions
 from .common import (
     RewardRange,
     check_divergence,
@@ -543,7 +543,17 @@ def make_members(
 ) -> SACLearner:
     """SAC's :class:`~tdterm.learners.base.LearnerFactory`: all members stacked in one
     learner (one handler and lambda, or one each), each replay buffer no larger than the
-    budget's env steps."""
-    return SACLearner(
-        obs_dim, act_dim, handler=handler, lam=lam, seed=list(seeds), config=config, capacity_hint=budget_steps
-    )
+    budget's env steps. Members whose handler reads V(s) go first inside (a stack's target
+    passes go by runs of such members: grouped, one pass each), behind
+    :class:`~tdterm.learners.base.Reordered`; a member's numbers do not depend on its place."""
+    seeds = list(seeds)
+    n = len(seeds)
+    handlers = [handler] * n if isinstance(handler, str) else list(handler)
+    lams = [lam] * n if isinstance(lam, (int, float)) else list(lam)
+    order = sorted(range(n), key=lambda m: not get_handler(handlers[m]).uses_value)
+    if isinstance(handler, str) or order == list(range(n)):
+        return SACLearner(obs_dim, act_dim, handler=handler, lam=lam, seed=seeds, config=config,
+                          capacity_hint=budget_steps)  # fmt: skip
+    inner = SACLearner(obs_dim, act_dim, handler=[handlers[m] for m in order], lam=[lams[m] for m in order],
+                       seed=[seeds[m] for m in order], config=config, capacity_hint=budget_steps)  # fmt: skip
+    return Reordered(inner, order)
