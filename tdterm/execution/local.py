@@ -57,6 +57,8 @@ def refuse_foreign_result(path: Path, config: dict, key: str) -> None:
     """A result file at ``path`` that is not this run's sealed result (planted, from another
     database, or from a tdterm before seals) is moved aside to ``NAME.refused``, never read."""
     if path.is_symlink() or path.exists():
+        # Read again, not trusting the caller's miss: another copy of the run (a rescheduled
+        # Dask task) may have just renamed its sealed result into place.
         if read_result(path, config, key) is None:
             os.replace(path, path.with_name(path.name + ".refused"))
 
