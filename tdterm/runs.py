@@ -1,7 +1,7 @@
 """A run's identity: what decides its result (:class:`RunConfig`), the record it ends with
 (:class:`RunResult`), the key and hash a results database knows it by (:func:`run_key`,
 :func:`config_hash`), what runs trained in one process share (:data:`STACK_KEYS`), and the
-seeds of its episodes. Imports no torch, no simulator, no database: everything above it --
+seeds of its episodes. Imports no torch, NumPy, simulator or database: everything above it --
 the training loop, grids, the store, executors, reports -- reads a run from here.
 """
 

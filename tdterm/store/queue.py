@@ -31,6 +31,11 @@ __all__ = ["RunQueue", "claimable", "held"]
 INSERT_CHUNK = 500
 
 
+def _is_secret(value) -> bool:
+    """A result secret as the migration makes one: 64 lower-case hex digits."""
+    return isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+
+
 # A claim's pick was taken by another driver between the pick and the write: pick again.
 _RACED = object()
 
@@ -399,11 +404,10 @@ class RunQueue:
 
         def fresh_or_kept(s: Session) -> str:
             value = s.scalar(select(Key.value).where(Key.name == "result"))
-            valid = isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
-            if valid and not renew:
+            if _is_secret(value) and not renew:
                 return value
             new = secrets.token_hex(32)
-            if not valid:
+            if not _is_secret(value):
                 s.execute(delete(Key).where(Key.name == "result"))
                 s.add(Key(name="result", value=new))
                 return new
@@ -413,7 +417,7 @@ class RunQueue:
 
         with self.session() as s:
             value = s.scalar(select(Key.value).where(Key.name == "result"))
-        if not renew and isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value):
+        if not renew and _is_secret(value):
             return value  # a read: no write lock taken
         return self._write(fresh_or_kept)
 
