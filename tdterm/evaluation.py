@@ -10,7 +10,14 @@ import numpy as np
 
 from .runs import RunConfig, test_seed
 
-__all__ = ["evaluate", "rollout"]
+__all__ = ["add_metrics", "evaluate", "rollout"]
+
+
+def add_metrics(sums: dict, info: dict) -> None:
+    """Add a step's ``info["metrics"]`` to an episode's sums (of the task's metric names)."""
+    step = info.get("metrics") or {}
+    for name in sums:
+        sums[name] += float(step.get(name, 0.0))
 
 
 def evaluate(policy: Callable[[np.ndarray], np.ndarray], config: RunConfig) -> list[float]:
@@ -27,17 +34,19 @@ def rollout(
     sample: Any = None,
     film: bool = False,
     max_frames: Optional[int] = None,
+    metrics: Optional[dict] = None,
 ) -> tuple[list[float], list]:
     """Test episodes of a policy: their returns on the original reward and, with ``film``, the
     first episode's frames (``render_mode="rgb_array"``; at most ``max_frames``). The episodes are seeded as a run's
     test episodes are, from ``seed`` (default: the run's): with the run's own seed and test
     episodes, a run's deterministic policy gives its test returns. ``sample`` (a
-    :class:`tdterm.policy.Policy`) acts stochastically instead, its noise seeded from the seed."""
+    :class:`tdterm.policy.Policy`) acts stochastically instead, its noise seeded from the seed.
+    ``metrics`` (a dict) receives, for each of the task's episode metrics, one value per episode:
+    its sum over the steps divided by the time limit (as the training loop records them)."""
     from .tasks import make_env  # the simulators load on first use
 
-    env = make_env(
-        config.task, config.sign, truncation=config.truncation, **({"render_mode": "rgb_array"} if film else {})
-    )
+    spec = config.task_spec()
+    env = make_env(spec, config.sign, truncation=config.truncation, **({"render_mode": "rgb_array"} if film else {}))
     base = config.seed if seed is None else seed
     rng = np.random.default_rng(base)
     act = policy if sample is None else (lambda o: sample.sample(o, rng))
@@ -48,13 +57,19 @@ def rollout(
         if filming:
             frames.append(env.render())
         total = 0.0
+        sums = dict.fromkeys(spec.metrics, 0.0)
         while True:
             obs, _, terminated, truncated, info = env.step(act(obs))
             total += info["original_reward"]
+            if sums:
+                add_metrics(sums, info)
             if filming and (max_frames is None or len(frames) < max_frames):
                 frames.append(env.render())
             if terminated or truncated:
                 break
         returns.append(total)
+        if metrics is not None:
+            for name, value in sums.items():
+                metrics.setdefault(name, []).append(value / spec.max_steps)
     env.close()
     return returns, frames

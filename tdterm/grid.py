@@ -46,7 +46,18 @@ __all__ = [
 ]
 
 AXES = ("algorithms", "handlers", "tasks", "signs", "seeds")
-SCALARS = ("episodes", "max_steps", "test_episodes", "lam", "truncation", "name", "handler_modules", "budget")
+SCALARS = (
+    "episodes",
+    "max_steps",
+    "test_episodes",
+    "lam",
+    "truncation",
+    "name",
+    "handler_modules",
+    "task_modules",
+    "budget",
+)
+TASK_TABLE = "task"  # [task.NAME]: a task the spec defines (tdterm.task_table.define_task)
 BUDGET_KEYS = ("episodes", "max_steps", "test_episodes")
 LEARNER_TABLES = tuple(ALGORITHMS)  # [sac], [ppo]: one table of hyperparameters per algorithm
 
@@ -66,11 +77,14 @@ class GridSpec:
     max_steps: Optional[int] = None
     test_episodes: int = 100
     lam: Any = 0.5  # a number, or a list of them (a sweep)
-    truncation: Any = "terminal"  # a mode, or a list of them
+    # A mode, or a list of them; None: each task's own (a spec that sets none, where a task has one)
+    truncation: Any = "terminal"
     learners: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # algorithm -> overrides
     name: str = "custom"
     handler_modules: tuple[str, ...] = ()  # plug-in modules defining handlers (tdterm.plugins)
     budget: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # "sac", "task", "sac.task" -> budget
+    task_modules: tuple[str, ...] = ()  # plug-in modules defining tasks (tdterm.plugins)
+    task_definitions: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # [task.NAME] tables
 
     def budget_for(self, algorithm: str, task: str) -> tuple[int, Optional[int], int]:
         """(episodes, max_steps, test_episodes) of a run: the top-level keys, overridden by
@@ -123,7 +137,9 @@ class GridSpec:
             self.seeds, self.algorithms, self.tasks, self.signs, self.handlers
         ):
             episodes, max_steps, test_episodes = self.budget_for(algo, task)
+            own = self._task_truncation(task)
             for lam, truncation, overrides in itertools.product(self.lams, self.truncations, settings[algo]):
+                truncation = own if truncation is None else truncation
                 out.append(
                     RunConfig(
                         algo,
@@ -138,9 +154,19 @@ class GridSpec:
                         lam,
                         overrides,
                         tuple(self.handler_modules),
+                        self.task_definitions.get(task),
+                        tuple(self.task_modules),
                     )
                 )
         return out
+
+    def _task_truncation(self, task: str) -> str:
+        from .task_table import get_task
+
+        definition = self.task_definitions.get(task)
+        if definition is not None:
+            return definition.get("truncation") or "terminal"
+        return get_task(task).default_truncation
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -153,10 +179,14 @@ class GridSpec:
         if not self.budget:
             del d["budget"]  # a spec without per-task budgets is stored as it always was
         d.update({algo: self.overrides(algo) for algo in LEARNER_TABLES})  # as a spec file writes them
-        if self.handler_modules:
-            d["handler_modules"] = list(self.handler_modules)
-        else:
-            del d["handler_modules"]
+        for key in ("handler_modules", "task_modules"):
+            if getattr(self, key):
+                d[key] = list(getattr(self, key))
+            else:
+                del d[key]
+        del d["task_definitions"]
+        if self.task_definitions:
+            d[TASK_TABLE] = json.loads(json.dumps(self.task_definitions))
         from .handlers import HANDLERS
 
         # Where each handler came from when the grid was launched, where one is a plug-in's.
@@ -179,15 +209,25 @@ class GridSpec:
     def validate(self) -> "GridSpec":
         from .handlers import HANDLERS
         from .learners import learner_config
-        from .plugins import PluginError, load_handler_plugins
-        from .task_table import TASKS, get_task
+        from .plugins import PluginError, load_plugins
+        from .task_table import TASKS, define_task, get_task
 
-        if not isinstance(self.handler_modules, (list, tuple)):
-            raise SpecError(f"'handler_modules' must be a list of module names, got {self.handler_modules!r}")
-        try:
-            load_handler_plugins(self.handler_modules, trusted=True)  # a spec the user gave
-        except PluginError as exc:
-            raise SpecError(str(exc)) from None
+        for key, what in (("handler_modules", "handler"), ("task_modules", "task")):
+            if not isinstance(getattr(self, key), (list, tuple)):
+                raise SpecError(f"'{key}' must be a list of module names, got {getattr(self, key)!r}")
+            try:
+                load_plugins(getattr(self, key), trusted=True, what=what)  # a spec the user gave
+            except PluginError as exc:
+                raise SpecError(str(exc)) from None
+        if not isinstance(self.task_definitions, Mapping):
+            raise SpecError(f"[{TASK_TABLE}] must be tables of task definitions, got {self.task_definitions!r}")
+        for name, definition in self.task_definitions.items():
+            if name not in self.tasks:
+                raise SpecError(f"[{TASK_TABLE}.{name}] defines a task that 'tasks' does not list: {list(self.tasks)}")
+            try:
+                define_task(name, definition)
+            except ValueError as exc:
+                raise SpecError(f"[{TASK_TABLE}.{name}]: {exc}") from None
 
         known = {"algorithms": ALGORITHMS, "handlers": HANDLERS, "tasks": TASKS}
         for axis, registry in known.items():
@@ -237,7 +277,8 @@ class GridSpec:
             for lam in self.lams:
                 check_lam(lam, "'lam'")
             for truncation in self.truncations:
-                check_truncation(truncation)
+                if truncation is not None or len(self.truncations) > 1:
+                    check_truncation(truncation)
         except ValueError as exc:
             raise SpecError(str(exc)) from None
         for algo in LEARNER_TABLES:
@@ -293,11 +334,15 @@ def _check_sweep(key: str, values) -> None:
 
 
 def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
-    unknown = sorted(set(data) - set(AXES) - set(SCALARS) - set(LEARNER_TABLES))
+    keys = AXES + SCALARS + LEARNER_TABLES + (TASK_TABLE,)
+    unknown = sorted(set(data) - set(keys))
     if unknown:
-        raise SpecError(
-            f"{origin}: unknown key {unknown[0]!r}; known keys: {', '.join(AXES + SCALARS + LEARNER_TABLES)}"
-        )
+        hint = ""
+        if unknown[0] == "tasks" or (isinstance(data.get("tasks"), dict)):
+            hint = f" (define a task under [{TASK_TABLE}.NAME] and list it in 'tasks')"
+        raise SpecError(f"{origin}: unknown key {unknown[0]!r}; known keys: {', '.join(keys)}{hint}")
+    if isinstance(data.get("tasks"), dict):
+        raise SpecError(f"{origin}: 'tasks' must be a list of task names; define a task under [{TASK_TABLE}.NAME]")
     missing = [k for k in AXES + ("episodes",) if k not in data]
     if missing:
         raise SpecError(f"{origin}: missing key {missing[0]!r}")
@@ -315,8 +360,31 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
     kwargs.update({k: data[k] for k in SCALARS if k in data})
     if "budget" in kwargs and isinstance(kwargs["budget"], dict):
         kwargs["budget"] = {k: dict(v) if isinstance(v, dict) else v for k, v in kwargs["budget"].items()}
-    if isinstance(kwargs.get("handler_modules"), list):
-        kwargs["handler_modules"] = tuple(kwargs["handler_modules"])
+    for key in ("handler_modules", "task_modules"):
+        if isinstance(kwargs.get(key), list):
+            kwargs[key] = tuple(kwargs[key])
+    if TASK_TABLE in data:
+        table = data[TASK_TABLE]
+        if not isinstance(table, dict) or not all(isinstance(v, dict) for v in table.values()):
+            raise SpecError(f"{origin}: [{TASK_TABLE}] must hold one table per task: [{TASK_TABLE}.NAME]")
+        kwargs["task_definitions"] = {k: dict(v) for k, v in table.items()}
+    if "truncation" not in data and kwargs["tasks"] and all(isinstance(t, str) for t in kwargs["tasks"]):
+        # No truncation given: each task's own, where one has its own (stored as before otherwise).
+        from .plugins import PluginError, load_plugins
+        from .task_table import TASKS
+
+        try:
+            load_plugins(kwargs.get("task_modules") or (), trusted=True, what="task")
+        except (PluginError, TypeError) as exc:
+            raise SpecError(f"{origin}: {exc}") from None
+
+        definitions = kwargs.get("task_definitions", {})
+        owns = [
+            (definitions[t].get("truncation") if t in definitions else TASKS[t].truncation if t in TASKS else None)
+            for t in kwargs["tasks"]
+        ]
+        if any(o not in (None, "terminal") for o in owns):
+            kwargs["truncation"] = None
     learners = {k: dict(data[k]) for k in LEARNER_TABLES if k in data}
     if all(isinstance(a, str) for a in kwargs["algorithms"]):
         kwargs["learners"] = resolve_precisions(learners, kwargs["algorithms"])
@@ -410,6 +478,23 @@ PRESETS: dict[str, dict] = {
         max_steps=300_000,
         budget={"sac": {"max_steps": 70_000}},
     ),
+    # The paper's robot experiment (Section V) in simulation: SAC only, the three handlers, the
+    # task's negative reward and overcurrent failure, its 300-step time limit a truncation (not
+    # an exception, as in the paper). 60k env steps a run (200 episodes that reach the time
+    # limit): 15 runs in about an afternoon on 2 cores of an AVX2-only CPU.
+    "robot-sim": {
+        "name": "robot-sim",
+        "algorithms": ["sac"],
+        "handlers": list(PAPER_HANDLERS),
+        "tasks": ["swing-chain"],
+        "signs": ["original"],
+        "seeds": list(range(5)),
+        "episodes": 1_000_000,
+        "max_steps": 60_000,
+        "test_episodes": 100,
+        "truncation": "bootstrap",
+        "sac": {"precision": "auto"},
+    },
     # The paper's headline on a laptop: PPO on pendulum-mujoco, every handler, both signs,
     # 200k env steps a run (the budget measured to separate zero from underest). The step
     # budget binds, not the episodes: 2000 episodes of an agent that falls at once are only

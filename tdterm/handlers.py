@@ -38,6 +38,8 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Callable, Optional, Tuple, Union
 
+from .plugins import describe_source, source_of
+
 if TYPE_CHECKING:  # torch loads with the learners: checking a grid's handler names needs none of it
     from torch import Tensor
 
@@ -73,36 +75,6 @@ class TerminalHandler:
 HANDLERS: dict[str, TerminalHandler] = {}
 
 
-def _source_of(module: str) -> dict:
-    """The module and, where an installed distribution provides it, that distribution's name
-    and version."""
-    from importlib import metadata
-
-    top = module.split(".")[0]
-    if top == "tdterm":
-        from . import __version__
-
-        return {"module": module, "distribution": "tdterm", "version": __version__}
-    try:
-        names = metadata.packages_distributions().get(top) or []
-    except Exception:  # a broken distribution on the path must not stop a handler
-        names = []
-    for name in names:
-        try:
-            return {"module": module, "distribution": name, "version": metadata.version(name)}
-        except metadata.PackageNotFoundError:
-            continue
-    return {"module": module, "distribution": None, "version": None}
-
-
-def describe_source(source: Optional[dict]) -> str:
-    if not source:
-        return "an unknown module"
-    version = f" {source['version']}" if source.get("version") else ""
-    dist = f" ({source['distribution']}{version})" if source.get("distribution") else ""
-    return f"module {source['module']}{dist}"
-
-
 def register_handler(
     name: str, rule: TerminalRule, *, uses_value: bool = True, description: str = "", module: Optional[str] = None
 ) -> TerminalHandler:
@@ -116,7 +88,7 @@ def register_handler(
     if not callable(rule):
         raise ValueError(f"handler {name!r}: its rule must be callable, got {rule!r}")
     module = module or sys._getframe(1).f_globals.get("__name__", "__main__")
-    source = _source_of(module)
+    source = source_of(module)
     if name in HANDLERS:
         raise ValueError(
             f"handler {name!r} is defined twice: by {describe_source(HANDLERS[name].source)} and by "

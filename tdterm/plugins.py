@@ -1,15 +1,17 @@
-"""Handler plug-ins: terminal handlers from installed packages and from named modules, loaded
+"""Plug-ins: terminal handlers and tasks from installed packages and from named modules, loaded
 the same way in the driver (to check a spec) and in every worker (before training).
 
-* An installed package declares its handler modules in the entry-point group
-  ``tdterm.handlers`` (``[project.entry-points."tdterm.handlers"]`` in its pyproject.toml:
+* An installed package declares its modules in the entry-point groups ``tdterm.handlers`` and
+  ``tdterm.tasks`` (``[project.entry-points."tdterm.handlers"]`` in its pyproject.toml:
   ``pessimistic = "my_pkg.handlers"``); every process of tdterm imports them.
-* A grid spec names modules in ``handler_modules = ["my_pkg.handlers"]`` (and ``tdterm train
-  --handler-module``); each run carries the list, so its worker imports them too.
+* A grid spec names modules in ``handler_modules = ["my_pkg.handlers"]`` and ``task_modules``
+  (and ``tdterm train --handler-module / --task-module``); each run carries the lists, so its
+  worker imports them too.
 
-Importing such a module registers its handlers (:func:`tdterm.handlers.register_handler`).
-A module that fails to import, or a handler name two sources define, is a
-:class:`PluginError` naming them. See :mod:`tdterm.handlers` for a rule's contract.
+Importing such a module registers its handlers (:func:`tdterm.handlers.register_handler`) or
+tasks (:func:`tdterm.task_table.register_task`). A module that fails to import, or a name two
+sources define, is a :class:`PluginError` naming them. See :mod:`tdterm.handlers` for a rule's
+contract.
 
 Importing runs code, so a module is imported only where the user named it: in a spec, on
 ``tdterm train``'s command line or in their own code (``trusted``), or with ``--allow-plugins``
@@ -25,22 +27,57 @@ from __future__ import annotations
 import importlib
 import os
 import sys
-from typing import Iterable
+from typing import Iterable, Optional
 
 __all__ = [
     "ALLOW_ENV",
     "ENTRY_POINT_GROUP",
+    "TASK_ENTRY_POINT_GROUP",
     "PluginError",
     "allow_plugins",
     "allowed",
+    "describe_source",
     "load_handler_plugins",
+    "load_plugins",
     "refused",
+    "source_of",
 ]
 
 ENTRY_POINT_GROUP = "tdterm.handlers"
+TASK_ENTRY_POINT_GROUP = "tdterm.tasks"
 ALLOW_ENV = "TDTERM_ALLOW_PLUGINS"  # comma-separated module names this process may import
 _LOADED: set[str] = set()  # modules imported by this process (each once)
 _ENTRY_POINTS_LOADED = False
+
+
+def source_of(module: str) -> dict:
+    """The module and, where an installed distribution provides it, that distribution's name
+    and version."""
+    from importlib import metadata
+
+    top = module.split(".")[0]
+    if top == "tdterm":
+        from . import __version__
+
+        return {"module": module, "distribution": "tdterm", "version": __version__}
+    try:
+        names = metadata.packages_distributions().get(top) or []
+    except Exception:  # a broken distribution on the path must not stop a handler
+        names = []
+    for name in names:
+        try:
+            return {"module": module, "distribution": name, "version": metadata.version(name)}
+        except metadata.PackageNotFoundError:
+            continue
+    return {"module": module, "distribution": None, "version": None}
+
+
+def describe_source(source: Optional[dict]) -> str:
+    if not source:
+        return "an unknown module"
+    version = f" {source['version']}" if source.get("version") else ""
+    dist = f" ({source['distribution']}{version})" if source.get("distribution") else ""
+    return f"module {source['module']}{dist}"
 
 
 class PluginError(ValueError):
@@ -73,7 +110,7 @@ def _without_current_folder():
     return [p for p in sys.path if os.path.abspath(p or ".") != here or os.path.abspath(p or ".") in explicit]
 
 
-def _import(module: str, origin: str) -> None:
+def _import(module: str, origin: str, what: str = "handler") -> None:
     if module in _LOADED:
         return
     saved = sys.path[:]
@@ -82,11 +119,11 @@ def _import(module: str, origin: str) -> None:
         importlib.import_module(module)
     except PluginError:
         raise
-    except ValueError as exc:  # register_handler: a name defined twice, a bad rule
-        raise PluginError(f"handler plug-in {module!r} ({origin}): {exc}") from None
+    except ValueError as exc:  # register_handler/register_task: a name defined twice, a bad rule
+        raise PluginError(f"{what} plug-in {module!r} ({origin}): {exc}") from None
     except Exception as exc:  # ImportError, SyntaxError, whatever its import raised
         raise PluginError(
-            f"handler plug-in {module!r} ({origin}) failed to import: {type(exc).__name__}: {exc}"
+            f"{what} plug-in {module!r} ({origin}) failed to import: {type(exc).__name__}: {exc}"
         ) from None
     finally:
         sys.path[:] = saved
@@ -94,22 +131,28 @@ def _import(module: str, origin: str) -> None:
 
 
 def load_handler_plugins(modules: Iterable[str] = (), *, trusted: bool = True) -> None:
-    """Import the handler modules of every installed ``tdterm.handlers`` entry point (once a
-    process) and then ``modules``: names the caller gives (``trusted``: a spec, a command line,
-    a library user's own RunConfig), or, with ``trusted=False``, names read from a database or
-    a worker's spec, which this process must have been allowed to import
-    (:func:`allow_plugins`, ``--allow-plugins``)."""
+    """Import the modules of every installed ``tdterm.handlers`` and ``tdterm.tasks`` entry
+    point (once a process) and then the handler modules ``modules``: names the caller gives
+    (``trusted``: a spec, a command line, a library user's own RunConfig), or, with
+    ``trusted=False``, names read from a database or a worker's spec, which this process must
+    have been allowed to import (:func:`allow_plugins`, ``--allow-plugins``)."""
+    load_plugins(modules, trusted=trusted, what="handler")
+
+
+def load_plugins(modules: Iterable[str] = (), *, trusted: bool = True, what: str = "handler") -> None:
+    """:func:`load_handler_plugins` for ``what`` ("handler" or "task") modules."""
+    key = f"{what}_modules"
     modules = list(modules)
     for module in modules:
         if not isinstance(module, str) or not module.strip():
-            raise PluginError(f"handler_modules must list module names, got {module!r}")
+            raise PluginError(f"{key} must list module names, got {module!r}")
     if trusted:
         allow_plugins(modules)
     else:
         denied = refused(modules)
         if denied:
             raise PluginError(
-                f"a stored run names handler modules to import ({', '.join(denied)}); tdterm imports code a "
+                f"a stored run names {what} modules to import ({', '.join(denied)}); tdterm imports code a "
                 f"database names only with your consent: --allow-plugins {','.join(denied)}"
             )
     global _ENTRY_POINTS_LOADED
@@ -117,7 +160,9 @@ def load_handler_plugins(modules: Iterable[str] = (), *, trusted: bool = True) -
         from importlib.metadata import entry_points
 
         _ENTRY_POINTS_LOADED = True
-        for ep in entry_points(group=ENTRY_POINT_GROUP):
-            _import(ep.value.split(":")[0], f"entry point {ep.name!r} of {ep.dist.name if ep.dist else 'a package'}")
+        for group, kind in ((ENTRY_POINT_GROUP, "handler"), (TASK_ENTRY_POINT_GROUP, "task")):
+            for ep in entry_points(group=group):
+                dist = ep.dist.name if ep.dist else "a package"
+                _import(ep.value.split(":")[0], f"entry point {ep.name!r} of {dist}", kind)
     for module in modules:
-        _import(module.strip(), "handler_modules")
+        _import(module.strip(), key, what)

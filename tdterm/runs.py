@@ -16,8 +16,8 @@ from typing import Any, Mapping, Optional, Sequence
 
 from .handlers import get_handler
 from .learners.registry import learner_config
-from .plugins import load_handler_plugins
-from .task_table import TRUNCATION_MODES, get_task, reward_offset
+from .plugins import load_plugins
+from .task_table import TRUNCATION_MODES, TaskSpec, define_task, get_task, reward_offset
 
 __all__ = [
     "MAX_SEED",
@@ -33,6 +33,7 @@ __all__ = [
     "episode_seed",
     "is_one_cell",
     "member_key",
+    "plugin_modules",
     "run_key",
     "stack_key",
     "test_seed",
@@ -86,18 +87,33 @@ class RunConfig:
     lam: float = 0.5
     overrides: Mapping[str, Any] = field(default_factory=dict)  # learner hyperparameters
     handler_modules: tuple[str, ...] = ()  # plug-in modules to import for the handler (tdterm.plugins)
+    # A task a grid spec defined ([task.NAME]: tdterm.task_table.define_task), carried by each of
+    # its runs so that every process rebuilds the same task; None for a registered task.
+    task_definition: Optional[Mapping[str, Any]] = None
+    task_modules: tuple[str, ...] = ()  # plug-in modules to import for the task (tdterm.plugins)
 
     def validate(self) -> None:
         check_seed(self.seed)
         for key in ("episodes", "test_episodes", "max_steps"):
             check_count(key, getattr(self, key), optional=key == "max_steps")
         check_lam(self.lam)
-        load_handler_plugins(self.handler_modules)
+        load_plugins(self.handler_modules, what="handler")
         get_handler(self.handler)
-        get_task(self.task)
-        reward_offset(self.task, self.sign)
+        reward_offset(self.task_spec(), self.sign)
         learner_config(self.algorithm, self.overrides)
         check_truncation(self.truncation)
+
+    def task_spec(self) -> TaskSpec:
+        """The run's task: its plug-in modules imported and its definition registered first."""
+        load_plugins(self.task_modules, what="task")
+        if self.task_definition is not None:
+            return define_task(self.task, self.task_definition)
+        return get_task(self.task)
+
+    def plugin_modules(self) -> list[str]:
+        """Every module training this run imports by name: its handler and task modules, and
+        the module of a defined task's env id written ``module:EnvName-v0`` (Gymnasium imports it)."""
+        return plugin_modules(self.to_dict())
 
     def hyperparameters(self) -> dict:
         """The learner's full hyperparameters after overrides."""
@@ -106,16 +122,38 @@ class RunConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["overrides"] = dict(self.overrides)
-        if self.handler_modules:
-            d["handler_modules"] = list(self.handler_modules)
+        # A run without plug-ins or a defined task keeps the config (and hash) it always had.
+        for key in ("handler_modules", "task_modules"):
+            if getattr(self, key):
+                d[key] = list(getattr(self, key))
+            else:
+                del d[key]
+        if self.task_definition is None:
+            del d["task_definition"]
         else:
-            del d["handler_modules"]  # a run without plug-ins keeps the config it always had
+            d["task_definition"] = json.loads(json.dumps(self.task_definition))
         return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
         return cls(**{**d, "overrides": dict(d.get("overrides") or {}),
-                      "handler_modules": tuple(d.get("handler_modules") or ())})  # fmt: skip
+                      "handler_modules": tuple(d.get("handler_modules") or ()),
+                      "task_modules": tuple(d.get("task_modules") or ())})  # fmt: skip
+
+
+def plugin_modules(config: Mapping[str, Any]) -> list[str]:
+    """The modules a run's configuration (a RunConfig as a dict, maybe read from a database)
+    would have a process import: :meth:`RunConfig.plugin_modules`. Malformed entries are left
+    to the configuration's own checks."""
+    out: list[str] = []
+    for key in ("handler_modules", "task_modules"):
+        names = config.get(key)
+        out += [str(m) for m in names if isinstance(m, str)] if isinstance(names, list) else []
+    definition = config.get("task_definition")
+    env_id = definition.get("env_id") if isinstance(definition, Mapping) else None
+    if isinstance(env_id, str) and ":" in env_id:
+        out.append(env_id.split(":", 1)[0])
+    return list(dict.fromkeys(out))
 
 
 @dataclass
@@ -176,7 +214,7 @@ def config_hash(config: Mapping[str, Any]) -> str:
 
 # What runs trained in one process must share: the networks' shapes and every learner setting
 # (a stack's members differ in seed, handler, sign, lambda, truncation and budget).
-STACK_KEYS = ("algorithm", "task", "overrides", "handler_modules")
+STACK_KEYS = ("algorithm", "task", "overrides", "handler_modules", "task_definition", "task_modules")
 
 
 def check_group(configs: Sequence[RunConfig]) -> None:
@@ -201,7 +239,8 @@ def check_group(configs: Sequence[RunConfig]) -> None:
 
 def stack_key(config: Mapping[str, Any]) -> str:
     """What a run (a RunConfig as a dict) must share with the runs it is trained with."""
-    return json.dumps({k: config.get(k) for k in STACK_KEYS}, sort_keys=True, default=str)
+    shared = {k: config.get(k) for k in STACK_KEYS if k in config or k in STACK_KEYS[:4]}
+    return json.dumps(shared, sort_keys=True, default=str)
 
 
 def is_one_cell(configs: Sequence[RunConfig]) -> bool:

@@ -1,7 +1,8 @@
-"""The paper's eight tasks as environments: reward offsets and the time-limit policy.
+"""Tasks as environments: reward offsets and the time-limit policy.
 
 One registry (:data:`TASKS`, in the torch- and Gymnasium-free :mod:`tdterm.task_table`)
-names every task. ``make_env`` returns a Gymnasium env whose
+names every task: the paper's eight, ``swing-chain``, those a grid spec defines and those
+plug-ins register. ``make_env`` returns a Gymnasium env whose
 reward is the task's reward plus the offset of the chosen sign (paper, appendix "offset");
 ``info["original_reward"]`` keeps the task's own reward, on which every return is reported.
 Actions are rescaled to [-1, 1] and observations are flat float32 vectors.
@@ -111,6 +112,8 @@ class QuietBullet(gym.Wrapper):
 
 def _register_backend(spec: TaskSpec) -> None:
     try:
+        if spec.env_id.startswith("tdterm/"):
+            from . import envs  # noqa: F401  (registers tdterm's own envs)
         if spec.backend == "mujoco":
             import mujoco  # noqa: F401
         elif spec.backend == "bullet":
@@ -128,19 +131,22 @@ def _register_backend(spec: TaskSpec) -> None:
             gym.register_envs(shimmy)
     except ImportError as exc:
         extra = BACKEND_EXTRAS[spec.backend]
+        if extra is None:
+            raise
         raise MissingExtraError(
             f"task {spec.name!r} needs the '{extra}' extra: pip install 'tdterm[{extra}]' ({exc})"
         ) from None
 
 
-def make_env(task: str, sign: str, *, truncation: str = "terminal", **kwargs: Any) -> gym.Env:
-    """A Gymnasium env for ``task`` with the reward offset of ``sign``.
+def make_env(task: str | TaskSpec, sign: str, *, truncation: str = "terminal", **kwargs: Any) -> gym.Env:
+    """A Gymnasium env for ``task`` (a registered task's name, or its spec) with the reward
+    offset of ``sign``; ``kwargs`` are passed to ``gymnasium.make`` after the task's own.
 
     ``truncation="terminal"`` makes the time limit a termination (the paper's simulations);
     ``"bootstrap"`` keeps it a truncation, so learners bootstrap through it.
     """
-    spec = get_task(task)
-    offset = reward_offset(task, sign)
+    spec = task if isinstance(task, TaskSpec) else get_task(task)
+    offset = reward_offset(spec, sign)
     if truncation not in TRUNCATION_MODES:
         raise ValueError(f"unknown truncation {truncation!r}; known: {', '.join(TRUNCATION_MODES)}")
     _register_backend(spec)
@@ -148,7 +154,12 @@ def make_env(task: str, sign: str, *, truncation: str = "terminal", **kwargs: An
         # The v4 MuJoCo envs warn that they are deprecated; float64 spaces warn when cast.
         warnings.simplefilter("ignore")
         with _quiet_fds(1, 2) if spec.backend == "bullet" else contextlib.nullcontext():
-            env = gym.make(spec.env_id, max_episode_steps=spec.max_steps, disable_env_checker=True, **kwargs)
+            env = gym.make(
+                spec.env_id,
+                max_episode_steps=spec.max_steps,
+                disable_env_checker=True,
+                **{**dict(spec.kwargs), **kwargs},
+            )
         if spec.backend == "bullet":
             env = QuietBullet(env)
         if spec.backend == "dmc":

@@ -20,13 +20,12 @@ import numpy as np
 
 from .checkpoints import load_checkpoint, save_checkpoint
 from .diagnostics import compact
-from .evaluation import evaluate
+from .evaluation import add_metrics, rollout
 from .handlers import get_handler
 from .learners.registry import get_algorithm, learner_config
 from .process import prepare_process
 from .provenance import code_version, provenance
 from .runs import RunConfig, RunResult, check_group, episode_seed, is_one_cell, member_key
-from .task_table import get_task
 
 __all__ = ["GroupOptions", "Stopped", "budget_warnings", "train", "train_group"]
 
@@ -43,7 +42,7 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
         if result is None and key in seen:
             continue
         seen.add(key)
-        spec = get_task(c.task)
+        spec = c.task_spec()
         hp = learner_config(c.algorithm, c.overrides)
         name = get_algorithm(c.algorithm).first_update
         needed = max(getattr(hp, name), 1)
@@ -118,6 +117,7 @@ class _Member:
         self.obs = None
         self.episode_return = 0.0
         self.episode_steps = 0
+        self.metrics = dict.fromkeys(config.task_spec().metrics, 0.0)  # this episode's sums
         self.diverged: Optional[tuple[int, str]] = None
         self.done = False
 
@@ -128,6 +128,7 @@ class _Member:
         self.obs, _ = self.env.reset(seed=episode_seed(self.config.seed, len(self.curve)))
         self.episode_return = 0.0
         self.episode_steps = 0
+        self.metrics = dict.fromkeys(self.metrics, 0.0)
 
 
 def train_group(
@@ -206,8 +207,8 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
         raise ValueError(f"{n} runs but {len(paths)} checkpoint paths")
     last_saved = [time.perf_counter()] * n  # when each member's last checkpoint was written
     c0 = configs[0]
-    spec = get_task(c0.task)
-    members = [_Member(config, make_env(config.task, config.sign, truncation=config.truncation)) for config in configs]
+    spec = c0.task_spec()
+    members = [_Member(config, make_env(spec, config.sign, truncation=config.truncation)) for config in configs]
     space = members[0].env
     obs_dim = int(np.prod(space.observation_space.shape))
     act_dim = int(np.prod(space.action_space.shape))
@@ -290,6 +291,8 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
         for m in live:
             member = members[m]
             member.episode_return += infos[m]["original_reward"]
+            if member.metrics:
+                add_metrics(member.metrics, infos[m])
             member.env_steps += 1
             member.episode_steps += 1
             member.obs = next_obs[m].copy()
@@ -307,6 +310,8 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
                     "return": member.episode_return,
                     "length": member.episode_steps,
                     **learner.episode_diagnostics(m),
+                    # The task's episode metrics: sums over the episode / its time limit.
+                    **{k: v / spec.max_steps for k, v in member.metrics.items()},
                 }
                 member.diagnostics.append(row)
                 if writers is not None:
@@ -366,10 +371,15 @@ def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: 
     config = member.config
     test_returns: list[float] = []
     test_median: Optional[float] = None
+    test_metrics: dict = {}
     if member.diverged is None:
-        test_returns = evaluate(policy, config)
+        test_returns = rollout(policy, config, metrics=test_metrics)[0]
         test_median = float(statistics.median(test_returns))
     diverged = member.diverged
+    diagnostics = compact(member.diagnostics)
+    if test_metrics and diagnostics is not None:
+        # The task's metrics over the test episodes, one value an episode (rounded as the rest).
+        diagnostics["test"] = {k: [float(f"{x:.6g}") for x in v] for k, v in test_metrics.items()}
     return RunResult(
         config=config.to_dict(),
         hyperparameters=config.hyperparameters(),
@@ -386,6 +396,16 @@ def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: 
         resumed_from_episode=member.start_episode or None,
         seed_group=group if len(group) > 1 else None,
         handler_source=get_handler(config.handler).source,
-        diagnostics=compact(member.diagnostics),
-        provenance=provenance(),
+        diagnostics=diagnostics,
+        provenance=_provenance(config),
     )
+
+
+def _provenance(config: RunConfig) -> dict:
+    """The machine and software a result came from; for a task that is not built in, where the
+    task came from (its module, distribution and version, or the spec's definition)."""
+    out = provenance()
+    source = config.task_spec().source
+    if source.get("kind") != "built-in":
+        out = {**out, "task_source": dict(source)}
+    return out

@@ -16,14 +16,17 @@ from tdterm_cli.common import UsageError, fail, parse_sets, stdout_for_results
 def train(
     algo: str = typer.Option(..., "--algo", help="Learner: sac or ppo."),
     handler: str = typer.Option(..., "--handler", help="Terminal handler: zero, ignore or underest."),
-    task: str = typer.Option(..., "--task", help="Task name, e.g. pendulum-mujoco."),
+    task: str = typer.Option(..., "--task", help="Task name, e.g. pendulum-mujoco (tdterm tasks lists them)."),
     sign: str = typer.Option("original", "--sign", help="Reward sign: positive, negative or original."),
     seed: int = typer.Option(0, "--seed", help="Seed of every random number generator of the run."),
     episodes: int = typer.Option(2000, "--episodes", help="Training episodes."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop training at this many env steps."),
     test_episodes: int = typer.Option(100, "--test-episodes", help="Test episodes for the median."),
-    truncation: str = typer.Option(
-        "terminal", "--truncation", help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation."
+    truncation: Optional[str] = typer.Option(
+        None,
+        "--truncation",
+        help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation. "
+        "Default: the task's own (terminal for the paper's tasks, bootstrap for swing-chain).",
     ),
     lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
     sets: Optional[List[str]] = typer.Option(
@@ -32,6 +35,9 @@ def train(
     as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
     handler_modules: Optional[List[str]] = typer.Option(
         None, "--handler-module", help="Import this module for its handlers (repeatable; see tdterm.plugins)."
+    ),
+    task_modules: Optional[List[str]] = typer.Option(
+        None, "--task-module", help="Import this module for its tasks (repeatable; see tdterm.plugins)."
     ),
     tensorboard: Optional[Path] = typer.Option(
         None,
@@ -45,12 +51,15 @@ def train(
     """Train one run, test its deterministic policy and print the result."""
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from tdterm.plugins import allow_plugins
+    from tdterm.plugins import PluginError, allow_plugins, load_plugins
     from tdterm.runs import RunConfig
-    from tdterm.task_table import MissingExtraError
+    from tdterm.task_table import MissingExtraError, get_task
 
-    allow_plugins(handler_modules or ())  # named on this command line: the user's consent
+    allow_plugins([*(handler_modules or ()), *(task_modules or ())])  # named on this command line: consent
     try:
+        if truncation is None:
+            load_plugins(task_modules or (), what="task")
+            truncation = get_task(task).default_truncation
         overrides = parse_sets(sets)
         if overrides.get("precision") == "auto":  # resolved here: the run stores what it trained in
             from tdterm.machine import resolve_precision
@@ -58,10 +67,10 @@ def train(
             overrides["precision"] = resolve_precision("auto")
         config = RunConfig(
             algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, overrides,
-            tuple(handler_modules or ()),
+            tuple(handler_modules or ()), None, tuple(task_modules or ()),
         )  # fmt: skip
         config.validate()
-    except (ValueError, UsageError) as exc:
+    except (ValueError, UsageError, PluginError) as exc:
         raise fail(str(exc))
     if tensorboard is not None:
         from tdterm.tensorboard import EXTRA_HINT, available

@@ -6,11 +6,13 @@ import pytest
 from tdterm.task_table import TASKS, MissingExtraError, reward_offset
 from tdterm.tasks import make_env
 
-TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.signs]
+TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.signs if spec.source["kind"] == "built-in"]
 
 
-def test_registry_holds_the_papers_eight_tasks():
-    assert set(TASKS) == {
+def test_registry_holds_the_papers_eight_tasks_and_the_robot_experiment():
+    built_in = {n for n, s in TASKS.items() if s.source["kind"] == "built-in"}
+    assert built_in == {
+        "swing-chain",
         "pendulum-mujoco",
         "pendulum-bullet",
         "reacher-mujoco",

@@ -41,9 +41,9 @@ def test_training_time_counts_env_resets_but_not_the_test(small, monkeypatch):
 
     from tdterm import training
 
-    reset, evaluate = training._Member.reset, training.evaluate
+    reset, rollout = training._Member.reset, training.rollout
     monkeypatch.setattr(training._Member, "reset", lambda self: (time.sleep(0.05), reset(self)))
-    monkeypatch.setattr(training, "evaluate", lambda policy, config: (time.sleep(1.0), evaluate(policy, config))[1])
+    monkeypatch.setattr(training, "rollout", lambda *a, **k: (time.sleep(1.0), rollout(*a, **k))[1])
     result = train(
         RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 5, test_episodes=1, overrides=small["ppo"])
     )
