@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from .learners.registry import ALGORITHMS, learner_config
-from .task_table import get_task
+from .task_table import TASKS
 
 RATES_FILE = Path(__file__).resolve().parent / "data" / "rates.json"
 # A worker process's start before its first step: Python, torch, the simulator, the env
@@ -55,11 +55,21 @@ def source() -> str:
     )
 
 
+def time_limit(config) -> int:
+    """A run's time limit in steps, read without importing a plug-in (an estimate may come
+    before the consent to import one): a defined task's own, a registered task's, else 1000
+    (the paper's longest)."""
+    definition = config.task_definition
+    if isinstance(definition, dict) and isinstance(definition.get("max_steps"), int) and definition["max_steps"] > 0:
+        return definition["max_steps"]
+    spec = TASKS.get(config.task)
+    return spec.max_steps if spec is not None else 1000
+
+
 def run_seconds(config, stack: int = 1) -> float:
     """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process."""
 
-    task = get_task(config.task)
-    steps = config.episodes * task.max_steps
+    steps = config.episodes * time_limit(config)
     if config.max_steps is not None:
         steps = min(steps, config.max_steps)
     measured = rates()["tasks"].get(config.task, {})

@@ -480,8 +480,8 @@ PRESETS: dict[str, dict] = {
     ),
     # The paper's robot experiment (Section V) in simulation: SAC only, the three handlers, the
     # task's negative reward and overcurrent failure, its 300-step time limit a truncation (not
-    # an exception, as in the paper). 60k env steps a run (200 episodes that reach the time
-    # limit): 15 runs in about an afternoon on 2 cores of an AVX2-only CPU.
+    # an exception, as in the paper). 30k env steps a run (100 episodes that reach the time
+    # limit): 15 runs in about 1.2 hours on 2 cores of an AVX2-only CPU.
     "robot-sim": {
         "name": "robot-sim",
         "algorithms": ["sac"],
@@ -490,7 +490,7 @@ PRESETS: dict[str, dict] = {
         "signs": ["original"],
         "seeds": list(range(5)),
         "episodes": 1_000_000,
-        "max_steps": 60_000,
+        "max_steps": 30_000,
         "test_episodes": 100,
         "truncation": "bootstrap",
         "sac": {"precision": "auto"},

@@ -5,6 +5,7 @@ from __future__ import annotations
 import textwrap
 import warnings
 from pathlib import Path
+from typing import Optional, Sequence
 
 import numpy as np
 import pandas as pd
@@ -92,12 +93,13 @@ def seed_curve(series, grid: np.ndarray, band: str = "sd", rng=None):
 
 
 def plot_learning_curves(
-    runs, out: Path, *, table: int = 1, smooth: int = 10, x: str = "env_steps", metric: str = "return",
-    band: str = "sd", dpi: int = 200, by: str | None = None,
+    runs, out: Path, *, table: int = 1, smooth: int = 10, x: str = "env_steps", metric: str | Sequence[str] = "return",
+    band: str = "sd", dpi: int = 200, by: str | None = None, tasks: Optional[Sequence[str]] = None,
 ) -> Path:  # fmt: skip
-    """Curves of ``metric`` (a stored diagnostic; ``return``: the training return on the
-    original reward) against ``x`` (``env_steps`` or ``episode``): one panel per algorithm and
-    table column, one line per handler.
+    """Curves of ``metric`` (a stored diagnostic, or a task's episode metric; ``return``: the
+    training return on the original reward; a list of them: a row of panels each) against
+    ``x`` (``env_steps`` or ``episode``): one panel per metric, algorithm and table column (or,
+    with ``tasks``, per task and sign: :func:`tdterm.report.task_columns`), one line per handler.
 
     Each run's stored points are smoothed (a moving average of ``smooth`` points) and put on a
     common grid of the panel's x range; the mean over seeds is drawn only where at least half
@@ -111,23 +113,31 @@ def plot_learning_curves(
     import matplotlib.pyplot as plt
     import matplotlib.ticker
 
-    if table not in PAPER_TABLES:
+    if tasks is None and table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
     if x not in ("env_steps", "episode"):
         raise ValueError(f"x must be env_steps or episode, got {x!r}")
     if band not in ("sd", "ci"):
         raise ValueError(f"band must be sd or ci, got {band!r}")
-    columns = PAPER_TABLES[table]
+    metrics = [metric] if isinstance(metric, str) else list(metric)
     runs = _frame(runs, ["algorithm", "handler", "task", "reward_sign", "seed", "learning_curve", "diagnostics"])
+    if tasks is not None:
+        from .report import task_columns
+
+        columns = task_columns(tasks, runs.to_dict("records"))
+    else:
+        columns = PAPER_TABLES[table]
     known = sorted({m for d in runs["diagnostics"] if isinstance(d, dict) for m in _metrics(d)})
-    if metric != "return" and metric not in known:
-        raise LookupError(f"no stored diagnostic {metric!r}; stored: {', '.join(known) or 'none'}")
+    for name in metrics:
+        if name != "return" and name not in known:
+            raise LookupError(f"no stored diagnostic {name!r}; stored: {', '.join(known) or 'none'}")
     points = {}
     for index, record in runs.iterrows():
-        xs, ys = _series(record, metric, x)
-        if len(xs):
-            points[index] = (xs, _smooth(ys, smooth))
-    runs = runs.loc[list(points)].copy()
+        for name in metrics:
+            xs, ys = _series(record, name, x)
+            if len(xs):
+                points[(index, name)] = (xs, _smooth(ys, smooth))
+    runs = runs.loc[sorted({i for i, _ in points})].copy()
     if by is not None:
         from .selection import by_value, value_text
 
@@ -139,24 +149,26 @@ def plot_learning_curves(
             if x == "env_steps"
             else ""
         )
-        raise LookupError(f"the database holds no {metric} curves for Table {table}{hint}")
+        where = f"Table {table}" if tasks is None else ", ".join(tasks)
+        raise LookupError(f"the database holds no {', '.join(metrics)} curves for {where}{hint}")
     present = [c for c in columns if ((runs.task == c.task) & (runs.reward_sign == c.sign)).any()]
-    panels = [(a, c) for a in algorithms for c in (present or columns)]
+    panels = [(a, c, m) for m in metrics for a in algorithms for c in (present or columns)]
     ncols = min(2, len(panels))
     nrows = -(-len(panels) // ncols)
     width = COLUMN_WIDTH_IN
     fig, axes = plt.subplots(nrows, ncols, figsize=(width, 0.35 + 1.75 * nrows), squeeze=False, layout="constrained")
     rng = np.random.default_rng(0)
     seen = {}
-    for k, (algorithm, column) in enumerate(panels):
+    for k, (algorithm, column, name) in enumerate(panels):
         ax = axes[k // ncols][k % ncols]
         cell = runs[(runs.algorithm == algorithm) & (runs.task == column.task) & (runs.reward_sign == column.sign)]
         handlers = sorted(set(cell.handler), key=lambda h: (_handler_rank(h), h))
-        top = max((points[i][0][-1] for i in cell.index), default=1.0)
+        cell = cell.loc[[i for i in cell.index if (i, name) in points]]
+        top = max((points[(i, name)][0][-1] for i in cell.index), default=1.0)
         grid = np.linspace(0.0, top, GRID_POINTS)
         for handler in handlers:
             color = COLORS.get(handler) or (seen[handler][0] if handler in seen else f"C{(3 + len(seen)) % 10}")
-            series = [points[i] for i in cell[cell.handler == handler].index]
+            series = [points[(i, name)] for i in cell[cell.handler == handler].index]
             mean, low, high, ends = seed_curve(series, grid, band, rng)
             ax.plot(grid, mean, color=color, lw=1.0)
             ax.fill_between(grid, low, high, color=color, alpha=0.25, lw=0)
@@ -164,7 +176,7 @@ def plot_learning_curves(
                 ax.plot(ends, [0.0] * len(ends), "|", color=color, ms=5, mew=0.8,
                         transform=ax.get_xaxis_transform(), clip_on=False)  # fmt: skip
             seen.setdefault(handler, (color, set()))[1].add(len(series))
-        title = f"{algorithm_label(algorithm)} · {column.label}"
+        title = f"{algorithm_label(algorithm)} · {column.label}" + (f" · {name}" if len(metrics) > 1 else "")
         ax.set_title(textwrap.fill(title, 26), fontsize=8)
         ax.tick_params(labelsize=8)
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_short))
@@ -173,8 +185,8 @@ def plot_learning_curves(
         ax.yaxis.get_offset_text().set_fontsize(8)
         if k // ncols == nrows - 1 or k + ncols >= len(panels):
             ax.set_xlabel("env steps" if x == "env_steps" else "episode", fontsize=8)
-        if k % ncols == 0:
-            ax.set_ylabel("return" if metric == "return" else metric, fontsize=8)
+        if k % ncols == 0 or len(metrics) > 1:
+            ax.set_ylabel(name, fontsize=8)
         if not handlers:
             ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes, fontsize=8)
     for k in range(len(panels), nrows * ncols):

@@ -18,7 +18,7 @@ import math
 import statistics
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any, Iterable, Mapping, Optional
+from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from .handlers import PAPER_HANDLERS
 from .stats import holm, one_sided_welch
@@ -41,6 +41,8 @@ __all__ = [
     "algorithm_label",
     "budget_line",
     "build_table",
+    "task_columns",
+    "tasks_of_runs",
     "cell_text",
     "format_cell",
     "format_number",
@@ -91,6 +93,35 @@ def _paper_columns(table: int) -> list[Column]:
 
 # The paper's tables: number -> columns.
 PAPER_TABLES: dict[int, list[Column]] = {n: _paper_columns(n) for n in (1, 2)}
+SIGN_ORDER = ("positive", "negative", "original")
+
+
+def task_columns(tasks: Sequence[str], runs: Iterable[Record]) -> list[Column]:
+    """A table of any tasks (``tdterm report --tasks``): a column per task and each sign its
+    runs have (positive, negative, original), headed by the task's column name (or its name)."""
+    from .task_table import TASKS
+
+    records = _records(runs)
+    out = []
+    for task in tasks:
+        signs = {r["reward_sign"] for r in records if r["task"] == task}
+        if not signs:
+            held = sorted({r["task"] for r in records})
+            raise LookupError(f"the selected runs hold no run of task {task!r}; they hold: {', '.join(held)}")
+        named = [r["task_column"] for r in records if r["task"] == task and r.get("task_column")]
+        heading = TASKS[task].heading if task in TASKS else (named[0] if named else task)
+        for sign in sorted(signs, key=lambda x: (SIGN_ORDER.index(x) if x in SIGN_ORDER else 3, x)):
+            out.append(Column(task, sign, heading if signs == {"original"} else f"{heading} {sign.capitalize()}"))
+    return out
+
+
+def tasks_of_runs(runs: Iterable[Record]) -> list[str]:
+    """The tasks runs hold: registered ones in the registry's order, then the others by name."""
+    from .task_table import TASKS
+
+    held = {r["task"] for r in _records(runs)}
+    return [t for t in TASKS if t in held] + sorted(held - set(TASKS))
+
 
 GROUP = ["algorithm", "task", "reward_sign"]
 CELL = ["algorithm", "handler", "task", "reward_sign"]
@@ -275,17 +306,23 @@ def build_table(
     stat: str = "mean",
     ci: bool = False,
     by: Optional[str] = None,
+    tasks: Optional[Sequence[str]] = None,
 ) -> PaperTable:
     """Table ``table`` from one mapping per run (the keys of
     :meth:`tdterm.store.Store.run_records`). A cell shows ``stat`` over seeds with the SD or,
     with ``ci``, its bootstrap interval; ``by`` (a swept key: lam, truncation, sac.hidden ...)
-    splits each handler's row by that key's value. A cell holding two configurations raises
+    splits each handler's row by that key's value. ``tasks``: in place of a paper table, a
+    table of these tasks (:func:`task_columns`; ``table`` is then 0), with the same rows, test
+    and formats. A cell holding two configurations raises
     :class:`tdterm.selection.MixedConfigurations` (a LookupError)."""
-    if table not in PAPER_TABLES:
+    if tasks is not None:
+        columns, table = task_columns(tasks, runs), 0
+    elif table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
+    else:
+        columns = PAPER_TABLES[table]
     if stat not in STATS:
         raise ValueError(f"unknown statistic {stat!r}; known: {', '.join(STATS)}")
-    columns = PAPER_TABLES[table]
     wanted = {(c.task, c.sign) for c in columns}
     runs = [r for r in _records(runs) if (r["task"], r["reward_sign"]) in wanted]
     if not runs and not paper:
@@ -370,6 +407,8 @@ def _handler_order(label: str) -> tuple:
 
 def table_name(table: int) -> str:
     """The paper's name of a table, the same in every title, header and message."""
+    if table == 0:
+        return "Task table"  # tdterm report --tasks
     return f"Table {'I' * table}" if table in (1, 2) else f"Table {table}"
 
 
@@ -613,13 +652,14 @@ def render(
     by: Optional[str] = None,
     width: int = 120,
     styles: bool = False,
+    tasks: Optional[Sequence[str]] = None,
 ) -> str:
     """The table as text in ``fmt``: ``rich`` (a terminal's table, ``width`` columns wide,
     with its ``styles`` or without), markdown, latex or csv. ``stat``, ``ci`` and ``by`` as in
     :func:`build_table`."""
     if fmt not in ("markdown", "latex", "csv", "rich"):
         raise ValueError(f"unknown format {fmt!r}; known formats: rich, markdown, latex, csv")
-    t = build_table(runs, table, alpha=alpha, paper=paper, stat=stat, ci=ci, by=by)
+    t = build_table(runs, table, alpha=alpha, paper=paper, stat=stat, ci=ci, by=by, tasks=tasks)
     if fmt == "csv":
         return _csv(t)
     if fmt == "rich":

@@ -18,6 +18,7 @@ from tdterm_cli import (
     machine_commands,
     report_commands,
     run_commands,
+    tasks_command,
     train_command,
     verify_command,
 )
@@ -46,6 +47,7 @@ for command in (report_commands.report, report_commands.plot, verify_command.ver
     app.command()(command)
 app.command()(machine_commands.calibrate)
 app.command()(config_command.config)
+app.command()(tasks_command.tasks)
 db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
 db_app.command("upgrade")(grid_commands.db_upgrade)
 db_app.command("compact")(grid_commands.db_compact)

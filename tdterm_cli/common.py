@@ -189,8 +189,8 @@ AllowPlugins = Annotated[
     Optional[List[str]],
     typer.Option(
         "--allow-plugins",
-        help="Handler modules that the database's runs name and that you consent to import (comma-separated or "
-        "repeated): importing a module runs its code, so tdterm imports none a database names without this.",
+        help="Handler and task modules that the database's runs name and that you consent to import (comma-separated "
+        "or repeated): importing a module runs its code, so tdterm imports none a database names without this.",
     ),
 ]
 
@@ -200,16 +200,16 @@ def consent_to_plugins(allow: Optional[List[str]], configs) -> None:
     configuration among ``configs`` that names modules not allowed (a spec's own modules were
     allowed when it was read)."""
     from tdterm.plugins import allow_plugins, refused
+    from tdterm.runs import plugin_modules
 
     allow_plugins([name for item in allow or [] for name in item.split(",")])
     asked: dict = {}
     for config in configs:
-        modules = config.get("handler_modules") if isinstance(config, dict) else None
-        for module in modules if isinstance(modules, list) else []:
-            asked[str(module)] = None
+        for module in plugin_modules(config) if isinstance(config, dict) else []:
+            asked[module] = None
     denied = refused(asked)
     if denied:
         raise fail(
-            f"the database's runs name handler modules to import ({', '.join(denied)}): tdterm imports code a "
+            f"the database's runs name modules to import ({', '.join(denied)}): tdterm imports code a "
             f"database names only with your consent: add --allow-plugins {','.join(denied)}"
         )

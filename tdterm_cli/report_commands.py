@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -33,13 +33,26 @@ def report(
         "--disagreements",
         help="Also list each cell whose underline verdict is not the paper's, with its evidence (markdown list).",
     ),
+    tasks: Optional[List[str]] = typer.Option(
+        None,
+        "--tasks",
+        help="In place of a paper table, a table of these tasks (comma-separated or repeated; 'all': every task "
+        "the selected runs hold): a column per task and sign, the same rows, test and formats.",
+    ),
 ) -> None:
     """Render Table I or II: mean (SD) of per-seed test medians, clearly worse handlers underlined.
+    With --tasks, the same table for any tasks (your own, swing-chain).
 
     A cell holds one configuration: where the database holds several for one cell (another
     lambda, budget or hyperparameter), pick with --where or --grid, or show a swept key with --by."""
     from tdterm.report import PAPER_TABLES, STATS
 
+    names = [n.strip() for item in tasks or [] for n in item.split(",") if n.strip()] or None
+    if names is not None:
+        paper_only = [flag for flag, on in (("--paper", paper), ("--claims", claims),
+                                            ("--disagreements", disagreements)) if on]  # fmt: skip
+        if paper_only:
+            raise fail(f"{paper_only[0]} compares with the paper's tables; it does not go with --tasks")
     if table not in PAPER_TABLES:
         raise fail(f"unknown table {table}; known tables: 1, 2")
     if fmt not in FORMATS:
@@ -55,9 +68,13 @@ def report(
         picked = " matching --where/--grid" if where or grid else ""
         raise fail(f"the database {store.display_url} holds no runs{picked}")
     _check_by(runs, by)
-    from tdterm.report import render
+    from tdterm.report import render, tasks_of_runs
 
-    options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by}
+    if names is not None:
+        _installed_tasks()
+    if names == ["all"]:
+        names = tasks_of_runs(runs)
+    options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by, "tasks": names}
     try:
         if fmt == "rich" and out is None and not (claims or disagreements):
             import shutil
@@ -85,7 +102,18 @@ def report(
     else:
         with replacing(out) as tmp:
             tmp.write_text(text)
-        typer.echo(f"wrote Table {table} to {out}", err=True)
+        typer.echo(f"wrote {'the task table' if names else f'Table {table}'} to {out}", err=True)
+
+
+def _installed_tasks() -> None:
+    """Import installed packages' task plug-ins (their entry points: installing is the consent)
+    for their headings; a database's own task modules are never imported by a report."""
+    from tdterm.plugins import PluginError, load_plugins
+
+    try:
+        load_plugins(what="task")
+    except PluginError as exc:
+        raise fail(str(exc))
 
 
 def _check_by(runs, by: Optional[str]) -> None:
@@ -112,13 +140,21 @@ def plot(
     x: Optional[str] = typer.Option(
         None, "--x", help="x axis: env_steps (default, where runs stored diagnostics) or episodes."
     ),
-    metric: str = typer.Option("return", "--metric", help="return, or a stored diagnostic (q_mean, u_mean, ...)."),
+    metric: str = typer.Option(
+        "return",
+        "--metric",
+        help="return, or a stored diagnostic (q_mean, u_mean, ...) or task metric (swing-chain: amplitude, "
+        "frequency, synchrony, survival); comma-separated: a row of panels each.",
+    ),
     band: str = typer.Option("sd", "--band", help="sd, or ci (95% bootstrap interval of the mean over seeds)."),
     by: Optional[str] = typer.Option(None, "--by", help="One line per handler and value of a swept key (lam, ...)."),
     where: Where = None,
     grid: GridName = None,
     profile: bool = typer.Option(
         False, "--profile", help="Performance profiles and the IQM per handler (scores normalised per task)."
+    ),
+    tasks: Optional[List[str]] = typer.Option(
+        None, "--tasks", help="In place of a paper table, these tasks (comma-separated; 'all': every task held)."
     ),
 ) -> None:
     """Learning curves (or --metric: a stored diagnostic) against env steps (or --x episodes):
@@ -143,6 +179,10 @@ def plot(
         raise fail(f"--band must be sd or ci, got {band!r}")
     if profile and (by is not None or metric != "return"):
         raise fail("--profile plots the runs' test medians: --by and --metric do not apply to it")
+    names = [n.strip() for item in tasks or [] for n in item.split(",") if n.strip()] or None
+    if profile and names:
+        raise fail("--profile normalises scores over a paper table's tasks: it does not go with --tasks")
+    metrics = [m.strip() for m in metric.split(",") if m.strip()] or ["return"]
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
     runs = selected_records(store, where, grid, curves=not profile, diagnostics=not profile)
@@ -155,11 +195,18 @@ def plot(
         if x is None and not profile and not any(r.get("diagnostics") for r in runs if r["status"] == "done"):
             axis = "episode"  # runs stored before diagnostics (schema 0004) know no env steps per episode
             typer.echo("note: these runs were stored without diagnostics: curves against episodes", err=True)
+        if names is not None:
+            _installed_tasks()
+        if names == ["all"]:
+            from tdterm.report import tasks_of_runs
+
+            names = tasks_of_runs(runs)
         with replacing(out) as tmp:
             if profile:
                 plot_profiles(runs, tmp, table=table)
             else:
-                plot_learning_curves(runs, tmp, table=table, smooth=smooth, x=axis, metric=metric, band=band, by=by)
+                plot_learning_curves(runs, tmp, table=table, smooth=smooth, x=axis, metric=metrics if len(metrics) > 1
+                                     else metrics[0], band=band, by=by, tasks=names)  # fmt: skip
     except LookupError as exc:
         raise fail(str(exc.args[0]))
     typer.echo(f"wrote {out}", err=True)

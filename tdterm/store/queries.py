@@ -110,6 +110,9 @@ class Queries:
                 continue
             record["lam"] = config.get("lam")
             record["truncation"] = config.get("truncation")
+            defined = config.get("task_definition")
+            if isinstance(defined, dict) and isinstance(defined.get("column"), str) and defined["column"]:
+                record["task_column"] = defined["column"]  # a spec-defined task's heading (report --tasks)
             record["hyperparameters"] = dict(hyper)
             record["grids"] = grids.get(record["id"], [])
             if curves:
