@@ -43,6 +43,7 @@ __all__ = [
     "build_table",
     "task_columns",
     "tasks_of_runs",
+    "test_metrics_table",
     "cell_text",
     "format_cell",
     "format_number",
@@ -742,3 +743,54 @@ def agreement(cells: dict) -> tuple[int, int]:
 def agreement_line(cells: dict) -> str:
     agree, total = agreement(cells)
     return f"Underline verdicts agree with the paper in {agree} of {total} cells that have results."
+
+
+def test_metrics_table(runs: Iterable[Record], tasks: Sequence[str], *, alpha: float = 0.05) -> str:
+    """A markdown table per task whose runs stored test metrics (a task's episode metrics over
+    its test episodes: :mod:`tdterm.envs.swing_chain`'s amplitude, frequency, synchrony,
+    survival): rows method x handler, a column per metric, each cell the mean (SD) over seeds of
+    each run's mean over its test episodes, underlined where clearly lower than the group's best
+    by the tables' test (higher is better for every metric). Runs need their ``diagnostics``."""
+    records = [r for r in _records(runs) if r["status"] == "done"]
+    out = []
+    for task in tasks:
+        own = [r for r in records if r["task"] == task and isinstance(r.get("diagnostics"), dict)]
+        names: list[str] = []
+        for r in own:
+            for name in r["diagnostics"].get("test") or {}:
+                if name not in names:
+                    names.append(name)
+        if not names:
+            continue
+        cells: dict[tuple, dict] = {}
+        for name in names:
+            scored = []
+            for r in own:
+                values = (r["diagnostics"].get("test") or {}).get(name)
+                if values:
+                    scored.append({**{k: r[k] for k in CELL + ["seed"]}, "test_median": statistics.fmean(values)})
+            for row in summarize(scored, alpha):
+                cells[(row["algorithm"], row["handler"], row["reward_sign"], name)] = row
+        rows = sorted({(a, h, s) for a, h, s, _ in cells}, key=lambda k: (k[0], _handler_order(k[1]), k[2]))
+        signs = {s for _, _, s in rows}
+        out.append(f"{task}: test metrics, mean (SD) over seeds of each run's mean over its test episodes; "
+                   f"underlined: clearly lower than the best of its group (p < {alpha} after Holm)\n")  # fmt: skip
+        head = ["method", "handler"] + (["sign"] if signs != {"original"} else []) + names
+        out.append("| " + " | ".join(head) + " |")
+        out.append("|" + " --- |" * len(head))
+        for a, h, s in rows:
+            texts = []
+            for name in names:
+                c = cells.get((a, h, s, name))
+                if c is None:
+                    texts.append("—")
+                    continue
+                mean = f"{c['mean']:.3f}"
+                sd = "" if math.isnan(c["sd"]) else f" ({c['sd']:.3f})"
+                texts.append((f"<u>{mean}</u>" if c["underline"] else mean) + sd)
+            sign = [s] if signs != {"original"} else []
+            out.append("| " + " | ".join([algorithm_label(a), h, *sign, *texts]) + " |")
+        out.append("")
+    if not out:
+        raise LookupError(f"the selected runs of {', '.join(tasks)} stored no test metrics")
+    return "\n".join(out)

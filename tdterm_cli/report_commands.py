@@ -39,6 +39,12 @@ def report(
         help="In place of a paper table, a table of these tasks (comma-separated or repeated; 'all': every task "
         "the selected runs hold): a column per task and sign, the same rows, test and formats.",
     ),
+    test_metrics: bool = typer.Option(
+        False,
+        "--test-metrics",
+        help="With --tasks: also a table of the tasks' episode metrics over the test episodes (swing-chain: "
+        "amplitude, frequency, synchrony, survival), markdown.",
+    ),
 ) -> None:
     """Render Table I or II: mean (SD) of per-seed test medians, clearly worse handlers underlined.
     With --tasks, the same table for any tasks (your own, swing-chain).
@@ -49,10 +55,13 @@ def report(
 
     names = [n.strip() for item in tasks or [] for n in item.split(",") if n.strip()] or None
     if names is not None:
-        paper_only = [flag for flag, on in (("--paper", paper), ("--claims", claims),
+        robot = claims and "swing-chain" in names  # the robot experiment's claims (tdterm.robot_claims)
+        paper_only = [flag for flag, on in (("--paper", paper), ("--claims", claims and not robot),
                                             ("--disagreements", disagreements)) if on]  # fmt: skip
         if paper_only:
             raise fail(f"{paper_only[0]} compares with the paper's tables; it does not go with --tasks")
+    elif test_metrics:
+        raise fail("--test-metrics goes with --tasks")
     if table not in PAPER_TABLES:
         raise fail(f"unknown table {table}; known tables: 1, 2")
     if fmt not in FORMATS:
@@ -63,7 +72,8 @@ def report(
         raise fail(f"unknown --stat {stat!r}; known: {', '.join(STATS)}")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    runs = selected_records(store, where, grid, diagnostics=disagreements)
+    robot = bool(names and claims)
+    runs = selected_records(store, where, grid, diagnostics=disagreements or test_metrics or robot, test_returns=robot)
     if not runs:
         picked = " matching --where/--grid" if where or grid else ""
         raise fail(f"the database {store.display_url} holds no runs{picked}")
@@ -76,7 +86,7 @@ def report(
         names = tasks_of_runs(runs)
     options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by, "tasks": names}
     try:
-        if fmt == "rich" and out is None and not (claims or disagreements):
+        if fmt == "rich" and out is None and not (claims or disagreements or test_metrics):
             import shutil
             import sys
 
@@ -86,7 +96,16 @@ def report(
             typer.echo(render(runs, table, "rich", width=width, styles=tty, **options), nl=False)
             return
         text = render(runs, table, "markdown" if fmt == "rich" else fmt, **options)
-        if claims:
+        if test_metrics:
+            from tdterm.report import test_metrics_table
+
+            text += "\n" + test_metrics_table(runs, names, alpha=alpha)
+        if robot:
+            from tdterm.robot_claims import render_robot_claims
+
+            text += "\nThe paper's claims about its robot experiment, checked on swing-chain:\n\n"
+            text += render_robot_claims(runs, alpha=alpha)
+        elif claims:
             from tdterm.claims import render_claims
 
             text += "\nThe paper's claims, checked on this table:\n\n" + render_claims(runs, table, alpha=alpha)

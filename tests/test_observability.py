@@ -169,7 +169,7 @@ def test_status_run_shows_config_budget_timings_result_and_provenance(tiny_db):
     assert tdterm("status", "--db", tiny_db, "--run", 77).returncode == 2
 
 
-@pytest.mark.parametrize("task", ["pendulum-mujoco", "pendulum-bullet", "cartpole-sparse"])
+@pytest.mark.parametrize("task", ["pendulum-mujoco", "pendulum-bullet", "cartpole-sparse", "swing-chain"])
 def test_evaluate_video_writes_a_playable_mp4(task, tmp_path):
     pytest.importorskip("imageio_ffmpeg", reason="the 'video' extra is not installed")
     import imageio.v3 as iio

@@ -91,18 +91,28 @@ def _env(*paths: Path) -> dict:
     return {**os.environ, "PYTHONPATH": os.pathsep.join([*map(str, paths), os.environ.get("PYTHONPATH", "")])}
 
 
-def test_a_task_from_an_installed_entry_point_runs_reports_and_verifies(tmp_path):
+def test_a_task_from_an_installed_entry_point_runs_resumes_after_a_kill_reports_and_verifies(tmp_path):
     env = _env(_distribution(tmp_path / "site"))
     listed = tdterm("tasks", env=env, check=True).stdout
     assert "point-mass" in listed and "module tdterm_pointmass (tdterm-pointmass 0.1.0)" in listed
     spec = tmp_path / "pm.toml"
     spec.write_text(
         'algorithms = ["ppo"]\nhandlers = ["zero", "underest"]\ntasks = ["point-mass"]\nsigns = ["negative"]\n'
-        "seeds = [0]\nepisodes = 10\ntest_episodes = 3\n" + TINY
+        "seeds = [0, 1, 2]\nepisodes = 10\ntest_episodes = 3\n" + TINY
     )
     db = tmp_path / "pm.db"
-    tdterm("run", spec, "--db", db, "--workers", "2", env=env, check=True)
-    assert status(db)["done"] == 2
+    import subprocess
+
+    command = [sys.executable, "-m", "tdterm_cli", "run", str(spec), "--db", str(db), "--workers", "2", "--stack", "1"]
+    driver = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    wait_for(lambda: (lambda c: c is not None and c["done"] >= 1 and c["running"] >= 1)(counts_now(db)),
+             interval=0.02, what="a run done and one running")  # fmt: skip
+    kill(driver.pid)
+    driver.wait()
+    wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="workers to die with the driver")
+    assert status(db)["done"] < 6, "the kill must land mid-grid"
+    tdterm("resume", "--db", db, "--workers", "2", env=env, check=True)
+    assert status(db) == {"pending": 0, "running": 0, "done": 6, "failed": 0}
     for config in _configs(db):
         assert config["truncation"] == "bootstrap"  # the task's own time-limit treatment
         assert "task_definition" not in config and "task_modules" not in config
@@ -305,3 +315,61 @@ def test_example_plug_in_module_is_what_the_readme_shows():
         assert TASKS["point-mass"].truncation == "bootstrap" and TASKS["point-mass"].source["kind"] == "module"
     finally:
         sys.path.remove(str(EXAMPLE))
+
+
+def test_the_readme_task_table_is_what_tdterm_tasks_prints():
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    marker = "<!-- tdterm tasks --format markdown -->\n"
+    start = readme.index(marker) + len(marker)
+    shown = readme[start : readme.index("<!-- end -->", start)].strip()
+    printed = tdterm("tasks", "--format", "markdown", env=dict(os.environ), check=True).stdout.strip()  # own process
+    assert shown == printed
+
+
+def test_a_small_swing_chain_grid_reports_its_test_metrics_and_plots_its_terms(tmp_path):
+    spec = tmp_path / "chain.toml"
+    spec.write_text(
+        'algorithms = ["sac"]\nhandlers = ["zero", "underest"]\ntasks = ["swing-chain"]\nsigns = ["original"]\n'
+        "seeds = [0, 1]\nepisodes = 2\ntest_episodes = 2\n"
+        '[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 50\nprecision = "fp32"\n'
+    )
+    db = tmp_path / "chain.db"
+    tdterm("run", spec, "--db", db, "--workers", "2", check=True)
+    assert {c["truncation"] for c in _configs(db)} == {"bootstrap"}  # the task's own: the grid sets none
+    proc = tdterm("report", "--db", db, "--tasks", "swing-chain", "--test-metrics", "--format", "markdown", check=True)
+    assert "| SAC-based | zero |" in proc.stdout and "Swing chain" in proc.stdout
+    assert "swing-chain: test metrics" in proc.stdout
+    assert "| method | handler | amplitude | frequency | synchrony | survival |" in proc.stdout
+    png = tmp_path / "terms.png"
+    tdterm("plot", "--db", db, "--tasks", "all", "--metric", "return,amplitude,survival", "--out", png, check=True)
+    assert png.stat().st_size > 0
+    bad = tdterm("plot", "--db", db, "--tasks", "all", "--metric", "return,nope", "--out", png)
+    assert bad.returncode == 2 and "no stored diagnostic 'nope'" in bad.stderr
+    alone = tdterm("report", "--db", db, "--test-metrics")
+    assert alone.returncode == 2 and "--test-metrics goes with --tasks" in alone.stderr
+    # The robot experiment's claims need every paper handler: this grid has no `ignore`.
+    claims = tdterm("report", "--db", db, "--tasks", "swing-chain", "--claims", "--format", "markdown")
+    assert claims.returncode == 2 and "too few for: ignore" in claims.stderr
+
+
+def test_the_robot_claims_are_judged_by_their_stated_criteria():
+    from tdterm.robot_claims import render_robot_claims
+
+    def run(handler, seed, length, survival, amplitude, ret):
+        cols = {"length": [300.0] * 8 + [length] * 2}
+        test = {"survival": [survival] * 3, "amplitude": [amplitude] * 3, "frequency": [0.01] * 3,
+                "synchrony": [0.5] * 3}  # fmt: skip
+        return {"task": "swing-chain", "status": "done", "algorithm": "sac", "handler": handler, "seed": seed,
+                "diagnostics": {"columns": cols, "test": test}, "test_returns": [ret + seed] * 3,
+                "test_median": ret + seed}  # fmt: skip
+
+    paper = [run("zero", s, 13, 0.04, 0.0, -36) for s in range(3)]
+    paper += [run("ignore", s, 40, 0.2, 0.0, -100) for s in range(3)]
+    paper += [run("underest", s, 300, 1.0, 0.002, -600) for s in range(3)]
+    text = render_robot_claims(paper)
+    assert text.count("— holds") == 3, text
+    assert "| zero | 3 |" in text and "evaluated test return" in text
+    # underest failing as often as the others: claims 2 and 3 do not hold
+    worse = paper[:6] + [run("underest", s, 40, 0.2, 0.0, -100) for s in range(3)]
+    text = render_robot_claims(worse)
+    assert text.count("— holds") == 1 and text.count("— does not hold") == 2

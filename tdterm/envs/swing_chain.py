@@ -93,7 +93,7 @@ def _model_xml() -> str:
         '<geom type="plane" size="1 1 0.1" pos="0 0 0" rgba="0.9 0.9 0.9 1"/>'
         '<geom type="cylinder" fromto="0 -0.2 1 0 0.2 1" size="0.01" rgba="0.3 0.3 0.3 1"/>'
         f'<body name="root" pos="0 0 1">{chain}</body>'
-        '<camera name="side" pos="0 -1.6 0.7" xyaxes="1 0 0 0 0.3 1"/>'
+        '<camera name="side" pos="0 -1.5 0.72" xyaxes="1 0 0 0 0 1"/>'
         f"</worldbody><actuator>{actuators}</actuator></mujoco>"
     )
 
