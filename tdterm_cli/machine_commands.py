@@ -21,6 +21,9 @@ def calibrate(
     from tdterm.estimate import rates
     from tdterm.machine import bf16_speedup
 
+    busy = busy_line()
+    if busy:
+        typer.echo(f"warning: {busy}; the rates measured now will be low", err=True)
     speedup = bf16_speedup(refresh=True)
     typer.echo(f"bf16 matrix products on this CPU: {speedup:.2f}x fp32's speed (measured)", err=True)
     doc = _measure(workers)
@@ -41,13 +44,31 @@ def _measure(workers: int) -> dict:
     return measure(workers=workers, on_task=lambda task, _: typer.echo(f"  measured {task}", err=True))
 
 
+def busy_line() -> str:
+    """Why a measurement now would be slow, or "": other work keeping at least half of this
+    machine's cores busy (its 1-minute load average)."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return ""
+    cores = os.cpu_count() or 1
+    if load < max(0.5 * cores, 1.0):
+        return ""
+    return f"this machine is busy (load average {load:.1f} on {cores} cores)"
+
+
 def ensure_rates(*, reason: str) -> None:
     """Calibrate now where this CPU has no rates for this code (unless $TDTERM_AUTO_CALIBRATE
-    is 0); a calibration that fails leaves the shipped rates, with a warning."""
+    is 0, or the machine is busy: rates measured beside other work would be cached as this
+    CPU's and undercount it); a calibration that fails leaves the shipped rates, with a warning."""
     from tdterm.calibrate import cached
     from tdterm.estimate import rates
 
     if cached() is not None or os.environ.get(AUTO_ENV, "1") == "0":
+        return
+    busy = busy_line()
+    if busy:
+        typer.echo(f"not calibrating: {busy}; estimating from the shipped rates (tdterm calibrate when idle)", err=True)
         return
     typer.echo(
         f"calibrating: {reason} needs this CPU's rates, measured once per CPU and code version "

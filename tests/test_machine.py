@@ -183,3 +183,27 @@ def test_the_lock_names_the_versions_the_shipped_databases_were_made_with():
             for name, version in json.loads(text)["packages"].items():
                 if name != "tdterm" and version is not None:
                     assert pins[name.lower()] == version.split("+")[0], (db.name, name)
+
+
+def test_no_calibration_on_first_need_while_the_machine_is_busy(tmp_path, monkeypatch):
+    """Rates measured beside other work would be cached as this CPU's (and undercount it by
+    the share the other work takes): a busy machine estimates from the shipped rates."""
+    import os
+
+    from tdterm import estimate
+    from tdterm_cli import machine_commands
+
+    monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(machine_commands.AUTO_ENV, "1")
+    cores = os.cpu_count() or 1
+    monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
+    monkeypatch.setattr(machine_commands, "_measure", lambda workers: (_ for _ in ()).throw(AssertionError("measured")))
+    estimate.rates.cache_clear()
+    try:
+        proc = tdterm("run", "--list-presets", check=True)
+        assert "not calibrating: this machine is busy (load average" in proc.stderr
+        assert "the shipped rates, measured on" in proc.stdout and not list(tmp_path.glob("rates-*.json"))
+        monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+        assert machine_commands.busy_line() == ""
+    finally:
+        estimate.rates.cache_clear()

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import counts_now, kill, spawn_tdterm, status, tdterm, wait_for, worker_pids
+from helpers import counts_now, kill, status, tdterm, wait_for, worker_pids
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "task_plugin"
 TINY = "[ppo]\nhidden = 16\nn_steps = 64\nminibatch_size = 32\nepochs = 2\n"
@@ -36,19 +36,28 @@ def _provenance(db) -> list[dict]:
     return rows
 
 
+def _kill_mid_grid_then_resume(spec, db, tmp_path, *, runs: int, env: dict) -> None:
+    """`tdterm run` killed (SIGKILL) once a run is done and another running, then `resume`:
+    every run ends done."""
+    import subprocess
+
+    command = [sys.executable, "-m", "tdterm_cli", "run", str(spec), "--db", str(db), "--workers", "2", "--stack", "1"]
+    driver = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    wait_for(lambda: (lambda c: c is not None and c["done"] >= 1 and c["running"] >= 1)(counts_now(db)),
+             interval=0.02, what="a run done and one running")  # fmt: skip
+    kill(driver.pid)
+    driver.wait()
+    wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="workers to die with the driver")
+    assert status(db)["done"] < runs, "the kill must land mid-grid"
+    tdterm("resume", "--db", db, "--workers", "2", env=env, check=True)
+    assert status(db) == {"pending": 0, "running": 0, "done": runs, "failed": 0}
+
+
 def test_a_spec_defined_gymnasium_task_runs_resumes_after_a_kill_reports_and_verifies(tmp_path):
     spec = tmp_path / "mine.toml"
     spec.write_text(DEFINED)
     db = tmp_path / "mine.db"
-    driver = spawn_tdterm("run", spec, "--db", db, "--workers", "2", "--stack", "1")
-    wait_for(lambda: (lambda c: c is not None and c["done"] >= 2 and c["running"] >= 1)(counts_now(db)),
-             interval=0.02, what="two runs done and one running")  # fmt: skip
-    kill(driver.pid)
-    driver.wait()
-    wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="workers to die with the driver")
-    assert status(db)["done"] < 8, "the kill must land mid-grid"
-    tdterm("resume", "--db", db, "--workers", "2", check=True)
-    assert status(db) == {"pending": 0, "running": 0, "done": 8, "failed": 0}
+    _kill_mid_grid_then_resume(spec, db, tmp_path, runs=8, env=dict(os.environ))
 
     # Each run carries the definition: its worker, resume and verify rebuild the same task.
     for config in _configs(db):
@@ -101,18 +110,7 @@ def test_a_task_from_an_installed_entry_point_runs_resumes_after_a_kill_reports_
         "seeds = [0, 1, 2]\nepisodes = 10\ntest_episodes = 3\n" + TINY
     )
     db = tmp_path / "pm.db"
-    import subprocess
-
-    command = [sys.executable, "-m", "tdterm_cli", "run", str(spec), "--db", str(db), "--workers", "2", "--stack", "1"]
-    driver = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    wait_for(lambda: (lambda c: c is not None and c["done"] >= 1 and c["running"] >= 1)(counts_now(db)),
-             interval=0.02, what="a run done and one running")  # fmt: skip
-    kill(driver.pid)
-    driver.wait()
-    wait_for(lambda: not worker_pids(tmp_path), timeout=30, what="workers to die with the driver")
-    assert status(db)["done"] < 6, "the kill must land mid-grid"
-    tdterm("resume", "--db", db, "--workers", "2", env=env, check=True)
-    assert status(db) == {"pending": 0, "running": 0, "done": 6, "failed": 0}
+    _kill_mid_grid_then_resume(spec, db, tmp_path, runs=6, env=env)
     for config in _configs(db):
         assert config["truncation"] == "bootstrap"  # the task's own time-limit treatment
         assert "task_definition" not in config and "task_modules" not in config
