@@ -159,6 +159,9 @@ def plot_learning_curves(
     fig, axes = plt.subplots(nrows, ncols, figsize=(width, 0.35 + 1.75 * nrows), squeeze=False, layout="constrained")
     rng = np.random.default_rng(0)
     seen = {}
+    # One algorithm and column, several metrics: each panel is titled by its metric, the
+    # legend by the algorithm and column.
+    single = len(metrics) > 1 and len({(a, c) for a, c, _ in panels}) == 1
     for k, (algorithm, column, name) in enumerate(panels):
         ax = axes[k // ncols][k % ncols]
         cell = runs[(runs.algorithm == algorithm) & (runs.task == column.task) & (runs.reward_sign == column.sign)]
@@ -176,7 +179,11 @@ def plot_learning_curves(
                 ax.plot(ends, [0.0] * len(ends), "|", color=color, ms=5, mew=0.8,
                         transform=ax.get_xaxis_transform(), clip_on=False)  # fmt: skip
             seen.setdefault(handler, (color, set()))[1].add(len(series))
-        title = f"{algorithm_label(algorithm)} · {column.label}" + (f" · {name}" if len(metrics) > 1 else "")
+        title = (
+            name
+            if single
+            else f"{algorithm_label(algorithm)} · {column.label}" + (f" · {name}" if len(metrics) > 1 else "")
+        )
         ax.set_title(textwrap.fill(title, 26), fontsize=8)
         ax.tick_params(labelsize=8)
         ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_short))
@@ -197,7 +204,8 @@ def plot_learning_curves(
     # Two entries a row while they fit the column's width at 8 pt (about 24 characters each).
     ncols = 1 if max((len(t) for t in labels), default=0) > 24 else min(2, len(labels))
     fig.legend(handles, labels, loc="outside upper center", ncols=ncols, fontsize=8, frameon=False,
-               title=f"mean ± {what} over seeds; | a seed's last point", title_fontsize=8)  # fmt: skip
+               title=(f"{algorithm_label(panels[0][0])} · {panels[0][1].label}\n" if single else "")
+               + f"mean ± {what} over seeds; | a seed's last point", title_fontsize=8)  # fmt: skip
     out = Path(out)
     fig.savefig(out, dpi=dpi)
     plt.close(fig)

@@ -1,5 +1,6 @@
 """The shipped databases: experiments.db.example (the table1-lite grid), examples/table2-lite.db
-(the table2-lite grid) and examples/quick.db (the quick preset), real grids made by tdterm,
+(the table2-lite grid), examples/quick.db (the quick preset) and examples/robot-sim.db (the
+robot-sim preset), real grids made by tdterm,
 readable on a fresh install and reproduced by today's code."""
 
 import hashlib
@@ -18,7 +19,11 @@ ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "experiments.db.example"
 QUICK = ROOT / "examples" / "quick.db"
 TABLE2 = ROOT / "examples" / "table2-lite.db"
+ROBOT = ROOT / "examples" / "robot-sim.db"
 SHIPPED = pytest.mark.parametrize("db", [EXAMPLE, TABLE2, QUICK], ids=["table1-lite", "table2-lite", "quick"])
+ALL_SHIPPED = pytest.mark.parametrize(
+    "db", [EXAMPLE, TABLE2, QUICK, ROBOT], ids=["table1-lite", "table2-lite", "quick", "robot-sim"]
+)
 
 
 @SHIPPED
@@ -34,11 +39,11 @@ def test_a_shipped_database_reports_its_table_and_stays_unchanged(db):
     assert hashlib.sha256(db.read_bytes()).hexdigest() == before
 
 
-@SHIPPED
+@ALL_SHIPPED
 def test_a_shipped_database_is_a_finished_traceable_grid(db):
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     statuses = dict(con.execute("select status, count(*) from runs group by status").fetchall())
-    assert statuses.get("done", 0) >= 18 and set(statuses) == {"done"}
+    assert statuses.get("done", 0) >= 15 and set(statuses) == {"done"}
     assert con.execute("select count(*) from grids").fetchone()[0] >= 1
     missing = con.execute(
         "select count(*) from runs where code_version is null or hyperparameters is null "
@@ -47,7 +52,7 @@ def test_a_shipped_database_is_a_finished_traceable_grid(db):
     assert missing == 0
 
 
-@SHIPPED
+@ALL_SHIPPED
 def test_a_shipped_database_keeps_diagnostics_policies_and_provenance_for_every_run(db):
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
     runs = con.execute("select count(*) from runs").fetchone()[0]
@@ -55,6 +60,22 @@ def test_a_shipped_database_keeps_diagnostics_policies_and_provenance_for_every_
         "select count(diagnostics), count(provenance), count(handler_source), (select count(*) from policies) from runs"
     ).fetchone()
     assert counts == (runs, runs, runs, runs)
+
+
+def test_the_robot_sim_database_reports_its_task_table_test_metrics_and_claims_unchanged():
+    before = hashlib.sha256(ROBOT.read_bytes()).hexdigest()
+    args = ("report", "--db", ROBOT, "--tasks", "swing-chain", "--test-metrics", "--claims", "--format", "markdown")
+    md = tdterm(*args, check=True).stdout
+    for handler in ("zero", "ignore", "underest"):
+        assert f"| SAC-based | {handler} |" in md and f"| {handler} | 5 |" in md
+    assert md.count("— holds") + md.count("— does not hold") == 3
+    page = (ROOT / "docs" / "results" / "robot-sim.md").read_text()
+    assert md.strip() in page, "docs/results/robot-sim.md shows what the shipped database reports"
+    con = sqlite3.connect(f"file:{ROBOT}?mode=ro", uri=True)
+    for (diagnostics,) in con.execute("select diagnostics from runs"):
+        test = json.loads(diagnostics)["test"]
+        assert set(test) == {"amplitude", "frequency", "synchrony", "survival"} and len(test["survival"]) == 100
+    assert hashlib.sha256(ROBOT.read_bytes()).hexdigest() == before
 
 
 @pytest.mark.parametrize(
