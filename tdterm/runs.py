@@ -110,11 +110,6 @@ class RunConfig:
             return define_task(self.task, self.task_definition)
         return get_task(self.task)
 
-    def plugin_modules(self) -> list[str]:
-        """Every module training this run imports by name: its handler and task modules, and
-        the module of a defined task's env id written ``module:EnvName-v0`` (Gymnasium imports it)."""
-        return plugin_modules(self.to_dict())
-
     def hyperparameters(self) -> dict:
         """The learner's full hyperparameters after overrides."""
         return dataclasses.asdict(learner_config(self.algorithm, self.overrides))
@@ -143,8 +138,9 @@ class RunConfig:
 
 def plugin_modules(config: Mapping[str, Any]) -> list[str]:
     """The modules a run's configuration (a RunConfig as a dict, maybe read from a database)
-    would have a process import: :meth:`RunConfig.plugin_modules`. Malformed entries are left
-    to the configuration's own checks."""
+    would have a process import by name: its handler and task modules, and the module of a
+    defined task's env id written ``module:EnvName-v0`` (Gymnasium imports it). Malformed
+    entries are left to the configuration's own checks."""
     out: list[str] = []
     for key in ("handler_modules", "task_modules"):
         names = config.get(key)
@@ -239,8 +235,7 @@ def check_group(configs: Sequence[RunConfig]) -> None:
 
 def stack_key(config: Mapping[str, Any]) -> str:
     """What a run (a RunConfig as a dict) must share with the runs it is trained with."""
-    shared = {k: config.get(k) for k in STACK_KEYS if k in config or k in STACK_KEYS[:4]}
-    return json.dumps(shared, sort_keys=True, default=str)
+    return json.dumps({k: config.get(k) for k in STACK_KEYS}, sort_keys=True, default=str)
 
 
 def is_one_cell(configs: Sequence[RunConfig]) -> bool:
