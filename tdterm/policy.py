@@ -10,7 +10,10 @@ containers only, so ``torch.load(path, weights_only=True)`` reads it:
   mean and log-std of a tanh-Gaussian; the deterministic action is tanh(mean)) or ``"clip"``
   (PPO: the output is the mean, clipped to [-1, 1]); ``log_std`` (PPO) the policy's log-std;
 * ``observation_space``, ``action_space``: shape, low and high of the env's spaces (actions
-  are in [-1, 1], the env's own range rescaled).
+  are in [-1, 1], the env's own range rescaled);
+* ``obs_norm`` (PPO with ``normalize_obs``): the observation statistics the network reads its
+  input through, ``{"mean", "var"}`` (float64) and ``clip``: the input is
+  ``clip((obs - mean) / sqrt(var + 1e-8), -clip, clip)`` (:func:`normalize_observation`).
 
 :class:`Policy` acts exactly as the learner's test policy did (the same NumPy operations on the
 same weights), so rerunning the run's test episodes gives its stored test median.
@@ -27,6 +30,14 @@ import numpy as np
 
 FORMAT = "tdterm-policy-1"
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's clamp of the log-std
+NORM_EPSILON = 1e-8  # in sqrt(var + eps) of observation and reward normalization
+
+
+def normalize_observation(obs: np.ndarray, mean: np.ndarray, var: np.ndarray, clip: float) -> np.ndarray:
+    """``clip((obs - mean) / sqrt(var + eps), -clip, clip)`` in float64, as float32: the input
+    of a network trained with observation normalization, in training and from a saved policy."""
+    x = (np.asarray(obs, np.float64) - mean) / np.sqrt(var + NORM_EPSILON)
+    return np.clip(x, -clip, clip).astype(np.float32)
 
 
 def space_dict(space) -> dict:
@@ -37,8 +48,11 @@ def space_dict(space) -> dict:
     }
 
 
-def policy_bytes(*, algorithm: str, config: dict, layers: list, activation: str, head: str, env, log_std=None) -> bytes:
-    """A policy file's bytes (``layers``: fp32 tensors [W0, b0, ...] of one network)."""
+def policy_bytes(
+    *, algorithm: str, config: dict, layers: list, activation: str, head: str, env, log_std=None, obs_norm=None
+) -> bytes:
+    """A policy file's bytes (``layers``: fp32 tensors [W0, b0, ...] of one network;
+    ``obs_norm``: the observation statistics, if the network reads normalized observations)."""
     import torch
 
     state = {
@@ -54,6 +68,12 @@ def policy_bytes(*, algorithm: str, config: dict, layers: list, activation: str,
     }
     if log_std is not None:
         state["log_std"] = torch.as_tensor(log_std, dtype=torch.float32).clone().reshape(-1)
+    if obs_norm is not None:
+        state["obs_norm"] = {
+            "mean": torch.as_tensor(obs_norm["mean"], dtype=torch.float64).clone().reshape(-1),
+            "var": torch.as_tensor(obs_norm["var"], dtype=torch.float64).clone().reshape(-1),
+            "clip": float(obs_norm["clip"]),
+        }
     buffer = io.BytesIO()
     torch.save(state, buffer)
     return buffer.getvalue()
@@ -89,6 +109,7 @@ class Policy:
     observation_space: dict
     action_space: dict
     log_std: Optional[np.ndarray] = None
+    obs_norm: Optional[dict] = None  # {"mean", "var"} NumPy float64 and "clip"
 
     @classmethod
     def load(cls, source: Union[bytes, str, Path]) -> "Policy":
@@ -101,6 +122,9 @@ class Policy:
             raise ValueError(f"not a tdterm policy file (format {FORMAT})")
         blocks = [t.numpy() for t in state["layers"]]
         log_std = state.get("log_std")
+        norm = state.get("obs_norm")
+        if norm is not None:
+            norm = {"mean": norm["mean"].numpy(), "var": norm["var"].numpy(), "clip": float(norm["clip"])}
         return cls(
             algorithm=state["algorithm"],
             config=state["config"],
@@ -111,9 +135,12 @@ class Policy:
             observation_space=state["observation_space"],
             action_space=state["action_space"],
             log_std=None if log_std is None else log_std.numpy(),
+            obs_norm=norm,
         )
 
     def _output(self, obs: np.ndarray) -> np.ndarray:
+        if self.obs_norm is not None:
+            obs = normalize_observation(obs, self.obs_norm["mean"], self.obs_norm["var"], self.obs_norm["clip"])
         return numpy_mlp(self.layers, obs, self.activation)[0]
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:

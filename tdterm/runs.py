@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Sequence
 
 from .handlers import get_handler
+from .learners.configs import config_dict
 from .learners.registry import learner_config
 from .plugins import load_plugins
 from .task_table import TRUNCATION_MODES, TaskSpec, define_task, get_task, reward_offset
@@ -112,7 +113,7 @@ class RunConfig:
 
     def hyperparameters(self) -> dict:
         """The learner's full hyperparameters after overrides."""
-        return dataclasses.asdict(learner_config(self.algorithm, self.overrides))
+        return config_dict(learner_config(self.algorithm, self.overrides))
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

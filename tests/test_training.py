@@ -89,11 +89,14 @@ def test_same_arguments_give_the_same_numbers():
     assert c["learning_curve"] != a["learning_curve"]
 
 
-@pytest.mark.parametrize("algo", ["sac", "ppo"])
-def test_resuming_from_a_checkpoint_gives_the_uninterrupted_result(algo, small, tmp_path):
+@pytest.mark.parametrize(
+    "algo,extra", [("sac", {}), ("ppo", {}), ("ppo", {"normalize_obs": True, "normalize_reward": True})]
+)
+def test_resuming_from_a_checkpoint_gives_the_uninterrupted_result(algo, extra, small, tmp_path):
     config = RunConfig(
-        algo, "underest", "pendulum-mujoco", "negative", 1, episodes=12, test_episodes=3, overrides=small[algo]
-    )
+        algo, "underest", "pendulum-mujoco", "negative", 1, episodes=12, test_episodes=3,
+        overrides={**small[algo], **extra},
+    )  # fmt: skip
     whole = train(config)
 
     class Killed(Exception):

@@ -56,10 +56,35 @@ class Domain:
         return ok
 
 
-def hp(default: Any, doc: str, domain: Domain) -> Any:
+_NO_NEUTRAL = object()
+
+
+def hp(default: Any, doc: str, domain: Domain, neutral: Any = _NO_NEUTRAL) -> Any:
     """A hyperparameter: its default, its one-line doc and the values it may take -- the one
-    place each is written, read by the checks, ``tdterm config`` and the README's tables."""
-    return dataclasses.field(default=default, metadata={"doc": doc, "domain": domain})
+    place each is written, read by the checks, ``tdterm config`` and the README's tables.
+
+    ``neutral``: for a field added after runs were stored, the value that trains as those runs
+    did; a config holding it leaves the field out of :func:`config_dict`, so that those runs'
+    stored hyperparameters and configuration hashes stay what they were."""
+    return dataclasses.field(default=default, metadata={"doc": doc, "domain": domain, "neutral": neutral})
+
+
+def config_dict(config: Any) -> dict:
+    """A hyperparameter dataclass as a dict, without the later fields at their neutral values
+    (what a run stores and its hash reads)."""
+    out = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        neutral = f.metadata.get("neutral", _NO_NEUTRAL)
+        if neutral is _NO_NEUTRAL or value != neutral or type(value) is not type(neutral):
+            out[f.name] = value
+    return out
+
+
+def neutral_values(config: Any) -> dict:
+    """The later fields' neutral values: what a stored run that lacks them trained with."""
+    return {f.name: f.metadata["neutral"] for f in dataclasses.fields(config)
+            if f.metadata.get("neutral", _NO_NEUTRAL) is not _NO_NEUTRAL}  # fmt: skip
 
 
 # Fields both learners have, written once.
@@ -113,6 +138,12 @@ class PPOConfig:
     value_bounds: bool = hp(True, VALUE_BOUNDS_DOC, BOOL)
     precision: str = hp("fp32", PRECISION_DOC, PRECISION)
     divergence_factor: float = hp(100.0, "stop as diverged when |mean V| exceeds this times the bounds", POSITIVE)
+    normalize_obs: bool = hp(False, "normalize observations by a running mean and variance (README: normalization)",
+                             BOOL, neutral=False)  # fmt: skip
+    obs_clip: float = hp(10.0, "clip of the normalized observations", POSITIVE, neutral=10.0)
+    normalize_reward: bool = hp(False, "divide rewards by a running std of the discounted return (never shifted)",
+                                BOOL, neutral=False)  # fmt: skip
+    reward_clip: float = hp(10.0, "clip of the scaled rewards", POSITIVE, neutral=10.0)
 
 
 def fields_table(config: Any) -> list[dict]:

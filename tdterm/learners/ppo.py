@@ -28,6 +28,7 @@ from .common import (
     set_numpy_rng_state,
 )
 from .configs import PPOConfig, check_config
+from .normalize import ObservationNormalizer, RewardScaler
 from .stacked import MemberAdam, StackedMLP
 
 
@@ -114,7 +115,11 @@ class PPOLearner:
         self._log_std_np = self.log_std.detach().numpy()[0]
         self._log_std_grad_np = self.log_std_grad.numpy()[0]
         self.rollout = Rollout(c.n_steps, obs_dim, act_dim)
-        self.rewards = RewardRange()
+        # The learner's observations and rewards (README: normalization); None: the env's.
+        self.obs_norm = ObservationNormalizer(obs_dim, c.obs_clip) if c.normalize_obs else None
+        self.reward_scale = RewardScaler(c.gamma, c.reward_clip) if c.normalize_reward else None
+        self._pending_obs: Optional[np.ndarray] = None  # the normalized observation acted on
+        self.rewards = RewardRange()  # of the reward as the learner sees it (scaled, if it is)
         self.env_steps = 0
         self.updates = 0
         self._pending: Optional[tuple[np.ndarray, float]] = None
@@ -129,6 +134,10 @@ class PPOLearner:
         return self.net.numpy_forward(self._policy_np, obs)[0]
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        if self.obs_norm is not None:
+            if not deterministic:  # training: the statistics take in each observation acted on
+                self.obs_norm.stats.update(obs)
+            obs = self._pending_obs = self.obs_norm(obs)
         mean = self._policy_mean(obs)
         if deterministic:
             return np.minimum(np.maximum(mean, -1.0), 1.0)
@@ -147,6 +156,10 @@ class PPOLearner:
         sampled, log_prob = self._pending
         self._pending = None
         r, i = self.rollout, self.rollout.size
+        if self.obs_norm is not None:
+            obs, next_obs = self._pending_obs, self.obs_norm(next_obs)
+        if self.reward_scale is not None:
+            reward = self.reward_scale(reward, terminated or truncated)
         r.obs[i] = obs
         r.next_obs[i] = next_obs
         r.action[i] = sampled
@@ -338,6 +351,7 @@ class PPOLearner:
             head="clip",
             env=env,
             log_std=self.log_std.detach(),
+            obs_norm=None if self.obs_norm is None else self.obs_norm.policy_state(),
         )
 
     def state_dict(self) -> dict:
@@ -353,6 +367,8 @@ class PPOLearner:
             "rng": numpy_rng_state(self.rng),
             "generator": self.generator.get_state(),
             "diagnostics": {"sum": dict(self._diag_sum), "updates": self._diag_updates, "last": dict(self._diag_last)},
+            **({"obs_norm": self.obs_norm.stats.state_dict()} if self.obs_norm is not None else {}),
+            **({"reward_scale": self.reward_scale.state_dict()} if self.reward_scale is not None else {}),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -369,6 +385,10 @@ class PPOLearner:
         diag = state.get("diagnostics")  # absent from checkpoints written before diagnostics
         if diag is not None:
             self._diag_sum, self._diag_updates, self._diag_last = dict(diag["sum"]), diag["updates"], dict(diag["last"])
+        for name, part in (("obs_norm", self.obs_norm), ("reward_scale", self.reward_scale)):
+            if part is not None:
+                stats = part.stats if name == "obs_norm" else part
+                stats.load_state_dict(state[name])
 
 
 def make_members(

@@ -1,0 +1,106 @@
+"""PPO's observation normalization and reward scaling (issue 33): the new fields at their
+neutral values keep every stored run's identity; on, the learner reads normalized observations and
+scaled (never shifted) rewards, its value bounds and handlers read the scaled reward, and
+saved policies carry the statistics (checkpoints: tests/test_training.py)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from tdterm.evaluation import evaluate
+from tdterm.learners import PPOConfig, learner_config
+from tdterm.learners.configs import config_dict
+from tdterm.learners.normalize import RewardScaler, RunningMeanStd
+from tdterm.policy import Policy
+from tdterm.runs import RunConfig, run_key
+from tdterm.training import train
+
+NEW_FIELDS = ("normalize_obs", "obs_clip", "normalize_reward", "reward_clip")
+
+
+def _config(small, **overrides):
+    return RunConfig("ppo", "underest", "pendulum-mujoco", "negative", 3, episodes=10, test_episodes=3,
+                     overrides={**small["ppo"], **overrides})  # fmt: skip
+
+
+def test_the_new_fields_at_their_neutral_values_leave_stored_hyperparameters_and_hashes_as_they_were(small):
+    off = _config(small)
+    assert not set(NEW_FIELDS) & set(off.hyperparameters())
+    explicit = _config(small, normalize_obs=False, normalize_reward=False, obs_clip=10.0, reward_clip=10)
+    assert explicit.hyperparameters() == off.hyperparameters() and run_key(explicit) == run_key(off)
+    on = _config(small, normalize_obs=True)
+    assert on.hyperparameters()["normalize_obs"] is True and run_key(on) != run_key(off)
+    assert config_dict(PPOConfig(obs_clip=5.0))["obs_clip"] == 5.0
+
+
+@pytest.mark.parametrize("field,value", [("obs_clip", 0.0), ("reward_clip", -1.0), ("normalize_obs", "yes please")])
+def test_the_fields_are_range_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        learner_config("ppo", {field: value})
+
+
+def test_running_statistics_are_the_samples_mean_and_variance():
+    rng = np.random.default_rng(0)
+    xs = rng.normal([3.0, -2.0], [0.5, 4.0], size=(5000, 2))
+    stats = RunningMeanStd(2)
+    for x in xs:
+        stats.update(x)
+    np.testing.assert_allclose(stats.mean, xs.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(stats.var, xs.var(0), rtol=1e-3)
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_reward_scaling_divides_by_a_positive_scale_and_keeps_the_sign(sign):
+    scaler = RewardScaler(gamma=0.99, clip=10.0)
+    rng = np.random.default_rng(1)
+    for step in range(3000):
+        raw = sign * float(rng.uniform(0.1, 5.0))
+        scaled = scaler(raw, done=step % 200 == 199)
+        assert np.sign(scaled) == sign
+        unclipped = raw / np.sqrt(float(scaler.stats.var) + 1e-8)
+        assert scaled == pytest.approx(max(min(unclipped, 10.0), -10.0), rel=1e-12)
+    assert scaler(0.0, done=False) == 0.0  # scaled, never shifted
+
+
+@pytest.mark.parametrize("sign", ["positive", "negative"])
+def test_the_value_bounds_and_the_handler_read_the_scaled_reward(sign, small, monkeypatch):
+    import tdterm.learners.ppo as ppo
+
+    seen = {}
+    real = ppo.td_target
+
+    def spy(reward, value, next_value, terminated, **kw):
+        seen.update(reward=reward.clone(), bounds=kw["bounds"], handler=kw["handler"])
+        return real(reward, value, next_value, terminated, **kw)
+
+    monkeypatch.setattr(ppo, "td_target", spy)
+    config = learner_config("ppo", {**small["ppo"], "normalize_reward": True, "normalize_obs": True})
+    learner = ppo.PPOLearner(3, 1, handler="underest", lam=0.5, seed=0, config=config)
+    rng = np.random.default_rng(2)
+    scale = 1.0 if sign == "positive" else -1.0
+    raw = []
+    for step in range(config.n_steps):
+        obs = rng.normal(size=3).astype(np.float32)
+        learner.act(obs)
+        raw.append(scale * float(rng.uniform(1.0, 20.0)))
+        learner.observe(obs, None, raw[-1], rng.normal(size=3), terminated=step % 16 == 15, truncated=False)
+    scaled = seen["reward"].numpy()
+    assert seen["handler"] == "underest" and len(scaled) == config.n_steps
+    assert np.all(np.sign(scaled) == scale) and not np.allclose(scaled, raw, rtol=1e-3)
+    # The bounds are the value range of the rewards the learner saw: the scaled ones.
+    lo, hi = seen["bounds"]
+    expected = (min(0.0, scaled.min()) / (1 - config.gamma), max(0.0, scaled.max()) / (1 - config.gamma))
+    assert (lo, hi) == pytest.approx(expected, rel=1e-6)
+    assert (hi == 0.0) if sign == "negative" else (lo == 0.0)
+
+
+def test_the_saved_policy_normalizes_as_the_learner_did_and_reproduces_the_test(small):
+    config = _config(small, normalize_obs=True, normalize_reward=True)
+    whole = train(config)
+    assert whole.learning_curve != train(_config(small)).learning_curve  # normalization changes what is learned
+    policy = Policy.load(whole.policy)
+    assert policy.obs_norm is not None and policy.obs_norm["mean"].shape == (11,)
+    assert evaluate(policy, config) == whole.test_returns
+    without = dataclasses.replace(policy, obs_norm=None)
+    assert evaluate(without, config) != whole.test_returns  # the statistics matter
