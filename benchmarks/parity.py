@@ -9,9 +9,14 @@ bootstrap interval, and whether tdterm is behind (one-sided Welch test of tdterm
 its CPU and code version); a run already there is not run again, so the benchmark resumes where
 it stopped.
 
+With ``--normalize obs`` (or ``both``) PPO runs normalized as the field runs it: tdterm with
+``normalize_obs`` (and ``normalize_reward``), SB3 inside ``VecNormalize`` with the same clips and
+discount (its test episodes read observations through the frozen statistics) -- a check that
+tdterm's normalization is the field's.
+
 Usage: python benchmarks/parity.py [--algos ppo,sac] [--tasks TASK,...] [--seeds 0 1 2]
        [--ppo-steps 300000] [--sac-steps 30000] [--sac-tasks pendulum-mujoco,walker-walk]
-       [--workers 2] [--out parity.jsonl] [--summary-only]
+       [--normalize off|obs|both] [--workers 2] [--out parity.jsonl] [--summary-only]
 """
 
 from __future__ import annotations
@@ -61,7 +66,9 @@ def _run(job: dict) -> dict:
     from tdterm.runs import RunConfig, test_seed
 
     impl, algo, task, seed, steps = job["impl"], job["algo"], job["task"], job["seed"], job["steps"]
-    config = RunConfig(algo, "zero", task, "original", seed, 10**7, steps, 100, "bootstrap")
+    norm = job.get("norm", "off")
+    overrides = {"normalize_obs": norm != "off", "normalize_reward": norm == "both"} if algo == "ppo" else {}
+    config = RunConfig(algo, "zero", task, "original", seed, 10**7, steps, 100, "bootstrap", overrides=overrides)
     started = time.time()
     if impl == "tdterm":
         from tdterm.training import train
@@ -71,7 +78,18 @@ def _run(job: dict) -> dict:
     else:
         from tdterm.tasks import make_env
 
-        model = _sb3_model(algo, make_env(task, "original", truncation="bootstrap"), seed)
+        env = make_env(task, "original", truncation="bootstrap")
+        normalizer = None
+        if norm != "off":
+            from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+            from tdterm.learners import learner_config
+
+            hp = learner_config("ppo", overrides)
+            env = normalizer = VecNormalize(DummyVecEnv([lambda: env]), norm_obs=True, norm_reward=norm == "both",
+                                            clip_obs=hp.obs_clip, clip_reward=hp.reward_clip, gamma=hp.gamma,
+                                            epsilon=1e-8)  # fmt: skip
+        model = _sb3_model(algo, env, seed)
         model.learn(steps)
         test = make_env(task, "original", truncation="bootstrap")
         returns = []
@@ -79,7 +97,8 @@ def _run(job: dict) -> dict:
             obs, _ = test.reset(seed=test_seed(seed, i))
             total = 0.0
             while True:
-                action, _ = model.predict(obs, deterministic=True)
+                seen = obs if normalizer is None else normalizer.normalize_obs(obs)
+                action, _ = model.predict(seen, deterministic=True)
                 obs, _, terminated, truncated, info = test.step(action)
                 total += info["original_reward"]
                 if terminated or truncated:
@@ -99,11 +118,13 @@ def _summary(rows: list[dict]) -> str:
 
     cells: dict[tuple, dict] = {}
     for r in rows:
-        cells.setdefault((r["algo"], r["task"], r["steps"]), {}).setdefault(r["impl"], []).append(r["test_median"])
+        cell = (r["algo"], r["task"], r["steps"], r.get("norm", "off"))
+        cells.setdefault(cell, {}).setdefault(r["impl"], []).append(r["test_median"])
     cpus = sorted({r.get("cpu", "?") for r in rows}) or [cpu_model()]
     lines = [f"CPU: {', '.join(cpus)}; zero handler, original reward, time limits as truncations, 100 test episodes",
-             "| algorithm | task | env steps | tdterm mean [95% CI] (n) | SB3 mean [95% CI] (n) | tdterm behind? |",
-             "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+             "| algorithm | task | env steps | normalization | tdterm mean [95% CI] (n) | SB3 mean [95% CI] (n) "
+             "| tdterm behind? |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
 
     def text(values):
         if not values:
@@ -111,14 +132,14 @@ def _summary(rows: list[dict]) -> str:
         low, high = bootstrap_ci(values, "mean") if len(values) > 1 else (float("nan"), float("nan"))
         return f"{statistics.fmean(values):.1f} [{low:.1f}, {high:.1f}] ({len(values)})"
 
-    for (algo, task, steps), by in sorted(cells.items()):
+    for (algo, task, steps, norm), by in sorted(cells.items()):
         ours, theirs = by.get("tdterm", []), by.get("sb3", [])
         if len(ours) > 1 and len(theirs) > 1:
             p = one_sided_welch(ours, theirs)
             verdict = f"**yes** (p = {p:.3f})" if p < 0.05 else f"no (p = {p:.3f})"
         else:
             verdict = "—"
-        lines.append(f"| {algo} | {task} | {steps} | {text(ours)} | {text(theirs)} | {verdict} |")
+        lines.append(f"| {algo} | {task} | {steps} | {norm} | {text(ours)} | {text(theirs)} | {verdict} |")
     return "\n".join(lines)
 
 
@@ -132,12 +153,13 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--ppo-steps", type=int, default=300_000)
     parser.add_argument("--sac-steps", type=int, default=30_000)
+    parser.add_argument("--normalize", choices=["off", "obs", "both"], default="off", help="PPO's normalization")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("parity.jsonl"))
     parser.add_argument("--summary-only", action="store_true")
     args = parser.parse_args()
     done = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()] if args.out.exists() else []
-    key = lambda j: (j["impl"], j["algo"], j["task"], j["seed"], j["steps"])  # noqa: E731
+    key = lambda j: (j["impl"], j["algo"], j["task"], j["seed"], j["steps"], j.get("norm", "off"))  # noqa: E731
     have = {key(r) for r in done}
     jobs = []
     for algo in args.algos.split(","):
@@ -147,6 +169,8 @@ def main() -> int:
             for task in tasks:
                 for impl in ("tdterm", "sb3"):
                     job = {"impl": impl, "algo": algo, "task": task, "seed": seed, "steps": steps}
+                    if algo == "ppo" and args.normalize != "off":
+                        job["norm"] = args.normalize
                     if key(job) not in have:
                         jobs.append(job)
     if jobs and not args.summary_only:
