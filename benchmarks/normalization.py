@@ -1,0 +1,138 @@
+"""PPO's normalization measured on every cell of both lite tables (issue 33): off (the shipped
+tables' PPO runs), observations only, observations and reward scaling -- each cell's mean test
+median over its seeds with a 95% bootstrap interval, and per setting the cells where it is
+clearly better or clearly worse than off (one-sided Welch, p < 0.05, as the reports test), its
+mean normalized score (each task and sign's cell means rescaled to [0, 1] between the lowest
+and highest of all settings and handlers) and its diverged runs.
+
+The runs come from databases (read-only): ``--off`` those of the shipped tables, ``--on`` those
+of ``benchmarks/normalization/table1.toml`` and ``table2.toml``; only PPO runs that are done
+(or diverged) are read, each setting known by its stored hyperparameters. Every setting's CPUs
+are printed with it.
+
+Usage: python benchmarks/normalization.py [--off experiments.db.example examples/table2-lite.db]
+       [--on norm-table1.db norm-table2.db]   (prints Markdown tables)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sqlite3
+import statistics
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+SETTINGS = ("off", "obs", "both")
+
+
+def setting_of(hyper: dict) -> str:
+    obs, reward = bool(hyper.get("normalize_obs")), bool(hyper.get("normalize_reward"))
+    return {(False, False): "off", (True, False): "obs", (True, True): "both"}.get((obs, reward), "reward only")
+
+
+def read_runs(paths: list[Path]) -> list[dict]:
+    rows = []
+    for path in paths:
+        if not path.exists():
+            print(f"({path} is not there: skipped)", file=sys.stderr)
+            continue
+        db = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        query = ("select task, reward_sign, handler, seed, status, test_median, hyperparameters, provenance, max_steps "
+                 "from runs where algorithm = 'ppo' and status in ('done', 'diverged')")  # fmt: skip
+        for task, sign, handler, seed, status, median, hyper, prov, steps in db.execute(query):
+            rows.append({"task": task, "sign": sign, "handler": handler, "seed": seed, "status": status,
+                         "median": median, "setting": setting_of(json.loads(hyper)), "steps": steps,
+                         "cpu": (json.loads(prov) or {}).get("cpu", "?") if prov else "?"})  # fmt: skip
+        db.close()
+    return rows
+
+
+def analyse(rows: list[dict]) -> dict:
+    """Cells {(task, sign, handler): {setting: [test medians]}}, and per setting its summary."""
+    from tdterm.stats import one_sided_welch
+
+    cells: dict[tuple, dict] = {}
+    diverged = {s: 0 for s in SETTINGS}
+    cpus: dict[str, set] = {s: set() for s in SETTINGS}
+    for r in rows:
+        if r["setting"] not in SETTINGS:
+            continue
+        cpus[r["setting"]].add(r["cpu"])
+        if r["status"] == "diverged" or r["median"] is None:
+            diverged[r["setting"]] += 1
+            continue
+        cells.setdefault((r["task"], r["sign"], r["handler"]), {}).setdefault(r["setting"], []).append(r["median"])
+    summary = {s: {"better": 0, "worse": 0, "cells": 0, "scores": [], "diverged": diverged[s],
+                   "cpus": sorted(cpus[s])} for s in SETTINGS}  # fmt: skip
+    verdicts: dict[tuple, dict] = {}
+    for key, by in cells.items():
+        off = by.get("off", [])
+        for s in ("obs", "both"):
+            on = by.get(s, [])
+            if len(on) < 2 or len(off) < 2:
+                continue
+            summary[s]["cells"] += 1
+            if one_sided_welch(off, on) < 0.05:
+                summary[s]["better"] += 1
+                verdicts.setdefault(key, {})[s] = "better"
+            elif one_sided_welch(on, off) < 0.05:
+                summary[s]["worse"] += 1
+                verdicts.setdefault(key, {})[s] = "worse"
+    # Scores: within each task and sign, cell means rescaled over every setting and handler.
+    groups: dict[tuple, list] = {}
+    for (task, sign, handler), by in cells.items():
+        for s, values in by.items():
+            groups.setdefault((task, sign), []).append((s, handler, statistics.fmean(values)))
+    for entries in groups.values():
+        settings_here = {s for s, _, _ in entries}
+        if not set(SETTINGS) <= settings_here:
+            continue  # compared only where every setting has run
+        low, high = min(m for _, _, m in entries), max(m for _, _, m in entries)
+        for s, _, m in entries:
+            summary[s]["scores"].append((m - low) / (high - low) if high > low else 0.5)
+    return {"cells": cells, "summary": summary, "verdicts": verdicts}
+
+
+def render(result: dict) -> str:
+    from tdterm.stats import bootstrap_ci
+
+    def text(values):
+        if not values:
+            return "—"
+        low, high = bootstrap_ci(values, "mean")
+        return f"{statistics.fmean(values):.1f} [{low:.1f}, {high:.1f}] ({len(values)})"
+
+    lines = ["| task | sign | handler | off | obs | both |", "| --- | --- | --- | --- | --- | --- |"]
+    for key in sorted(result["cells"]):
+        by, marks = result["cells"][key], result["verdicts"].get(key, {})
+        shown = [text(by.get(s, [])) + {"better": " ▲", "worse": " ▼"}.get(marks.get(s, ""), "") for s in SETTINGS]
+        lines.append(f"| {' | '.join(key)} | {' | '.join(shown)} |")
+    lines += ["", "▲ / ▼: clearly better / worse than off (one-sided Welch, p < 0.05)", "",
+              "| setting | cells compared | clearly better | clearly worse | mean normalized score (task-signs) "
+              "| diverged runs | CPU |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    for s in SETTINGS:
+        row = result["summary"][s]
+        score = f"{statistics.fmean(row['scores']):.3f} ({len(row['scores'])})" if row["scores"] else "—"
+        compared = "—" if s == "off" else str(row["cells"])
+        better, worse = ("—", "—") if s == "off" else (row["better"], row["worse"])
+        lines.append(f"| {s} | {compared} | {better} | {worse} | {score} | {row['diverged']} | "
+                     f"{', '.join(row['cpus']) or '—'} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--off", type=Path, nargs="+", default=[Path("experiments.db.example"),
+                                                               Path("examples/table2-lite.db")])  # fmt: skip
+    parser.add_argument("--on", type=Path, nargs="+", default=[Path("norm-table1.db"), Path("norm-table2.db")])
+    args = parser.parse_args()
+    rows = [r for r in read_runs(args.off) if r["setting"] == "off"] + read_runs(args.on)
+    print(render(analyse(rows)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
