@@ -98,6 +98,27 @@ def numpy_mlp(
     return x
 
 
+def _obs_norm(norm: Any, observation_space: Any) -> Optional[dict]:
+    """A policy file's observation statistics as NumPy, checked: a malformed entry (a crafted
+    file) is a ValueError naming it, not a failure mid-episode."""
+    if norm is None:
+        return None
+    import torch
+
+    size = int(np.prod(observation_space["shape"])) if isinstance(observation_space, dict) else -1
+    ok = isinstance(norm, dict) and all(
+        isinstance(norm.get(k), torch.Tensor) and norm[k].dtype == torch.float64 and tuple(norm[k].shape) == (size,)
+        for k in ("mean", "var")
+    )
+    clip = norm.get("clip") if isinstance(norm, dict) else None
+    if not ok or not isinstance(clip, float) or not clip > 0 or not np.isfinite(clip):
+        raise ValueError("malformed policy file: obs_norm must hold float64 mean and var of the observation's size "
+                         "and a positive clip")  # fmt: skip
+    if not (torch.isfinite(norm["mean"]).all() and (norm["var"] >= 0).all() and torch.isfinite(norm["var"]).all()):
+        raise ValueError("malformed policy file: obs_norm's mean and var must be finite, var non-negative")
+    return {"mean": norm["mean"].numpy(), "var": norm["var"].numpy(), "clip": clip}
+
+
 @dataclass
 class Policy:
     algorithm: str
@@ -122,9 +143,7 @@ class Policy:
             raise ValueError(f"not a tdterm policy file (format {FORMAT})")
         blocks = [t.numpy() for t in state["layers"]]
         log_std = state.get("log_std")
-        norm = state.get("obs_norm")
-        if norm is not None:
-            norm = {"mean": norm["mean"].numpy(), "var": norm["var"].numpy(), "clip": float(norm["clip"])}
+        norm = _obs_norm(state.get("obs_norm"), state["observation_space"])
         return cls(
             algorithm=state["algorithm"],
             config=state["config"],

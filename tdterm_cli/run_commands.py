@@ -138,8 +138,8 @@ def evaluate(
     from tdterm.task_table import MissingExtraError
 
     consent_to_plugins(allow_plugins, [run.config])
-    policy = Policy.load(data)
     try:
+        policy = Policy.load(data)
         config = RunConfig.from_dict(run.config)
         config.validate()
         returns, shots = rollout(

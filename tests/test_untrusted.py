@@ -333,3 +333,30 @@ def test_a_running_run_keeps_the_secret_its_waiting_result_file_was_sealed_with(
     assert store.result_secret(renew=True) != before
     sqlite3.connect(db).execute("delete from keys").connection.commit()
     assert len(store.result_secret()) == 64  # a damaged database gets a new one
+
+
+@pytest.mark.parametrize(
+    "obs_norm",
+    [{"mean": [0.0] * 3, "var": [1.0] * 11, "clip": 10.0},  # the mean of the wrong size
+     {"mean": [0.0] * 11, "var": [-1.0] * 11, "clip": 10.0},  # a negative variance
+     {"mean": [0.0] * 11, "var": [1.0] * 11, "clip": "10"}],  # a clip that is not a number
+    ids=["size", "variance", "clip"],
+)  # fmt: skip
+def test_a_crafted_policy_with_malformed_observation_statistics_is_refused_in_one_line(tiny_db, tmp_path, obs_norm):
+    import io
+
+    import torch
+
+    db = _copy(tiny_db, tmp_path)
+    con = sqlite3.connect(db)
+    (data,) = con.execute("select data from policies where run_id = 1").fetchone()
+    state = torch.load(io.BytesIO(data), weights_only=True)
+    state["obs_norm"] = {k: torch.tensor(v, dtype=torch.float64) if k != "clip" else v for k, v in obs_norm.items()}
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    con.execute("update policies set data = ? where run_id = 1", (buffer.getvalue(),))
+    con.commit()
+    con.close()
+    proc = tdterm("evaluate", "--db", db, "--run", 1, "--episodes", 1)
+    assert proc.returncode == 2 and "obs_norm" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
