@@ -68,6 +68,7 @@ def _run(job: dict) -> dict:
     impl, algo, task, seed, steps = job["impl"], job["algo"], job["task"], job["seed"], job["steps"]
     norm = job.get("norm", "off")
     overrides = {"normalize_obs": norm != "off", "normalize_reward": norm == "both"} if algo == "ppo" else {}
+    overrides.update(job.get("set", {}))  # tdterm's own --set fields (a diagnosis: what differs from SB3)
     config = RunConfig(algo, "zero", task, "original", seed, 10**7, steps, 100, "bootstrap", overrides=overrides)
     started = time.time()
     if impl == "tdterm":
@@ -119,7 +120,8 @@ def _summary(rows: list[dict]) -> str:
     cells: dict[tuple, dict] = {}
     for r in rows:
         cell = (r["algo"], r["task"], r["steps"], r.get("norm", "off"))
-        cells.setdefault(cell, {}).setdefault(r["impl"], []).append(r["test_median"])
+        impl = r["impl"] + "".join(f" {k}={v}" for k, v in sorted(r.get("set", {}).items()))
+        cells.setdefault(cell, {}).setdefault(impl, []).append(r["test_median"])
     cpus = sorted({r.get("cpu", "?") for r in rows}) or [cpu_model()]
     lines = [f"CPU: {', '.join(cpus)}; zero handler, original reward, time limits as truncations, 100 test episodes",
              "| algorithm | task | env steps | normalization | tdterm mean [95% CI] (n) | SB3 mean [95% CI] (n) "
@@ -133,13 +135,16 @@ def _summary(rows: list[dict]) -> str:
         return f"{statistics.fmean(values):.1f} [{low:.1f}, {high:.1f}] ({len(values)})"
 
     for (algo, task, steps, norm), by in sorted(cells.items()):
-        ours, theirs = by.get("tdterm", []), by.get("sb3", [])
-        if len(ours) > 1 and len(theirs) > 1:
-            p = one_sided_welch(ours, theirs)
-            verdict = f"**yes** (p = {p:.3f})" if p < 0.05 else f"no (p = {p:.3f})"
-        else:
-            verdict = "—"
-        lines.append(f"| {algo} | {task} | {steps} | {norm} | {text(ours)} | {text(theirs)} | {verdict} |")
+        theirs = by.get("sb3", [])
+        for impl in sorted(k for k in by if k.startswith("tdterm")):
+            ours = by[impl]
+            if len(ours) > 1 and len(theirs) > 1:
+                p = one_sided_welch(ours, theirs)
+                verdict = f"**yes** (p = {p:.3f})" if p < 0.05 else f"no (p = {p:.3f})"
+            else:
+                verdict = "—"
+            label = norm + impl[len("tdterm") :].replace(" ", ", ", 1) if impl != "tdterm" else norm
+            lines.append(f"| {algo} | {task} | {steps} | {label} | {text(ours)} | {text(theirs)} | {verdict} |")
     return "\n".join(lines)
 
 
@@ -154,12 +159,16 @@ def main() -> int:
     parser.add_argument("--ppo-steps", type=int, default=300_000)
     parser.add_argument("--sac-steps", type=int, default=30_000)
     parser.add_argument("--normalize", choices=["off", "obs", "both"], default="off", help="PPO's normalization")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a tdterm hyperparameter for tdterm's runs only (SB3's runs are shared)")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("parity.jsonl"))
     parser.add_argument("--summary-only", action="store_true")
     args = parser.parse_args()
     done = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()] if args.out.exists() else []
-    key = lambda j: (j["impl"], j["algo"], j["task"], j["seed"], j["steps"], j.get("norm", "off"))  # noqa: E731
+    key = lambda j: (j["impl"], j["algo"], j["task"], j["seed"], j["steps"], j.get("norm", "off"),  # noqa: E731
+                     json.dumps(j.get("set", {}), sort_keys=True))  # fmt: skip
+    tdterm_set = dict(item.split("=", 1) for item in args.set)
     have = {key(r) for r in done}
     jobs = []
     for algo in args.algos.split(","):
@@ -171,6 +180,8 @@ def main() -> int:
                     job = {"impl": impl, "algo": algo, "task": task, "seed": seed, "steps": steps}
                     if algo == "ppo" and args.normalize != "off":
                         job["norm"] = args.normalize
+                    if impl == "tdterm" and tdterm_set:
+                        job["set"] = tdterm_set
                     if key(job) not in have:
                         jobs.append(job)
     if jobs and not args.summary_only:
