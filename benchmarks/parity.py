@@ -161,6 +161,7 @@ def main() -> int:
     parser.add_argument("--normalize", choices=["off", "obs", "both"], default="off", help="PPO's normalization")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="a tdterm hyperparameter for tdterm's runs only (SB3's runs are shared)")  # fmt: skip
+    parser.add_argument("--impls", default="tdterm,sb3", help="which implementations' runs to run")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("parity.jsonl"))
     parser.add_argument("--summary-only", action="store_true")
@@ -176,7 +177,7 @@ def main() -> int:
         steps = args.ppo_steps if algo == "ppo" else args.sac_steps
         for seed in args.seeds:
             for task in tasks:
-                for impl in ("tdterm", "sb3"):
+                for impl in args.impls.split(","):
                     job = {"impl": impl, "algo": algo, "task": task, "seed": seed, "steps": steps}
                     if algo == "ppo" and args.normalize != "off":
                         job["norm"] = args.normalize
