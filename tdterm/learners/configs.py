@@ -81,12 +81,6 @@ def config_dict(config: Any) -> dict:
     return out
 
 
-def neutral_values(config: Any) -> dict:
-    """The later fields' neutral values: what a stored run that lacks them trained with."""
-    return {f.name: f.metadata["neutral"] for f in dataclasses.fields(config)
-            if f.metadata.get("neutral", _NO_NEUTRAL) is not _NO_NEUTRAL}  # fmt: skip
-
-
 # Fields both learners have, written once.
 GAMMA = Domain("float", 0.0, 1.0, "()")  # 1 would make the value bounds r / (1 - gamma) infinite
 POSITIVE = Domain("float", 0.0, None, "()")

@@ -61,10 +61,8 @@ class ObservationNormalizer:
 
     def policy_state(self) -> dict:
         """What a saved policy keeps to act as the learner does (:mod:`tdterm.policy`)."""
-        import torch
-
-        return {"mean": torch.from_numpy(np.array(self.stats.mean)), "var": torch.from_numpy(np.array(self.stats.var)),
-                "clip": self.clip}  # fmt: skip
+        state = self.stats.state_dict()
+        return {"mean": state["mean"], "var": state["var"], "clip": self.clip}
 
 
 class RewardScaler:
