@@ -6,7 +6,8 @@ delta = y - V(s), where every TD target y comes from :func:`tdterm.handlers.td_t
 the terminal handler decides what an episode end is worth; the value network is regressed
 on the same targets (GAE returns). The paper used the author's PPO variant (policy gradient
 weighted by the TD error with reward bonuses and gain scheduling), which has no public code;
-this is standard PPO.
+this is standard PPO, with the field's optional observation normalization and reward scaling
+(:mod:`.normalize`; off by default).
 """
 
 from __future__ import annotations
@@ -385,10 +386,10 @@ class PPOLearner:
         diag = state.get("diagnostics")  # absent from checkpoints written before diagnostics
         if diag is not None:
             self._diag_sum, self._diag_updates, self._diag_last = dict(diag["sum"]), diag["updates"], dict(diag["last"])
-        for name, part in (("obs_norm", self.obs_norm), ("reward_scale", self.reward_scale)):
-            if part is not None:
-                stats = part.stats if name == "obs_norm" else part
-                stats.load_state_dict(state[name])
+        if self.obs_norm is not None:
+            self.obs_norm.stats.load_state_dict(state["obs_norm"])
+        if self.reward_scale is not None:
+            self.reward_scale.load_state_dict(state["reward_scale"])
 
 
 def make_members(
