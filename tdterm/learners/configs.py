@@ -76,7 +76,7 @@ def config_dict(config: Any) -> dict:
     for f in dataclasses.fields(config):
         value = getattr(config, f.name)
         neutral = f.metadata.get("neutral", _NO_NEUTRAL)
-        if neutral is _NO_NEUTRAL or value != neutral or type(value) is not type(neutral):
+        if neutral is _NO_NEUTRAL or value != neutral:
             out[f.name] = value
     return out
 
