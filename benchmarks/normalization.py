@@ -3,7 +3,8 @@ tables' PPO runs), observations only, observations and reward scaling -- each ce
 median over its seeds with a 95% bootstrap interval, and per setting the cells where it is
 clearly better or clearly worse than off (one-sided Welch, p < 0.05, as the reports test), its
 mean normalized score (each task and sign's cell means rescaled to [0, 1] between the lowest
-and highest of all settings and handlers) and its diverged runs.
+and highest of all settings and handlers) and its diverged runs; and the default by a rule fixed
+before the grids ran (:func:`choose`).
 
 The runs come from databases (read-only): ``--off`` those of the shipped tables, ``--on`` those
 of ``benchmarks/normalization/table1.toml`` and ``table2.toml``; only PPO runs that are done
@@ -81,19 +82,38 @@ def analyse(rows: list[dict]) -> dict:
             elif one_sided_welch(on, off) < 0.05:
                 summary[s]["worse"] += 1
                 verdicts.setdefault(key, {})[s] = "worse"
-    # Scores: within each task and sign, cell means rescaled over every setting and handler.
+    # Scores: within each task and sign, cell means rescaled over every setting and handler --
+    # of the cells where every setting has run, so that a partial grid compares like with like.
     groups: dict[tuple, list] = {}
     for (task, sign, handler), by in cells.items():
+        if not set(SETTINGS) <= set(by):
+            continue
         for s, values in by.items():
             groups.setdefault((task, sign), []).append((s, handler, statistics.fmean(values)))
     for entries in groups.values():
-        settings_here = {s for s, _, _ in entries}
-        if not set(SETTINGS) <= settings_here:
-            continue  # compared only where every setting has run
         low, high = min(m for _, _, m in entries), max(m for _, _, m in entries)
         for s, _, m in entries:
             summary[s]["scores"].append((m - low) / (high - low) if high > low else 0.5)
-    return {"cells": cells, "summary": summary, "verdicts": verdicts}
+    return {"cells": cells, "summary": summary, "verdicts": verdicts, "choice": choose(cells, summary)}
+
+
+def choose(cells: dict, summary: dict, seeds: int = 5) -> str:
+    """The default by the rule fixed before the grids ran: only once every cell has ``seeds``
+    runs of every setting; the setting with the most cells clearly better than off less those
+    clearly worse (off: 0), a tie going to the higher mean normalized score, then to the
+    setting that changes less (off, then obs)."""
+    short = sum(1 for by in cells.values() for s in SETTINGS if len(by.get(s, [])) < seeds)
+    if short:
+        return f"not yet: {short} cell settings have fewer than {seeds} finished runs"
+
+    def merit(s):
+        net = 0 if s == "off" else summary[s]["better"] - summary[s]["worse"]
+        score = statistics.fmean(summary[s]["scores"]) if summary[s]["scores"] else 0.0
+        return (net, score, -SETTINGS.index(s))
+
+    best = max(SETTINGS, key=merit)
+    net, score, _ = merit(best)
+    return f"{best} (clearly better less clearly worse than off: {net}; mean normalized score {score:.3f})"
 
 
 def render(result: dict) -> str:
@@ -111,7 +131,7 @@ def render(result: dict) -> str:
         shown = [text(by.get(s, [])) + {"better": " ▲", "worse": " ▼"}.get(marks.get(s, ""), "") for s in SETTINGS]
         lines.append(f"| {' | '.join(key)} | {' | '.join(shown)} |")
     lines += ["", "▲ / ▼: clearly better / worse than off (one-sided Welch, p < 0.05)", "",
-              "| setting | cells compared | clearly better | clearly worse | mean normalized score (task-signs) "
+              "| setting | cells compared | clearly better | clearly worse | mean normalized score (cells) "
               "| diverged runs | CPU |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for s in SETTINGS:
         row = result["summary"][s]
@@ -120,6 +140,7 @@ def render(result: dict) -> str:
         better, worse = ("—", "—") if s == "off" else (row["better"], row["worse"])
         lines.append(f"| {s} | {compared} | {better} | {worse} | {score} | {row['diverged']} | "
                      f"{', '.join(row['cpus']) or '—'} |")  # fmt: skip
+    lines += ["", f"Default by the rule (benchmarks/normalization.py: choose): {result['choice']}"]
     return "\n".join(lines)
 
 
