@@ -3,9 +3,9 @@ imports (torch, simulators) happen inside the commands that need them, so ``tdte
 answers at once.
 
 Commands live in ``train_command`` (one run), ``grid_commands`` (run, resume, status,
-export, db upgrade), ``report_commands`` (report, plot), ``verify_command`` (verify) and
-``run_commands`` (evaluate, status --run), ``machine_commands`` (calibrate), ``config_command``
-(config); what they share is in ``common``.
+export), ``db_commands`` (db upgrade, compact, merge), ``report_commands`` (report, plot),
+``verify_command`` (verify), ``run_commands`` (evaluate, status --run), ``machine_commands``
+(calibrate), ``config_command`` (config); what they share is in ``common``.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import typer
 
 from tdterm_cli import (
     config_command,
+    db_commands,
     grid_commands,
     machine_commands,
     report_commands,
@@ -49,8 +50,9 @@ app.command()(machine_commands.calibrate)
 app.command()(config_command.config)
 app.command()(tasks_command.tasks)
 db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
-db_app.command("upgrade")(grid_commands.db_upgrade)
-db_app.command("compact")(grid_commands.db_compact)
+db_app.command("upgrade")(db_commands.db_upgrade)
+db_app.command("compact")(db_commands.db_compact)
+db_app.command("merge")(db_commands.db_merge)
 app.add_typer(db_app, name="db")
 
 

@@ -1,4 +1,4 @@
-"""Grid commands: run, resume, status, export, db upgrade. Thin: the library does the work."""
+"""Grid commands: run, resume, status, export. Thin: the library does the work."""
 
 from __future__ import annotations
 
@@ -393,39 +393,3 @@ def export(
             raise fail(f"--format parquet needs the 'parquet' extra: pip install 'tdterm[parquet]' ({exc})")
     if out is not None:
         typer.echo(f"wrote {len(rows)} runs to {out}", err=True)
-
-
-def db_compact(db: Db = "experiments.db") -> None:
-    """Make a database small to ship or archive: drop the full per-episode learning curves of
-    finished runs whose diagnostics keep their compacted curve (what `plot` draws), then
-    VACUUM. Results, test returns, diagnostics and policies are kept."""
-    store = open_store(db, must_exist=True, allow_empty=False, writable=True)
-    from tdterm.store.engine import readable_revisions
-
-    with store_errors(db):
-        if store.current_revision() not in readable_revisions():
-            raise fail(f"the database's schema is older than this tdterm's: run 'tdterm db upgrade --db {db}' first")
-        running = store.counts().get("running", 0)
-    if running:
-        raise fail(f"{running} runs of the database are running: compact it once its grid has stopped")
-    before = store.path.stat().st_size if store.path is not None else None
-    with store_errors(db):
-        dropped = store.drop_learning_curves()
-        store.vacuum()
-    size = ""
-    if before is not None:
-        size = f"; {before / 1e6:.1f} MB -> {store.path.stat().st_size / 1e6:.1f} MB"
-    typer.echo(f"database {store.display_url}: dropped the full learning curves of {dropped} runs{size}")
-
-
-def db_upgrade(db: Db = "experiments.db") -> None:
-    """Create the results database or bring its schema to this tdterm's version."""
-    store = open_store(db, must_exist=False, writable=True)
-    with store_errors(db):
-        before = store.current_revision()
-        head = store.upgrade()
-    typer.echo(
-        f"database {store.display_url}: schema {before or 'empty'} -> {head}"
-        if before != head
-        else f"database {store.display_url}: schema already at {head}"
-    )
