@@ -104,3 +104,31 @@ def test_the_saved_policy_normalizes_as_the_learner_did_and_reproduces_the_test(
     assert evaluate(policy, config) == whole.test_returns
     without = dataclasses.replace(policy, obs_norm=None)
     assert evaluate(without, config) != whole.test_returns  # the statistics matter
+
+
+def test_where_report_and_export_see_a_field_left_out_at_its_neutral_value(tmp_path):
+    """A run at a field's neutral value stores no such field (its hash stays that of the runs
+    before it); --where, report's hints and export still read it as the value it trained with."""
+    import csv
+    import io
+    import json
+    import sqlite3
+
+    from helpers import tdterm
+
+    spec = tmp_path / "two.toml"
+    spec.write_text('algorithms = ["ppo"]\nhandlers = ["zero"]\ntasks = ["pendulum-mujoco"]\nsigns = ["negative"]\n'
+                    'seeds = [0]\nepisodes = 3\ntest_episodes = 2\n[ppo]\nhidden = 16\nn_steps = 32\n'
+                    'minibatch_size = 16\nepochs = 1\nnormalize_obs = [false, true]\n')  # fmt: skip
+    db = tmp_path / "two.db"
+    tdterm("run", spec, "--db", db, "--workers", "2", check=True)
+    stored = [json.loads(h) for (h,) in sqlite3.connect(db).execute("select hyperparameters from runs order by id")]
+    assert "normalize_obs" not in stored[0] and stored[1]["normalize_obs"] is True
+    for wanted in ("false", "true"):
+        out = tdterm("export", "--db", db, "--format", "csv", "--where", f"normalize_obs={wanted}", check=True).stdout
+        rows = list(csv.DictReader(io.StringIO(out)))
+        assert [r["normalize_obs"] for r in rows] == [wanted.capitalize()]
+    mixed = tdterm("report", "--db", db, "--table", "1")
+    assert (
+        mixed.returncode == 2 and "ppo.normalize_obs=false" in mixed.stderr and "ppo.normalize_obs=true" in mixed.stderr
+    )

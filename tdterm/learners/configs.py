@@ -81,6 +81,18 @@ def config_dict(config: Any) -> dict:
     return out
 
 
+def with_neutral_fields(config: Any, stored: Mapping[str, Any]) -> dict:
+    """Stored hyperparameters (a :func:`config_dict`) with the fields it left out at their
+    neutral values written back in: what the run trained with, so that a run stored before a
+    field existed and one that set it compare field by field (reports, ``--where``, export)."""
+    out = dict(stored)
+    for f in dataclasses.fields(config):
+        neutral = f.metadata.get("neutral", _NO_NEUTRAL)
+        if neutral is not _NO_NEUTRAL and f.name not in out:
+            out[f.name] = neutral
+    return out
+
+
 # Fields both learners have, written once.
 GAMMA = Domain("float", 0.0, 1.0, "()")  # 1 would make the value bounds r / (1 - gamma) infinite
 POSITIVE = Domain("float", 0.0, None, "()")

@@ -18,9 +18,9 @@ import importlib
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Optional
 
-from .configs import PPOConfig, SACConfig, apply_overrides, check_config
+from .configs import PPOConfig, SACConfig, apply_overrides, check_config, with_neutral_fields
 
-__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm", "learner_config"]
+__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm", "learner_config", "trained_hyperparameters"]
 
 
 @dataclass(frozen=True)
@@ -90,3 +90,11 @@ def get_algorithm(name: str) -> Algorithm:
 def learner_config(algo: str, overrides: Optional[Mapping[str, Any]] = None):
     """The algorithm's default hyperparameters with ``overrides`` applied, every field checked."""
     return check_config(apply_overrides(get_algorithm(algo).config(), overrides))
+
+
+def trained_hyperparameters(algo: str, stored: Mapping[str, Any]) -> dict:
+    """A run's stored hyperparameters with the fields left out at their neutral values written
+    in (:func:`~.configs.with_neutral_fields`); an algorithm this tdterm does not know keeps
+    what was stored."""
+    entry = ALGORITHMS.get(algo)
+    return dict(stored) if entry is None else with_neutral_fields(entry.config, stored)

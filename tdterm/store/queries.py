@@ -6,6 +6,7 @@ from typing import Optional
 
 from sqlalchemy import case, func, select
 
+from ..learners.registry import trained_hyperparameters
 from .models import STATUSES, Grid, GridRun, Policy, Run
 
 __all__ = ["Queries", "RECORD_COLUMNS"]
@@ -113,7 +114,9 @@ class Queries:
             defined = config.get("task_definition")
             if isinstance(defined, dict) and isinstance(defined.get("column"), str) and defined["column"]:
                 record["task_column"] = defined["column"]  # a spec-defined task's heading (report --tasks)
-            record["hyperparameters"] = dict(hyper)
+            # What it trained with: the fields stored runs leave out at their neutral values
+            # written in, so that --where normalize_obs=false finds runs stored before the field.
+            record["hyperparameters"] = trained_hyperparameters(record["algorithm"], hyper)
             record["grids"] = grids.get(record["id"], [])
             if curves:
                 record["learning_curve"] = row[n + 2]
