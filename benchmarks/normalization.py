@@ -82,6 +82,14 @@ def analyse(rows: list[dict]) -> dict:
             elif one_sided_welch(on, off) < 0.05:
                 summary[s]["worse"] += 1
                 verdicts.setdefault(key, {})[s] = "worse"
+    # Reward scaling on top of observations: both against obs, cell by cell.
+    both_vs_obs = {"better": 0, "worse": 0, "cells": 0}
+    for by in cells.values():
+        obs, both = by.get("obs", []), by.get("both", [])
+        if len(obs) >= 2 and len(both) >= 2:
+            both_vs_obs["cells"] += 1
+            both_vs_obs["better"] += one_sided_welch(obs, both) < 0.05
+            both_vs_obs["worse"] += one_sided_welch(both, obs) < 0.05
     # Scores: within each task and sign, cell means rescaled over every setting and handler --
     # of the cells where every setting has run, so that a partial grid compares like with like.
     groups: dict[tuple, list] = {}
@@ -94,7 +102,8 @@ def analyse(rows: list[dict]) -> dict:
         low, high = min(m for _, _, m in entries), max(m for _, _, m in entries)
         for s, _, m in entries:
             summary[s]["scores"].append((m - low) / (high - low) if high > low else 0.5)
-    return {"cells": cells, "summary": summary, "verdicts": verdicts, "choice": choose(cells, summary)}
+    return {"cells": cells, "summary": summary, "verdicts": verdicts, "both_vs_obs": both_vs_obs,
+            "choice": choose(cells, summary)}  # fmt: skip
 
 
 def choose(cells: dict, summary: dict, seeds: int = 5) -> str:
@@ -140,7 +149,10 @@ def render(result: dict) -> str:
         better, worse = ("—", "—") if s == "off" else (row["better"], row["worse"])
         lines.append(f"| {s} | {compared} | {better} | {worse} | {score} | {row['diverged']} | "
                      f"{', '.join(row['cpus']) or '—'} |")  # fmt: skip
-    lines += ["", f"Default by the rule (benchmarks/normalization.py: choose): {result['choice']}"]
+    b = result["both_vs_obs"]
+    lines += ["", f"Reward scaling on top of observations (both against obs): clearly better in {b['better']}, "
+              f"clearly worse in {b['worse']} of {b['cells']} cells",
+              "", f"Default by the rule (benchmarks/normalization.py: choose): {result['choice']}"]  # fmt: skip
     return "\n".join(lines)
 
 
