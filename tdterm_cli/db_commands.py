@@ -84,5 +84,5 @@ def db_merge(
     typer.echo(
         f"merged {other.display_url} into {store.display_url}: {report.added} runs added, "
         f"{report.completed} pending or failed runs finished, {report.kept} already finished here (kept), "
-        f"{len(report.left_out)} left out, {len(report.busy)} running here"
+        f"{len(report.left_out)} left out, {len(report.busy)} running here, {report.unfinished} not finished there"
     )

@@ -30,7 +30,7 @@ def _report(db):
     return tdterm("report", "--db", db, "--table", "1", "--format", "markdown", check=True).stdout
 
 
-def test_a_finished_grid_merged_into_a_new_database_keeps_every_result_policy_and_grid(smoke_db, tmp_path):
+def test_a_finished_grid_merged_into_a_new_database_keeps_every_result_policy_and_grid(smoke_db, tmp_path, fresh_copy):
     target = tmp_path / "gathered.db"
     proc = tdterm("db", "merge", smoke_db, "--db", target)
     assert proc.returncode == 0, proc.stderr
@@ -43,6 +43,13 @@ def test_a_finished_grid_merged_into_a_new_database_keeps_every_result_policy_an
     assert _report(target) == _report(smoke_db)
     again = tdterm("db", "merge", smoke_db, "--db", target)
     assert "0 runs added" in again.stdout and "8 already finished here (kept)" in again.stdout
+    unfinished = fresh_copy(smoke_db)  # a grid half done there: its pending runs wait, unsaid
+    con = sqlite3.connect(unfinished)
+    con.execute("update runs set status = 'pending' where id in (1, 2)")
+    con.commit()
+    con.close()
+    partial = tdterm("db", "merge", unfinished, "--db", tmp_path / "partial.db")
+    assert "6 runs added" in partial.stdout and "2 not finished there" in partial.stdout and not partial.stderr
     assert _rows(target, "select (select count(*) from runs), (select count(*) from grids)") == [(8, 1)]
     # The grid, added again here, finds every run it names already finished: nothing trains.
     rerun = tdterm("run", "--preset", "smoke", "--db", target, "--workers", "1")

@@ -36,6 +36,7 @@ class MergeReport:
     added: int = 0  # new to this database
     completed: int = 0  # pending or failed here, finished with the other's result
     kept: int = 0  # finished here already
+    unfinished: int = 0  # pending, running or failed there: nothing to merge yet
     left_out: list[str] = field(default_factory=list)  # a line each: the other's id and why
     differ: list[str] = field(default_factory=list)  # finished in both with different test medians
     busy: list[str] = field(default_factory=list)  # running here: left to its driver
@@ -110,6 +111,9 @@ def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeRepo
             links.setdefault(run_id, []).append(grid_id)
     good = []
     for run in runs:
+        if run.status != "done":
+            report.unfinished += 1
+            continue
         why = check_source_run(run)
         if why is None:
             good.append(run)
