@@ -12,7 +12,8 @@ of ``benchmarks/normalization/table1.toml`` and ``table2.toml``; only PPO runs t
 are printed with it.
 
 Usage: python benchmarks/normalization.py [--off experiments.db.example examples/table2-lite.db]
-       [--on norm-table1.db norm-table2.db]   (prints Markdown tables)
+       [--on benchmarks/normalization/norm-table1.db benchmarks/normalization/norm-table2.db]
+       (prints Markdown tables; the two grids' databases are committed there, to resume and read)
 """
 
 from __future__ import annotations
@@ -160,7 +161,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--off", type=Path, nargs="+", default=[Path("experiments.db.example"),
                                                                Path("examples/table2-lite.db")])  # fmt: skip
-    parser.add_argument("--on", type=Path, nargs="+", default=[Path("norm-table1.db"), Path("norm-table2.db")])
+    here = Path(__file__).resolve().parent / "normalization"
+    parser.add_argument("--on", type=Path, nargs="+", default=[here / "norm-table1.db", here / "norm-table2.db"])
     args = parser.parse_args()
     rows = [r for r in read_runs(args.off) if r["setting"] == "off"] + read_runs(args.on)
     print(render(analyse(rows)))
