@@ -159,9 +159,10 @@ def render(result: dict) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--off", type=Path, nargs="+", default=[Path("experiments.db.example"),
-                                                               Path("examples/table2-lite.db")])  # fmt: skip
-    here = Path(__file__).resolve().parent / "normalization"
+    root = Path(__file__).resolve().parent.parent
+    parser.add_argument("--off", type=Path, nargs="+",
+                        default=[root / "experiments.db.example", root / "examples" / "table2-lite.db"])  # fmt: skip
+    here = root / "benchmarks" / "normalization"
     parser.add_argument("--on", type=Path, nargs="+", default=[here / "norm-table1.db", here / "norm-table2.db"])
     args = parser.parse_args()
     rows = [r for r in read_runs(args.off) if r["setting"] == "off"] + read_runs(args.on)
