@@ -72,9 +72,8 @@ def db_merge(
             raise fail(f"{other.display_url}'s schema is older than this tdterm's: run 'tdterm db upgrade' on it first")
     ids = [r["id"] for r in selected_records(other, where, grid)]
     store = open_store(db, must_exist=False, writable=True)
-    if store.path is not None and other.path is not None and store.path.resolve() == other.path.resolve():
-        raise fail("a database cannot be merged into itself")
-    if store.path is None and store.url == other.url:
+    same_file = store.path is not None and other.path is not None and store.path.resolve() == other.path.resolve()
+    if same_file or store.url == other.url:
         raise fail("a database cannot be merged into itself")
     with store_errors(db):
         store.upgrade()

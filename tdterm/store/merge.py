@@ -49,9 +49,7 @@ def _finite_numbers(value: Any) -> bool:
 
 
 def check_source_run(run: Run) -> Optional[str]:
-    """Why the other database's run cannot be merged (a line), or None."""
-    if run.status != "done":
-        return f"it is {run.status}, not finished"
+    """Why the other database's finished run cannot be merged (a line), or None."""
     for name in ("config", "hyperparameters"):
         if not isinstance(getattr(run, name), dict):
             return f"its stored {name} is not a JSON object"
@@ -99,8 +97,13 @@ def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeRepo
     report = MergeReport()
     wanted = None if ids is None else set(ids)
     with source.session() as s:
-        query = select(Run).order_by(Run.id)
-        runs = [r for r in s.scalars(query).all() if wanted is None or r.id in wanted]
+        statuses = [(i, st) for i, st in s.execute(select(Run.id, Run.status)).all() if wanted is None or i in wanted]
+        report.unfinished = sum(st != "done" for _, st in statuses)
+        finished = {i for i, st in statuses if st == "done"}
+        # Only the finished runs' whole rows (diagnostics and all) are read.
+        runs = [
+            r for r in s.scalars(select(Run).where(Run.status == "done").order_by(Run.id)).all() if r.id in finished
+        ]
         for r in runs:
             s.expunge(r)
         grids = {g.id: g for g in s.scalars(select(Grid)).all()}
@@ -111,9 +114,6 @@ def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeRepo
             links.setdefault(run_id, []).append(grid_id)
     good = []
     for run in runs:
-        if run.status != "done":
-            report.unfinished += 1
-            continue
         why = check_source_run(run)
         if why is None:
             good.append(run)
@@ -147,7 +147,6 @@ def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeRepo
             for run in chunk:
                 match = [getattr(Run, c) == getattr(run, c) for c in _KEY]
                 here = s.execute(select(Run).where(*match)).scalar_one_or_none()
-                values = _columns(run)
                 if here is not None and here.status == "done":
                     step.kept += 1
                     if here.test_median != run.test_median:
@@ -160,7 +159,7 @@ def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeRepo
                     step.busy.append(f"run {run.id}: running here (run {here.id}); left to its driver")
                     continue
                 elif here is not None:  # pending or failed: the other's result finishes it
-                    result = {k: v for k, v in values.items() if k not in (*_KEY, "config", "hyperparameters")}
+                    result = {k: v for k, v in _columns(run).items() if k not in (*_KEY, "config", "hyperparameters")}
                     waiting = (Run.id == here.id, Run.status.in_(("pending", "failed")))
                     if not s.execute(update(Run).where(*waiting).values(**result, claim_token=None, pid=None)).rowcount:
                         step.busy.append(f"run {run.id}: claimed here meanwhile (run {here.id}); left to its driver")
@@ -171,7 +170,7 @@ def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeRepo
                     run_id = here.id
                     step.completed += 1
                 else:
-                    mine = Run(**values)
+                    mine = Run(**_columns(run))
                     s.add(mine)
                     s.flush()
                     if run.id in policies:
