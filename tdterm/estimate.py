@@ -17,8 +17,9 @@ from __future__ import annotations
 import functools
 import json
 import math
+import statistics
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Iterable, Optional, Sequence
 
 from .learners.registry import ALGORITHMS, learner_config
 from .task_table import TASKS
@@ -66,12 +67,20 @@ def time_limit(config) -> int:
     return spec.max_steps if spec is not None else 1000
 
 
-def run_seconds(config, stack: int = 1) -> float:
-    """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process."""
-
+def budget_steps(config) -> int:
+    """A run's step budget: its max_steps, or its episodes at the time limit where that is less."""
     steps = config.episodes * time_limit(config)
-    if config.max_steps is not None:
-        steps = min(steps, config.max_steps)
+    return steps if config.max_steps is None else min(steps, config.max_steps)
+
+
+def run_seconds(config, stack: int = 1, observed: Optional[dict] = None) -> float:
+    """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process;
+    at the rate of :func:`observed_rates` where ``observed`` has one for it."""
+
+    steps = budget_steps(config)
+    rate = (observed or {}).get(observed_key(config, stack))
+    if rate is not None:
+        return steps * rate
     measured = rates()["tasks"].get(config.task, {})
     learner = learner_config(config.algorithm, dict(config.overrides))
     if config.algorithm == "ppo" and "ppo" in measured:
@@ -112,16 +121,66 @@ def _sac_rates(measured: dict, precision: str, stack: int) -> Optional[dict]:
     return single
 
 
-def grid_seconds(configs, workers: int, stack: int) -> tuple[float, float]:
+def observed_key(config, stack: int) -> tuple:
+    """What a run's observed rate is kept by: its algorithm, task, precision, and whether it
+    trains stacked with others."""
+    precision = getattr(learner_config(config.algorithm, dict(config.overrides)), "precision", None)
+    return (config.algorithm, config.task, precision, stack > 1)
+
+
+def observed_rates(records: Iterable[dict]) -> dict[tuple, float]:
+    """Seconds on one core per step of budget that a database's finished runs took on this CPU
+    (``records``: :meth:`tdterm.store.queries.Queries.timings`), by :func:`observed_key`, the
+    median of their runs: the wall time from claim to result (process start and test episodes
+    included, beside whatever else ran then, as a grid of the same workers runs again), a
+    stack's over its members. Runs made on another CPU model or flags, resumed from a
+    checkpoint, or of a configuration this code cannot read are left out."""
+    from .machine import cpu_flags, cpu_model
+    from .runs import RunConfig
+
+    here, flags = cpu_model(), list(cpu_flags())
+    by_key: dict[tuple, list[float]] = {}
+    for r in records:
+        prov = r.get("provenance") if isinstance(r.get("provenance"), dict) else {}
+        numerics = prov.get("numerics") if isinstance(prov.get("numerics"), dict) else {}
+        if prov.get("cpu") != here or numerics.get("cpu_flags", flags) != flags or r.get("resumed_from_episode"):
+            continue
+        started, finished = r.get("started_at"), r.get("finished_at")
+        if started is None or finished is None:
+            continue
+        members = len(r["seed_group"]) if isinstance(r.get("seed_group"), list) and r["seed_group"] else 1
+        try:
+            config = RunConfig.from_dict(r["config"])
+            key, steps = observed_key(config, members), budget_steps(config)
+        except (KeyError, TypeError, ValueError):
+            continue
+        seconds = (finished - started).total_seconds() / members
+        if steps > 0 and seconds > 0:
+            by_key.setdefault(key, []).append(seconds / steps)
+    return {key: statistics.median(v) for key, v in by_key.items()}
+
+
+def observed_count(configs, stack: int, observed: dict) -> int:
+    """How many of the runs ``configs`` :func:`grid_seconds` estimates at an observed rate."""
+    return sum(1 for c in configs if observed_key(c, _stack_of(c, stack)) in observed)
+
+
+def _stack_of(config, stack: int) -> int:
+    return stack if ALGORITHMS[config.algorithm].stacks_seeds else 1
+
+
+def grid_seconds(configs, workers: int, stack: int, observed: Optional[dict] = None) -> tuple[float, float]:
     """(core-seconds, wall seconds) of the runs ``configs`` with ``workers`` processes at once,
     each process's start included: the core-seconds over the workers, or the longest process
-    where that is longer (a stack of runs ends with its longest)."""
+    where that is longer (a stack of runs ends with its longest). ``observed``
+    (:func:`observed_rates`): the rates this database's own runs took here, used first."""
     per_run, longest, processes = [], 0.0, 0.0
     for c in configs:
-        k = stack if ALGORITHMS[c.algorithm].stacks_seeds else 1
-        per_run.append(run_seconds(c, k))
+        k = _stack_of(c, stack)
+        per_run.append(run_seconds(c, k, observed))
         longest = max(longest, per_run[-1] * k)  # a process of k such runs
-        processes += 1.0 / k
+        if observed_key(c, k) not in (observed or {}):  # an observed time has its process's start
+            processes += 1.0 / k
     total = sum(per_run) + PROCESS_SECONDS * processes
     return total, max(total / max(1, workers), longest)
 

@@ -247,11 +247,7 @@ def status(
     _print_grids_and_configurations(console, store)
     for line in getattr(store, "malformed", []):
         console.print("warning: " + printable(line), markup=False, highlight=False)
-    if counts.get("pending") or counts.get("running"):
-        from tdterm_cli.machine_commands import ensure_rates
-
-        ensure_rates(reason="the time left")
-    _print_time_left(console, store.unfinished_configs(), workers or os.cpu_count() or 1)
+    _print_time_left(console, store, workers or os.cpu_count() or 1)
     for run in store.failures():
         tail = (run.error_tail or "").strip().splitlines()[-6:]
         label = printable(f"{run.algorithm}/{run.handler} {run.task} {run.reward_sign}").replace("[", "\\[")
@@ -282,50 +278,69 @@ def _warn_slow_precision(store) -> None:
     )
 
 
-def _print_estimate(store, workers: int) -> None:
-    """The run header's estimate of the runs left, from this CPU's rates (calibrated first
-    where the shipped rates put it over an hour: then 2 minutes of calibration are worth it)."""
-    from tdterm.estimate import choose_stack, grid_seconds, source
-    from tdterm.runs import RunConfig
-
-    try:
-        runs = [RunConfig.from_dict(c) for c in store.unfinished_configs()]
-        if not runs:
-            return
-        stack = choose_stack([r.algorithm for r in runs], workers)
-        _, wall = grid_seconds(runs, workers, stack)
-        from tdterm.estimate import rates
-
-        if wall > 3600 and rates()["source"] != "calibrated":
-            from tdterm_cli.machine_commands import ensure_rates
-
-            ensure_rates(reason="the estimate of a grid over an hour")
-            _, wall = grid_seconds(runs, workers, stack)
-    except (KeyError, TypeError, ValueError):
-        return
-    typer.echo(f"estimate: {len(runs)} runs left, ≈ {wall / 3600:.2f} h of wall time with {workers} "
-               f"worker{'s' if workers > 1 else ''} ({source()})", err=True)  # fmt: skip
-
-
-def _print_time_left(console, configs: list, workers: int) -> None:
-    """What the runs not yet done cost on this machine's measured rates (tdterm/estimate.py),
-    stacked as `tdterm run` would stack them for ``workers``; nothing where a stored
-    configuration is not one this code can estimate (a task or learner it does not know)."""
-    if not configs:
-        return
-    from tdterm.estimate import choose_stack, grid_seconds, source
+def _estimate(store, configs: list, workers: int, *, calibrate_over: Optional[float], reason: str):
+    """(runs, core-seconds, wall seconds, where the rates came from) of the stored
+    configurations ``configs`` with ``workers`` processes, stacked as `tdterm run` would stack
+    them: each run at the rate that the database's own finished runs took on this CPU where it
+    has one (:func:`tdterm.estimate.observed_rates`), else at this CPU's calibrated rates --
+    measured first (about 2 minutes) where the others' estimate is over ``calibrate_over``
+    seconds of wall time -- else the shipped ones. None where a configuration is not one this
+    code can estimate (a task or learner it does not know)."""
+    from tdterm.estimate import choose_stack, grid_seconds, observed_count, observed_rates, rates, source
     from tdterm.runs import RunConfig
 
     try:
         runs = [RunConfig.from_dict(c) for c in configs]
         stack = choose_stack([r.algorithm for r in runs], workers)
-        core, wall = grid_seconds(runs, workers, stack)
+        observed = observed_rates(store.timings())
+        seen = observed_count(runs, stack, observed)
+        core, wall = grid_seconds(runs, workers, stack, observed)
+        if (
+            seen < len(runs)
+            and calibrate_over is not None
+            and wall > calibrate_over
+            and rates()["source"] != "calibrated"
+        ):
+            from tdterm_cli.machine_commands import ensure_rates
+
+            ensure_rates(reason=reason)
+            core, wall = grid_seconds(runs, workers, stack, observed)
     except (KeyError, TypeError, ValueError):
+        return None
+    if seen == len(runs):
+        where = "at the times this database's finished runs took on this CPU"
+    elif seen:
+        where = f"{seen} at the times this database's finished runs took on this CPU, the rest at {source()}"
+    else:
+        where = source()
+    return runs, core, wall, where
+
+
+def _print_estimate(store, workers: int) -> None:
+    """The run header's estimate of the runs left (calibrating first where it is over an hour
+    and no run of the database was timed here: then 2 minutes of calibration are worth it)."""
+    found = _estimate(store, store.unfinished_configs(), workers, calibrate_over=3600.0,
+                      reason="the estimate of a grid over an hour")  # fmt: skip
+    if not found or not found[0]:
         return
+    runs, _, wall, where = found
+    typer.echo(f"estimate: {len(runs)} runs left, ≈ {wall / 3600:.2f} h of wall time with {workers} "
+               f"worker{'s' if workers > 1 else ''} ({where})", err=True)  # fmt: skip
+
+
+def _print_time_left(console, store, workers: int) -> None:
+    """What the runs not yet done cost on this machine (:func:`_estimate`)."""
+    configs = store.unfinished_configs()
+    if not configs:
+        return
+    found = _estimate(store, configs, workers, calibrate_over=0.0, reason="the time left")
+    if not found:
+        return
+    runs, core, wall, where = found
     plural = "s" if workers > 1 else ""
     console.print(
         f"left: {len(runs)} runs (running ones counted whole), ≈ {core / 3600:.1f} core-hours, "
-        f"≈ {wall / 3600:.1f} h of wall time with {workers} worker{plural} ({source()})",
+        f"≈ {wall / 3600:.1f} h of wall time with {workers} worker{plural} ({where})",
         highlight=False,
     )
 

@@ -526,3 +526,60 @@ def test_status_estimates_the_time_left_of_the_runs_not_done(tmp_path):
     assert f"≈ {wall / 3600:.1f} h of wall time with 2 workers" in " ".join(out.split())
     one = " ".join(tdterm("status", "--db", db, "--workers", "1", check=True).stdout.split())
     assert "with 1 worker (the shipped rates, measured on" in one
+
+
+def test_the_estimate_of_the_runs_left_uses_the_times_this_databases_runs_took_on_this_cpu(smoke_db, fresh_copy):
+    """A resumed grid is estimated from what its own finished runs took on this CPU (wall time
+    from claim to result, a stack's over its members) before any calibrated or shipped rate;
+    runs timed on another CPU, or resumed from a checkpoint, say nothing of this one."""
+    from tdterm.estimate import grid_seconds, observed_count, observed_key
+
+    db = fresh_copy(smoke_db)
+    con = sqlite3.connect(db)
+    con.execute("update runs set status = 'pending' where seed = 1 and handler = 'zero'")  # one PPO, one SAC
+    walls = {"ppo": 100, "sac": 400}
+    for algorithm, wall in walls.items():
+        con.execute("update runs set started_at = '2026-01-01 00:00:00', finished_at = datetime('2026-01-01 00:00:00', "
+                    "?) where algorithm = ? and status = 'done'", (f"+{wall} seconds", algorithm))  # fmt: skip
+    # Ignored: a SAC run timed on another CPU, a PPO run resumed from a checkpoint (each 100x slower).
+    con.execute("update runs set provenance = json_set(provenance, '$.cpu', 'Another CPU'), finished_at = "
+                "datetime(started_at, '+40000 seconds') where id = (select min(id) from runs where algorithm = 'sac' "
+                "and status = 'done')")  # fmt: skip
+    con.execute("update runs set resumed_from_episode = 10, finished_at = datetime(started_at, '+10000 seconds') "
+                "where id = (select min(id) from runs where algorithm = 'ppo' and status = 'done')")  # fmt: skip
+    con.commit()
+    observed, left = _timed(db)
+    assert sorted(c.algorithm for c in left) == ["ppo", "sac"]
+    assert observed_count(left, 1, observed) == 2
+    assert grid_seconds(left, 1, 1, observed) == pytest.approx((500.0, 500.0))  # 100 s + 400 s, no process start
+    out = " ".join(tdterm("status", "--db", db, "--workers", "1", check=True).stdout.split())
+    assert "left: 2 runs (running ones counted whole), ≈ 0.1 core-hours, ≈ 0.1 h of wall time with 1 worker" in out
+    assert "(at the times this database's finished runs took on this CPU)" in out
+    # PPO timed only elsewhere: its run at the rates at hand, SAC's still at its own.
+    con.execute("update runs set provenance = json_set(provenance, '$.cpu', 'Another CPU') where algorithm = 'ppo'")
+    con.commit()
+    out = " ".join(tdterm("status", "--db", db, "--workers", "1", check=True).stdout.split())
+    assert "(1 at the times this database's finished runs took on this CPU, the rest at the shipped rates" in out
+    # A stack of 4 that took 800 s is 200 s a member, for a stacked run.
+    con.execute("update runs set seed_group = json('[1, 2, 3, 4]'), finished_at = datetime(started_at, '+800 seconds')"
+                " where algorithm = 'sac' and status = 'done'")  # fmt: skip
+    con.commit()
+    con.close()
+    observed, _ = _timed(db)
+    sac = [c for c in left if c.algorithm == "sac"]
+    assert list(observed) == [observed_key(sac[0], 4)] and observed_key(sac[0], 4)[3]
+    assert grid_seconds(sac, 1, 4, observed)[0] == pytest.approx(200.0)
+    assert observed_count(sac, 1, observed) == 0  # one a process: not what the stack timed
+
+
+def _timed(db):
+    """The observed rates of a database's finished runs, and its runs left."""
+    from tdterm.estimate import observed_rates
+    from tdterm.runs import RunConfig
+    from tdterm.store import Store
+
+    store = Store(str(db))
+    try:
+        return observed_rates(store.timings()), [RunConfig.from_dict(c) for c in store.unfinished_configs()]
+    finally:
+        store.dispose()

@@ -47,6 +47,14 @@ class Queries:
         with self.session() as s:
             return list(s.scalars(select(Run.config).where(Run.status.in_(("pending", "running"))).order_by(Run.id)))
 
+    def timings(self) -> list[dict]:
+        """What the estimates read of each finished run (:func:`tdterm.estimate.observed_rates`):
+        its configuration, claim and result times, machine, stack and resumption."""
+        cols = (Run.config, Run.started_at, Run.finished_at, Run.provenance, Run.seed_group, Run.resumed_from_episode)
+        with self.session() as s:
+            rows = s.execute(select(*cols).where(Run.status == "done")).all()
+        return [dict(zip([c.key for c in cols], row)) for row in rows]
+
     def failures(self) -> list[Run]:
         with self.session() as s:
             return list(s.scalars(select(Run).where(Run.status == "failed").order_by(Run.id)))
