@@ -77,6 +77,12 @@ def seconds(value: float) -> str:
     return f"{value:.3g}" if value < 100 else f"{value:.0f}"
 
 
+def clock(value: float) -> str:
+    """Seconds as H:MM:SS."""
+    whole = int(value)
+    return f"{whole // 3600}:{whole // 60 % 60:02d}:{whole % 60:02d}"
+
+
 def print_result(result) -> None:
     from rich.table import Table
 
@@ -121,10 +127,12 @@ class GridReporter:
         self.log_lines = not err_console.is_terminal
         self.started_at = time.monotonic()
         self.last_counts: Optional[dict] = None
+        self.finished_before = 0  # runs finished when this driver started (its pace counts the others)
 
     def __enter__(self):
         self.bars.__enter__()
         counts = self.store.counts()
+        self.finished_before = counts["done"] + counts["failed"]
         self.grid_task = self.bars.add_task("grid", total=sum(counts.values()), info="", count="")
         self.counts(counts)
         return self
@@ -163,12 +171,17 @@ class GridReporter:
         if task is not None:
             self.bars.remove_task(task)
         if self.log_lines and status == "done":
-            elapsed = int(time.monotonic() - self.started_at)
+            elapsed = time.monotonic() - self.started_at
             c = self.store.counts()
-            total = sum(c.values())
+            total, finished = sum(c.values()), c["done"] + c["failed"]
+            # What is left at the pace of this driver's own finished runs (the bar's ETA, in words).
+            left = ""
+            if self.finished_before < finished < total:
+                pace = elapsed / (finished - self.finished_before)
+                left = f" · ≈ {clock((total - finished) * pace)} left at this pace"
             err_console.print(
-                f"{label}: done · grid {c['done'] + c['failed']}/{total} finished, {c['running']} running, "
-                f"{c['failed']} failed · {elapsed // 3600}:{elapsed // 60 % 60:02d}:{elapsed % 60:02d} elapsed",
+                f"{label}: done · grid {finished}/{total} finished, {c['running']} running, "
+                f"{c['failed']} failed · {clock(elapsed)} elapsed{left}",
                 markup=False,
                 highlight=False,
                 soft_wrap=True,

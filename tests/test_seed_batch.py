@@ -1,6 +1,7 @@
 """SAC runs trained together in one process (stacked networks): seeds of one cell, members of several."""
 
 import json
+import re
 import sqlite3
 
 import numpy as np
@@ -277,6 +278,14 @@ def test_a_grid_stacks_sac_by_default_with_the_same_numbers(smoke_db, tmp_path):
     assert "stacking up to 2 SAC runs" in proc.stderr
     # Not a terminal: a line per finished run says how far the grid is.
     assert ": done · grid 1/8 finished" in proc.stderr and "grid 8/8 finished, 0 running, 0 failed" in proc.stderr
+    # With what is left at this driver's pace: the runs left times its seconds a finished run.
+    lines = proc.stderr.splitlines()
+    first = next(line for line in lines if ": done · grid 1/8 finished" in line)
+    clocks = re.search(r"(\d+):(\d\d):(\d\d) elapsed · ≈ (\d+):(\d\d):(\d\d) left at this pace", first)
+    h, m, sec, lh, lm, ls = map(int, clocks.groups())
+    elapsed, left = 3600 * h + 60 * m + sec, 3600 * lh + 60 * lm + ls
+    assert 7 * elapsed <= left < 7 * (elapsed + 1)
+    assert "left at this pace" not in next(line for line in lines if "grid 8/8 finished" in line)
     reference, stacked = results(smoke_db), results(db)
     assert stacked.keys() == reference.keys()
     for key, run in stacked.items():
