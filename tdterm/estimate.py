@@ -73,14 +73,10 @@ def budget_steps(config) -> int:
     return steps if config.max_steps is None else min(steps, config.max_steps)
 
 
-def run_seconds(config, stack: int = 1, observed: Optional[dict] = None) -> float:
-    """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process;
-    at the rate of :func:`observed_rates` where ``observed`` has one for it."""
+def run_seconds(config, stack: int = 1) -> float:
+    """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process."""
 
     steps = budget_steps(config)
-    rate = (observed or {}).get(observed_key(config, stack))
-    if rate is not None:
-        return steps * rate
     measured = rates()["tasks"].get(config.task, {})
     learner = learner_config(config.algorithm, dict(config.overrides))
     if config.algorithm == "ppo" and "ppo" in measured:
@@ -177,10 +173,13 @@ def grid_seconds(configs, workers: int, stack: int, observed: Optional[dict] = N
     per_run, longest, processes = [], 0.0, 0.0
     for c in configs:
         k = _stack_of(c, stack)
-        per_run.append(run_seconds(c, k, observed))
-        longest = max(longest, per_run[-1] * k)  # a process of k such runs
-        if observed_key(c, k) not in (observed or {}):  # an observed time has its process's start
+        rate = observed.get(observed_key(c, k)) if observed else None
+        if rate is not None:  # an observed time has its process's start in it
+            per_run.append(budget_steps(c) * rate)
+        else:
+            per_run.append(run_seconds(c, k))
             processes += 1.0 / k
+        longest = max(longest, per_run[-1] * k)  # a process of k such runs
     total = sum(per_run) + PROCESS_SECONDS * processes
     return total, max(total / max(1, workers), longest)
 
