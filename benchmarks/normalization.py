@@ -6,12 +6,13 @@ mean normalized score (each task and sign's cell means rescaled to [0, 1] betwee
 and highest of all settings and handlers) and its diverged runs; and the default by a rule fixed
 before the grids ran (:func:`choose`).
 
-The runs come from databases (read-only): ``--off`` those of the shipped tables, ``--on`` those
+The runs come from databases (read-only): ``--off`` those of the shipped tables as of a24f04a
+(the last with PPO at generation 1 of the defaults, read from git), ``--on`` those
 of ``benchmarks/normalization/table1.toml`` and ``table2.toml``; only PPO runs that are done
 (or diverged) are read, each setting known by its stored hyperparameters. Every setting's CPUs
 are printed with it.
 
-Usage: python benchmarks/normalization.py [--off experiments.db.example examples/table2-lite.db]
+Usage: python benchmarks/normalization.py [--off DB ...]  (default: the shipped tables at a24f04a, from git)
        [--on benchmarks/normalization/norm-table1.db benchmarks/normalization/norm-table2.db]
        (prints Markdown tables; the two grids' databases are committed there, to resume and read)
 """
@@ -22,7 +23,9 @@ import argparse
 import json
 import sqlite3
 import statistics
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -33,6 +36,16 @@ SETTINGS = ("off", "obs", "both")
 def setting_of(hyper: dict) -> str:
     obs, reward = bool(hyper.get("normalize_obs")), bool(hyper.get("normalize_reward"))
     return {(False, False): "off", (True, False): "obs", (True, True): "both"}.get((obs, reward), "reward only")
+
+
+def cpu_label(prov) -> str:
+    """A run's CPU as its provenance gives it: the model name and its vector units (two CPUs of
+    one model name can differ in them)."""
+    prov = prov or {}
+    flags = set((prov.get("numerics") or {}).get("cpu_flags") or ())
+    units = "AMX" if "amx_bf16" in flags else "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else ""
+    units += ", bf16" if units and "avx512_bf16" in flags and "amx_bf16" not in flags else ""
+    return f"{prov.get('cpu', '?')}" + (f" ({units})" if units else "")
 
 
 def read_runs(paths: list[Path]) -> list[dict]:
@@ -47,7 +60,7 @@ def read_runs(paths: list[Path]) -> list[dict]:
         for task, sign, handler, seed, status, median, hyper, prov, steps in db.execute(query):
             rows.append({"task": task, "sign": sign, "handler": handler, "seed": seed, "status": status,
                          "median": median, "setting": setting_of(json.loads(hyper)), "steps": steps,
-                         "cpu": (json.loads(prov) or {}).get("cpu", "?") if prov else "?"})  # fmt: skip
+                         "cpu": cpu_label(json.loads(prov) if prov else None)})  # fmt: skip
         db.close()
     return rows
 
@@ -161,13 +174,33 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     root = Path(__file__).resolve().parent.parent
     parser.add_argument("--off", type=Path, nargs="+",
-                        default=[root / "experiments.db.example", root / "examples" / "table2-lite.db"])  # fmt: skip
+                        help=f"databases with the off runs (default: the shipped tables as of commit {OFF_COMMIT}, "
+                             "read from git: the last with PPO at generation 1 of the defaults)")  # fmt: skip
     here = root / "benchmarks" / "normalization"
     parser.add_argument("--on", type=Path, nargs="+", default=[here / "norm-table1.db", here / "norm-table2.db"])
     args = parser.parse_args()
-    rows = [r for r in read_runs(args.off) if r["setting"] == "off"] + read_runs(args.on)
-    print(render(analyse(rows)))
+    with tempfile.TemporaryDirectory() as tmp:
+        off = args.off or shipped_at(OFF_COMMIT, root, Path(tmp))
+        rows = [r for r in read_runs(off) if r["setting"] == "off"] + read_runs(args.on)
+        print(render(analyse(rows)))
     return 0
+
+
+# The shipped tables' PPO runs were the off setting up to this commit; from the next, the shipped
+# databases hold the chosen setting's runs (benchmarks/normalization/rebuild.py).
+OFF_COMMIT = "a24f04a"
+SHIPPED = ("experiments.db.example", "examples/table2-lite.db")
+
+
+def shipped_at(commit: str, root: Path, into: Path) -> list[Path]:
+    """The shipped lite tables' databases as they were at ``commit`` (``git show``)."""
+    out = []
+    for name in SHIPPED:
+        path = into / Path(name).name
+        with open(path, "wb") as f:
+            subprocess.run(["git", "-C", str(root), "show", f"{commit}:{name}"], stdout=f, check=True)
+        out.append(path)
+    return out
 
 
 if __name__ == "__main__":

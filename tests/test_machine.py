@@ -121,14 +121,17 @@ def test_verify_names_what_differs_as_not_comparable_and_anyway_reruns_it(smoke_
     con = sqlite3.connect(db)
     run_id, provenance = con.execute("select id, provenance from runs where algorithm = 'ppo' order by id").fetchone()
     other = json.loads(provenance)
-    other["numerics"] = {**other["numerics"], "torch_cpu_capability": "AVX512", "cpu_flags": ["avx2", "amx_bf16"]}
+    here = other["numerics"]  # made on this machine: another CPU's facts are written in
+    capability = "AVX2" if here["torch_cpu_capability"] == "AVX512" else "AVX512"
+    flags = [f for f in here["cpu_flags"] if f != "avx2"] + ["amx_fp8"]  # avx2: on every CPU tdterm runs on
+    other["numerics"] = {**here, "torch_cpu_capability": capability, "cpu_flags": flags}
     other["packages"]["mujoco"] = "0.0.1"
     con.execute("update runs set provenance = ? where id = ?", (json.dumps(other), run_id))
     con.commit()
     proc = tdterm("verify", "--db", db, "--run", run_id)
     assert proc.returncode == 3, proc.stdout + proc.stderr
     assert ": not comparable bit for bit" in proc.stdout and "DIFFERS" not in proc.stdout
-    for text in ("mujoco 0.0.1 then", "torch_cpu_capability AVX512 then", "amx_bf16 then only"):
+    for text in ("mujoco 0.0.1 then", f"torch_cpu_capability {capability} then", "amx_fp8 then only", "avx2 now only"):
         assert text in proc.stdout
     assert "0 of 1 runs match bit for bit; 1 not comparable" in proc.stderr
     proc = tdterm("verify", "--db", db, "--run", run_id, "--anyway")
