@@ -97,13 +97,15 @@ def analyse(rows: list[dict]) -> dict:
                 summary[s]["worse"] += 1
                 verdicts.setdefault(key, {})[s] = "worse"
     # Reward scaling on top of observations: both against obs, cell by cell.
-    both_vs_obs = {"better": 0, "worse": 0, "cells": 0}
-    for by in cells.values():
+    both_vs_obs = {"better": [], "worse": [], "cells": 0}
+    for key, by in sorted(cells.items()):
         obs, both = by.get("obs", []), by.get("both", [])
         if len(obs) >= 2 and len(both) >= 2:
             both_vs_obs["cells"] += 1
-            both_vs_obs["better"] += one_sided_welch(obs, both) < 0.05
-            both_vs_obs["worse"] += one_sided_welch(both, obs) < 0.05
+            if one_sided_welch(obs, both) < 0.05:
+                both_vs_obs["better"].append(key)
+            elif one_sided_welch(both, obs) < 0.05:
+                both_vs_obs["worse"].append(key)
     # Scores: within each task and sign, cell means rescaled over every setting and handler --
     # of the cells where every setting has run, so that a partial grid compares like with like.
     groups: dict[tuple, list] = {}
@@ -164,8 +166,13 @@ def render(result: dict) -> str:
         lines.append(f"| {s} | {compared} | {better} | {worse} | {score} | {row['diverged']} | "
                      f"{', '.join(row['cpus']) or '—'} |")  # fmt: skip
     b = result["both_vs_obs"]
-    lines += ["", f"Reward scaling on top of observations (both against obs): clearly better in {b['better']}, "
-              f"clearly worse in {b['worse']} of {b['cells']} cells",
+
+    def named(keys):
+        return "".join(f"\n  - {' '.join(k)}" for k in keys)
+
+    lines += ["", f"Reward scaling on top of observations (both against obs): clearly better in {len(b['better'])}, "
+              f"clearly worse in {len(b['worse'])} of {b['cells']} cells",
+              f"- better:{named(b['better'])}", f"- worse:{named(b['worse'])}",
               "", f"Default by the rule (benchmarks/normalization.py: choose): {result['choice']}"]  # fmt: skip
     return "\n".join(lines)
 

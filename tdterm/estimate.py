@@ -78,7 +78,7 @@ def run_seconds(config, stack: int = 1) -> float:
 
     steps = budget_steps(config)
     measured = rates()["tasks"].get(config.task, {})
-    learner = learner_config(config.algorithm, dict(config.overrides))
+    learner = learner_config(config.algorithm, config.learner_overrides())
     if config.algorithm == "ppo" and "ppo" in measured:
         r = measured["ppo"]
         return steps / r["train_steps_per_s"] + config.test_episodes * r["test_s_per_episode"]
@@ -120,7 +120,7 @@ def _sac_rates(measured: dict, precision: str, stack: int) -> Optional[dict]:
 def observed_key(config, stack: int) -> tuple:
     """What a run's observed rate is kept by: its algorithm, task, precision, and whether it
     trains stacked with others."""
-    precision = getattr(learner_config(config.algorithm, dict(config.overrides)), "precision", None)
+    precision = getattr(learner_config(config.algorithm, config.learner_overrides()), "precision", None)
     return (config.algorithm, config.task, precision, stack > 1)
 
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Sequence
 
 from .handlers import get_handler
-from .learners.configs import config_dict
-from .learners.registry import learner_config
+from .learners.configs import DEFAULTS, config_dict
+from .learners.registry import learner_config, learner_overrides
 from .plugins import load_plugins
 from .task_table import TRUNCATION_MODES, TaskSpec, define_task, get_task, reward_offset
 
@@ -92,6 +92,27 @@ class RunConfig:
     # its runs so that every process rebuilds the same task; None for a registered task.
     task_definition: Optional[Mapping[str, Any]] = None
     task_modules: tuple[str, ...] = ()  # plug-in modules to import for the task (tdterm.plugins)
+    # The generation of learner defaults it was made under (tdterm.learners.configs.DEFAULTS):
+    # a stored run without one is of generation 1. Kept as the earliest generation that trains
+    # it alike, so that a run no later default touches is the run it always was.
+    defaults: int = DEFAULTS
+
+    def __post_init__(self) -> None:
+        generation = self.defaults
+        if isinstance(generation, bool) or not isinstance(generation, int) or not 1 <= generation <= DEFAULTS:
+            raise ValueError(
+                f"defaults must be a generation of learner defaults in [1, {DEFAULTS}], got {generation!r}"
+            )
+        mine = learner_overrides(self.algorithm, self.overrides, generation)
+        for earlier in range(1, generation):
+            if learner_overrides(self.algorithm, self.overrides, earlier) == mine:
+                object.__setattr__(self, "defaults", earlier)
+                break
+
+    def learner_overrides(self) -> dict:
+        """Its overrides with the fields whose default changed after its generation pinned at
+        that generation's values: what to apply to today's defaults to train it."""
+        return learner_overrides(self.algorithm, self.overrides, self.defaults)
 
     def validate(self) -> None:
         check_seed(self.seed)
@@ -101,7 +122,7 @@ class RunConfig:
         load_plugins(self.handler_modules, what="handler")
         get_handler(self.handler)
         reward_offset(self.task_spec(), self.sign)
-        learner_config(self.algorithm, self.overrides)
+        learner_config(self.algorithm, self.learner_overrides())
         check_truncation(self.truncation)
 
     def task_spec(self) -> TaskSpec:
@@ -113,7 +134,7 @@ class RunConfig:
 
     def hyperparameters(self) -> dict:
         """The learner's full hyperparameters after overrides."""
-        return config_dict(learner_config(self.algorithm, self.overrides))
+        return config_dict(learner_config(self.algorithm, self.learner_overrides()))
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -124,6 +145,8 @@ class RunConfig:
                 d[key] = list(getattr(self, key))
             else:
                 del d[key]
+        if self.defaults == 1:
+            del d["defaults"]
         if self.task_definition is None:
             del d["task_definition"]
         else:
@@ -134,7 +157,8 @@ class RunConfig:
     def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
         return cls(**{**d, "overrides": dict(d.get("overrides") or {}),
                       "handler_modules": tuple(d.get("handler_modules") or ()),
-                      "task_modules": tuple(d.get("task_modules") or ())})  # fmt: skip
+                      "task_modules": tuple(d.get("task_modules") or ()),
+                      "defaults": d.get("defaults", 1)})  # fmt: skip
 
 
 def plugin_modules(config: Mapping[str, Any]) -> list[str]:
@@ -211,7 +235,7 @@ def config_hash(config: Mapping[str, Any]) -> str:
 
 # What runs trained in one process must share: the networks' shapes and every learner setting
 # (a stack's members differ in seed, handler, sign, lambda, truncation and budget).
-STACK_KEYS = ("algorithm", "task", "overrides", "handler_modules", "task_definition", "task_modules")
+STACK_KEYS = ("algorithm", "task", "overrides", "defaults", "handler_modules", "task_definition", "task_modules")
 
 
 def check_group(configs: Sequence[RunConfig]) -> None:

@@ -38,12 +38,18 @@ def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] 
     lines, seen = [], set()
     for c in configs:
         # One check per distinct budget and learner (a grid repeats them over seeds and handlers).
-        key = (c.algorithm, c.task, c.episodes, c.max_steps, json.dumps(dict(c.overrides), sort_keys=True, default=str))
+        key = (
+            c.algorithm,
+            c.task,
+            c.episodes,
+            c.max_steps,
+            json.dumps(c.learner_overrides(), sort_keys=True, default=str),
+        )
         if result is None and key in seen:
             continue
         seen.add(key)
         spec = c.task_spec()
-        hp = learner_config(c.algorithm, c.overrides)
+        hp = learner_config(c.algorithm, c.learner_overrides())
         name = get_algorithm(c.algorithm).first_update
         needed = max(getattr(hp, name), 1)
         if result is not None:
@@ -220,7 +226,7 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
         handler=c0.handler if one_cell else [c.handler for c in configs],
         lam=c0.lam if one_cell else [c.lam for c in configs],
         seeds=[c.seed for c in configs],
-        overrides=c0.overrides,
+        overrides=c0.learner_overrides(),
         budget_steps=max(c.max_steps or c.episodes * spec.max_steps for c in configs),
     )
 

@@ -33,18 +33,30 @@ def config_text(algorithm: str, format: str = "text") -> str:
         raise fail(f"unknown algorithm {algorithm!r}; known: {', '.join(ALGORITHMS)}")
     rows = fields_table(entry.config())
     defaults = [_default(r["default"]) for r in rows]
+    changed = [_changed(r) for r in rows]
     if format == "markdown":
         lines = ["| field | default | values | what it does |", "| --- | --- | --- | --- |"]
         cell = lambda text: text.replace("|", "\\|")  # noqa: E731  (a table cell's own bars)
-        lines += [f"| `{r['field']}` | `{d}` | {cell(r['range'])} | {cell(r['doc'])} |" for r, d in zip(rows, defaults)]
+        lines += [f"| `{r['field']}` | `{d}`{c and f' ({c})'} | {cell(r['range'])} | {cell(r['doc'])} |"
+                  for r, d, c in zip(rows, defaults, changed)]  # fmt: skip
         return "\n".join(lines)
     name_w = max(len(r["field"]) for r in rows)
     value_w = max(len(d) for d in defaults)
     lines = [f"{entry.config.__name__}: one set of defaults for every task, handler and sign"]
-    for r, d in zip(rows, defaults):
+    for r, d, c in zip(rows, defaults, changed):
         lines.append(f"  {r['field']:<{name_w}}  {d:<{value_w}}  {r['doc']}")
-        lines.append(f"  {'':<{name_w}}  {'':<{value_w}}  values: {r['range']}")
+        lines.append(f"  {'':<{name_w}}  {'':<{value_w}}  values: {r['range']}" + (c and f"; default {c}"))
+    from tdterm.learners.configs import DEFAULTS
+
+    lines.append(f"Defaults of generation {DEFAULTS}; a stored run keeps the generation it was made under.")
     return "\n".join(lines)
+
+
+def _changed(row: dict) -> str:
+    """Where a field's default changed: since which generation, and what it was before."""
+    if row["since"] == 1:
+        return ""
+    return f"since generation {row['since']}; before: {_default(row['before'])}"
 
 
 def _default(value) -> str:

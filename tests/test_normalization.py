@@ -10,7 +10,7 @@ import pytest
 
 from tdterm.evaluation import evaluate
 from tdterm.learners import PPOConfig, learner_config
-from tdterm.learners.configs import config_dict
+from tdterm.learners.configs import DEFAULTS, config_dict
 from tdterm.learners.normalize import RewardScaler, RunningMeanStd
 from tdterm.policy import Policy
 from tdterm.runs import RunConfig, run_key
@@ -19,13 +19,13 @@ from tdterm.training import train
 NEW_FIELDS = ("normalize_obs", "obs_clip", "normalize_reward", "reward_clip")
 
 
-def _config(small, **overrides):
+def _config(small, defaults=DEFAULTS, **overrides):
     return RunConfig("ppo", "underest", "pendulum-mujoco", "negative", 3, episodes=10, test_episodes=3,
-                     overrides={**small["ppo"], **overrides})  # fmt: skip
+                     overrides={**small["ppo"], **overrides}, defaults=defaults)  # fmt: skip
 
 
 def test_the_new_fields_at_their_neutral_values_leave_stored_hyperparameters_and_hashes_as_they_were(small):
-    off = _config(small)
+    off = _config(small, defaults=1)  # a run stored before the fields existed
     assert not set(NEW_FIELDS) & set(off.hyperparameters())
     explicit = _config(small, normalize_obs=False, normalize_reward=False, obs_clip=10.0, reward_clip=10)
     assert explicit.hyperparameters() == off.hyperparameters() and run_key(explicit) == run_key(off)
@@ -98,7 +98,8 @@ def test_the_value_bounds_and_the_handler_read_the_scaled_reward(sign, small, mo
 def test_the_saved_policy_normalizes_as_the_learner_did_and_reproduces_the_test(small):
     config = _config(small, normalize_obs=True, normalize_reward=True)
     whole = train(config)
-    assert whole.learning_curve != train(_config(small)).learning_curve  # normalization changes what is learned
+    off = _config(small, normalize_obs=False, normalize_reward=False)
+    assert whole.learning_curve != train(off).learning_curve  # normalization changes what is learned
     policy = Policy.load(whole.policy)
     assert policy.obs_norm is not None and policy.obs_norm["mean"].shape == (11,)
     assert evaluate(policy, config) == whole.test_returns

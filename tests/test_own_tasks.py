@@ -206,7 +206,8 @@ def test_runs_of_registered_tasks_keep_their_configuration_and_hash():
     """The new fields are left out of a config when empty: every stored run's hash is unchanged."""
     from tdterm.runs import RunConfig, config_hash
 
-    config = RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 10)
+    # A run made under the first generation of learner defaults (every stored run before them):
+    config = RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 10, defaults=1)
     assert "task_definition" not in config.to_dict() and "task_modules" not in config.to_dict()
     assert RunConfig.from_dict(config.to_dict()) == config
     assert config_hash(config.to_dict()) == config_hash(

@@ -90,8 +90,8 @@ def test_same_arguments_give_the_same_numbers():
 
 
 @pytest.mark.parametrize(
-    "algo,extra", [("sac", {}), ("ppo", {}), ("ppo", {"normalize_obs": True, "normalize_reward": True})]
-)
+    "algo,extra", [("sac", {}), ("ppo", {"normalize_obs": False, "normalize_reward": False}), ("ppo", {})]
+)  # PPO without normalization, and with today's defaults (observations and rewards normalized)
 def test_resuming_from_a_checkpoint_gives_the_uninterrupted_result(algo, extra, small, tmp_path):
     config = RunConfig(
         algo, "underest", "pendulum-mujoco", "negative", 1, episodes=12, test_episodes=3,

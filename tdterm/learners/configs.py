@@ -10,6 +10,15 @@ from typing import Any, Mapping, Optional
 
 PRECISIONS = ("fp32", "bf16")
 
+# The generation of defaults a new run is made with. A run stores the generation it was made
+# under (RunConfig.defaults; a run stored without one is of generation 1), so that a stored run
+# trains, hashes and verifies as it did when a later generation changes a default. A field whose
+# default changed in generation N is written ``hp(new, ..., neutral=old, since=N)``.
+#   1: the defaults up to and including tdterm 0.1.0+a24f04a.
+#   2: PPO normalizes observations and scales rewards (normalize_obs=true,
+#      normalize_reward=true; measured: docs/benchmarks.md, "PPO normalization").
+DEFAULTS = 2
+
 
 class Diverged(RuntimeError):
     """Losses or values became non-finite or left the value bounds by far."""
@@ -59,14 +68,29 @@ class Domain:
 _NO_NEUTRAL = object()
 
 
-def hp(default: Any, doc: str, domain: Domain, neutral: Any = _NO_NEUTRAL) -> Any:
+def hp(default: Any, doc: str, domain: Domain, neutral: Any = _NO_NEUTRAL, since: int = 1) -> Any:
     """A hyperparameter: its default, its one-line doc and the values it may take -- the one
     place each is written, read by the checks, ``tdterm config`` and the README's tables.
 
     ``neutral``: for a field added after runs were stored, the value that trains as those runs
     did; a config holding it leaves the field out of :func:`config_dict`, so that those runs'
-    stored hyperparameters and configuration hashes stay what they were."""
-    return dataclasses.field(default=default, metadata={"doc": doc, "domain": domain, "neutral": neutral})
+    stored hyperparameters and configuration hashes stay what they were.
+
+    ``since``: the generation of defaults (:data:`DEFAULTS`) from which ``default`` holds;
+    runs of an earlier generation train with ``neutral``."""
+    if since > 1 and neutral is _NO_NEUTRAL:
+        raise ValueError("a default that changed in a later generation needs the neutral value runs had before")
+    meta = {"doc": doc, "domain": domain, "neutral": neutral, "since": since}
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def pinned(config: Any, generation: int) -> dict:
+    """The fields whose default changed after ``generation``, at the values runs of that
+    generation had (their neutral values): what a run of that generation trains with unless it
+    sets them itself."""
+    return {
+        f.name: f.metadata["neutral"] for f in dataclasses.fields(config) if f.metadata.get("since", 1) > generation
+    }
 
 
 def config_dict(config: Any) -> dict:
@@ -144,22 +168,24 @@ class PPOConfig:
     value_bounds: bool = hp(True, VALUE_BOUNDS_DOC, BOOL)
     precision: str = hp("fp32", PRECISION_DOC, PRECISION)
     divergence_factor: float = hp(100.0, "stop as diverged when |mean V| exceeds this times the bounds", POSITIVE)
-    normalize_obs: bool = hp(False, "normalize observations by a running mean and variance (README: normalization)",
-                             BOOL, neutral=False)  # fmt: skip
+    normalize_obs: bool = hp(True, "normalize observations by a running mean and variance (README: normalization)",
+                             BOOL, neutral=False, since=2)  # fmt: skip
     obs_clip: float = hp(10.0, "clip of the normalized observations", POSITIVE, neutral=10.0)
-    normalize_reward: bool = hp(False, "divide rewards by a running std of the discounted return (never shifted)",
-                                BOOL, neutral=False)  # fmt: skip
+    normalize_reward: bool = hp(True, "divide rewards by a running std of the discounted return (never shifted)",
+                                BOOL, neutral=False, since=2)  # fmt: skip
     reward_clip: float = hp(10.0, "clip of the scaled rewards", POSITIVE, neutral=10.0)
 
 
 def fields_table(config: Any) -> list[dict]:
     """Each field of a hyperparameter dataclass (or its class): name, type, default, range and
-    doc -- what ``tdterm config`` prints and the README's tables show."""
+    doc -- what ``tdterm config`` prints and the README's tables show -- and the generation of
+    defaults its default holds ``since``, with the default runs had ``before`` it."""
     rows = []
     for f in dataclasses.fields(config):
         domain = f.metadata["domain"]
         rows.append({"field": f.name, "kind": domain.kind.rstrip("?"), "default": f.default,
-                     "range": domain.describe(), "doc": f.metadata["doc"]})  # fmt: skip
+                     "range": domain.describe(), "doc": f.metadata["doc"], "since": f.metadata.get("since", 1),
+                     "before": f.metadata.get("neutral")})  # fmt: skip
     return rows
 
 

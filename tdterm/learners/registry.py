@@ -18,9 +18,9 @@ import importlib
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Optional
 
-from .configs import PPOConfig, SACConfig, apply_overrides, check_config, with_neutral_fields
+from .configs import DEFAULTS, PPOConfig, SACConfig, apply_overrides, check_config, pinned, with_neutral_fields
 
-__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm", "learner_config", "trained_hyperparameters"]
+__all__ = ["ALGORITHMS", "Algorithm", "get_algorithm", "learner_config", "learner_overrides", "trained_hyperparameters"]
 
 
 @dataclass(frozen=True)
@@ -90,6 +90,14 @@ def get_algorithm(name: str) -> Algorithm:
 def learner_config(algo: str, overrides: Optional[Mapping[str, Any]] = None):
     """The algorithm's default hyperparameters with ``overrides`` applied, every field checked."""
     return check_config(apply_overrides(get_algorithm(algo).config(), overrides))
+
+
+def learner_overrides(algo: str, overrides: Optional[Mapping[str, Any]], generation: int = DEFAULTS) -> dict:
+    """``overrides`` with the fields whose default changed after ``generation`` pinned at that
+    generation's values (those it sets itself kept): applied to today's defaults, what a run of
+    that generation trains with. An algorithm this tdterm does not know keeps ``overrides``."""
+    entry = ALGORITHMS.get(algo)
+    return {**({} if entry is None else pinned(entry.config, generation)), **dict(overrides or {})}
 
 
 def trained_hyperparameters(algo: str, stored: Mapping[str, Any]) -> dict:
