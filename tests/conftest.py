@@ -9,9 +9,14 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 os.environ.setdefault("TDTERM_BF16", "slow")
 os.environ.setdefault("TDTERM_AUTO_CALIBRATE", "0")
 if "TDTERM_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
     import tempfile
 
     os.environ["TDTERM_CACHE_DIR"] = tempfile.mkdtemp(prefix="tdterm-test-cache-")
+    atexit.register(shutil.rmtree, os.environ["TDTERM_CACHE_DIR"], ignore_errors=True)
+# Stable-Baselines3 makes a log folder on every learn(): this session's, not one each in /tmp.
+os.environ.setdefault("SB3_LOGDIR", os.path.join(os.environ["TDTERM_CACHE_DIR"], "sb3-logs"))
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
@@ -31,15 +36,18 @@ def small():
 
 
 @pytest.fixture(scope="session")
-def smoke_db(tmp_path_factory):
+def smoke_db(tmp_path_factory, worker_id):
     """The smoke preset, run once without interruption, one run a process (the reference
     path): the reference for many tests."""
-    from helpers import tdterm
+    from helpers import built_once, checkpointed, tdterm
 
-    db = tmp_path_factory.mktemp("smoke") / "smoke.db"
-    proc = tdterm("run", "--preset", "smoke", "--db", db, "--workers", "2", "--stack", "1", check=True)
-    assert "8 runs, 8 new" in proc.stderr
-    return db
+    def build(folder):
+        proc = tdterm("run", "--preset", "smoke", "--db", folder / "smoke.db", "--workers", "2", "--stack", "1",
+                      check=True)  # fmt: skip
+        assert "8 runs, 8 new" in proc.stderr
+        checkpointed(folder / "smoke.db")
+
+    return built_once(tmp_path_factory, worker_id, "smoke", build) / "smoke.db"
 
 
 @pytest.fixture

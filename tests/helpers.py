@@ -144,3 +144,37 @@ def kill(pid, sig=signal.SIGKILL):
         os.kill(pid, sig)
     except ProcessLookupError:
         pass
+
+
+def built_once(tmp_path_factory, worker_id: str, name: str, build):
+    """A folder that ``build(folder)`` fills, made once a test session: under xdist the first
+    worker to need it builds it (the others wait) and each worker gets a copy of its own, so a
+    test that must find it unchanged sees only its own worker's."""
+    import shutil
+
+    from filelock import FileLock
+
+    mine = tmp_path_factory.mktemp(name)
+    if worker_id == "master":
+        build(mine)
+        return mine
+    shared = tmp_path_factory.getbasetemp().parent  # this session's, common to its workers
+    built = shared / f"built-{name}"
+    with FileLock(str(shared / f"built-{name}.lock")):
+        if not (built / ".done").exists():
+            shutil.rmtree(built, ignore_errors=True)
+            built.mkdir()
+            build(built)
+            (built / ".done").write_text("")
+    shutil.copytree(built, mine, dirs_exist_ok=True, ignore=shutil.ignore_patterns(".done"))
+    return mine
+
+
+def checkpointed(db):
+    """``db`` with its WAL written into the file (a copy of the file alone is then whole)."""
+    import sqlite3
+
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    con.close()
+    return db

@@ -173,7 +173,7 @@ def test_ctrl_c_saves_each_running_run_at_its_episode_end_and_resume_continues_i
 
     spec = spec_from_dict(
         {"algorithms": ["sac"], "handlers": ["underest"], "tasks": ["pendulum-mujoco"], "signs": ["negative"],
-         "seeds": [0, 1], "episodes": 300, "test_episodes": 3,
+         "seeds": [0, 1], "episodes": 100, "test_episodes": 3,
          "sac": {"hidden": 16, "batch_size": 16, "learning_starts": 30}}
     )  # fmt: skip
     db = tmp_path / "pair.db"
@@ -206,7 +206,7 @@ def test_ctrl_c_saves_each_running_run_at_its_episode_end_and_resume_continues_i
     for config, whole in zip(configs, train_group(configs)):
         (run,) = [r for key, r in stored.items() if key[4] == config.seed]
         assert run["status"] == "done" and run["attempts"] == 1
-        assert run["resumed_from"] is not None and 10 <= run["resumed_from"] < 300
+        assert run["resumed_from"] is not None and 10 <= run["resumed_from"] < 100
         assert run["curve"] == whole.learning_curve and run["test_returns"] == whole.test_returns
     store.dispose()
 

@@ -9,7 +9,7 @@ import sqlite3
 
 import pytest
 
-from helpers import tdterm
+from helpers import built_once, checkpointed, tdterm
 
 TINY = (
     'algorithms = ["ppo", "sac"]\nhandlers = ["zero", "ignore", "underest"]\ntasks = ["pendulum-mujoco"]\n'
@@ -20,14 +20,17 @@ TINY = (
 
 
 @pytest.fixture(scope="module")
-def tiny_db(tmp_path_factory):
+def tiny_db(tmp_path_factory, worker_id):
     """Both learners, every handler, through the grid's subprocess workers, with TensorBoard logs."""
     pytest.importorskip("tensorboard", reason="the 'tensorboard' extra is not installed")
-    root = tmp_path_factory.mktemp("tiny")
-    (root / "tiny.toml").write_text(TINY)
-    db = root / "tiny.db"
-    tdterm("run", root / "tiny.toml", "--db", db, "--workers", "2", "--tensorboard", root / "tb", check=True)
-    return db
+
+    def build(root):
+        (root / "tiny.toml").write_text(TINY)
+        tdterm("run", root / "tiny.toml", "--db", root / "tiny.db", "--workers", "2", "--tensorboard", root / "tb",
+               check=True)  # fmt: skip
+        checkpointed(root / "tiny.db")
+
+    return built_once(tmp_path_factory, worker_id, "observability-tiny", build) / "tiny.db"
 
 
 def _rows(db, sql):

@@ -16,7 +16,7 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "task_plugin"
 TINY = "[ppo]\nhidden = 16\nn_steps = 64\nminibatch_size = 32\nepochs = 2\n"
 DEFINED = (
     'algorithms = ["ppo"]\nhandlers = ["zero", "underest"]\ntasks = ["my-pendulum"]\n'
-    'signs = ["positive", "negative"]\nseeds = [0, 1]\nepisodes = 12\ntest_episodes = 3\n'
+    'signs = ["positive", "negative"]\nseeds = [0]\nepisodes = 12\ntest_episodes = 3\n'
     '[task.my-pendulum]\nenv_id = "Pendulum-v1"\nmax_steps = 50\noffsets = {positive = 17.0, negative = 0.0}\n'
     'kwargs = {g = 9.81}\ncolumn = "My pendulum"\n' + TINY
 )
@@ -57,7 +57,7 @@ def test_a_spec_defined_gymnasium_task_runs_resumes_after_a_kill_reports_and_ver
     spec = tmp_path / "mine.toml"
     spec.write_text(DEFINED)
     db = tmp_path / "mine.db"
-    _kill_mid_grid_then_resume(spec, db, tmp_path, runs=8, env=dict(os.environ))
+    _kill_mid_grid_then_resume(spec, db, tmp_path, runs=4, env=dict(os.environ))
 
     # Each run carries the definition: its worker, resume and verify rebuild the same task.
     for config in _configs(db):

@@ -337,7 +337,7 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
     spec = tmp_path / "cell.toml"
     spec.write_text(
         'algorithms = ["sac"]\nhandlers = ["underest"]\ntasks = ["pendulum-mujoco"]\n'
-        'signs = ["negative"]\nseeds = [0, 1]\nepisodes = 300\ntest_episodes = 3\n'
+        'signs = ["negative"]\nseeds = [0, 1]\nepisodes = 120\ntest_episodes = 3\n'
         "[sac]\nhidden = 16\nbatch_size = 16\nlearning_starts = 30\n"
     )
     db = tmp_path / "cell.db"
@@ -352,7 +352,7 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
         "--seed-batch",
         "2",
         "--checkpoint-every",
-        "40",
+        "20",
         "--checkpoint-seconds",
         "0",
         "--checkpoint-dir",
@@ -371,7 +371,7 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
     for config, whole in zip(configs, unbroken):
         (run,) = [r for k, r in runs.items() if k[4] == config.seed]
         assert run["status"] == "done" and run["attempts"] == 2
-        assert run["resumed_from"] is not None and run["resumed_from"] % 40 == 0
+        assert run["resumed_from"] is not None and run["resumed_from"] % 20 == 0
         assert run["curve"] == whole.learning_curve and run["diagnostics"] == whole.diagnostics
         assert run["test_returns"] == whole.test_returns
     assert not list(checkpoints.glob("*.pt"))

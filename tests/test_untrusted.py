@@ -9,7 +9,7 @@ import sqlite3
 
 import pytest
 
-from helpers import tdterm
+from helpers import built_once, checkpointed, tdterm
 
 TINY_PPO = (
     'name = "tiny"\nalgorithms = ["ppo"]\nhandlers = ["zero", "underest"]\ntasks = ["pendulum-mujoco"]\n'
@@ -19,16 +19,13 @@ TINY_PPO = (
 
 
 @pytest.fixture(scope="module")
-def tiny_db(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("tiny")
-    spec = folder / "tiny.toml"
-    spec.write_text(TINY_PPO)
-    db = folder / "tiny.db"
-    tdterm("run", spec, "--db", db, "--workers", "1", check=True)
-    con = sqlite3.connect(db)
-    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
-    con.close()
-    return db
+def tiny_db(tmp_path_factory, worker_id):
+    def build(folder):
+        (folder / "tiny.toml").write_text(TINY_PPO)
+        tdterm("run", folder / "tiny.toml", "--db", folder / "tiny.db", "--workers", "1", check=True)
+        checkpointed(folder / "tiny.db")
+
+    return built_once(tmp_path_factory, worker_id, "untrusted-tiny", build) / "tiny.db"
 
 
 def _copy(db, folder):
