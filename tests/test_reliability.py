@@ -843,6 +843,35 @@ def test_temporary_files_never_follow_a_planted_symlink(tmp_path):
     assert [p.name for p in tmp_path.glob(".run-1*")] == []
 
 
+def test_a_temporary_file_whose_writer_still_runs_is_never_taken_for_stale(tmp_path):
+    """Two copies of one run write the same files: the one that starts must not remove the file
+    the other is about to rename (it did, and the other copy failed with FileNotFoundError)."""
+    import socket
+
+    from tdterm.files import FOREIGN_STALE_SECONDS, remove_stale_temps
+
+    target = tmp_path / "run-1.pt"
+    host = socket.gethostname()
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    try:
+        mine = tmp_path / f".run-1.pt.w{os.getpid()}@{host}.abc_1.tmp"
+        other = tmp_path / f".run-1.pt.w{sleeper.pid}@{host}.abc_2.tmp"
+        dead = tmp_path / f".run-1.pt.w{gone.pid}@{host}.abc_3.tmp"
+        remote = tmp_path / ".run-1.pt.w1@elsewhere.example.abc_4.tmp"
+        remote_old = tmp_path / ".run-1.pt.w2@elsewhere.example.abc_5.tmp"
+        for p in (mine, other, dead, remote, remote_old):
+            p.write_bytes(b"half a checkpoint")
+        old = time.time() - FOREIGN_STALE_SECONDS - 60
+        os.utime(remote_old, (old, old))
+        assert remove_stale_temps(target) == 2
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in (mine, other, remote))
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+
+
 def test_stale_temporary_files_are_cleared_when_a_run_resumes(tmp_path):
     db, _ = _db_with_grid(tmp_path)
     folder = tmp_path / "ck"
