@@ -31,7 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
-from .machine import cache_dir, cpu_flags, cpu_model, resolve_precision, write_json
+from .machine import cache_dir, cpu_flags, cpu_model, read_cache, resolve_precision, write_json
+from .process import module_command
 from .provenance import code_version
 from .runs import RunConfig
 from .task_table import TASKS, MissingExtraError, get_task
@@ -135,11 +136,29 @@ def cache_path() -> Path:
 
 def cached() -> Optional[dict]:
     """This machine's calibration, where one was made for this CPU and code version."""
-    try:
-        doc = json.loads(cache_path().read_text())
-    except (OSError, ValueError):
-        return None
-    return doc if isinstance(doc, dict) and isinstance(doc.get("tasks"), dict) else None
+    doc = read_cache(cache_path())
+    return doc if doc is not None and valid_rates(doc) else None
+
+
+def valid_rates(doc: dict) -> bool:
+    """Whether a rates document holds only rates an estimate can divide by: for each task a
+    table of learners, each a table of numbers, rates (``*_per_s``) above 0 and times
+    (``*_s_per_*``) at least 0. A damaged or planted cache is not believed."""
+    tasks = doc.get("tasks")
+    if not isinstance(tasks, dict):
+        return False
+    for learners in tasks.values():
+        if not isinstance(learners, dict):
+            return False
+        for row in learners.values():
+            if not isinstance(row, dict):
+                return False
+            for name, value in row.items():
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    return False
+                if value < 0 or (name.endswith("_per_s") and value <= 0):
+                    return False
+    return True
 
 
 def calibrate(
@@ -171,8 +190,7 @@ def calibrate(
             fd, result = tempfile.mkstemp(prefix="tdterm-calibrate-", suffix=".json")
             os.close(fd)
             single = "1" if single_everywhere or task == tasks[0] else ""
-            argv = [sys.executable, "-m", "tdterm.calibrate", task, json.dumps(sizes.__dict__), precision, result,
-                    single]  # fmt: skip
+            argv = module_command("tdterm.calibrate", task, json.dumps(sizes.__dict__), precision, result, single)
             proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
             running.append((task, proc, Path(result)))
         time.sleep(0.2)

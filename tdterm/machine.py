@@ -162,10 +162,11 @@ def bf16_speedup(*, refresh: bool = False) -> float:
         raise ValueError(f"{BF16_ENV} must be 'fast' or 'slow', got {forced!r}")
     path = cache_dir() / f"bf16-probe-{_probe_key()}.json"
     if not refresh:
-        try:
-            return float(json.loads(path.read_text())["speedup"])
-        except (OSError, ValueError, KeyError, TypeError):
-            pass
+        doc = read_cache(path)
+        value = doc.get("speedup") if doc else None
+        # A speed-up no CPU has (or not a number at all) is not believed: measured again.
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and MIN_PLAUSIBLE <= value <= MAX_PLAUSIBLE:
+            return float(value)
     speedup = _measure()
     write_json(path, {"speedup": speedup, "cpu": cpu_model(), "cpu_flags": list(cpu_flags())})
     return speedup
@@ -180,6 +181,44 @@ def resolve_precision(requested: str, speedup: Optional[float] = None) -> str:
     if speedup is None:
         speedup = bf16_speedup()
     return "bf16" if speedup >= BF16_MIN_SPEEDUP else "fp32"
+
+
+# The bf16 speed-ups a cached probe may say (AMX measured about 4-8x, AVX2-only CPUs 0.02x):
+# outside them the cache is taken for damaged or planted and the probe runs again.
+MIN_PLAUSIBLE, MAX_PLAUSIBLE = 1e-3, 32.0
+MAX_CACHE_BYTES = 1 << 20
+
+
+def read_cache(path: Path) -> Optional[dict]:
+    """A cache file's JSON object, or None where there is none to believe: missing, not a
+    regular file (a FIFO would block the read), over :data:`MAX_CACHE_BYTES`, not JSON, not
+    an object, or holding a number that is not finite (``1e400``, ``NaN``). Cache contents are
+    data: nothing in one is ever imported or run, and each reader checks its own fields."""
+    import math
+    import stat
+
+    try:
+        info = path.stat()
+        if not stat.S_ISREG(info.st_mode) or info.st_size > MAX_CACHE_BYTES:
+            return None
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CACHE_BYTES + 1)
+        doc = json.loads(raw, parse_constant=lambda name: math.nan)
+    except (OSError, ValueError, RecursionError):
+        return None
+
+    def finite(value, depth=0) -> bool:
+        if depth > 16:
+            return False
+        if isinstance(value, float):
+            return math.isfinite(value)
+        if isinstance(value, dict):
+            return all(finite(v, depth + 1) for v in value.values())
+        if isinstance(value, list):
+            return all(finite(v, depth + 1) for v in value)
+        return True
+
+    return doc if isinstance(doc, dict) and finite(doc) else None
 
 
 def write_json(path: Path, doc: dict) -> None:

@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import importlib
 import os
+import re
 import sys
-from typing import Iterable, Optional
+from typing import Any, Iterable, Mapping, Optional
 
 __all__ = [
     "ALLOW_ENV",
@@ -39,6 +40,7 @@ __all__ = [
     "describe_source",
     "load_handler_plugins",
     "load_plugins",
+    "module_names",
     "refused",
     "source_of",
 ]
@@ -82,6 +84,30 @@ def describe_source(source: Optional[dict]) -> str:
 
 class PluginError(ValueError):
     """A handler plug-in that cannot be used; the message names the module."""
+
+
+_MODULE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+
+
+def module_names(value: Any, key: str = "handler_modules") -> tuple[str, ...]:
+    """The one reading of a list of module names, wherever it comes from (a spec, a command
+    line, a database's stored configuration): absent (None) or a list (or tuple) of dotted
+    Python module names, each at most 200 characters. Anything else -- a JSON object, a
+    string (which would be read letter by letter), a number, a name that is not a module's --
+    is a :class:`PluginError` naming ``key``, never a list of names to import."""
+    if value is None:
+        return ()
+    if not isinstance(value, (list, tuple)):
+        raise PluginError(f"{key} must be a list of module names, got {type(value).__name__} {_short(value)}")
+    for name in value:
+        if not isinstance(name, str) or len(name) > 200 or not _MODULE_NAME.fullmatch(name):
+            raise PluginError(f"{key} must list module names, got {_short(name)}")
+    return tuple(value)
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def allowed() -> tuple[str, ...]:
@@ -142,10 +168,9 @@ def load_handler_plugins(modules: Iterable[str] = (), *, trusted: bool = True) -
 def load_plugins(modules: Iterable[str] = (), *, trusted: bool = True, what: str = "handler") -> None:
     """:func:`load_handler_plugins` for ``what`` ("handler" or "task") modules."""
     key = f"{what}_modules"
-    modules = list(modules)
-    for module in modules:
-        if not isinstance(module, str) or not module.strip():
-            raise PluginError(f"{key} must list module names, got {module!r}")
+    if not isinstance(modules, (list, tuple, str, Mapping)):
+        modules = list(modules)  # a generator, a set, typer's list
+    modules = module_names(modules, key)
     if trusted:
         allow_plugins(modules)
     else:
@@ -165,4 +190,4 @@ def load_plugins(modules: Iterable[str] = (), *, trusted: bool = True, what: str
                 dist = ep.dist.name if ep.dist else "a package"
                 _import(ep.value.split(":")[0], f"entry point {ep.name!r} of {dist}", kind)
     for module in modules:
-        _import(module.strip(), key, what)
+        _import(module, key, what)

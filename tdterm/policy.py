@@ -119,6 +119,134 @@ def _obs_norm(norm: Any, observation_space: Any) -> Optional[dict]:
     return {"mean": norm["mean"].numpy(), "var": norm["var"].numpy(), "clip": clip}
 
 
+# What a policy file may hold. tdterm's largest networks (SAC, 256 hidden, the biggest task)
+# are under a megabyte; these bounds leave room for far larger ones while refusing, before
+# allocating, a file that would unpack to gigabytes.
+MAX_POLICY_BYTES = 64 << 20  # the file, and the sum of its archive's members unpacked
+MAX_ELEMENTS = 1 << 24  # numbers in one tensor
+MAX_DIM = 1 << 16  # an observation's or action's size, a layer's width
+MAX_LAYERS = 64
+
+
+def _malformed(what: str) -> ValueError:
+    return ValueError(f"malformed policy file: {what}")
+
+
+def _policy_bytes(source: Any) -> bytes:
+    import stat
+
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        data = bytes(source)
+    elif isinstance(source, Path):
+        info = source.stat()
+        if not stat.S_ISREG(info.st_mode):
+            raise _malformed(f"{str(source)!r} is not a regular file")
+        with open(source, "rb") as f:
+            data = f.read(MAX_POLICY_BYTES + 1)
+    else:  # a str is never taken for a path: a database's TEXT column is not a file name
+        raise _malformed(f"a policy is bytes, got {type(source).__name__}")
+    if len(data) > MAX_POLICY_BYTES:
+        raise _malformed(f"over {MAX_POLICY_BYTES} bytes")
+    return data
+
+
+def _check_archive(data: bytes) -> None:
+    """torch.save's zip archive: what its members say they unpack to, bounded, read from the
+    archive's directory before any member is unpacked."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            members = archive.infolist()
+    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+        raise _malformed(f"not a torch.save archive ({exc})") from None
+    if len(members) > 4 * MAX_LAYERS + 64:
+        raise _malformed(f"{len(members)} archive members")
+    if sum(m.file_size for m in members) > MAX_POLICY_BYTES:
+        raise _malformed(f"its archive unpacks to over {MAX_POLICY_BYTES} bytes")
+
+
+def _dims(value: Any, what: str) -> list[int]:
+    if not isinstance(value, (list, tuple)) or len(value) > 8:
+        raise _malformed(f"{what} must be a short list of sizes")
+    if not all(isinstance(d, int) and not isinstance(d, bool) and 0 < d <= MAX_DIM for d in value):
+        raise _malformed(f"{what} must be sizes in [1, {MAX_DIM}]")
+    return list(value)
+
+
+def _tensor(value: Any, what: str, dtype) -> Any:
+    """A dense tensor of ``dtype`` whose storage holds every number it shows (a stride-0 or
+    overlapping view would grow to its full size at its first copy)."""
+    import torch
+
+    if not isinstance(value, torch.Tensor) or value.dtype != dtype or value.layout != torch.strided:
+        raise _malformed(f"{what} must be a {dtype} tensor")
+    if value.dim() > 2 or value.numel() > MAX_ELEMENTS or not value.is_contiguous():
+        raise _malformed(f"{what} must be a dense tensor of at most 2 dimensions and {MAX_ELEMENTS} numbers")
+    if value.untyped_storage().nbytes() < value.numel() * value.element_size():
+        raise _malformed(f"{what} shows more numbers than it stores")
+    return value
+
+
+def check_state(state: Any) -> None:
+    """A loaded policy file's structure, every field's type and size: the layers a chain of
+    fp32 (in, out) weights and (1, out) biases from the observation's size to the head's, the
+    spaces' shapes and bounds of their sizes, ``log_std`` of the action's. A ValueError
+    naming the first thing wrong."""
+    import torch
+
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise ValueError(f"not a tdterm policy file (format {FORMAT})")
+    for key in ("algorithm", "activation", "head"):
+        if not isinstance(state.get(key), str):
+            raise _malformed(f"{key} must be a string")
+    if state["activation"] not in ("relu", "tanh") or state["head"] not in ("tanh", "clip"):
+        raise _malformed("activation must be relu or tanh, head tanh or clip")
+    if not isinstance(state.get("config"), dict):
+        raise _malformed("config must be a dict")
+    spaces = {}
+    for key in ("observation_space", "action_space"):
+        space = state.get(key)
+        if not isinstance(space, dict):
+            raise _malformed(f"{key} must be a dict")
+        size = int(np.prod(_dims(space.get("shape"), f"{key}'s shape")))
+        if size > MAX_DIM:
+            raise _malformed(f"{key} holds {size} numbers, over {MAX_DIM}")
+        for bound in ("low", "high"):
+            values = space.get(bound)
+            if not isinstance(values, list) or len(values) != size:
+                raise _malformed(f"{key}'s {bound} must list {size} numbers")
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+                raise _malformed(f"{key}'s {bound} must be numbers")
+        spaces[key] = size
+    act_dim = state.get("act_dim")
+    if isinstance(act_dim, bool) or not isinstance(act_dim, int) or act_dim != spaces["action_space"]:
+        raise _malformed(f"act_dim must be the action space's size {spaces['action_space']}, got {act_dim!r}")
+    layers = state.get("layers")
+    if not isinstance(layers, list) or not layers or len(layers) % 2 or len(layers) > 2 * MAX_LAYERS:
+        raise _malformed(f"layers must be [W0, b0, W1, b1, ...], at most {MAX_LAYERS} layers")
+    width = spaces["observation_space"]
+    for i in range(0, len(layers), 2):
+        weight = _tensor(layers[i], f"layer {i // 2}'s weight", torch.float32)
+        bias = _tensor(layers[i + 1], f"layer {i // 2}'s bias", torch.float32)
+        if weight.dim() != 2 or weight.shape[0] != width or tuple(bias.shape) != (1, weight.shape[1]):
+            raise _malformed(f"layer {i // 2} must map {width} inputs: W ({width}, out), b (1, out)")
+        width = weight.shape[1]
+    head = act_dim * (2 if state["head"] == "tanh" else 1)
+    if width != head:
+        raise _malformed(f"the last layer gives {width} outputs, the {state['head']} head reads {head}")
+    log_std = state.get("log_std")
+    if log_std is not None:
+        if tuple(_tensor(log_std, "log_std", torch.float32).shape) != (act_dim,):
+            raise _malformed(f"log_std must hold the action's {act_dim} numbers")
+    norm = state.get("obs_norm")
+    if norm is not None:
+        if not isinstance(norm, dict):
+            raise _malformed("obs_norm must be a dict")
+        for key in ("mean", "var"):
+            _tensor(norm.get(key), f"obs_norm's {key}", torch.float64)
+
+
 @dataclass
 class Policy:
     algorithm: str
@@ -133,14 +261,20 @@ class Policy:
     obs_norm: Optional[dict] = None  # {"mean", "var"} NumPy float64 and "clip"
 
     @classmethod
-    def load(cls, source: Union[bytes, str, Path]) -> "Policy":
-        """From a policy file's bytes or path (``torch.load(weights_only=True)``)."""
+    def load(cls, source: Union[bytes, Path]) -> "Policy":
+        """From a policy file's bytes (or a path to one: read as at most
+        :data:`MAX_POLICY_BYTES` of a regular file), ``torch.load(weights_only=True)``, every
+        size checked before anything of its size is allocated: a damaged or crafted file is a
+        ValueError naming what is wrong (:func:`check_state`), never a memory exhaustion."""
         import torch
 
-        f: Any = io.BytesIO(source) if isinstance(source, (bytes, bytearray, memoryview)) else source
-        state = torch.load(f, weights_only=True)
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
-            raise ValueError(f"not a tdterm policy file (format {FORMAT})")
+        data = _policy_bytes(source)
+        _check_archive(data)
+        try:
+            state = torch.load(io.BytesIO(data), weights_only=True)
+        except Exception as exc:  # a damaged archive, a pickle weights_only refuses
+            raise ValueError(f"malformed policy file: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from None
+        check_state(state)
         blocks = [t.numpy() for t in state["layers"]]
         log_std = state.get("log_std")
         norm = _obs_norm(state.get("obs_norm"), state["observation_space"])

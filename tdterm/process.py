@@ -6,7 +6,18 @@ rather than leaving it to the worker.)"""
 
 from __future__ import annotations
 
-__all__ = ["prepare_process", "tune_malloc"]
+import sys
+
+__all__ = ["module_command", "prepare_process", "tune_malloc"]
+
+
+def module_command(module: str, *args: str) -> list[str]:
+    """The command line of a child Python process that runs ``module`` of tdterm: every child
+    tdterm starts (a grid's worker, calibration's measurements) is started from it. ``-P``
+    (Python 3.11+) keeps the working folder off ``sys.path``, so a ``tdterm/`` folder there (a
+    checkout, or one planted beside a database) is never imported in place of the package."""
+    safe = ["-P"] if sys.version_info >= (3, 11) else []
+    return [sys.executable, *safe, "-m", module, *args]
 
 
 def prepare_process() -> None:

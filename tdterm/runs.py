@@ -17,7 +17,7 @@ from typing import Any, Mapping, Optional, Sequence
 from .handlers import get_handler
 from .learners.configs import DEFAULTS, config_dict
 from .learners.registry import learner_config, learner_overrides
-from .plugins import load_plugins
+from .plugins import load_plugins, module_names
 from .task_table import TRUNCATION_MODES, TaskSpec, define_task, get_task, reward_offset
 
 __all__ = [
@@ -155,26 +155,63 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
-        return cls(**{**d, "overrides": dict(d.get("overrides") or {}),
-                      "handler_modules": tuple(d.get("handler_modules") or ()),
-                      "task_modules": tuple(d.get("task_modules") or ()),
+        """The run a configuration (:meth:`to_dict`, maybe read from a database) describes; a
+        malformed one is a ValueError (or TypeError) naming the field, before anything is
+        imported. Module lists are read by :func:`tdterm.plugins.module_names` alone."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"a run's configuration is a JSON object, got {type(d).__name__}")
+        overrides = d.get("overrides")
+        if overrides is not None and not isinstance(overrides, Mapping):
+            raise ValueError(f"overrides must be a JSON object, got {type(overrides).__name__}")
+        definition = d.get("task_definition")
+        if definition is not None and not isinstance(definition, Mapping):
+            raise ValueError(f"task_definition must be a JSON object, got {type(definition).__name__}")
+        return cls(**{**d, "overrides": dict(overrides or {}),
+                      "handler_modules": module_names(d.get("handler_modules"), "handler_modules"),
+                      "task_modules": module_names(d.get("task_modules"), "task_modules"),
                       "defaults": d.get("defaults", 1)})  # fmt: skip
 
 
 def plugin_modules(config: Mapping[str, Any]) -> list[str]:
     """The modules a run's configuration (a RunConfig as a dict, maybe read from a database)
-    would have a process import by name: its handler and task modules, and the module of a
-    defined task's env id written ``module:EnvName-v0`` (Gymnasium imports it). Malformed
-    entries are left to the configuration's own checks."""
+    would have a process import by name: its handler and task modules, and every module a
+    defined task names as ``module:Name`` -- its env id (Gymnasium imports the module) or any
+    string among its keyword arguments (a compatibility env such as ``GymV26Environment-v0``
+    makes the env id its ``env_id`` names). Module lists are read by
+    :func:`tdterm.plugins.module_names`: a malformed one is a
+    :class:`~tdterm.plugins.PluginError`, never a list of names to import."""
+    if not isinstance(config, Mapping):
+        raise ValueError(f"a run's configuration is a JSON object, got {type(config).__name__}")
     out: list[str] = []
     for key in ("handler_modules", "task_modules"):
-        names = config.get(key)
-        out += [str(m) for m in names if isinstance(m, str)] if isinstance(names, list) else []
+        out += module_names(config.get(key), key)
     definition = config.get("task_definition")
-    env_id = definition.get("env_id") if isinstance(definition, Mapping) else None
-    if isinstance(env_id, str) and ":" in env_id:
-        out.append(env_id.split(":", 1)[0])
+    if definition is not None and not isinstance(definition, Mapping):
+        raise ValueError(f"task_definition must be a JSON object, got {type(definition).__name__}")
+    if isinstance(definition, Mapping):
+        out += [name.split(":", 1)[0] for name in _strings(definition) if _names_a_module(name)]
     return list(dict.fromkeys(out))
+
+
+def _strings(value: Any, depth: int = 0):
+    """Every string in a JSON value (keys of objects included), at most 32 levels deep."""
+    if depth > 32:
+        raise ValueError("task_definition is nested more than 32 levels deep")
+    if isinstance(value, str):
+        yield value
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            yield str(k)
+            yield from _strings(v, depth + 1)
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _strings(v, depth + 1)
+
+
+def _names_a_module(text: str) -> bool:
+    """``text`` written ``module:Name`` (Gymnasium's way of naming an env in a module it imports)."""
+    head, colon, tail = text.partition(":")
+    return bool(colon and tail and head) and all(part.isidentifier() for part in head.split("."))
 
 
 @dataclass
@@ -215,7 +252,9 @@ class RunResult:
 
 
 def run_key(config: RunConfig) -> tuple[str, str, str, str, int, str]:
-    """(algorithm, handler, task, sign, seed, hash of everything else that changes the result)."""
+    """(algorithm, handler, task, sign, seed, hash of everything else that changes the result:
+    the budget, truncation, lambda, hyperparameters and, where present, the task's definition
+    and the plug-in modules)."""
     rest = {
         "episodes": config.episodes,
         "max_steps": config.max_steps,
@@ -224,6 +263,13 @@ def run_key(config: RunConfig) -> tuple[str, str, str, str, int, str]:
         "lam": config.lam,
         "hyperparameters": config.hyperparameters(),
     }
+    # What builds its task and handler, where anything does beyond the name: a spec-defined
+    # task's definition and the plug-in modules (absent for the rest, whose hash stays as it was).
+    if config.task_definition is not None:
+        rest["task_definition"] = json.loads(json.dumps(config.task_definition, default=str))
+    for key in ("handler_modules", "task_modules"):
+        if getattr(config, key):
+            rest[key] = list(getattr(config, key))
     return (config.algorithm, config.handler, config.task, config.sign, config.seed, config_hash(rest))
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "Verdict",
     "cheapest",
     "cost",
+    "group_of",
     "sample",
     "verify",
 ]
@@ -110,20 +111,55 @@ def compare(run, result) -> list[str]:
 
 def _member_run(store, run, key: list):
     """The stored run of a stack member [handler, sign, seed, config hash] of ``run``'s stack."""
-    from sqlalchemy import select
 
     from .store import Run
 
     handler, sign, seed, digest = key
-    with store.session() as s:
-        member = s.scalars(select(Run).where(
-            Run.algorithm == run.algorithm, Run.task == run.task, Run.handler == handler, Run.reward_sign == sign,
-            Run.seed == seed, Run.config_hash == digest)).first()  # fmt: skip
+    found = store.read(where=[
+        Run.algorithm == run.algorithm, Run.task == run.task, Run.handler == handler, Run.reward_sign == sign,
+        Run.seed == seed, Run.config_hash == digest])  # fmt: skip
+    if store.malformed:
+        raise LookupError(f"run {run.id} was trained with a run whose row is malformed: {store.malformed[0]}")
+    member = found[0] if found else None
     if member is None:
         raise LookupError(
             f"run {run.id} was trained with {handler}/{sign} seed {seed} ({digest[:8]}), which is not stored"
         )
     return member
+
+
+def group_of(store, run) -> list:
+    """The stored runs ``run`` was trained with, itself among them, in their training order:
+    its seed group (a cell's seeds) or its stack's members, or ``[run]``. A LookupError where
+    its stored group is malformed or names a run that is not stored."""
+
+    from .store import Run
+
+    group = run.seed_group
+    if not group:
+        return [run]
+    if not isinstance(group, list):
+        raise LookupError(f"run {run.id}: its stored seed_group is not a list")
+    if isinstance(group[0], list):  # a stack across cells
+        if not all(isinstance(key, list) and len(key) == 4 for key in group):
+            raise LookupError(f"run {run.id}: its stored seed_group is not a list of [handler, sign, seed, hash]")
+        members = [_member_run(store, run, key) for key in group]
+    else:
+        if not all(isinstance(seed, int) and not isinstance(seed, bool) for seed in group):
+            raise LookupError(f"run {run.id}: its stored seed_group is not a list of seeds")
+        rows = store.read(where=[
+            Run.algorithm == run.algorithm, Run.handler == run.handler, Run.task == run.task,
+            Run.reward_sign == run.reward_sign, Run.config_hash == run.config_hash, Run.seed.in_(group)])  # fmt: skip
+        if store.malformed:
+            raise LookupError(f"run {run.id} was trained with a run whose row is malformed: {store.malformed[0]}")
+        by_seed = {r.seed: r for r in rows}
+        missing = [s for s in group if s not in by_seed]
+        if missing:
+            raise LookupError(f"run {run.id} was trained with seeds {group}; seeds {missing} are not stored")
+        members = [by_seed[s] for s in group]
+    if run.id not in [m.id for m in members]:
+        raise LookupError(f"run {run.id}: its stored seed_group does not hold the run itself")
+    return members
 
 
 def verify(
@@ -133,11 +169,8 @@ def verify(
     a run whose provenance is not comparable with this machine's is not re-run unless ``anyway``."""
     import time
 
-    from sqlalchemy import select
-
     from .provenance import bit_differences, provenance
-    from .runs import RunConfig
-    from .store import Run
+    from .runs import RunConfig, check_group
     from .training import train_group
 
     here = provenance()
@@ -151,27 +184,11 @@ def verify(
             if on_verdict is not None:
                 on_verdict(verdict)
             continue
-        group = [run]
-        if run.seed_group and isinstance(run.seed_group[0], list):  # a stack across cells
-            if not all(isinstance(key, list) and len(key) == 4 for key in run.seed_group):
-                raise LookupError(f"run {run.id}: its stored seed_group is not a list of [handler, sign, seed, hash]")
-            group = [_member_run(store, run, key) for key in run.seed_group]
-        elif run.seed_group:
-            with store.session() as s:
-                rows = s.scalars(select(Run).where(
-                    Run.algorithm == run.algorithm, Run.handler == run.handler, Run.task == run.task,
-                    Run.reward_sign == run.reward_sign, Run.config_hash == run.config_hash,
-                    Run.seed.in_(run.seed_group))).all()  # fmt: skip
-            by_seed = {r.seed: r for r in rows}
-            missing = [s for s in run.seed_group if s not in by_seed]
-            if missing:
-                raise LookupError(
-                    f"run {run.id} was trained with seeds {run.seed_group}; seeds {missing} are not stored"
-                )
-            group = [by_seed[s] for s in run.seed_group]
+        group = group_of(store, run)
         started = time.perf_counter()
         try:
             configs = [RunConfig.from_dict(r.config) for r in group]
+            check_group(configs)
             for config in configs:
                 config.validate()
         except (TypeError, ValueError, KeyError, AttributeError) as exc:

@@ -23,6 +23,7 @@ from tdterm_cli import (
     train_command,
     verify_command,
 )
+from tdterm_cli.common import database_errors
 
 app = typer.Typer(
     name="tdterm",
@@ -41,18 +42,26 @@ def _root() -> None:
     """Terminal-value handling in TD learning: train runs, run grids, report the paper's tables."""
 
 
-app.command()(train_command.train)
-for command in (grid_commands.run, grid_commands.resume, grid_commands.status, grid_commands.export):
-    app.command()(command)
-for command in (report_commands.report, report_commands.plot, verify_command.verify, run_commands.evaluate):
-    app.command()(command)
-app.command()(machine_commands.calibrate)
-app.command()(config_command.config)
-app.command()(tasks_command.tasks)
+COMMANDS = (
+    train_command.train,
+    grid_commands.run,
+    grid_commands.resume,
+    grid_commands.status,
+    grid_commands.export,
+    report_commands.report,
+    report_commands.plot,
+    verify_command.verify,
+    run_commands.evaluate,
+    machine_commands.calibrate,
+    config_command.config,
+    tasks_command.tasks,
+)
+for command in COMMANDS:
+    app.command()(database_errors(command))
 db_app = typer.Typer(help="Database maintenance.", no_args_is_help=True)
-db_app.command("upgrade")(db_commands.db_upgrade)
-db_app.command("compact")(db_commands.db_compact)
-db_app.command("merge")(db_commands.db_merge)
+db_app.command("upgrade")(database_errors(db_commands.db_upgrade))
+db_app.command("compact")(database_errors(db_commands.db_compact))
+db_app.command("merge")(database_errors(db_commands.db_merge))
 app.add_typer(db_app, name="db")
 
 

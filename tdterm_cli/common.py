@@ -109,6 +109,30 @@ DB_HELP = (
 Db = Annotated[str, typer.Option("--db", envvar="TDTERM_DB", help=DB_HELP)]
 
 
+def database_errors(command):
+    """``command`` with a database the driver cannot read (a damaged page, a file that is not
+    one) said in one line, exit 2, instead of a traceback: every command is registered
+    through this. Only the database driver's own errors are caught."""
+    import functools
+
+    @functools.wraps(command)
+    def wrapped(*args, **kwargs):
+        import sqlite3
+
+        from sqlalchemy.exc import DatabaseError as DriverError
+
+        try:
+            return command(*args, **kwargs)
+        except (DriverError, sqlite3.DatabaseError) as exc:
+            from tdterm.store import redact
+
+            cause = getattr(exc, "orig", None) or exc
+            first = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
+            raise fail(redact(f"cannot read the database: {type(cause).__name__}: {first}"))
+
+    return wrapped
+
+
 @contextlib.contextmanager
 def store_errors(db: str):
     """DatabaseError and the driver's own errors (OperationalError ...) as one line, exit 2,
@@ -195,17 +219,26 @@ AllowPlugins = Annotated[
 ]
 
 
-def consent_to_plugins(allow: Optional[List[str]], configs) -> None:
+def consent_to_plugins(allow: Optional[List[str]], configs, ids=None) -> None:
     """Allow the modules named on the command line; refuse, with one line and exit 2, a run
     configuration among ``configs`` that names modules not allowed (a spec's own modules were
-    allowed when it was read)."""
+    allowed when it was read), or whose module lists are malformed (``ids``: the runs'
+    ids, to name the one). Every configuration a command will build a run from must pass
+    here: the runs it was asked for and the ones trained with them (a seed group)."""
     from tdterm.plugins import allow_plugins, refused
     from tdterm.runs import plugin_modules
 
     allow_plugins([name for item in allow or [] for name in item.split(",")])
     asked: dict = {}
-    for config in configs:
-        for module in plugin_modules(config) if isinstance(config, dict) else []:
+    for i, config in enumerate(configs):
+        if not isinstance(config, dict):
+            continue  # not a configuration at all: nothing in it is read as a module; its run is refused
+        try:
+            names = plugin_modules(config)
+        except ValueError as exc:  # (PluginError is one)
+            who = f"run {ids[i]}" if ids is not None else "a stored run"
+            raise fail(f"{who}: its stored configuration is malformed ({exc}); nothing was imported")
+        for module in names:
             asked[module] = None
     denied = refused(asked)
     if denied:

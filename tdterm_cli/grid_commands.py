@@ -176,14 +176,22 @@ def run(
         typer.echo(f"warning: {line}", err=True)
     store = open_store(db, must_exist=False, writable=True)
     ex = _make_executor(store, launch)
+    _consent(store, allow_plugins, ("pending", "running"))  # other grids' runs of this database
     # Nothing was written before this point: every bad input above leaves the database as it was.
     upgrade_store(store, db)
     with store_errors(db):
         grid_id, new = store.add_grid(grid, code_version=code_version())
     typer.echo(f"grid {grid_id} ({grid.name}): {len(grid.runs())} runs, {new} new to {store.display_url}", err=True)
     _print_precisions(grid)
-    consent_to_plugins(allow_plugins, store.unfinished_configs())  # other grids' runs of this database
     _launch(store, ex, launch)
+
+
+def _consent(store, allow_plugins, statuses) -> None:
+    """The consent check over the runs of ``statuses`` a driver would train, read before
+    anything is migrated or written: a refusal leaves the database exactly as it was."""
+    with store_errors(store.display_url):
+        stored = store.stored_configs(statuses)
+    consent_to_plugins(allow_plugins, [c for _, c in stored], [i for i, _ in stored])
 
 
 def _print_precisions(grid) -> None:
@@ -207,8 +215,8 @@ def resume(db: Db = "experiments.db", allow_plugins: AllowPlugins = None, *, lau
     """Continue the grid stored in the database after a crash; done runs are never run again."""
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
     ex = _make_executor(store, launch)
+    _consent(store, allow_plugins, ("pending", "running", "failed"))  # before the first write
     upgrade_store(store, db)
-    consent_to_plugins(allow_plugins, store.unfinished_configs() + [r.config for r in store.failures()])
     retried = store.retry_failed(max_attempts=launch.max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
     _launch(store, ex, launch)

@@ -18,10 +18,20 @@ VIDEO_HINT = "--video needs the 'video' extra: pip install 'tdterm[video]' (imag
 
 
 def _get_run(store, run_id: int):
-    run = store.run(run_id)
+    try:
+        run = store.run(run_id)
+    except ValueError as exc:  # a malformed row: named, not a traceback
+        raise fail(printable(str(exc)))
     if run is None:
         raise fail(f"no run {run_id} in {store.display_url}")
     return run
+
+
+def _policy_saved(store, run_id: int):
+    try:
+        return store.policy(run_id) is not None
+    except ValueError:
+        return "malformed (not bytes)"
 
 
 def run_record(store, run) -> dict:
@@ -29,7 +39,7 @@ def run_record(store, run) -> dict:
     diagnostics = run.diagnostics or {}
     return {
         "id": run.id,
-        "grids": [g.name for g in store.run_grids(run.id)],
+        "grids": [printable(str(g.name)) for g in store.run_grids(run.id)],
         "algorithm": run.algorithm,
         "handler": run.handler,
         "task": run.task,
@@ -59,7 +69,7 @@ def run_record(store, run) -> dict:
         "handler_source": run.handler_source,
         "provenance": run.provenance,
         "diagnostics": {"episodes": diagnostics.get("episodes"), "metrics": list(diagnostics.get("columns", {}))},
-        "policy_saved": store.policy(run.id) is not None,
+        "policy_saved": _policy_saved(store, run.id),
         "error_tail": run.error_tail,
     }
 
@@ -128,7 +138,10 @@ def evaluate(
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     store = open_store(db, must_exist=True, allow_empty=False)
     run = _get_run(store, run_id)
-    data = store.policy(run_id)
+    try:
+        data = store.policy(run_id)
+    except ValueError as exc:
+        raise fail(str(exc))
     if data is None:
         why = "it has not finished" if run.status != "done" else "it was stored before policies were saved"
         raise fail(f"run {run_id} has no saved policy ({why})")
@@ -137,7 +150,7 @@ def evaluate(
     from tdterm.runs import RunConfig
     from tdterm.task_table import MissingExtraError
 
-    consent_to_plugins(allow_plugins, [run.config])
+    consent_to_plugins(allow_plugins, [run.config], [run.id])
     try:
         policy = Policy.load(data)
         config = RunConfig.from_dict(run.config)

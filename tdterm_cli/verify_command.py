@@ -8,7 +8,17 @@ from typing import List, Optional
 
 import typer
 
-from tdterm_cli.common import AllowPlugins, Db, GridName, Where, consent_to_plugins, fail, open_store, selected_records
+from tdterm_cli.common import (
+    AllowPlugins,
+    Db,
+    GridName,
+    Where,
+    consent_to_plugins,
+    fail,
+    open_store,
+    printable,
+    selected_records,
+)
 
 
 def verify(
@@ -60,15 +70,12 @@ def verify(
         if n is not None and n < 1:
             raise fail(f"{name} must be at least 1, got {n}")
     store = open_store(db, must_exist=True, allow_empty=False)
-    from sqlalchemy import select
 
     from tdterm.provenance import code_version
-    from tdterm.store import Run
     from tdterm.verify import EXIT_DIFFERS, EXIT_NOT_COMPARABLE, cheapest, sample
     from tdterm.verify import verify as verify_runs
 
-    with store.session() as s:
-        finished = list(s.scalars(select(Run).where(Run.status == "done").order_by(Run.id)))
+    finished = _finished(store)
     if run_ids:
         by_id = {r.id: r for r in finished}
         unknown = [i for i in run_ids if i not in by_id]
@@ -79,7 +86,16 @@ def verify(
         raise fail(f"the database {store.display_url} holds no finished runs")
     else:
         runs = cheapest(finished, cheapest_n) if cheapest_n else sample(finished, sample_n)
-    consent_to_plugins(allow_plugins, [r.config for r in runs])
+    from tdterm.verify import group_of
+
+    members: dict = {}  # every run a re-run trains: the chosen ones and their seed groups' members
+    for run in runs:
+        try:
+            group = group_of(store, run)
+        except LookupError as exc:
+            raise fail(str(exc.args[0]))
+        members.update((m.id, m) for m in group)
+    consent_to_plugins(allow_plugins, [m.config for m in members.values()], list(members))
     now = code_version()
     typer.echo(f"verifying {len(runs)} runs of {store.display_url} with code {now}", err=True)
 
@@ -139,8 +155,7 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
         names = {t.name for t in tasks_of_table(table)}
         with store.session() as s:
             picked &= {i for i, t in s.execute(select(Run.id, Run.task)) if t in names}
-    with store.session() as s:
-        runs = list(s.scalars(select(Run).where(Run.status == "done").order_by(Run.id)))
+    runs = _finished(store)
     every = cells_of(runs)
     cells = {k: v for k, v in every.items() if any(r.id in picked for r in v)}
     cells = {k: [r for r in v if r.id in picked] for k, v in cells.items()}
@@ -149,7 +164,9 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
     if cheapest_n:
         chosen = sorted(cells, key=lambda k: (sum(cost(r) for r in cells[k]), k))[:cheapest_n]
         cells = {k: cells[k] for k in chosen}
-    consent_to_plugins(allow_plugins, [v[0].config for v in cells.values()])
+    consent_to_plugins(
+        allow_plugins, [r.config for v in cells.values() for r in v], [r.id for v in cells.values() for r in v]
+    )
     n_runs = sum(len(seed_list) if seed_list else len(v) for v in cells.values())
     workers = workers or os.cpu_count() or 1
     typer.echo(f"replicating {len(cells)} cells ({n_runs} runs, {workers} at once) of {store.display_url}", err=True)
@@ -174,6 +191,16 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
     typer.echo(f"{result.summary()} ({result.seconds:.0f} s)")
     if not all(c.within for c in result.cells) or not all(g.same for g in result.groups):
         raise typer.Exit(1)
+
+
+def _finished(store) -> list:
+    """The finished runs, each row checked; a malformed one named and left out."""
+    from tdterm.store import Run
+
+    runs = store.read(where=[Run.status == "done"])
+    for line in store.malformed:
+        typer.echo(f"warning: {printable(line)}", err=True)
+    return runs
 
 
 def _underlined(verdicts: dict) -> str:

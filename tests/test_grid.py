@@ -229,9 +229,9 @@ def test_db_upgrade_on_an_empty_file_and_again(tmp_path):
     db = tmp_path / "empty.db"
     db.touch()
     first = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "empty -> 0005" in first.stdout
+    assert "empty -> 0006" in first.stdout
     again = tdterm("db", "upgrade", "--db", db, check=True)
-    assert "already at 0005" in again.stdout
+    assert "already at 0006" in again.stdout
     assert status(db) == {"pending": 0, "running": 0, "done": 0, "failed": 0}
 
 

@@ -66,8 +66,8 @@ def _pg_results(url):
 
 
 def test_postgres_migrations(pg_url):
-    assert "empty -> 0005" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
-    assert "already at 0005" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
+    assert "empty -> 0006" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
+    assert "already at 0006" in tdterm("db", "upgrade", "--db", pg_url, check=True).stdout
     assert ":***@" in tdterm("db", "upgrade", "--db", pg_url).stdout  # the password is never shown
 
 

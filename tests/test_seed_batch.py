@@ -398,4 +398,4 @@ def test_an_older_schema_is_upgraded_by_resume_and_named_by_reads(tmp_path):
     proc = tdterm("status", "--db", db)
     assert proc.returncode == 2 and "older than this tdterm" in proc.stderr and "tdterm db upgrade" in proc.stderr
     tdterm("resume", "--db", db, check=True)
-    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0005",)
+    assert sqlite3.connect(db).execute("select version_num from alembic_version").fetchone() == ("0006",)

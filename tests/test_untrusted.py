@@ -10,6 +10,7 @@ import sqlite3
 import pytest
 
 from helpers import built_once, checkpointed, tdterm
+from tdterm.runs import RunConfig, run_key
 
 TINY_PPO = (
     'name = "tiny"\nalgorithms = ["ppo"]\nhandlers = ["zero", "underest"]\ntasks = ["pendulum-mujoco"]\n'
@@ -79,7 +80,9 @@ def planted(tiny_db, tmp_path):
     db = _copy(tiny_db, tmp_path)
     con = sqlite3.connect(db)
     config = json.loads(con.execute("select config from runs where id = 1").fetchone()[0])
-    con.execute("update runs set config = ? where id = 1", (json.dumps({**config, "handler_modules": ["evilmod"]}),))
+    config = {**config, "handler_modules": ["evilmod"]}
+    digest = run_key(RunConfig.from_dict(config))[5]  # what the modules make its hash
+    con.execute("update runs set config = ?, config_hash = ? where id = 1", (json.dumps(config), digest))
     con.commit()
     con.close()
     marker = tmp_path / "imported"
@@ -323,7 +326,9 @@ def test_a_running_run_keeps_the_secret_its_waiting_result_file_was_sealed_with(
 
     db = _copy(tiny_db, tmp_path)
     store = Store(str(db))
-    before = store.result_secret()
+    maker = store.result_secret()
+    before = store.result_secret(renew=True)  # its first driver here: a secret made for this file
+    assert before != maker
     sqlite3.connect(db).execute("update runs set status = 'running' where id = 1").connection.commit()
     assert store.result_secret(renew=True) == before
     sqlite3.connect(db).execute("update runs set status = 'done' where id = 1").connection.commit()

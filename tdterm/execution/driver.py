@@ -87,8 +87,10 @@ def drive(
     running: list[Any] = []  # handles, each with run_ids, open (runs still without outcome), done
     tokens: dict[int, Optional[str]] = {}  # run id -> the claim this driver holds on it
     keys: dict[int, str] = {}  # run id -> the key its result must be sealed with
-    # Read before stale runs are taken back: renewed only where no run is running.
-    secret = store.result_secret(renew=True)
+    # Renewed before stale runs are taken back, so that a run a driver that died here left
+    # running keeps the secret its waiting result file was sealed with; a database from
+    # elsewhere gets a new one whatever it holds (Store.result_secret).
+    store.result_secret(renew=True)
     stop = {"flag": False, "now": False}
     returning: list[int] = []  # runs whose process ended on the stop: back to pending
 
@@ -179,6 +181,9 @@ def drive(
                 if not group:
                     launched = True
                     continue
+                # The secret as it is now, read after the claim: another driver that renewed it
+                # while this one had nothing running cannot leave this claim's key stale.
+                secret = store.result_secret()
                 keys.update({r.id: result_key(secret, r.id, r.config_hash) for r in group})
                 sealing = {r.id: {"key": keys[r.id], "attempt": r.claim_token} for r in group}
                 try:

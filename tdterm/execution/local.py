@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -75,8 +74,9 @@ def worker_command() -> list[str]:
     """The worker's command line. ``-P`` (Python 3.11+) keeps the working folder off
     ``sys.path``, so a ``tdterm/`` folder there (a checkout) cannot shadow the installed
     package; the worker also starts in its checkpoint folder, for Python 3.10."""
-    safe = ["-P"] if sys.version_info >= (3, 11) else []
-    return [sys.executable, *safe, "-m", "tdterm.execution.worker"]
+    from ..process import module_command
+
+    return module_command("tdterm.execution.worker")
 
 
 class LocalHandle:

@@ -5,6 +5,7 @@ transactions retried while another writer holds the lock. :class:`Database` is t
 from __future__ import annotations
 
 import os
+import socket
 import stat
 import sys
 import time
@@ -103,7 +104,9 @@ def _connect_read_only(path: Path):
     return sqlite3.connect(uri, uri=True, timeout=BUSY_TIMEOUT_MS / 1000, check_same_thread=False)
 
 
-def _on_connect_sqlite(dbapi_connection, _record, *, writer: bool) -> None:
+def _on_connect_sqlite(dbapi_connection, _record, *, writer: bool, private: Optional[Path] = None) -> None:
+    if private is not None and private.exists() and private.stat().st_size == 0:
+        os.chmod(private, 0o600)  # the file this connection just made, before it holds anything
     # tdterm issues BEGIN itself (below), so that writers can take the write lock up front.
     dbapi_connection.isolation_level = None
     cursor = dbapi_connection.cursor()
@@ -240,9 +243,13 @@ class Database:
         except Exception as exc:  # bad URL, missing driver
             raise DatabaseError(redact(f"cannot open database {self.display_url!r}: {exc}", db)) from None
         if self.is_sqlite:
+            # A database this process creates is its maker's alone (0600; SQLite gives its -wal
+            # and -shm files the database's mode): it holds its results' secret.
+            new = path is not None and not path.exists()
             for engine, begin in ((self.engine, "BEGIN"), (self.write_engine, "BEGIN IMMEDIATE")):
                 writer = engine is self.write_engine
-                event.listen(engine, "connect", lambda c, r, writer=writer: _on_connect_sqlite(c, r, writer=writer))
+                event.listen(engine, "connect", lambda c, r, writer=writer, new=new: _on_connect_sqlite(
+                    c, r, writer=writer, private=path if new else None))  # fmt: skip
                 event.listen(engine, "begin", lambda conn, begin=begin: conn.exec_driver_sql(begin))
 
     # -- schema --------------------------------------------------------------------------
@@ -311,6 +318,19 @@ class Database:
             con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
         finally:
             con.close()
+
+    def place(self) -> str:
+        """Where this database is, as a digest: an SQLite file's host, device and inode (a copy,
+        a clone or a download is another file), a server database's URL without its
+        password. What a result secret is bound to (:meth:`RunQueue.result_secret`)."""
+        import hashlib
+
+        if self.path is not None:
+            info = self.path.stat()
+            where = f"sqlite {socket.gethostname()} {info.st_dev} {info.st_ino}"
+        else:
+            where = f"server {strip_password(self.url)}"
+        return hashlib.sha256(where.encode()).hexdigest()
 
     def session(self) -> Session:
         """A session for reading."""

@@ -12,16 +12,20 @@ named. Nothing is imported from it: a run naming plug-in modules is copied, not 
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Optional
 
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, select, type_coerce, update
 from sqlalchemy.orm import Session
+from sqlalchemy.types import NullType
 
 from ..runs import RunConfig, check_count, check_lam, check_seed, check_truncation, run_key
+from .engine import DatabaseError, utcnow
 from .models import MAX_GRID_NAME, MAX_NAME, Grid, GridRun, Policy, Run
+from .rows import parse_time, read_runs
 
 __all__ = ["MergeReport", "check_source_run", "merge_runs"]
 
@@ -91,27 +95,77 @@ def _same_grid(a: Grid, b: Grid) -> bool:
     return (a.name, a.code_version, a.created_at, a.spec) == (b.name, b.code_version, b.created_at, b.spec)
 
 
-def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeReport:
-    """Merge ``source``'s finished runs (those of ``ids``, or all) into ``target`` (Stores;
-    ``source`` is only read). Idempotent: merging again adds nothing."""
-    report = MergeReport()
-    wanted = None if ids is None else set(ids)
+def _read_source(source, wanted, report):
+    """The other database's finished runs (each row checked: :func:`.rows.read_runs`), its
+    grids and which grids hold which runs."""
     with source.session() as s:
         statuses = [(i, st) for i, st in s.execute(select(Run.id, Run.status)).all() if wanted is None or i in wanted]
         report.unfinished = sum(st != "done" for _, st in statuses)
         finished = {i for i, st in statuses if st == "done"}
         # Only the finished runs' whole rows (diagnostics and all) are read.
-        runs = [
-            r for r in s.scalars(select(Run).where(Run.status == "done").order_by(Run.id)).all() if r.id in finished
-        ]
-        for r in runs:
-            s.expunge(r)
-        grids = {g.id: g for g in s.scalars(select(Grid)).all()}
-        for g in grids.values():
-            s.expunge(g)
+        rows = read_runs(s, where=[Run.status == "done"])
+        runs = [r for r in rows.runs if r.id in finished]
+        left_out = [line for line in rows.malformed if wanted is None or any(f"run {i}:" in line for i in wanted)]
+        grids = {}
+        columns = (Grid.id, Grid.name, Grid.spec, Grid.code_version, type_coerce(Grid.created_at, NullType()))
+        for grid_id, name, spec, code, created in s.execute(select(*columns)).all():
+            try:
+                created = parse_time(created)
+            except ValueError:
+                created = None
+            if isinstance(spec, str):
+                try:
+                    spec = json.loads(spec)
+                except ValueError:
+                    spec = None
+            grids[grid_id] = Grid(id=grid_id, name=str(name), spec=spec if isinstance(spec, dict) else {},
+                                  code_version=str(code)[:100], created_at=created or utcnow())  # fmt: skip
         links: dict[int, list[int]] = {}
         for run_id, grid_id in s.execute(select(GridRun.run_id, GridRun.grid_id).order_by(GridRun.grid_id)).all():
             links.setdefault(run_id, []).append(grid_id)
+    return runs, grids, links, left_out
+
+
+def _policies(source, ids: list[int]) -> tuple[dict[int, bytes], list[str]]:
+    """The other database's policies of runs ``ids``: bytes whose archive directory reads,
+    each; another value is left out, named (its run is merged without a policy)."""
+    out, bad = {}, []
+    with source.session() as s:
+        rows = s.execute(
+            select(Policy.run_id, type_coerce(Policy.data, NullType())).where(Policy.run_id.in_(ids))
+        ).all()
+    for run_id, data in rows:
+        if not isinstance(data, (bytes, bytearray, memoryview)) or not _is_zip(bytes(data)):
+            bad.append(f"run {run_id}: its stored policy is not a policy file; merged without it")
+            continue
+        out[run_id] = bytes(data)
+    return out, bad
+
+
+def _is_zip(data: bytes) -> bool:
+    import io
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            return bool(archive.infolist())
+    except (zipfile.BadZipFile, ValueError, OSError):
+        return False
+
+
+def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeReport:
+    """Merge ``source``'s finished runs (those of ``ids``, or all) into ``target`` (Stores;
+    ``source`` is only read). Idempotent: merging again adds nothing."""
+    report = MergeReport()
+    wanted = None if ids is None else set(ids)
+    try:
+        runs, grids, links, left_out = _read_source(source, wanted, report)
+    except DatabaseError:
+        raise
+    except Exception as exc:  # a damaged file: named as the other database, not this one
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise DatabaseError(f"cannot read {source.display_url}: {type(exc).__name__}: {first}") from None
+    report.left_out += left_out
     good = []
     for run in runs:
         why = check_source_run(run)
@@ -137,9 +191,8 @@ def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeRepo
 
     for start in range(0, len(good), CHUNK):
         chunk = good[start : start + CHUNK]
-        with source.session() as s:
-            chosen = [r.id for r in chunk]
-            policies = dict(s.execute(select(Policy.run_id, Policy.data).where(Policy.run_id.in_(chosen))).all())
+        policies, bad = _policies(source, [r.id for r in chunk])
+        report.left_out += bad
 
         def write(s: Session, chunk=chunk, policies=policies) -> tuple[MergeReport, dict]:
             # A retried transaction starts again from the grids known before it.

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from typing import Optional
 
-from sqlalchemy import case, func, select
+from sqlalchemy import case, func, select, type_coerce
+from sqlalchemy.types import NullType
 
 from ..learners.registry import trained_hyperparameters
-from .models import STATUSES, Grid, GridRun, Policy, Run
+from .models import STATUSES, Grid, GridRun, Run
+from .rows import parse_time, read_policy, read_runs
 
 __all__ = ["Queries", "RECORD_COLUMNS"]
 
@@ -47,41 +49,61 @@ class Queries:
         with self.session() as s:
             return list(s.scalars(select(Run.config).where(Run.status.in_(("pending", "running"))).order_by(Run.id)))
 
+    def stored_configs(self, statuses: tuple[str, ...]) -> list[tuple[int, object]]:
+        """(id, stored configuration) of every run with one of ``statuses``, in id order; read
+        from the columns every schema has, so that a command can check what it would import
+        before it migrates or writes anything. Empty where the database has no schema yet."""
+        if self.current_revision() is None:
+            return []
+        with self.session() as s:
+            return [tuple(row) for row in s.execute(
+                select(Run.id, Run.config).where(Run.status.in_(statuses)).order_by(Run.id)).all()]  # fmt: skip
+
     def timings(self) -> list[dict]:
         """What the estimates read of each finished run (:func:`tdterm.estimate.observed_rates`):
         its configuration, claim and result times, machine, stack and resumption."""
-        cols = (Run.config, Run.started_at, Run.finished_at, Run.provenance, Run.seed_group, Run.resumed_from_episode)
+        keys = ("config", "started_at", "finished_at", "provenance", "seed_group", "resumed_from_episode")
+        runs = self.read(where=[Run.status == "done"], columns=keys)
+        return [{k: getattr(r, k) for k in keys} for r in runs]
+
+    def read(self, *, where=(), columns=None) -> list[Run]:
+        """Runs matching ``where``, each column checked (:func:`tdterm.store.rows.read_runs`);
+        the rows left out are said in :attr:`malformed`, a line each."""
         with self.session() as s:
-            rows = s.execute(select(*cols).where(Run.status == "done")).all()
-        return [dict(zip([c.key for c in cols], row)) for row in rows]
+            rows = read_runs(s, where=where, columns=columns)
+        self.malformed = rows.malformed
+        return rows.runs
 
     def failures(self) -> list[Run]:
-        with self.session() as s:
-            return list(s.scalars(select(Run).where(Run.status == "failed").order_by(Run.id)))
+        return self.read(where=[Run.status == "failed"])
 
     def runs(self) -> list[Run]:
-        with self.session() as s:
-            return list(s.scalars(select(Run).order_by(Run.id)))
+        return self.read()
 
     def run(self, run_id: int) -> Optional[Run]:
-        with self.session() as s:
-            return s.get(Run, run_id)
+        """Run ``run_id``, or None; a ValueError naming the column where its row is malformed."""
+        found = self.read(where=[Run.id == run_id])
+        if self.malformed:
+            raise ValueError(self.malformed[0].removesuffix("; left out"))
+        return found[0] if found else None
 
-    def run_grids(self, run_id: int) -> list[Grid]:
+    def run_grids(self, run_id: int) -> list:
+        """The grids that hold run ``run_id``: (id, name) rows, in id order."""
         with self.session() as s:
             return list(
-                s.scalars(
-                    select(Grid)
+                s.execute(
+                    select(Grid.id, Grid.name)
                     .join(GridRun, GridRun.grid_id == Grid.id)
                     .where(GridRun.run_id == run_id)
                     .order_by(Grid.id)
-                )
+                ).all()
             )
 
     def policy(self, run_id: int) -> Optional[bytes]:
-        """The run's saved policy file (:mod:`tdterm.policy`), or None."""
+        """The run's saved policy file (:mod:`tdterm.policy`), or None; a ValueError where the
+        stored value is not bytes."""
         with self.session() as s:
-            return s.scalar(select(Policy.data).where(Policy.run_id == run_id))
+            return read_policy(s, run_id)
 
     def run_records(self, *, curves: bool = False, test_returns: bool = False, diagnostics: bool = False) -> list[dict]:
         """One dict per run, in id order: the keys of :data:`RECORD_COLUMNS`, and what tells
@@ -89,15 +111,10 @@ class Queries:
         names of the grids that hold it (``grids``); with ``curves`` its ``learning_curve``,
         with ``test_returns`` its test returns, with ``diagnostics`` its compacted
         diagnostics (:mod:`tdterm.diagnostics`)."""
-        extra = [Run.config, Run.hyperparameters]
-        if curves:
-            extra.append(Run.learning_curve)
-        if diagnostics:
-            extra.append(Run.diagnostics)
-        if test_returns:
-            extra.append(Run.test_returns)
+        columns = [*RECORD_COLUMNS, "config", "hyperparameters"]
+        columns += ["learning_curve"] * curves + ["diagnostics"] * diagnostics + ["test_returns"] * test_returns
+        runs = self.read(columns=columns)
         with self.session() as s:
-            rows = s.execute(select(*[getattr(Run, c) for c in RECORD_COLUMNS], *extra).order_by(Run.id)).all()
             grids: dict[int, list[str]] = {}
             for run_id, name in s.execute(
                 select(GridRun.run_id, Grid.name).join(Grid, Grid.id == GridRun.grid_id).order_by(Grid.id)
@@ -106,17 +123,9 @@ class Queries:
                 if name not in names:
                     names.append(name)
         out = []
-        self.malformed: list[str] = []  # what run_records left out, a line each
-        n = len(RECORD_COLUMNS)
-        for row in rows:
-            record = dict(zip(RECORD_COLUMNS, row[:n]))
-            config, hyper = row[n] or {}, row[n + 1] or {}
-            bad = [
-                name for name, value in (("config", config), ("hyperparameters", hyper)) if not isinstance(value, dict)
-            ]
-            if bad:  # a damaged or crafted row: left out, and said, rather than a crash of every report
-                self.malformed.append(f"run {record['id']}: its stored {bad[0]} is not a JSON object; left out")
-                continue
+        for run in runs:
+            record = {c: getattr(run, c) for c in RECORD_COLUMNS}
+            config, hyper = run.config, run.hyperparameters
             record["lam"] = config.get("lam")
             record["truncation"] = config.get("truncation")
             defined = config.get("task_definition")
@@ -127,22 +136,34 @@ class Queries:
             record["hyperparameters"] = trained_hyperparameters(record["algorithm"], hyper)
             record["grids"] = grids.get(record["id"], [])
             if curves:
-                record["learning_curve"] = row[n + 2]
+                record["learning_curve"] = run.learning_curve
             if diagnostics:
-                record["diagnostics"] = row[n + 2 + int(curves)]
+                record["diagnostics"] = run.diagnostics
             if test_returns:
-                record["test_returns"] = row[-1]
+                record["test_returns"] = run.test_returns
             out.append(record)
         return out
 
     def grid_summaries(self) -> list[dict]:
         """Each grid: id, name, created_at, code_version, runs and runs done."""
+        created = type_coerce(Grid.created_at, NullType())  # parsed below: a damaged one reads as unknown
         with self.session() as s:
             rows = s.execute(
-                select(Grid.id, Grid.name, Grid.created_at, Grid.code_version, func.count(Run.id),
+                select(Grid.id, Grid.name, created, Grid.code_version, func.count(Run.id),
                        func.sum(case((Run.status == "done", 1), else_=0)))
                 .join(GridRun, GridRun.grid_id == Grid.id).join(Run, Run.id == GridRun.run_id)
-                .group_by(Grid.id, Grid.name, Grid.created_at, Grid.code_version).order_by(Grid.id)
+                .group_by(Grid.id, Grid.name, created, Grid.code_version).order_by(Grid.id)
             ).all()  # fmt: skip
         keys = ("id", "name", "created_at", "code_version", "runs", "done")
-        return [dict(zip(keys, row)) for row in rows]
+        out = []
+        for row in rows:
+            summary = dict(zip(keys, row))
+            try:
+                summary["created_at"] = parse_time(summary["created_at"])
+            except ValueError:
+                summary["created_at"] = None
+            for key in ("name", "code_version"):
+                if not isinstance(summary[key], str):
+                    summary[key] = repr(summary[key])[:40]
+            out.append(summary)
+        return out

@@ -15,10 +15,10 @@ import os
 import secrets
 import socket
 import uuid
-from datetime import timedelta
+from datetime import datetime, timedelta, timezone
 from typing import Iterable, Optional
 
-from sqlalchemy import case, delete, func, insert, null, select, tuple_, update
+from sqlalchemy import String, case, cast, delete, func, insert, null, select, tuple_, update
 from sqlalchemy.orm import Session
 
 from ..runs import run_key, stack_key
@@ -51,6 +51,40 @@ def held(run_id: int, token: Optional[str]) -> list:
     if token is not None:
         conditions.append(Run.claim_token == token)
     return conditions
+
+
+# A heartbeat this far ahead of this machine's clock was not written by a clock like it (a
+# crafted row, or a clock that jumped): such a run's driver is not believed alive.
+FUTURE_SKEW_SECONDS = 600.0
+
+
+def _when(text) -> Optional[datetime]:
+    """A stored time as its text reads (with or without microseconds, a 'T' or a space), as a
+    naive UTC datetime; None where it is not one."""
+    if not isinstance(text, str):
+        return None
+    try:
+        value = datetime.fromisoformat(text.strip())
+    except ValueError:
+        return None
+    return value.astimezone(timezone.utc).replace(tzinfo=None) if value.tzinfo else value
+
+
+def _staleness(here: bool, pid, heartbeat_at, cutoff, future) -> Optional[str]:
+    """Why a running row is taken back, or None: its driver gone (a pid on this host that is
+    dead), no heartbeat, one older than ``cutoff`` or one past ``future``."""
+    if here and pid is not None and not _pid_alive(pid):
+        return "driver gone"
+    if heartbeat_at is None:
+        return "no heartbeat"
+    beat = _when(heartbeat_at)
+    if beat is None:
+        return "heartbeat unreadable"
+    if beat < cutoff:
+        return "heartbeat stale"
+    if beat > future:
+        return "heartbeat in the future"
+    return None
 
 
 def uncounted_attempt():
@@ -341,43 +375,40 @@ class RunQueue:
         if not (isinstance(stale_after, (int, float)) and math.isfinite(stale_after) and stale_after > 0):
             raise ValueError(f"stale_after must be a positive number of seconds, got {stale_after!r}")
         host = socket.gethostname()
-        cutoff = utcnow() - timedelta(seconds=stale_after)
+        now = utcnow()
+        cutoff = now - timedelta(seconds=stale_after)
+        future = now + timedelta(seconds=FUTURE_SKEW_SECONDS)
         with self.session() as s:
             candidates = s.execute(
-                select(Run.id, Run.host, Run.pid, Run.heartbeat_at, Run.claim_token)
+                select(Run.id, Run.host, Run.pid, cast(Run.heartbeat_at, String), Run.claim_token)
                 .where(Run.status == "running")
                 .order_by(Run.id)
             ).all()
-        stale = []
+        stale = {}
         for run_id, run_host, pid, heartbeat_at, token in candidates:
-            dead = run_host == host and pid is not None and not _pid_alive(pid)
-            if dead or heartbeat_at is None or heartbeat_at < cutoff:
-                stale.append(
-                    (
-                        run_id,
-                        token,
-                        pid,
-                        heartbeat_at,
-                        ("driver gone" if dead else "heartbeat stale") + f" (host {run_host}, pid {pid})",
-                    )
-                )
+            why = _staleness(run_host == host, pid, heartbeat_at, cutoff, future)
+            if why:
+                stale[run_id] = (token, pid, heartbeat_at, f"{why} (host {run_host}, pid {pid})")
         if not stale:
             return []
 
         def take_back(s: Session) -> list[int]:
+            # Read again inside the write transaction (SQLite: BEGIN IMMEDIATE holds the write
+            # lock; PostgreSQL: the rows locked), and compared as datetimes, not as the text a
+            # heartbeat happens to be written in: a driver that beat meanwhile keeps its run.
+            rows = s.execute(
+                select(Run.id, Run.pid, cast(Run.heartbeat_at, String), Run.claim_token)
+                .where(Run.id.in_(list(stale)), Run.status == "running")
+                .with_for_update()
+            ).all()
             recovered = []
-            for run_id, token, pid, heartbeat_at, why in stale:
-                same_claim = Run.claim_token == token if token is not None else Run.claim_token.is_(None)
-                same_beat = Run.heartbeat_at == heartbeat_at if heartbeat_at is not None else Run.heartbeat_at.is_(None)
+            for run_id, pid, heartbeat_at, token in rows:
+                was_token, was_pid, was_beat, why = stale[run_id]
+                if (token, pid, heartbeat_at) != (was_token, was_pid, was_beat):
+                    continue  # claimed again, or beat, since it was read: not stale
                 changed = s.execute(
                     update(Run)
-                    .where(
-                        Run.id == run_id,
-                        Run.status == "running",
-                        same_claim,
-                        same_beat,
-                        Run.pid == pid if pid is not None else Run.pid.is_(None),
-                    )
+                    .where(*held(run_id, token))
                     .values(
                         status="pending",
                         pid=None,
@@ -396,20 +427,25 @@ class RunQueue:
         """This database's secret for sealing result files (tdterm.execution.seal), made by
         its migration (or here, where the row is missing or damaged).
 
-        ``renew`` (each driver, as it starts): a new secret, in the same statement that
-        checks no run is running -- only a running run can have a result file waiting to be
-        committed, so no sealed file of value is lost, while a copy of a database (one
-        shipped, one someone else made) stops carrying its maker's secret at its first
-        resume."""
+        ``renew`` (each driver, as it starts): a new secret where the database has come from
+        somewhere else -- the secret was not made for the file (SQLite: this host, device and
+        inode) or URL it is at now, as with every database shipped, copied or received -- and
+        otherwise where no run is running, in the same statement that checks it. Only a
+        running run of a driver that died here can have a result file waiting to be committed
+        (its next resume stores it without training), so no sealed file of value is lost,
+        while a database from someone else never carries its maker's secret into a run here,
+        whatever its rows say is running."""
+        place = self.place()
 
         def fresh_or_kept(s: Session) -> str:
             value = s.scalar(select(Key.value).where(Key.name == "result"))
             if _is_secret(value) and not renew:
                 return value
+            made_here = s.scalar(select(Key.value).where(Key.name == "result-place")) == place
             new = secrets.token_hex(32)
-            if not _is_secret(value):
-                s.execute(delete(Key).where(Key.name == "result"))
-                s.add(Key(name="result", value=new))
+            if not _is_secret(value) or not made_here:
+                s.execute(delete(Key).where(Key.name.in_(("result", "result-place"))))
+                s.add_all([Key(name="result", value=new), Key(name="result-place", value=place)])
                 return new
             nothing_running = ~select(Run.id).where(Run.status == "running").exists()
             changed = s.execute(update(Key).where(Key.name == "result", nothing_running).values(value=new)).rowcount
