@@ -14,7 +14,6 @@ question of statistics: :mod:`tdterm.replicate`.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import random
 from dataclasses import dataclass, field
@@ -56,18 +55,18 @@ class Verdict:
 
 
 def cost(run) -> float:
-    """A run's expected cost in seconds on one core (:func:`tdterm.estimate.run_seconds` at
-    the env steps it trained), times its group's size: a stacked run re-runs with its group."""
+    """What re-running a run may cost, in seconds on one core: :func:`tdterm.estimate.run_seconds`
+    of its stored budget (what a re-run is allowed to train), times its group's size (a
+    stacked run re-runs with its group). The row's own ``env_steps`` is not used: a re-run
+    trains the budget, not what a row says it took."""
     from .estimate import run_seconds
     from .runs import RunConfig
 
-    group = len(run.seed_group) if run.seed_group else 1
+    group = len(run.seed_group) if isinstance(run.seed_group, list) and run.seed_group else 1
     try:
         config = RunConfig.from_dict(run.config)
     except (KeyError, TypeError, ValueError):
         return float("inf")  # not a configuration this code can run: last
-    if run.env_steps:
-        config = dataclasses.replace(config, max_steps=run.env_steps)
     return run_seconds(config, group) * group
 
 

@@ -50,6 +50,27 @@ def smoke_db(tmp_path_factory, worker_id):
     return built_once(tmp_path_factory, worker_id, "smoke", build) / "smoke.db"
 
 
+TINY_PPO = (
+    'name = "tiny"\nalgorithms = ["ppo"]\nhandlers = ["zero", "underest"]\ntasks = ["pendulum-mujoco"]\n'
+    'signs = ["negative"]\nseeds = [0]\nepisodes = 3\ntest_episodes = 1\n'
+    "[ppo]\nhidden = 16\nn_steps = 32\nminibatch_size = 16\nepochs = 2\n"
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_db(tmp_path_factory, worker_id):
+    """A small finished database: two PPO runs of three episodes (the untrusted-input tests
+    each craft a copy of it)."""
+    from helpers import built_once, checkpointed, tdterm
+
+    def build(folder):
+        (folder / "tiny.toml").write_text(TINY_PPO)
+        tdterm("run", folder / "tiny.toml", "--db", folder / "tiny.db", "--workers", "1", check=True)
+        checkpointed(folder / "tiny.db")
+
+    return built_once(tmp_path_factory, worker_id, "untrusted-tiny", build) / "tiny.db"
+
+
 @pytest.fixture
 def fresh_copy(tmp_path):
     """A private copy of a database file (its WAL checkpointed), for tests that change it."""

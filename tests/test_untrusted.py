@@ -8,25 +8,10 @@ import shutil
 import sqlite3
 
 import pytest
+from conftest import TINY_PPO
 
-from helpers import built_once, checkpointed, tdterm
+from helpers import tdterm
 from tdterm.runs import RunConfig, run_key
-
-TINY_PPO = (
-    'name = "tiny"\nalgorithms = ["ppo"]\nhandlers = ["zero", "underest"]\ntasks = ["pendulum-mujoco"]\n'
-    'signs = ["negative"]\nseeds = [0]\nepisodes = 3\ntest_episodes = 1\n'
-    "[ppo]\nhidden = 16\nn_steps = 32\nminibatch_size = 16\nepochs = 2\n"
-)
-
-
-@pytest.fixture(scope="module")
-def tiny_db(tmp_path_factory, worker_id):
-    def build(folder):
-        (folder / "tiny.toml").write_text(TINY_PPO)
-        tdterm("run", folder / "tiny.toml", "--db", folder / "tiny.db", "--workers", "1", check=True)
-        checkpointed(folder / "tiny.db")
-
-    return built_once(tmp_path_factory, worker_id, "untrusted-tiny", build) / "tiny.db"
 
 
 def _copy(db, folder):
