@@ -62,7 +62,7 @@ def main() -> int:
     # Core time per (algorithm, task): a process's span (its first start to its last end),
     # split evenly over its runs.
     spent = defaultdict(float)
-    for run_id, algorithm, task, config, group, started, finished, status in rows:
+    for run_id, algorithm, task, _config, group, started, finished, status in rows:
         if status != "done" or not started or not finished:
             continue
         spans = processes[_process(run_id, task, group)]

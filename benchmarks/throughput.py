@@ -33,7 +33,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Optional
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -137,7 +136,7 @@ def measure(
     precision: str = "fp32",
     seed_batch: int = 1,
     handler: str = "zero",
-    code_dir: Optional[Path] = None,
+    code_dir: Path | None = None,
 ) -> dict:
     code = [] if code_dir is None else ["--code", str(code_dir)]
     cmd = [

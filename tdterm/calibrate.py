@@ -27,9 +27,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
 
 from .machine import cache_dir, cpu_flags, cpu_model, read_cache, resolve_precision, write_json
 from .process import module_command
@@ -58,7 +58,7 @@ QUICK = Sizes(ppo_steps=4_096, sac_random=200, sac_updates=(20, 100), all_signs=
 FULL = Sizes(ppo_steps=30_720, sac_random=1_000, sac_updates=(200, 2_000), all_signs=True)  # the shipped table
 
 
-def measure_task(task: str, sizes: Sizes = QUICK, precision: Optional[str] = None, single: bool = True) -> dict:
+def measure_task(task: str, sizes: Sizes = QUICK, precision: str | None = None, single: bool = True) -> dict:
     """The rates of one task, in this process: {"ppo": ..., "sac-<precision>-x8": ...} and,
     with ``single``, "sac-fp32-x1" (one run a process)."""
     os.environ["OMP_NUM_THREADS"] = "1"
@@ -96,7 +96,7 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: Optional[str] = Non
         over = {"precision": prec, "learning_starts": sizes.sac_random}
         handlers = MIX if k == len(MIX) else ("zero",) * k
 
-        def group(updates, tests):
+        def group(updates, tests, handlers=handlers, over=over, k=k):
             steps = sizes.sac_random + updates
             return [RunConfig("sac", handlers[s], task, signs[s % len(signs)], s, 10**9, steps, tests, overrides=over)
                     for s in range(k)]  # fmt: skip
@@ -134,7 +134,7 @@ def cache_path() -> Path:
     return cache_dir() / f"rates-{_key()}.json"
 
 
-def cached() -> Optional[dict]:
+def cached() -> dict | None:
     """This machine's calibration, where one was made for this CPU and code version."""
     doc = read_cache(cache_path())
     return doc if doc is not None and valid_rates(doc) else None
@@ -162,14 +162,14 @@ def valid_rates(doc: dict) -> bool:
 
 
 def calibrate(
-    tasks: Optional[Sequence[str]] = None,
+    tasks: Sequence[str] | None = None,
     *,
     sizes: Sizes = QUICK,
     workers: int = 2,
-    precision: Optional[str] = None,
+    precision: str | None = None,
     single_everywhere: bool = False,
     cache: bool = True,
-    on_task: Optional[Callable[[str, dict], None]] = None,
+    on_task: Callable[[str, dict], None] | None = None,
 ) -> dict:
     """Measure ``tasks`` (default: every built-in task whose simulator is installed)
     ``workers`` at once, each in its own process, and cache the rates for this CPU and code

@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import Optional
 
 from .files import atomic_write, remove_stale_temps
 from .runs import RunConfig
@@ -27,7 +26,7 @@ def save_checkpoint(path: Path, state: dict) -> None:
     atomic_write(path, lambda f: torch.save(state, f))
 
 
-def load_checkpoint(path: Path, config: RunConfig) -> Optional[dict]:
+def load_checkpoint(path: Path, config: RunConfig) -> dict | None:
     """The state saved at ``path`` for ``config``, or None: no checkpoint there, or one that is
     refused, with one line on stderr (the run then starts from scratch, which gives the result
     of an uninterrupted run).

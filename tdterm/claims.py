@@ -18,8 +18,8 @@ marked:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Optional
 
 from .report import PaperTable, algorithm_label, build_table, format_number, load_published
 
@@ -31,8 +31,8 @@ class Claim:
     table: int
     text: str  # as the paper says it, shortened
     algorithms: tuple[str, ...]
-    tasks: Optional[tuple[str, ...]]  # None: every task of the table
-    signs: Optional[tuple[str, ...]]  # None: every sign of the table
+    tasks: tuple[str, ...] | None  # None: every task of the table
+    signs: tuple[str, ...] | None  # None: every sign of the table
     # (group's cells by handler) -> (True: holds / False: does not, the evidence)
     rule: Callable[[dict], tuple[bool, str]]
 

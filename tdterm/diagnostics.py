@@ -22,7 +22,8 @@ value over its episodes (the largest, for ``u_max``). Values keep 6 significant 
 from __future__ import annotations
 
 import math
-from typing import Any, Optional, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 __all__ = ["POINTS", "RULE", "compact", "metric_names", "series"]
 
@@ -36,7 +37,7 @@ AXES = ("episode", "env_steps")
 MAXIMA = ("u_max",)
 
 
-def _round(x: Optional[float]) -> Optional[float]:
+def _round(x: float | None) -> float | None:
     if x is None or not math.isfinite(x):
         return None if x is None or math.isnan(x) else x
     return float(f"{x:.6g}")
@@ -53,7 +54,7 @@ def _bins(n: int, points: int) -> list[tuple[int, int]]:
     return out
 
 
-def compact(rows: Sequence[dict], points: int = POINTS) -> Optional[dict]:
+def compact(rows: Sequence[dict], points: int = POINTS) -> dict | None:
     """Rows (one dict per episode) -> ``{"rule", "episodes", "columns": {name: [values]}}``."""
     if not rows:
         return None
@@ -80,13 +81,13 @@ def compact(rows: Sequence[dict], points: int = POINTS) -> Optional[dict]:
     return {"rule": RULE, "episodes": len(rows), "columns": columns}
 
 
-def metric_names(diagnostics: Optional[dict]) -> list[str]:
+def metric_names(diagnostics: dict | None) -> list[str]:
     if not diagnostics:
         return []
     return [name for name in diagnostics["columns"] if name not in AXES]
 
 
-def series(diagnostics: Optional[dict], name: str, x: str = "env_steps") -> tuple[list, list]:
+def series(diagnostics: dict | None, name: str, x: str = "env_steps") -> tuple[list, list]:
     """The points (x, value) of one stored metric, points without a value left out."""
     if not diagnostics or name not in diagnostics["columns"]:
         return [], []

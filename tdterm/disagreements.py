@@ -35,8 +35,8 @@ from __future__ import annotations
 
 import math
 import statistics
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Optional, Sequence
 
 from .claims import paper_scales, table_groups
 from .report import CELL, Cell, PaperTable, algorithm_label, build_table, format_number
@@ -52,7 +52,7 @@ NEGLIGIBLE = 0.01  # a gap within 1% of the paper's range of means is negligible
 __all__ = ["Disagreement", "explain", "render_disagreements", "trend"]
 
 
-def trend(diagnostics: Optional[dict], fraction: float = 0.2) -> Optional[float]:
+def trend(diagnostics: dict | None, fraction: float = 0.2) -> float | None:
     """The mean training return over the last ``fraction`` of a run's env steps minus that over
     the ``fraction`` before (the stored points of :mod:`tdterm.diagnostics`), None where either
     stretch holds no point."""

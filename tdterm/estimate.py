@@ -18,8 +18,8 @@ import functools
 import json
 import math
 import statistics
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
 
 from .learners.registry import ALGORITHMS, learner_config
 from .task_table import TASKS
@@ -94,7 +94,7 @@ def run_seconds(config, stack: int = 1) -> float:
     return steps / ALGORITHMS[config.algorithm].rate
 
 
-def _sac_rates(measured: dict, precision: str, stack: int) -> Optional[dict]:
+def _sac_rates(measured: dict, precision: str, stack: int) -> dict | None:
     if stack > 1:
         exact = measured.get(f"sac-{precision}-x8")
         if exact is not None:
@@ -165,7 +165,7 @@ def _stack_of(config, stack: int) -> int:
     return stack if ALGORITHMS[config.algorithm].stacks_seeds else 1
 
 
-def grid_seconds(configs, workers: int, stack: int, observed: Optional[dict] = None) -> tuple[float, float]:
+def grid_seconds(configs, workers: int, stack: int, observed: dict | None = None) -> tuple[float, float]:
     """(core-seconds, wall seconds) of the runs ``configs`` with ``workers`` processes at once,
     each process's start included: the core-seconds over the workers, or the longest process
     where that is longer (a stack of runs ends with its longest). ``observed``

@@ -4,7 +4,8 @@ reward, seeded as the run's test episodes are) and the episodes ``tdterm evaluat
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -26,15 +27,15 @@ def evaluate(policy: Callable[[np.ndarray], np.ndarray], config: RunConfig) -> l
 
 
 def rollout(
-    policy: Optional[Callable[[np.ndarray], np.ndarray]],
+    policy: Callable[[np.ndarray], np.ndarray] | None,
     config: RunConfig,
     *,
-    episodes: Optional[int] = None,
-    seed: Optional[int] = None,
+    episodes: int | None = None,
+    seed: int | None = None,
     sample: Any = None,
     film: bool = False,
-    max_frames: Optional[int] = None,
-    metrics: Optional[dict] = None,
+    max_frames: int | None = None,
+    metrics: dict | None = None,
 ) -> tuple[list[float], list]:
     """Test episodes of a policy: their returns on the original reward and, with ``film``, the
     first episode's frames (``render_mode="rgb_array"``; at most ``max_frames``). The episodes are seeded as a run's

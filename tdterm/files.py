@@ -16,8 +16,9 @@ import re
 import socket
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Callable
+from typing import IO
 
 __all__ = ["TEMP_SUFFIX", "atomic_write", "atomic_write_text", "fsync_dir", "remove_stale_temps"]
 

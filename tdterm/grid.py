@@ -21,9 +21,10 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any
 
 import tomllib
 
@@ -74,7 +75,7 @@ class GridSpec:
     signs: tuple[str, ...]
     seeds: tuple[int, ...]
     episodes: int
-    max_steps: Optional[int] = None
+    max_steps: int | None = None
     test_episodes: int = 100
     lam: Any = 0.5  # a number, or a list of them (a sweep)
     # A mode, or a list of them; None: each task's own (a spec that sets none, where a task has one)
@@ -86,7 +87,7 @@ class GridSpec:
     task_modules: tuple[str, ...] = ()  # plug-in modules defining tasks (tdterm.plugins)
     task_definitions: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)  # [task.NAME] tables
 
-    def budget_for(self, algorithm: str, task: str) -> tuple[int, Optional[int], int]:
+    def budget_for(self, algorithm: str, task: str) -> tuple[int, int | None, int]:
         """(episodes, max_steps, test_episodes) of a run: the top-level keys, overridden by
         ``[budget.TASK]``, then ``[budget.ALGO]``, then ``[budget."ALGO.TASK"]``."""
         out = {"episodes": self.episodes, "max_steps": self.max_steps, "test_episodes": self.test_episodes}
@@ -195,7 +196,7 @@ class GridSpec:
             d["handler_sources"] = sources
         return d
 
-    def with_precision(self, precision: str, speedup: Optional[float] = None) -> "GridSpec":
+    def with_precision(self, precision: str, speedup: float | None = None) -> GridSpec:
         """The grid with every learner's ``precision`` set (tdterm run --precision); ``auto``
         resolved by this CPU (``speedup``: its bf16 speed-up, measured when not given)."""
         from .learners.configs import PRECISIONS
@@ -206,7 +207,7 @@ class GridSpec:
         learners = resolve_precisions({**self.learners, **learners}, self.algorithms, speedup)
         return dataclasses.replace(self, learners=learners).validate()
 
-    def validate(self) -> "GridSpec":
+    def validate(self) -> GridSpec:
         from .handlers import HANDLERS
         from .learners import learner_config
         from .plugins import PluginError, load_plugins
@@ -292,7 +293,7 @@ class GridSpec:
                     raise SpecError(f"[{algo}]: {exc}") from None
         return self
 
-    def core_hours(self, workers: int = 1, stack: Optional[int] = None) -> tuple[float, float]:
+    def core_hours(self, workers: int = 1, stack: int | None = None) -> tuple[float, float]:
         """(core-hours, wall hours with ``workers`` processes) of the grid on this machine's
         measured rates (:mod:`tdterm.estimate`), SAC stacked ``stack`` to a process (default:
         what `tdterm run` chooses for these workers)."""
@@ -305,7 +306,7 @@ class GridSpec:
         return core / 3600.0, wall / 3600.0
 
 
-def resolve_precisions(learners: Mapping[str, Mapping], algorithms, speedup: Optional[float] = None) -> dict:
+def resolve_precisions(learners: Mapping[str, Mapping], algorithms, speedup: float | None = None) -> dict:
     """The learner tables with every ``precision = "auto"`` -- written, or an algorithm's
     :attr:`~tdterm.learners.registry.Algorithm.grid_precision` where the table sets none --
     replaced by what this CPU resolves it to (:func:`tdterm.machine.resolve_precision`;

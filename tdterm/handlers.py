@@ -35,8 +35,9 @@ A handler of your own (:func:`register_handler`, or a plug-in: :mod:`tdterm.plug
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Callable, Optional, Tuple, Union
+from typing import TYPE_CHECKING
 
 from .plugins import describe_source, source_of
 
@@ -69,14 +70,14 @@ class TerminalHandler:
     description: str = ""
     # Where it was defined: {"module": ..., "version": ...} (the distribution's version, where
     # the module belongs to an installed one); a run records it with its result.
-    source: Optional[dict] = None
+    source: dict | None = None
 
 
 HANDLERS: dict[str, TerminalHandler] = {}
 
 
 def register_handler(
-    name: str, rule: TerminalRule, *, uses_value: bool = True, description: str = "", module: Optional[str] = None
+    name: str, rule: TerminalRule, *, uses_value: bool = True, description: str = "", module: str | None = None
 ) -> TerminalHandler:
     """Add a handler to the registry so that every learner can use it by name. ``module``
     (default: the caller's) is recorded as its source; a name another module already
@@ -161,8 +162,8 @@ def td_target(
     gamma: float,
     handler: str,
     lam: float = 0.5,
-    bounds: Optional[Tuple[Union[float, Tensor], Union[float, Tensor]]] = None,
-    stats: Optional[dict] = None,
+    bounds: tuple[float | Tensor, float | Tensor] | None = None,
+    stats: dict | None = None,
 ) -> Tensor:
     """TD targets y for a batch of transitions (all tensors of one shape).
 

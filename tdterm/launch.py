@@ -9,9 +9,10 @@ import dataclasses
 import math
 import os
 import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any
 
 from .execution.base import EXECUTORS, load_executor
 
@@ -29,17 +30,17 @@ class LaunchError(ValueError):
 class Launch:
     """The launching options of `run` and `resume`."""
 
-    workers: Optional[int] = None  # runs at once (None: what the executor holds)
+    workers: int | None = None  # runs at once (None: what the executor holds)
     max_attempts: int = 3
-    checkpoint_dir: Optional[Path] = None  # None: beside the database
+    checkpoint_dir: Path | None = None  # None: beside the database
     checkpoint_every: int = 25
     checkpoint_seconds: float = 60.0
     executor: str = "local"
     executor_options: Mapping[str, Any] = field(default_factory=dict)  # the executor's own, by name
     stale_after: float = 300.0
     seed_batch: int = 1
-    stack: Optional[int] = None  # None: chosen from the grid and the workers (tdterm.estimate.choose_stack)
-    tensorboard: Optional[Path] = None
+    stack: int | None = None  # None: chosen from the grid and the workers (tdterm.estimate.choose_stack)
+    tensorboard: Path | None = None
 
 
 def check_launch(launch: Launch) -> tuple[Launch, list[str]]:

@@ -16,7 +16,6 @@ import os
 import platform
 import time
 from pathlib import Path
-from typing import Optional
 
 __all__ = [
     "BF16_MIN_SPEEDUP",
@@ -104,7 +103,7 @@ def numerics() -> dict:
     return out
 
 
-def _numpy_blas() -> Optional[str]:
+def _numpy_blas() -> str | None:
     try:
         import numpy  # noqa: F401  (loads its BLAS, which threadpoolctl then finds)
         from threadpoolctl import threadpool_info
@@ -172,7 +171,7 @@ def bf16_speedup(*, refresh: bool = False) -> float:
     return speedup
 
 
-def resolve_precision(requested: str, speedup: Optional[float] = None) -> str:
+def resolve_precision(requested: str, speedup: float | None = None) -> str:
     """``fp32`` or ``bf16`` for a requested precision: ``auto`` is bf16 where this CPU's bf16
     products measured at least :data:`BF16_MIN_SPEEDUP` times faster than fp32's (``speedup``,
     or :func:`bf16_speedup` when not given), fp32 elsewhere."""
@@ -189,7 +188,7 @@ MIN_PLAUSIBLE, MAX_PLAUSIBLE = 1e-3, 32.0
 MAX_CACHE_BYTES = 1 << 20
 
 
-def read_cache(path: Path) -> Optional[dict]:
+def read_cache(path: Path) -> dict | None:
     """A cache file's JSON object, or None where there is none to believe: missing, not a
     regular file (a FIFO would block the read), over :data:`MAX_CACHE_BYTES`, not JSON, not
     an object, or holding a number that is not finite (``1e400``, ``NaN``). Cache contents are

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import textwrap
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 import pandas as pd
@@ -94,7 +94,7 @@ def seed_curve(series, grid: np.ndarray, band: str = "sd", rng=None):
 
 def plot_learning_curves(
     runs, out: Path, *, table: int = 1, smooth: int = 10, x: str = "env_steps", metric: str | Sequence[str] = "return",
-    band: str = "sd", dpi: int = 200, by: str | None = None, tasks: Optional[Sequence[str]] = None,
+    band: str = "sd", dpi: int = 200, by: str | None = None, tasks: Sequence[str] | None = None,
 ) -> Path:  # fmt: skip
     """Curves of ``metric`` (a stored diagnostic, or a task's episode metric; ``return``: the
     training return on the original reward; a list of them: a row of panels each) against

@@ -28,7 +28,8 @@ import importlib
 import os
 import re
 import sys
-from typing import Any, Iterable, Mapping, Optional
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 __all__ = [
     "ALLOW_ENV",
@@ -74,7 +75,7 @@ def source_of(module: str) -> dict:
     return {"module": module, "distribution": None, "version": None}
 
 
-def describe_source(source: Optional[dict]) -> str:
+def describe_source(source: dict | None) -> str:
     if not source:
         return "an unknown module"
     version = f" {source['version']}" if source.get("version") else ""

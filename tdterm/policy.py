@@ -22,9 +22,10 @@ same weights), so rerunning the run's test episodes gives its stored test median
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Sequence, Union
+from typing import Any
 
 import numpy as np
 
@@ -80,7 +81,7 @@ def policy_bytes(
 
 
 def numpy_mlp(
-    layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, cache: Optional[list] = None
+    layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, activation: str, cache: list | None = None
 ) -> np.ndarray:
     """An MLP's forward pass in NumPy fp32: ``x @ W + b`` a layer, ``activation`` between them
     (:meth:`StackedMLP.numpy_forward`, and a saved policy's :class:`tdterm.policy.Policy`)."""
@@ -98,7 +99,7 @@ def numpy_mlp(
     return x
 
 
-def _obs_norm(norm: Any, observation_space: Any) -> Optional[dict]:
+def _obs_norm(norm: Any, observation_space: Any) -> dict | None:
     """A policy file's observation statistics as NumPy, checked: a malformed entry (a crafted
     file) is a ValueError naming it, not a failure mid-episode."""
     if norm is None:
@@ -257,11 +258,11 @@ class Policy:
     act_dim: int
     observation_space: dict
     action_space: dict
-    log_std: Optional[np.ndarray] = None
-    obs_norm: Optional[dict] = None  # {"mean", "var"} NumPy float64 and "clip"
+    log_std: np.ndarray | None = None
+    obs_norm: dict | None = None  # {"mean", "var"} NumPy float64 and "clip"
 
     @classmethod
-    def load(cls, source: Union[bytes, Path]) -> "Policy":
+    def load(cls, source: bytes | Path) -> Policy:
         """From a policy file's bytes (or a path to one: read as at most
         :data:`MAX_POLICY_BYTES` of a regular file), ``torch.load(weights_only=True)``, every
         size checked before anything of its size is allocated: a damaged or crafted file is a

@@ -9,7 +9,6 @@ import platform
 import subprocess
 from importlib import metadata
 from pathlib import Path
-from typing import Optional
 
 from . import __version__
 from .machine import cpu_model, numerics
@@ -52,7 +51,7 @@ def provenance() -> dict:
     return {"python": python, "packages": dict(packages), "cpu": cpu, "os": system, "numerics": numerics()}
 
 
-def bit_differences(then: Optional[dict], now: dict) -> list[str]:
+def bit_differences(then: dict | None, now: dict) -> list[str]:
     """What differs between the provenance a run was made with and ``now`` that can change its
     numbers: the versions of :data:`PACKAGES` (tdterm's own code is what a re-run checks, so
     not it) and the CPU's numeric facts. A run stored before those facts were recorded is
@@ -80,7 +79,7 @@ def bit_differences(then: Optional[dict], now: dict) -> list[str]:
 
 def code_version() -> str:
     """The package version and, where the source is a git checkout, its commit (``.dirty``
-    when tracked code -- the packages, migrations, pyproject.toml -- differs from it), so that
+    when tracked code -- the packages (their migrations too), pyproject.toml -- differs from it), so that
     every stored result names its code. Data files (a results database in the tree) do not
     count."""
     root = Path(__file__).resolve().parent.parent
@@ -101,7 +100,6 @@ def code_version() -> str:
                 "--",
                 "tdterm",
                 "tdterm_cli",
-                "migrations",
                 "pyproject.toml",
             ],
             capture_output=True,

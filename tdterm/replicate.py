@@ -18,8 +18,8 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
 
 __all__ = ["CellReplication", "GroupReplication", "Replication", "cells_of", "replicate"]
 
@@ -102,7 +102,7 @@ def _worker_init() -> None:
     os.dup2(devnull, 1)
 
 
-def _train_one(config: dict) -> Optional[float]:
+def _train_one(config: dict) -> float | None:
     from .runs import RunConfig
     from .training import train
 
@@ -112,10 +112,10 @@ def _train_one(config: dict) -> Optional[float]:
 def replicate(
     cells: dict[tuple, list],
     *,
-    seeds: Optional[Sequence[int]] = None,
+    seeds: Sequence[int] | None = None,
     workers: int = 1,
-    stored_cells: Optional[Sequence[tuple]] = None,
-    on_run: Optional[Callable[[int, int], None]] = None,
+    stored_cells: Sequence[tuple] | None = None,
+    on_run: Callable[[int, int], None] | None = None,
 ) -> Replication:
     """Re-run ``cells`` (:func:`cells_of`, perhaps a subset) with their stored seeds, or
     ``seeds``, and compare; ``on_run(done, total)`` after each run. A group's verdicts are
@@ -136,7 +136,7 @@ def replicate(
         for seed in seeds if seeds is not None else [r.seed for r in runs]:
             jobs.append((key, {**template, "seed": int(seed)}))
     started = time.perf_counter()
-    results: dict[tuple, list[tuple[int, Optional[float]]]] = {}
+    results: dict[tuple, list[tuple[int, float | None]]] = {}
     with ProcessPoolExecutor(max(1, workers), mp_context=get_context("spawn"), initializer=_worker_init) as pool:
         futures = {pool.submit(_train_one, config): (key, config["seed"]) for key, config in jobs}
         for done, future in enumerate(as_completed(futures), 1):

@@ -16,9 +16,10 @@ import dataclasses
 import io
 import math
 import statistics
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any, Iterable, Mapping, Optional, Sequence
+from typing import Any
 
 from .handlers import PAPER_HANDLERS
 from .stats import holm, one_sided_welch
@@ -139,9 +140,7 @@ def _records(runs) -> list:
     return list(runs)
 
 
-def summarize(
-    runs, alpha: float = 0.05, *, ci: bool = False, bootstrap: Optional[Mapping[str, Any]] = None
-) -> list[dict]:
+def summarize(runs, alpha: float = 0.05, *, ci: bool = False, bootstrap: Mapping[str, Any] | None = None) -> list[dict]:
     """One record per (algorithm, handler, task, reward_sign), in first-seen order: the cell's
     keys and n, mean, sd, iqm, median, underline, p_value; with ``ci``, the bootstrap
     intervals ci_low/ci_high (of the mean), iqm_low/iqm_high and median_low/median_high
@@ -202,7 +201,7 @@ def summarize(
     return out
 
 
-def improvements(runs, *, bootstrap: Optional[Mapping[str, Any]] = None) -> list[dict]:
+def improvements(runs, *, bootstrap: Mapping[str, Any] | None = None) -> list[dict]:
     """Per (algorithm, task, reward_sign) group of two or more handlers: for each handler X,
     P(X > Y) over seeds against the best other handler Y (highest mean), with its bootstrap
     interval. Records: algorithm, task, reward_sign, handler, other, p, low, high, n, n_other."""
@@ -253,9 +252,9 @@ class Cell:
     sd: float = math.nan
     underline: bool = False
     p_value: float = math.nan
-    paper_mean: Optional[float] = None
-    paper_sd: Optional[float] = None
-    paper_underline: Optional[bool] = None
+    paper_mean: float | None = None
+    paper_sd: float | None = None
+    paper_underline: bool | None = None
     value: float = math.nan  # the statistic the table shows (the mean unless --stat)
     low: float = math.nan  # its confidence interval, where one was asked for
     high: float = math.nan
@@ -279,7 +278,7 @@ class PaperTable:
     paper: bool = False
     stat: str = "mean"  # what a cell shows: mean, iqm or median over seeds
     ci: bool = False  # with its bootstrap interval in place of the SD
-    by: Optional[str] = None  # a swept key shown as rows ("underest lam=0.5")
+    by: str | None = None  # a swept key shown as rows ("underest lam=0.5")
     improvements: list = dataclasses.field(default_factory=list)  # P(X > Y) per group, with ci
 
     @property
@@ -306,8 +305,8 @@ def build_table(
     paper: bool = False,
     stat: str = "mean",
     ci: bool = False,
-    by: Optional[str] = None,
-    tasks: Optional[Sequence[str]] = None,
+    by: str | None = None,
+    tasks: Sequence[str] | None = None,
 ) -> PaperTable:
     """Table ``table`` from one mapping per run (the keys of
     :meth:`tdterm.store.Store.run_records`). A cell shows ``stat`` over seeds with the SD or,
@@ -368,7 +367,7 @@ def build_table(
                     cell.paper_mean, cell.paper_sd, cell.paper_underline = p["mean"], p["sd"], p["underlined"]
                 cells[(algorithm, handler, j)] = cell
 
-    def median(key: str) -> Optional[float]:
+    def median(key: str) -> float | None:
         values = [r[key] for r in done if not _missing(r.get(key))]
         return float(statistics.median(values)) if values else None
 
@@ -422,7 +421,7 @@ def short_count(n: int) -> str:
     return f"{n / 1e6:.3g}M"
 
 
-def format_number(x: Optional[float], digits: int = 1) -> str:
+def format_number(x: float | None, digits: int = 1) -> str:
     """A table's number: one decimal, "—" where there is none."""
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
@@ -434,9 +433,9 @@ class CellText:
 
     mean: str  # "26.9", or "—" for a cell without runs
     underline: bool
-    sd: Optional[str]  # "(0.1)", None for a cell without runs
-    short: Optional[str]  # "n=2" where fewer seeds finished than were planned
-    paper: Optional[tuple[str, bool, Optional[str]]]  # (mean, underlined, "(sd)"); ("—", False, None): not published
+    sd: str | None  # "(0.1)", None for a cell without runs
+    short: str | None  # "n=2" where fewer seeds finished than were planned
+    paper: tuple[str, bool, str | None] | None  # (mean, underlined, "(sd)"); ("—", False, None): not published
 
 
 def cell_text(cell: Cell, paper: bool = False, ci: bool = False) -> CellText:
@@ -650,10 +649,10 @@ def render(
     paper: bool = False,
     stat: str = "mean",
     ci: bool = False,
-    by: Optional[str] = None,
+    by: str | None = None,
     width: int = 120,
     styles: bool = False,
-    tasks: Optional[Sequence[str]] = None,
+    tasks: Sequence[str] | None = None,
 ) -> str:
     """The table as text in ``fmt``: ``rich`` (a terminal's table, ``width`` columns wide,
     with its ``styles`` or without), markdown, latex or csv. ``stat``, ``ci`` and ``by`` as in

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 import statistics
-from typing import Iterable, Mapping, Optional
+from collections.abc import Iterable, Mapping
 
 from .stats import holm, one_sided_welch
 
@@ -46,7 +46,7 @@ HOLD_STILL_AMPLITUDE = 0.0001
 HOLDS, FAILS = "holds", "does not hold"
 
 
-def _per_run(run: Mapping) -> Optional[dict]:
+def _per_run(run: Mapping) -> dict | None:
     d = run.get("diagnostics")
     if not isinstance(d, dict) or not isinstance(d.get("test"), dict) or not run.get("test_returns"):
         return None

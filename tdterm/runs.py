@@ -11,8 +11,9 @@ import base64
 import dataclasses
 import hashlib
 import json
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any
 
 from .handlers import get_handler
 from .learners.configs import DEFAULTS, config_dict
@@ -82,7 +83,7 @@ class RunConfig:
     sign: str
     seed: int
     episodes: int
-    max_steps: Optional[int] = None  # stop training early at this many env steps
+    max_steps: int | None = None  # stop training early at this many env steps
     test_episodes: int = 100
     truncation: str = "terminal"
     lam: float = 0.5
@@ -90,7 +91,7 @@ class RunConfig:
     handler_modules: tuple[str, ...] = ()  # plug-in modules to import for the handler (tdterm.plugins)
     # A task a grid spec defined ([task.NAME]: tdterm.task_table.define_task), carried by each of
     # its runs so that every process rebuilds the same task; None for a registered task.
-    task_definition: Optional[Mapping[str, Any]] = None
+    task_definition: Mapping[str, Any] | None = None
     task_modules: tuple[str, ...] = ()  # plug-in modules to import for the task (tdterm.plugins)
     # The generation of learner defaults it was made under (tdterm.learners.configs.DEFAULTS):
     # a stored run without one is of generation 1. Kept as the earliest generation that trains
@@ -154,7 +155,7 @@ class RunConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "RunConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> RunConfig:
         """The run a configuration (:meth:`to_dict`, maybe read from a database) describes; a
         malformed one is a ValueError (or TypeError) naming the field, before anything is
         imported. Module lists are read by :func:`tdterm.plugins.module_names` alone."""
@@ -220,22 +221,22 @@ class RunResult:
     hyperparameters: dict
     code_version: str
     status: str  # "done" or "diverged"
-    test_median: Optional[float]
+    test_median: float | None
     test_returns: list[float]
     episodes: int
     env_steps: int
     train_seconds: float
     learning_curve: list[float]
-    diverged_episode: Optional[int] = None
-    diverged_reason: Optional[str] = None
-    resumed_from_episode: Optional[int] = None  # the checkpoint's episode, if it continued one
+    diverged_episode: int | None = None
+    diverged_reason: str | None = None
+    resumed_from_episode: int | None = None  # the checkpoint's episode, if it continued one
     # What was trained with it in one process, if anything: the seeds of its cell, or (a stack
     # across cells) each member's [handler, sign, seed, config hash].
-    seed_group: Optional[list] = None
-    handler_source: Optional[dict] = None  # where its handler came from: module, distribution, version
-    diagnostics: Optional[dict] = None  # per-episode diagnostics, compacted (tdterm.diagnostics)
-    provenance: Optional[dict] = None  # the versions, CPU and OS it ran with (tdterm.provenance)
-    policy: Optional[bytes] = None  # the final policy (tdterm.policy), a torch.save file
+    seed_group: list | None = None
+    handler_source: dict | None = None  # where its handler came from: module, distribution, version
+    diagnostics: dict | None = None  # per-episode diagnostics, compacted (tdterm.diagnostics)
+    provenance: dict | None = None  # the versions, CPU and OS it ran with (tdterm.provenance)
+    policy: bytes | None = None  # the final policy (tdterm.policy), a torch.save file
 
     def to_dict(self) -> dict:
         """JSON-able: the policy's bytes as base64 text."""
@@ -245,7 +246,7 @@ class RunResult:
         return d
 
     @staticmethod
-    def policy_bytes(d: Mapping[str, Any]) -> Optional[bytes]:
+    def policy_bytes(d: Mapping[str, Any]) -> bytes | None:
         """The policy of a result dict (:meth:`to_dict`), as bytes."""
         text = d.get("policy")
         return None if text is None else base64.b64decode(text)

@@ -11,7 +11,8 @@ lists the configurations and how to pick. Plain Python, like :mod:`tdterm.report
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Mapping, Optional, Sequence
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
 
 __all__ = [
     "MixedConfigurations",
@@ -50,7 +51,7 @@ def configuration(run: Record) -> dict:
     return out
 
 
-def parse_where(items: Optional[Sequence[str]]) -> list[tuple[str, str]]:
+def parse_where(items: Sequence[str] | None) -> list[tuple[str, str]]:
     """``["lam=0.25", "sac.hidden=64"]`` -> ``[("lam", "0.25"), ("sac.hidden", "64")]``."""
     out = []
     for item in items or ():
@@ -96,7 +97,7 @@ def _known_keys(runs: Sequence[Record]) -> list[str]:
     return sorted(keys)
 
 
-def select_runs(runs: Iterable[Record], where: Sequence[tuple[str, str]] = (), grid: Optional[str] = None) -> list:
+def select_runs(runs: Iterable[Record], where: Sequence[tuple[str, str]] = (), grid: str | None = None) -> list:
     """The runs matching every ``where`` (KEY, VALUE) and, with ``grid``, in that grid.
 
     A hyperparameter without an algorithm (``hidden=64``) constrains the runs that have that
@@ -164,7 +165,7 @@ def configurations(runs: Sequence[Record]) -> list[dict]:
     return out
 
 
-def check_configurations(runs: Sequence[Record], by: Optional[str] = None) -> None:
+def check_configurations(runs: Sequence[Record], by: str | None = None) -> None:
     """Raise :class:`MixedConfigurations` where a cell (and ``by``'s value) holds runs of more
     than one configuration; its one-line message lists them and how to pick one."""
     hashes: dict[tuple, set] = {}

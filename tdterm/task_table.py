@@ -18,8 +18,9 @@ Three kinds of entries, one registry (:data:`TASKS`):
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional
+from typing import Any
 
 __all__ = [
     "BACKEND_EXTRAS",
@@ -64,7 +65,7 @@ class TaskSpec:
     kwargs: Mapping[str, Any] = field(default_factory=dict)  # passed to gymnasium.make
     # How the time limit is treated where a run or grid does not say: "terminal", "bootstrap",
     # or None (the paper's simulations: "terminal").
-    truncation: Optional[str] = None
+    truncation: str | None = None
     metrics: tuple[str, ...] = ()  # episode metrics the env reports in info["metrics"] each step
     source: Mapping[str, Any] = field(default_factory=lambda: dict(BUILT_IN))  # where it came from
 
@@ -152,7 +153,7 @@ def get_task(name: str) -> TaskSpec:
         raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
 
 
-def register_task(spec: TaskSpec, *, module: Optional[str] = None) -> TaskSpec:
+def register_task(spec: TaskSpec, *, module: str | None = None) -> TaskSpec:
     """Add a task to the registry (a plug-in module calls this when imported). A task whose
     ``source`` is left as built-in is recorded as the calling module's (``module``: another's),
     with its distribution and version. Registering the same task again is a no-op; another task
@@ -300,7 +301,7 @@ def task_rows() -> list[dict]:
     return rows
 
 
-def reward_offset(task: "str | TaskSpec", sign: str) -> float:
+def reward_offset(task: str | TaskSpec, sign: str) -> float:
     """The offset added to the task's reward for this sign (0 for ``original``)."""
     spec = task if isinstance(task, TaskSpec) else get_task(task)
     task = spec.name

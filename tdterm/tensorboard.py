@@ -10,8 +10,8 @@ stays the record of truth; these files are for watching.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 __all__ = [
     "EXTRA_HINT",

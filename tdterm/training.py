@@ -12,9 +12,9 @@ from __future__ import annotations
 import json
 import statistics
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -30,7 +30,7 @@ from .runs import RunConfig, RunResult, check_group, episode_seed, is_one_cell, 
 __all__ = ["GroupOptions", "Stopped", "budget_warnings", "train", "train_group"]
 
 
-def budget_warnings(configs: Sequence[RunConfig], result: Optional["RunResult"] = None) -> list[str]:
+def budget_warnings(configs: Sequence[RunConfig], result: RunResult | None = None) -> list[str]:
     """One line per distinct budget too small for the learner to update even once (the run
     would end as the untrained initial policy): PPO's first update waits for ``n_steps``
     env steps, SAC's for ``learning_starts``. Before a run the budget's most steps are
@@ -77,13 +77,13 @@ GroupProgressFn = Callable[[int, int, int, float], None]  # (member, episodes, e
 def train(
     config: RunConfig,
     *,
-    progress: Optional[ProgressFn] = None,
-    checkpoint_path: Optional[Path] = None,
+    progress: ProgressFn | None = None,
+    checkpoint_path: Path | None = None,
     checkpoint_every: int = 0,
     checkpoint_seconds: float = 0.0,
     diagnostics: bool = True,
-    tensorboard: Optional[Path] = None,
-    stop: Optional[Callable[[], bool]] = None,
+    tensorboard: Path | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> RunResult:
     """Train and test one run. With ``checkpoint_path``, state is saved every
     ``checkpoint_every`` episodes (at most once in ``checkpoint_seconds`` of wall time) and a
@@ -124,7 +124,7 @@ class _Member:
         self.episode_return = 0.0
         self.episode_steps = 0
         self.metrics = dict.fromkeys(config.task_spec().metrics, 0.0)  # this episode's sums
-        self.diverged: Optional[tuple[int, str]] = None
+        self.diverged: tuple[int, str] | None = None
         self.done = False
 
     def budget_left(self) -> bool:
@@ -140,14 +140,14 @@ class _Member:
 def train_group(
     configs: Sequence[RunConfig],
     *,
-    progress: Optional[GroupProgressFn] = None,
-    checkpoint_paths: Optional[Sequence[Optional[Path]]] = None,
+    progress: GroupProgressFn | None = None,
+    checkpoint_paths: Sequence[Path | None] | None = None,
     checkpoint_every: int = 0,
-    on_result: Optional[Callable[[int, "RunResult"], None]] = None,
+    on_result: Callable[[int, RunResult], None] | None = None,
     diagnostics: bool = True,
-    tensorboard: Optional[Path] = None,
+    tensorboard: Path | None = None,
     checkpoint_seconds: float = 0.0,
-    stop: Optional[Callable[[], bool]] = None,
+    stop: Callable[[], bool] | None = None,
 ) -> list[RunResult]:
     """Train and test several runs in one process, in lockstep: seeds of one grid cell, or
     runs of one task and learner setting from several cells (:func:`check_group`).
@@ -184,14 +184,14 @@ def train_group(
 class GroupOptions:
     """How :func:`train_group` trains a group (its keyword arguments, as documented there)."""
 
-    progress: Optional[GroupProgressFn] = None
-    checkpoint_paths: Optional[Sequence[Optional[Path]]] = None
+    progress: GroupProgressFn | None = None
+    checkpoint_paths: Sequence[Path | None] | None = None
     checkpoint_every: int = 0
     checkpoint_seconds: float = 0.0
-    on_result: Optional[Callable[[int, RunResult], None]] = None
+    on_result: Callable[[int, RunResult], None] | None = None
     diagnostics: bool = True
-    tensorboard: Optional[Path] = None
-    stop: Optional[Callable[[], bool]] = None
+    tensorboard: Path | None = None
+    stop: Callable[[], bool] | None = None
 
 
 def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[RunResult]:
@@ -246,7 +246,7 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
 
         writers = RunWriters(tensorboard, configs)
 
-    results: list[Optional[RunResult]] = [None] * n
+    results: list[RunResult | None] = [None] * n
     active = np.ones(n, bool)
     # What each result records of its group: the seeds (one cell), or each member's key, in the
     # order the learner holds its members (a Reordered learner's inner order).
@@ -376,7 +376,7 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
 def _result(member: _Member, policy: Callable[[np.ndarray], np.ndarray], group: list) -> RunResult:
     config = member.config
     test_returns: list[float] = []
-    test_median: Optional[float] = None
+    test_median: float | None = None
     test_metrics: dict = {}
     if member.diverged is None:
         test_returns = rollout(policy, config, metrics=test_metrics)[0]

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Sequence
 
 __all__ = [
     "EXIT_DIFFERS",
@@ -78,7 +78,7 @@ def sample(runs: Sequence, n: int, seed: int = 0) -> list:
     return sorted(random.Random(seed).sample(list(runs), min(n, len(runs))), key=lambda r: r.id)
 
 
-def _first_difference(stored: Sequence[float], now: Sequence[float]) -> Optional[int]:
+def _first_difference(stored: Sequence[float], now: Sequence[float]) -> int | None:
     for i, (a, b) in enumerate(zip(stored, now)):
         if a != b and not (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)):
             return i
@@ -162,7 +162,7 @@ def group_of(store, run) -> list:
 
 
 def verify(
-    store, runs: Sequence, *, on_verdict: Optional[Callable[[Verdict], None]] = None, anyway: bool = False
+    store, runs: Sequence, *, on_verdict: Callable[[Verdict], None] | None = None, anyway: bool = False
 ) -> list[Verdict]:
     """Re-execute each of ``runs`` (done rows of ``store``, diverged ones included) and compare;
     a run whose provenance is not comparable with this machine's is not re-run unless ``anyway``."""

@@ -9,7 +9,7 @@ import re
 import sys
 import tempfile
 from pathlib import Path
-from typing import Annotated, List, Optional
+from typing import Annotated
 
 import typer
 
@@ -38,12 +38,12 @@ class UsageError(Exception):
     """Bad input from the user: reported as one line, exit code 2."""
 
 
-def fail(message: str) -> "typer.Exit":
+def fail(message: str) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
 
 
-def check_out(path: Optional[Path], option: str = "--out") -> Optional[Path]:
+def check_out(path: Path | None, option: str = "--out") -> Path | None:
     """An --out file that can be written: not a folder, not a symbolic link (tdterm never
     writes through one), in a folder that exists."""
     if path is None:
@@ -78,7 +78,7 @@ def replacing(path: Path):
         typer.echo(f"replaced {path}", err=True)
 
 
-def parse_sets(pairs: Optional[List[str]]) -> dict:
+def parse_sets(pairs: list[str] | None) -> dict:
     overrides = {}
     for pair in pairs or []:
         if "=" not in pair:
@@ -170,17 +170,17 @@ def upgrade_store(store, db: str) -> None:
 
 
 Where = Annotated[
-    Optional[List[str]],
+    list[str] | None,
     typer.Option(
         "--where",
         help="Only runs with KEY=VALUE (repeatable): lam, truncation, episodes, max_steps, test_episodes, "
         "config (hash prefix), algorithm, handler, task, sign, seed, or a hyperparameter (hidden, sac.hidden).",
     ),
 ]
-GridName = Annotated[Optional[str], typer.Option("--grid", help="Only the runs of the grid of this name.")]
+GridName = Annotated[str | None, typer.Option("--grid", help="Only the runs of the grid of this name.")]
 
 
-def selected_records(store, where: Optional[List[str]], grid: Optional[str], **options) -> list:
+def selected_records(store, where: list[str] | None, grid: str | None, **options) -> list:
     """The store's run records picked by ``--where`` and ``--grid`` (one line, exit 2, on a
     key or grid that is not there), their names made printable."""
     from tdterm.selection import parse_where, select_runs
@@ -210,7 +210,7 @@ def printable(text):
 
 
 AllowPlugins = Annotated[
-    Optional[List[str]],
+    list[str] | None,
     typer.Option(
         "--allow-plugins",
         help="Handler and task modules that the database's runs name and that you consent to import (comma-separated "
@@ -219,7 +219,7 @@ AllowPlugins = Annotated[
 ]
 
 
-def consent_to_plugins(allow: Optional[List[str]], configs, ids=None) -> None:
+def consent_to_plugins(allow: list[str] | None, configs, ids=None) -> None:
     """Allow the modules named on the command line; refuse, with one line and exit 2, a run
     configuration among ``configs`` that names modules not allowed (a spec's own modules were
     allowed when it was read), or whose module lists are malformed (``ids``: the runs'

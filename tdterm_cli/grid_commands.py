@@ -6,7 +6,6 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -126,11 +125,11 @@ def _launch(store, ex, launch: Launch) -> None:
 
 @launch_options
 def run(
-    spec: Optional[Path] = typer.Argument(None, help="Grid spec (TOML); default: the quick preset."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="A preset grid by name (see --list-presets)."),
+    spec: Path | None = typer.Argument(None, help="Grid spec (TOML); default: the quick preset."),
+    preset: str | None = typer.Option(None, "--preset", help="A preset grid by name (see --list-presets)."),
     db: Db = "experiments.db",
     allow_plugins: AllowPlugins = None,
-    precision: Optional[str] = typer.Option(
+    precision: str | None = typer.Option(
         None,
         "--precision",
         help="fp32, bf16 or auto for every learner of the grid, over what the spec or preset sets (SAC's "
@@ -225,10 +224,10 @@ def resume(db: Db = "experiments.db", allow_plugins: AllowPlugins = None, *, lau
 def status(
     db: Db = "experiments.db",
     as_json: bool = typer.Option(False, "--json", help='Print {"pending": n, "running": n, "done": n, "failed": n}.'),
-    run_id: Optional[int] = typer.Option(
+    run_id: int | None = typer.Option(
         None, "--run", help="One run whole: config, budget, timings, result, provenance (with --json: as JSON)."
     ),
-    workers: Optional[int] = typer.Option(
+    workers: int | None = typer.Option(
         None, "--workers", min=1, help="Workers the time left is estimated for (default: this machine's cores)."
     ),
 ) -> None:
@@ -286,7 +285,7 @@ def _warn_slow_precision(store) -> None:
     )
 
 
-def _estimate(store, configs: list, workers: int, *, calibrate_over: Optional[float], reason: str):
+def _estimate(store, configs: list, workers: int, *, calibrate_over: float | None, reason: str):
     """(runs, core-seconds, wall seconds, where the rates came from) of the stored
     configurations ``configs`` with ``workers`` processes, stacked as `tdterm run` would stack
     them: each run at the rate that the database's own finished runs took on this CPU where it
@@ -386,7 +385,7 @@ def _print_grids_and_configurations(console, store) -> None:
 def export(
     db: Db = "experiments.db",
     fmt: str = typer.Option("csv", "--format", help="csv or parquet."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output file (csv default: stdout)."),
+    out: Path | None = typer.Option(None, "--out", help="Output file (csv default: stdout)."),
     where: Where = None,
     grid: GridName = None,
 ) -> None:

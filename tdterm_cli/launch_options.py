@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import functools
 import inspect
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Callable, Optional
+from typing import Annotated, Optional
 
 import typer
 
@@ -58,7 +59,7 @@ def _parameters() -> list[inspect.Parameter]:
         option = typer.Option("--" + o.name.replace("_", "-"), help=o.help)
         params.append(
             inspect.Parameter(
-                o.name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[Optional[o.type], option]
+                o.name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[o.type | None, option]
             )  # fmt: skip
         )
     return params

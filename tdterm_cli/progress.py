@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from typing import Optional
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -120,13 +119,13 @@ class GridReporter:
         self.bars = Progress(*progress_columns(), console=err_console, transient=False, refresh_per_second=4)
         self.grid_task = None
         self.run_tasks: dict[int, int] = {}
-        self.budgets: dict[int, tuple[int, Optional[int], int]] = {}  # episodes, max steps, attempt
+        self.budgets: dict[int, tuple[int, int | None, int]] = {}  # episodes, max steps, attempt
         self.labels: dict[int, str] = {}
         # Without a terminal (a log file, nohup, a cluster job) the live bars are drawn once at
         # the end: a line per finished run says how far the grid is meanwhile.
         self.log_lines = not err_console.is_terminal
         self.started_at = time.monotonic()
-        self.last_counts: Optional[dict] = None
+        self.last_counts: dict | None = None
         self.finished_before = 0  # runs finished when this driver started (its pace counts the others)
 
     def __enter__(self):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
@@ -19,10 +18,10 @@ def report(
     fmt: str = typer.Option("rich", "--format", help="rich, markdown, latex or csv."),
     alpha: float = typer.Option(0.05, "--alpha", help="Significance level of the underline test."),
     paper: bool = typer.Option(False, "--paper", help="Show the paper's published value beside each cell."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Write to this file instead of stdout."),
+    out: Path | None = typer.Option(None, "--out", help="Write to this file instead of stdout."),
     where: Where = None,
     grid: GridName = None,
-    by: Optional[str] = typer.Option(None, "--by", help="Show a swept key's values as rows (lam, sac.hidden, ...)."),
+    by: str | None = typer.Option(None, "--by", help="Show a swept key's values as rows (lam, sac.hidden, ...)."),
     ci: bool = typer.Option(False, "--ci", help="95% bootstrap intervals per cell, and P(X > Y) per group."),
     stat: str = typer.Option("mean", "--stat", help="What a cell shows over seeds: mean, iqm or median."),
     claims: bool = typer.Option(
@@ -33,7 +32,7 @@ def report(
         "--disagreements",
         help="Also list each cell whose underline verdict is not the paper's, with its evidence (markdown list).",
     ),
-    tasks: Optional[List[str]] = typer.Option(
+    tasks: list[str] | None = typer.Option(
         None,
         "--tasks",
         help="In place of a paper table, a table of these tasks (comma-separated or repeated; 'all': every task "
@@ -135,7 +134,7 @@ def _installed_tasks() -> None:
         raise fail(str(exc))
 
 
-def _check_by(runs, by: Optional[str]) -> None:
+def _check_by(runs, by: str | None) -> None:
     """One line, exit 2, for a --by key no selected run has."""
     if by is None:
         return
@@ -156,7 +155,7 @@ def plot(
         "--smooth",
         help="Moving-average window in stored points (an episode each up to 250 episodes, else a bin of episodes).",
     ),
-    x: Optional[str] = typer.Option(
+    x: str | None = typer.Option(
         None, "--x", help="x axis: env_steps (default, where runs stored diagnostics) or episodes."
     ),
     metric: str = typer.Option(
@@ -166,13 +165,13 @@ def plot(
         "frequency, synchrony, survival); comma-separated: a row of panels each.",
     ),
     band: str = typer.Option("sd", "--band", help="sd, or ci (95% bootstrap interval of the mean over seeds)."),
-    by: Optional[str] = typer.Option(None, "--by", help="One line per handler and value of a swept key (lam, ...)."),
+    by: str | None = typer.Option(None, "--by", help="One line per handler and value of a swept key (lam, ...)."),
     where: Where = None,
     grid: GridName = None,
     profile: bool = typer.Option(
         False, "--profile", help="Performance profiles and the IQM per handler (scores normalised per task)."
     ),
-    tasks: Optional[List[str]] = typer.Option(
+    tasks: list[str] | None = typer.Option(
         None, "--tasks", help="In place of a paper table, these tasks (comma-separated; 'all': every task held)."
     ),
 ) -> None:

@@ -7,7 +7,6 @@ import json
 import os
 import statistics
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -98,12 +97,12 @@ def show_run(store, run_id: int, *, as_json: bool) -> None:
 def evaluate(
     db: Db = "experiments.db",
     run_id: int = typer.Option(..., "--run", help="The run's id (tdterm status, tdterm export)."),
-    episodes: Optional[int] = typer.Option(None, "--episodes", help="Episodes (default: the run's test episodes)."),
-    seed: Optional[int] = typer.Option(
+    episodes: int | None = typer.Option(None, "--episodes", help="Episodes (default: the run's test episodes)."),
+    seed: int | None = typer.Option(
         None, "--seed", help="Seed the episodes from this seed (default: the run's, as its test did)."
     ),
-    video: Optional[Path] = typer.Option(None, "--video", help="Write an MP4 of the first episode (off-screen)."),
-    frames: Optional[int] = typer.Option(None, "--frames", help="Film at most N frames (default: the whole episode)."),
+    video: Path | None = typer.Option(None, "--video", help="Write an MP4 of the first episode (off-screen)."),
+    frames: int | None = typer.Option(None, "--frames", help="Film at most N frames (default: the whole episode)."),
     deterministic: bool = typer.Option(
         True, "--deterministic/--stochastic", help="The mean action (as the test) or samples of the policy."
     ),

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
@@ -14,8 +13,8 @@ from tdterm_cli.config_command import ConfigFormat
 
 
 def tasks(
-    spec: Optional[Path] = typer.Option(None, "--spec", help="Also list the tasks this grid spec defines or loads."),
-    task_modules: Optional[List[str]] = typer.Option(
+    spec: Path | None = typer.Option(None, "--spec", help="Also list the tasks this grid spec defines or loads."),
+    task_modules: list[str] | None = typer.Option(
         None, "--task-module", help="Import this module for its tasks (repeatable; see tdterm.plugins)."
     ),
     format: ConfigFormat = typer.Option(ConfigFormat.text, "--format", help="text, or a markdown table."),

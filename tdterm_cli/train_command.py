@@ -6,7 +6,6 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import List, Optional
 
 import typer
 
@@ -20,31 +19,31 @@ def train(
     sign: str = typer.Option("original", "--sign", help="Reward sign: positive, negative or original."),
     seed: int = typer.Option(0, "--seed", help="Seed of every random number generator of the run."),
     episodes: int = typer.Option(2000, "--episodes", help="Training episodes."),
-    max_steps: Optional[int] = typer.Option(None, "--max-steps", help="Stop training at this many env steps."),
+    max_steps: int | None = typer.Option(None, "--max-steps", help="Stop training at this many env steps."),
     test_episodes: int = typer.Option(100, "--test-episodes", help="Test episodes for the median."),
-    truncation: Optional[str] = typer.Option(
+    truncation: str | None = typer.Option(
         None,
         "--truncation",
         help="terminal: a time-limit end is a termination (paper); bootstrap: a truncation. "
         "Default: the task's own (terminal for the paper's tasks, bootstrap for swing-chain).",
     ),
     lam: float = typer.Option(0.5, "--lam", help="The underest handler's lambda."),
-    sets: Optional[List[str]] = typer.Option(
+    sets: list[str] | None = typer.Option(
         None, "--set", help="Learner hyperparameter field=value (repeatable; tdterm config ALGO lists the fields)."
     ),
     as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
-    handler_modules: Optional[List[str]] = typer.Option(
+    handler_modules: list[str] | None = typer.Option(
         None, "--handler-module", help="Import this module for its handlers (repeatable; see tdterm.plugins)."
     ),
-    task_modules: Optional[List[str]] = typer.Option(
+    task_modules: list[str] | None = typer.Option(
         None, "--task-module", help="Import this module for its tasks (repeatable; see tdterm.plugins)."
     ),
-    tensorboard: Optional[Path] = typer.Option(
+    tensorboard: Path | None = typer.Option(
         None,
         "--tensorboard",
         help="Also write the run's diagnostics live as TensorBoard event files under this folder.",
     ),
-    policy_out: Optional[Path] = typer.Option(
+    policy_out: Path | None = typer.Option(
         None, "--policy-out", help="Save the final policy to this file (torch.load(..., weights_only=True) reads it)."
     ),
 ) -> None:

@@ -4,7 +4,6 @@ bits cannot match, re-run whole cells and check that they replicate."""
 from __future__ import annotations
 
 import os
-from typing import List, Optional
 
 import typer
 
@@ -23,9 +22,9 @@ from tdterm_cli.common import (
 
 def verify(
     db: Db = "experiments.db",
-    run_ids: Optional[List[int]] = typer.Option(None, "--run", help="A run id to verify (repeatable)."),
-    sample_n: Optional[int] = typer.Option(None, "--sample", help="Verify N finished runs picked at random (seed 0)."),
-    cheapest_n: Optional[int] = typer.Option(
+    run_ids: list[int] | None = typer.Option(None, "--run", help="A run id to verify (repeatable)."),
+    sample_n: int | None = typer.Option(None, "--sample", help="Verify N finished runs picked at random (seed 0)."),
+    cheapest_n: int | None = typer.Option(
         None, "--cheapest", help="Verify the N cheapest finished runs (with --replicate: the N cheapest cells)."
     ),
     anyway: bool = typer.Option(
@@ -39,11 +38,11 @@ def verify(
     ),
     where: Where = None,
     grid: GridName = None,
-    table: Optional[int] = typer.Option(None, "--table", help="With --replicate: only the cells of Table 1 or 2."),
-    seeds: Optional[str] = typer.Option(
+    table: int | None = typer.Option(None, "--table", help="With --replicate: only the cells of Table 1 or 2."),
+    seeds: str | None = typer.Option(
         None, "--seeds", help="With --replicate: re-run with these seeds (comma-separated) instead of the stored ones."
     ),
-    workers: Optional[int] = typer.Option(
+    workers: int | None = typer.Option(
         None, "--workers", min=1, help="With --replicate: processes at once (default: this machine's cores)."
     ),
     allow_plugins: AllowPlugins = None,

@@ -1,5 +1,5 @@
 """tdterm config: each hyperparameter's default, range and doc from the one place they are
-written; the README's tables are its output."""
+written; docs/learners.md's tables are its output."""
 
 import dataclasses
 import re
@@ -10,7 +10,7 @@ import pytest
 from helpers import tdterm
 from tdterm.learners import PPOConfig, SACConfig, learner_config
 
-README = Path(__file__).resolve().parent.parent / "README.md"
+README = Path(__file__).resolve().parent.parent / "docs" / "learners.md"  # the learners' page
 
 
 @pytest.mark.parametrize("algorithm, cls", [("sac", SACConfig), ("ppo", PPOConfig)])

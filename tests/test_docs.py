@@ -34,4 +34,5 @@ def test_every_relative_link_of_the_readme_and_docs_resolves():
 
 
 def test_the_readme_stays_a_users_guide():
-    assert len((ROOT / "README.md").read_text().splitlines()) <= 700
+    # A guide, not a reference manual: the reference lives in docs/.
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 300

@@ -21,7 +21,7 @@ def test_smoke_preset_completes_every_run(smoke_db):
         "attempts from runs"
     ).fetchall()
     assert len(rows) == 8
-    for algo, handler, seed, median, returns, curve, version, config, hyper, budget, tests, attempts in rows:
+    for _algo, handler, seed, median, returns, curve, version, config, hyper, budget, tests, attempts in rows:
         assert median is not None and len(json.loads(returns)) == tests == 3
         assert len(json.loads(curve)) == budget == 20
         assert version.startswith("0.1.0")

@@ -244,7 +244,7 @@ def test_swing_chain_rewards_are_negative_and_only_overcurrent_terminates():
     aggressive = _episodes(lambda n: np.r_[np.full(5, 1.0 if (n // 10) % 2 else -1.0), np.ones(5)])
     still = _episodes(lambda n: np.zeros(10), n=2)
     random = _episodes(lambda n: rng.uniform(-1, 1, 10))
-    for steps, rewards, (how, info) in aggressive + still + random:
+    for _steps, rewards, (how, info) in aggressive + still + random:
         assert max(rewards) <= -0.005
         assert set(info["metrics"]) == {"amplitude", "frequency", "synchrony", "survival"}
         if how == "failure":

@@ -45,7 +45,7 @@ failure earns more than surviving: the trap the paper's ``zero`` falls into.
 from __future__ import annotations
 
 import math
-from typing import Any, Optional
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -103,7 +103,7 @@ class SwingChainEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, render_mode: Optional[str] = None, current_limit: float = CURRENT_LIMIT):
+    def __init__(self, render_mode: str | None = None, current_limit: float = CURRENT_LIMIT):
         import mujoco
 
         self._mj = mujoco
@@ -159,7 +159,7 @@ class SwingChainEnv(gym.Env):
         return np.concatenate([per_vsa, top]).astype(np.float32)
 
     # -- gymnasium ---------------------------------------------------------------------------
-    def reset(self, *, seed: Optional[int] = None, options: Optional[dict] = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._mj.mj_resetData(self.model, self.data)
         rng = self.np_random

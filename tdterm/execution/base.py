@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import importlib
 import re
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Protocol
+from typing import Any, Protocol
 
 __all__ = [
     "CONFIG_HASH",
@@ -42,7 +43,7 @@ class Outcome:
     """How one run ended: its result (``ok``), or the error and whether to try it again."""
 
     ok: bool
-    result: Optional[dict] = None
+    result: dict | None = None
     error: str = ""
     retryable: bool = True  # False: the same error would come back on every attempt
 
@@ -77,7 +78,7 @@ class Executor(Protocol):
     def submit(self, runs: list[RunSpec]) -> Handle:
         """Launch one run, or seeds of one grid cell (to train together in one process)."""
 
-    def slots(self, requested: Optional[int]) -> int:
+    def slots(self, requested: int | None) -> int:
         """How many launches to keep running at once (``requested``, or what the machines hold)."""
 
     def close(self) -> None:
@@ -97,11 +98,11 @@ class ExecutorOption:
 class ExecutorEntry:
     name: str
     factory: str  # "module:Class", called as Class(checkpoint_dir, checkpoint_every, **options)
-    extra: Optional[str]  # the optional dependency group it needs, for the error message
+    extra: str | None  # the optional dependency group it needs, for the error message
     help: str
     options: tuple[ExecutorOption, ...] = ()
     # Checks the options given (those not None) before any database is touched: ValueError.
-    check: Optional[Callable[[Mapping[str, Any]], None]] = None
+    check: Callable[[Mapping[str, Any]], None] | None = None
     # What could not be reached, in words, for the options given.
     where: Callable[[Mapping[str, Any]], str] = lambda options: "the executor's machines"
 

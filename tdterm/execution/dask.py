@@ -13,7 +13,6 @@ import os
 import time
 import uuid
 from pathlib import Path
-from typing import Optional
 
 from distributed import Client, LocalCluster
 
@@ -36,10 +35,10 @@ def run_on_worker(
     runs: list,
     checkpoint_dir: str,
     checkpoint_every: int,
-    key: Optional[str] = None,
-    tensorboard: Optional[str] = None,
+    key: str | None = None,
+    tensorboard: str | None = None,
     checkpoint_seconds: float = 0.0,
-    allow_plugins: Optional[list] = None,
+    allow_plugins: list | None = None,
 ) -> list[dict]:
     """The Dask task: one run (or seeds of one cell) as a subprocess of this worker. Returns
     one outcome per run (``ok``, ``result``, ``error``, ``retryable``), settled per run as the
@@ -140,9 +139,9 @@ class DaskExecutor:
         checkpoint_dir: Path,
         checkpoint_every: int,
         *,
-        scheduler: Optional[str] = None,
-        local_cluster: Optional[int] = None,
-        tensorboard: Optional[Path] = None,
+        scheduler: str | None = None,
+        local_cluster: int | None = None,
+        tensorboard: Path | None = None,
         checkpoint_seconds: float = 0.0,
     ):
         self.checkpoint_dir = Path(checkpoint_dir).resolve()
@@ -162,7 +161,7 @@ class DaskExecutor:
         else:
             self.client = Client(scheduler, timeout=float(os.environ.get("TDTERM_DASK_TIMEOUT", "30")))
 
-    def slots(self, requested: Optional[int]) -> int:
+    def slots(self, requested: int | None) -> int:
         threads = sum(self.client.nthreads().values()) or 1
         return requested if requested is not None else threads
 

@@ -7,7 +7,7 @@ import signal
 import socket
 import time
 from dataclasses import dataclass, field
-from typing import Any, Optional, Protocol
+from typing import Any, Protocol
 
 from ..estimate import stacks_seeds
 from ..runs import RunConfig, run_key
@@ -61,7 +61,7 @@ def drive(
     max_attempts: int = 3,
     stale_after: float = 300.0,
     heartbeat_every: float = 5.0,
-    reporter: Optional[Reporter] = None,
+    reporter: Reporter | None = None,
     poll_interval: float = 0.2,
     seed_batch: int = 1,
     stack: int = 1,
@@ -85,7 +85,7 @@ def drive(
     host, pid = socket.gethostname(), os.getpid()
     summary = DriveSummary()
     running: list[Any] = []  # handles, each with run_ids, open (runs still without outcome), done
-    tokens: dict[int, Optional[str]] = {}  # run id -> the claim this driver holds on it
+    tokens: dict[int, str | None] = {}  # run id -> the claim this driver holds on it
     keys: dict[int, str] = {}  # run id -> the key its result must be sealed with
     # Renewed before stale runs are taken back, so that a run a driver that died here left
     # running keeps the secret its waiting result file was sealed with; a database from
@@ -240,7 +240,7 @@ def drive(
     return summary
 
 
-def identity_error(run) -> Optional[str]:
+def identity_error(run) -> str | None:
     """Why a claimed row cannot be run as it stands, or None: its id must be an integer and
     its config hash the hash this code computes from its stored config (16 hex digits), the
     two things a run's file names are built from."""

@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 from pathlib import Path
-from typing import Optional
 
 from ..files import atomic_write_text, fsync_dir, remove_stale_temps
 from ..plugins import allowed
@@ -39,7 +38,7 @@ def _tail(path: Path, limit: int = 4000) -> str:
         return ""
 
 
-def read_result(path: Path, config: dict, key: str) -> Optional[dict]:
+def read_result(path: Path, config: dict, key: str) -> dict | None:
     """The result stored at ``path`` if it is a complete result of ``config`` sealed with the
     run's ``key`` (tdterm.execution.seal: a run that finished, but whose result never reached
     the database), else None."""
@@ -89,14 +88,14 @@ class LocalHandle:
     def __init__(
         self,
         run_ids: list[int],
-        proc: Optional[subprocess.Popen],
+        proc: subprocess.Popen | None,
         progress_fd: int,
         paths: list[dict[str, Path]],
         configs: list[dict],
         keys: list[str],
         log: Path,
         spec: Path,
-        ready: Optional[dict[int, dict]] = None,
+        ready: dict[int, dict] | None = None,
     ):
         self.run_ids = list(run_ids)
         # The worker's member index -> run id (progress lines): the runs it trains, in order.
@@ -112,10 +111,10 @@ class LocalHandle:
         self._keys = dict(zip(self.run_ids, keys))
         self._log, self._spec = log, spec
         self._ready = dict(ready or {})  # results found on disk at submit: no training needed
-        self._error: Optional[dict] = None  # the failure the worker reported, if any
+        self._error: dict | None = None  # the failure the worker reported, if any
 
     @property
-    def pid(self) -> Optional[int]:
+    def pid(self) -> int | None:
         return None if self.proc is None else self.proc.pid
 
     @property
@@ -147,7 +146,7 @@ class LocalHandle:
                 except (ValueError, KeyError, IndexError, TypeError, AttributeError):
                     pass
 
-    def _take_result(self, run_id: int) -> Optional[Outcome]:
+    def _take_result(self, run_id: int) -> Outcome | None:
         if run_id in self._ready:
             return Outcome(True, self._ready.pop(run_id))
         result = read_result(self._paths[run_id]["result"], self._configs[run_id], self._keys[run_id])
@@ -220,7 +219,7 @@ class LocalExecutor:
         self,
         checkpoint_dir: Path,
         checkpoint_every: int,
-        tensorboard: Optional[Path] = None,
+        tensorboard: Path | None = None,
         checkpoint_seconds: float = 0.0,
     ):
         # Absolute: workers start in this folder, and the paths in their specs must not move.
@@ -317,7 +316,7 @@ class LocalExecutor:
             pass  # the worker is already gone: poll reports how it ended
         return LocalHandle(run_ids, proc, read_fd, paths, configs, keys, first["log"], first["spec"], ready)
 
-    def slots(self, requested: Optional[int]) -> int:
+    def slots(self, requested: int | None) -> int:
         return requested if requested is not None else (os.cpu_count() or 1)
 
     def close(self) -> None:

@@ -33,7 +33,7 @@ so that with ``handler="zero"`` and ``value_bounds=False`` training is SB3's bit
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -70,7 +70,7 @@ class HandlerReplayBuffer(ReplayBuffer):
     def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self.reward_range_seen = RewardRange()
-        self.algorithm: Optional["HandlerSAC"] = None
+        self.algorithm: HandlerSAC | None = None
 
     def add(self, obs, next_obs, action, reward, done, infos) -> None:
         for r in np.asarray(reward, dtype=float).ravel():
@@ -163,7 +163,7 @@ class _TerminalTargets(BaseCallback):
     """HandlerPPO's hook: each env step, before SB3 stores it, the reward of a terminal step
     becomes the handler's target (and, with truncation='terminal', a time-limit end is one)."""
 
-    def __init__(self, algorithm: "HandlerPPO"):
+    def __init__(self, algorithm: HandlerPPO):
         super().__init__()
         self.algorithm = algorithm
 

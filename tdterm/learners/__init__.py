@@ -7,7 +7,8 @@ learners themselves load on first use.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Optional, Sequence, Union
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 from .configs import Diverged, PPOConfig, SACConfig, apply_overrides
 from .registry import ALGORITHMS, Algorithm, get_algorithm, learner_config
@@ -48,7 +49,7 @@ def make_learner(
     handler: str,
     lam: float,
     seed: Any,
-    overrides: Optional[Mapping[str, Any]] = None,
+    overrides: Mapping[str, Any] | None = None,
     **kwargs: Any,
 ):
     """The algorithm's own learner class with its defaults and ``overrides`` (``kwargs`` go to
@@ -67,10 +68,10 @@ def make_members(
     obs_dim: int,
     act_dim: int,
     *,
-    handler: Union[str, Sequence[str]],
-    lam: Union[float, Sequence[float]],
+    handler: str | Sequence[str],
+    lam: float | Sequence[float],
     seeds: list[int],
-    overrides: Optional[Mapping[str, Any]] = None,
+    overrides: Mapping[str, Any] | None = None,
     budget_steps: int,
 ):
     """A :class:`~tdterm.learners.base.Learner` of the members ``seeds``: seeds of one grid

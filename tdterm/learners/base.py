@@ -9,7 +9,8 @@ with its members' networks stacked (:mod:`.sac`); a learner of one seed (PPO) is
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol, Sequence, Union
+from collections.abc import Sequence
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -78,8 +79,8 @@ class LearnerFactory(Protocol):
         obs_dim: int,
         act_dim: int,
         *,
-        handler: Union[str, Sequence[str]],
-        lam: Union[float, Sequence[float]],
+        handler: str | Sequence[str],
+        lam: float | Sequence[float],
         seeds: Sequence[int],
         config: Any,
         budget_steps: int,

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import Mapping, NamedTuple, Tuple
+from collections.abc import Mapping
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -87,7 +88,7 @@ class RewardRange:
         if reward > self.high:
             self.high = reward
 
-    def bounds(self, gamma: float) -> Tuple[float, float]:
+    def bounds(self, gamma: float) -> tuple[float, float]:
         low = min(0.0, self.low if math.isfinite(self.low) else 0.0)
         high = max(0.0, self.high if math.isfinite(self.high) else 0.0)
         return low / (1.0 - gamma), high / (1.0 - gamma)
@@ -103,7 +104,7 @@ def check_divergence(
     name: str,
     loss: float,
     value_mean: float,
-    bounds: Tuple[float, float],
+    bounds: tuple[float, float],
     factor: float,
     gamma: float,
 ) -> None:

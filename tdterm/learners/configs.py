@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping, Optional
+from typing import Any
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -140,7 +141,7 @@ class SACConfig:
     updates_per_step: int = hp(1, "gradient steps per env step once learning has started", AT_LEAST_1)
     tau: float = hp(0.005, "Polyak factor of the target critics", Domain("float", 0.0, 1.0, "(]"))
     init_alpha: float = hp(1.0, "initial entropy temperature", POSITIVE)
-    target_entropy: Optional[float] = hp(None, "the temperature's target entropy; none: -(action dimension)",
+    target_entropy: float | None = hp(None, "the temperature's target entropy; none: -(action dimension)",
                                          Domain("float?"))  # fmt: skip
     value_bounds: bool = hp(True, VALUE_BOUNDS_DOC, BOOL)
     precision: str = hp("fp32", PRECISION_DOC, PRECISION)
@@ -199,7 +200,7 @@ def check_config(config: Any) -> Any:
     return config
 
 
-def apply_overrides(config: Any, overrides: Optional[Mapping[str, Any]]) -> Any:
+def apply_overrides(config: Any, overrides: Mapping[str, Any] | None) -> Any:
     """A copy of a hyperparameter dataclass with fields replaced; strings are parsed by the
     field's kind."""
     if not overrides:

@@ -10,7 +10,6 @@ every terminal handler read that scaled reward, the reward as the learner sees i
 from __future__ import annotations
 
 import math
-from typing import Union
 
 import numpy as np
 
@@ -22,7 +21,7 @@ class RunningMeanStd:
     parallel algorithm (Chan et al.), started as Stable-Baselines3's is: mean 0, variance 1,
     count 1e-4."""
 
-    def __init__(self, shape: Union[int, tuple] = ()):
+    def __init__(self, shape: int | tuple = ()):
         self.mean = np.zeros(shape, np.float64)
         self.var = np.ones(shape, np.float64)
         self.count = 1e-4

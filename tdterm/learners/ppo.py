@@ -13,7 +13,7 @@ this is standard PPO, with the field's optional observation normalization and re
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Union
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -119,11 +119,11 @@ class PPOLearner:
         # The learner's observations and rewards (README: normalization); None: the env's.
         self.obs_norm = ObservationNormalizer(obs_dim, c.obs_clip) if c.normalize_obs else None
         self.reward_scale = RewardScaler(c.gamma, c.reward_clip) if c.normalize_reward else None
-        self._pending_obs: Optional[np.ndarray] = None  # the normalized observation acted on
+        self._pending_obs: np.ndarray | None = None  # the normalized observation acted on
         self.rewards = RewardRange()  # of the reward as the learner sees it (scaled, if it is)
         self.env_steps = 0
         self.updates = 0
-        self._pending: Optional[tuple[np.ndarray, float]] = None
+        self._pending: tuple[np.ndarray, float] | None = None
         self._last_loss = 0.0
         self._last_value = 0.0
         self.record_diagnostics = True
@@ -396,8 +396,8 @@ def make_members(
     obs_dim: int,
     act_dim: int,
     *,
-    handler: Union[str, Sequence[str]],
-    lam: Union[float, Sequence[float]],
+    handler: str | Sequence[str],
+    lam: float | Sequence[float],
     seeds: Sequence[int],
     config: PPOConfig,
     budget_steps: int,

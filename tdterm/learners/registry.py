@@ -15,8 +15,9 @@ table of hyperparameters, reports label it, and the driver stacks its seeds if i
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Optional
+from typing import Any
 
 from .configs import DEFAULTS, PPOConfig, SACConfig, apply_overrides, check_config, pinned, with_neutral_fields
 
@@ -87,12 +88,12 @@ def get_algorithm(name: str) -> Algorithm:
         raise ValueError(f"unknown algorithm {name!r}; known algorithms: {', '.join(ALGORITHMS)}") from None
 
 
-def learner_config(algo: str, overrides: Optional[Mapping[str, Any]] = None):
+def learner_config(algo: str, overrides: Mapping[str, Any] | None = None):
     """The algorithm's default hyperparameters with ``overrides`` applied, every field checked."""
     return check_config(apply_overrides(get_algorithm(algo).config(), overrides))
 
 
-def learner_overrides(algo: str, overrides: Optional[Mapping[str, Any]], generation: int = DEFAULTS) -> dict:
+def learner_overrides(algo: str, overrides: Mapping[str, Any] | None, generation: int = DEFAULTS) -> dict:
     """``overrides`` with the fields whose default changed after ``generation`` pinned at that
     generation's values (those it sets itself kept): applied to today's defaults, what a run of
     that generation trains with. An algorithm this tdterm does not know keeps ``overrides``."""

@@ -16,7 +16,8 @@ and schedule -- a seed's numbers do not depend on which other seeds share its pr
 from __future__ import annotations
 
 import math
-from typing import NamedTuple, Optional, Sequence, Union
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -59,7 +60,7 @@ class StackedReplay:
         self.pos[members] = (pos + 1) % self.capacity
         self.size[members] = np.minimum(self.size[members] + 1, self.capacity)
 
-    def sample(self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool]) -> "Batch":
+    def sample(self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool]) -> Batch:
         zeros = torch.zeros(batch_size, dtype=torch.int64)
         idx = torch.stack(
             [
@@ -133,11 +134,11 @@ class SACLearner:
         obs_dim: int,
         act_dim: int,
         *,
-        handler: Union[str, Sequence[str]],
-        lam: Union[float, Sequence[float]],
-        seed: Union[int, Sequence[int]],
+        handler: str | Sequence[str],
+        lam: float | Sequence[float],
+        seed: int | Sequence[int],
         config: SACConfig = SACConfig(),
-        capacity_hint: Optional[int] = None,
+        capacity_hint: int | None = None,
     ):
         check_config(config)  # every field in its range (a learner built without learner_config too)
         self.seeds = [int(seed)] if isinstance(seed, (int, np.integer)) else [int(s) for s in seed]
@@ -204,7 +205,7 @@ class SACLearner:
         self._diag_last: list[dict] = [{} for _ in range(n)]
 
     # -- acting --------------------------------------------------------------------------
-    def act(self, obs: np.ndarray, active: Optional[np.ndarray] = None) -> np.ndarray:
+    def act(self, obs: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         """Exploration actions (members, act_dim) for observations (members, obs_dim)."""
         active = self.active if active is None else active
         x = self.actor.numpy_forward(self._stacked_np, np.asarray(obs, np.float32)[:, None, :])
@@ -224,7 +225,7 @@ class SACLearner:
         x = self.actor.numpy_forward(self._actor_np[m], obs)
         return np.tanh(x[0, : self.act_dim])
 
-    def observe(self, step: Transitions, active: Optional[np.ndarray] = None) -> None:
+    def observe(self, step: Transitions, active: np.ndarray | None = None) -> None:
         """One env step of the ``active`` members; each stepping member past
         ``learning_starts`` then takes ``updates_per_step`` gradient steps. (A replay buffer
         needs only ``terminated``: a truncated transition bootstraps like any other.)"""
@@ -271,14 +272,14 @@ class SACLearner:
             ]
         )
 
-    def _sample(self, states: Tensor, noise: Tensor, rows: Optional[slice] = None) -> tuple[Tensor, Tensor]:
+    def _sample(self, states: Tensor, noise: Tensor, rows: slice | None = None) -> tuple[Tensor, Tensor]:
         """Reparameterized actions in (-1, 1) and their log-probabilities (fp32), of every
         member or of the members ``rows``."""
         mean, log_std = self.actor(states, rows=rows).float().split(self.act_dim, dim=-1)
         sample = squashed_gaussian(mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX), noise)
         return sample.action, sample.log_prob
 
-    def bounds_tensors(self) -> Optional[tuple[Tensor, Tensor]]:
+    def bounds_tensors(self) -> tuple[Tensor, Tensor] | None:
         """Every member's value bounds as (members, 1) tensors, or None without value bounds."""
         if not self.config.value_bounds:
             return None
@@ -340,7 +341,7 @@ class SACLearner:
         self._diag_last[m] = out
         return dict(out)
 
-    def _td_targets(self, batch: "Batch", alpha: Tensor, mask: np.ndarray, stats: Optional[dict] = None) -> Tensor:
+    def _td_targets(self, batch: Batch, alpha: Tensor, mask: np.ndarray, stats: dict | None = None) -> Tensor:
         """y from :func:`tdterm.handlers.td_target`, with the soft values V = min_i Q'_i(s, a)
         - alpha log pi(a|s) of s' (and of s, where the handler reads it), one sampled action
         each: one actor pass and one target-critic pass serve both. In a stack across cells,
@@ -382,7 +383,7 @@ class SACLearner:
                 stats.setdefault(key, torch.zeros(self.n))[members] = v
         return target
 
-    def _critic_step(self, batch: "Batch", target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
+    def _critic_step(self, batch: Batch, target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
         """Loss 0.5 mean (Q_i - y)^2 per critic, summed over the twins; its gradient by hand,
         one Adam step. Returns each member's loss and mean Q."""
         n, size = self.n, self.config.batch_size
@@ -535,8 +536,8 @@ def make_members(
     obs_dim: int,
     act_dim: int,
     *,
-    handler: Union[str, Sequence[str]],
-    lam: Union[float, Sequence[float]],
+    handler: str | Sequence[str],
+    lam: float | Sequence[float],
     seeds: Sequence[int],
     config: SACConfig,
     budget_steps: int,

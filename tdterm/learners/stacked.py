@@ -12,7 +12,7 @@ process. A member's slice of everything can be taken out and put back (checkpoin
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -79,7 +79,7 @@ class StackedMLP:
             return self._views(master)
         return self._views(low, self.shapes[:-2]) + self._views(master[self.split :], self.shapes[-2:])
 
-    def _views(self, flat: Tensor, shapes: Optional[Sequence[tuple[int, int]]] = None) -> list[Tensor]:
+    def _views(self, flat: Tensor, shapes: Sequence[tuple[int, int]] | None = None) -> list[Tensor]:
         out, offset = [], 0
         for a, b in self.shapes if shapes is None else shapes:
             n = self.rows * a * b
@@ -93,7 +93,7 @@ class StackedMLP:
     def cast(self, x: Tensor) -> Tensor:
         return x.to(torch.bfloat16) if self.bf16 else x
 
-    def __call__(self, x: Tensor, rows: Optional[slice] = None) -> Tensor:
+    def __call__(self, x: Tensor, rows: slice | None = None) -> Tensor:
         """x: (rows, batch, in) -> (rows, batch, out) in fp32; ``rows`` picks a slice of the
         rows (x then has that many)."""
         params = self.params if rows is None else [p[rows] for p in self.params]
@@ -143,8 +143,8 @@ class StackedMLP:
 
     @torch.no_grad()
     def backward(
-        self, inputs: Sequence[Tensor], grad: Tensor, *, weights: bool = True, input_grad: Optional[slice] = None
-    ) -> Optional[Tensor]:
+        self, inputs: Sequence[Tensor], grad: Tensor, *, weights: bool = True, input_grad: slice | None = None
+    ) -> Tensor | None:
         """Backpropagate ``grad`` (d loss / d output) through the layers of a
         :meth:`forward_cached` pass, by hand: the weights' gradient goes straight into the
         flat fp32 gradient (``weights``); the gradient of the input's columns
@@ -231,7 +231,7 @@ class StackedMLP:
             with torch.no_grad():
                 self.flat_c.copy_(self.flat[: self.split])
 
-    def numpy_layers(self, m: Optional[int] = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    def numpy_layers(self, m: int | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
         """NumPy views (in, out) / (1, out) of the fp32 master: member ``m``'s first row, or
         every row stacked ((rows, in, out) / (rows, 1, out)) when ``m`` is None."""
         if m is None:
@@ -241,7 +241,7 @@ class StackedMLP:
         return list(zip(blocks[0::2], blocks[1::2]))
 
     def numpy_forward(
-        self, layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, cache: Optional[list] = None
+        self, layers: Sequence[tuple[np.ndarray, np.ndarray]], x: np.ndarray, cache: list | None = None
     ) -> np.ndarray:
         """Inference on :meth:`numpy_layers` (a few microseconds a layer, against tens in torch's
         dispatcher); the views share memory with the master, so they never need refreshing.
@@ -272,7 +272,7 @@ class StackedMLP:
             else:
                 g *= h > 0  # relu'(a) = [h > 0]
 
-    def member_blocks(self, m: int, flat: Optional[Tensor] = None) -> list[Tensor]:
+    def member_blocks(self, m: int, flat: Tensor | None = None) -> list[Tensor]:
         """Member ``m``'s slice of every block of ``flat`` (default: the fp32 master), as views."""
         rows = self.member_rows(m)
         return [block[rows] for block in (self.master if flat is None else self._views(flat))]
@@ -309,7 +309,7 @@ class MemberAdam:
         members: int,
         lr: float,
         eps: float = 1e-8,
-        extra: Optional[Sequence[tuple[Tensor, Tensor]]] = None,  # (members, ...) tensors
+        extra: Sequence[tuple[Tensor, Tensor]] | None = None,  # (members, ...) tensors
         betas: tuple[float, float] = (0.9, 0.999),
         per_member: bool = False,
     ):

@@ -9,9 +9,10 @@ import socket
 import stat
 import sys
 import time
+from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable, Optional, TypeVar
+from typing import TypeVar
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
@@ -33,7 +34,7 @@ __all__ = [
     "utcnow",
 ]
 
-MIGRATIONS = Path(__file__).resolve().parents[2] / "migrations"
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"  # in the package: a wheel carries them
 SQLITE_HEADER = b"SQLite format 3\x00"
 
 
@@ -73,7 +74,7 @@ def _is_busy(exc: BaseException) -> bool:
     )
 
 
-def _sqlite_path(url: str) -> Optional[Path]:
+def _sqlite_path(url: str) -> Path | None:
     try:
         u = make_url(url)
     except Exception:
@@ -104,7 +105,7 @@ def _connect_read_only(path: Path):
     return sqlite3.connect(uri, uri=True, timeout=BUSY_TIMEOUT_MS / 1000, check_same_thread=False)
 
 
-def _on_connect_sqlite(dbapi_connection, _record, *, writer: bool, private: Optional[Path] = None) -> None:
+def _on_connect_sqlite(dbapi_connection, _record, *, writer: bool, private: Path | None = None) -> None:
     if private is not None and private.exists() and private.stat().st_size == 0:
         os.chmod(private, 0o600)  # the file this connection just made, before it holds anything
     # tdterm issues BEGIN itself (below), so that writers can take the write lock up front.
@@ -125,7 +126,8 @@ def _alembic_config(connection):
 
     if not (MIGRATIONS / "env.py").exists():
         raise DatabaseError(
-            f"the migrations folder is missing ({MIGRATIONS}); install tdterm from its source tree (pip install -e .)"
+            f"the migrations folder is missing ({MIGRATIONS}): this tdterm was installed without its data files; "
+            "reinstall it (pip install tdterm, or pip install -e . from its source tree)"
         )
     config = Config()
     config.set_main_option("script_location", str(MIGRATIONS))
@@ -133,14 +135,14 @@ def _alembic_config(connection):
     return config
 
 
-def _revisions() -> dict[str, Optional[str]]:
+def _revisions() -> dict[str, str | None]:
     """revision -> down_revision of the migrations shipped with this code (read from their
     files: read-only commands never import Alembic)."""
     import re
 
     rev = re.compile(r"^revision\s*=\s*['\"]([^'\"]+)['\"]", re.M)
     down = re.compile(r"^down_revision\s*=\s*(?:['\"]([^'\"]+)['\"]|None)", re.M)
-    out: dict[str, Optional[str]] = {}
+    out: dict[str, str | None] = {}
     for path in (MIGRATIONS / "versions").glob("*.py"):
         text = path.read_text()
         r, d = rev.search(text), down.search(text)
@@ -253,7 +255,7 @@ class Database:
                 event.listen(engine, "begin", lambda conn, begin=begin: conn.exec_driver_sql(begin))
 
     # -- schema --------------------------------------------------------------------------
-    def current_revision(self) -> Optional[str]:
+    def current_revision(self) -> str | None:
         """The schema revision stored in the database (None: no tdterm schema yet).
 
         Read with a plain query rather than through Alembic, so read-only commands stay quick."""
@@ -273,7 +275,7 @@ class Database:
                 )
             ) from None
 
-    def check_schema(self, *, allow_empty: bool = True) -> Optional[str]:
+    def check_schema(self, *, allow_empty: bool = True) -> str | None:
         """Refuse a schema newer than this code; with ``allow_empty=False`` (reads), none at all
         or one older than reads can take (:func:`readable_revisions`)."""
         current = self.current_revision()

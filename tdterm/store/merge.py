@@ -15,8 +15,9 @@ from __future__ import annotations
 import json
 import math
 import statistics
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Optional
+from typing import Any
 
 from sqlalchemy import delete, select, type_coerce, update
 from sqlalchemy.orm import Session
@@ -52,7 +53,7 @@ def _finite_numbers(value: Any) -> bool:
     )
 
 
-def check_source_run(run: Run) -> Optional[str]:
+def check_source_run(run: Run) -> str | None:
     """Why the other database's finished run cannot be merged (a line), or None."""
     for name in ("config", "hyperparameters"):
         if not isinstance(getattr(run, name), dict):
@@ -153,7 +154,7 @@ def _is_zip(data: bytes) -> bool:
         return False
 
 
-def merge_runs(source, target, ids: Optional[Iterable[int]] = None) -> MergeReport:
+def merge_runs(source, target, ids: Iterable[int] | None = None) -> MergeReport:
     """Merge ``source``'s finished runs (those of ``ids``, or all) into ``target`` (Stores;
     ``source`` is only read). Idempotent: merging again adds nothing."""
     report = MergeReport()

@@ -1,9 +1,8 @@
-"""SQLAlchemy 2 models of the results database (Alembic migrations in ``migrations/``)."""
+"""SQLAlchemy 2 models of the results database (Alembic migrations in ``tdterm/store/migrations/``)."""
 
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Optional
 
 from sqlalchemy import (
     JSON,
@@ -51,7 +50,7 @@ class Grid(Base):
     spec: Mapped[dict] = mapped_column(JSON)
     code_version: Mapped[str] = mapped_column(String(100))
     created_at: Mapped[datetime] = mapped_column(DateTime)
-    runs: Mapped[list["Run"]] = relationship(secondary="grid_runs", back_populates="grids")
+    runs: Mapped[list[Run]] = relationship(secondary="grid_runs", back_populates="grids")
 
 
 class GridRun(Base):
@@ -78,41 +77,41 @@ class Run(Base):
     config_hash: Mapped[str] = mapped_column(String(32))
     # Budget, stored as columns so that reports can say what the cells were trained with.
     episodes_budget: Mapped[int] = mapped_column(Integer)
-    max_steps: Mapped[Optional[int]] = mapped_column(Integer)
+    max_steps: Mapped[int | None] = mapped_column(Integer)
     test_episodes: Mapped[int] = mapped_column(Integer)
     config: Mapped[dict] = mapped_column(JSON)  # the full RunConfig
     hyperparameters: Mapped[dict] = mapped_column(JSON)  # the learner's fields after overrides
 
     status: Mapped[str] = mapped_column(String(10), default="pending", index=True)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
-    host: Mapped[Optional[str]] = mapped_column(String(255))
-    pid: Mapped[Optional[int]] = mapped_column(Integer)
+    host: Mapped[str | None] = mapped_column(String(255))
+    pid: Mapped[int | None] = mapped_column(Integer)
     # A new token per claim: a driver changes a running row only while it holds that claim,
     # so a driver whose run was taken back (stale heartbeat) cannot overwrite the new claim.
-    claim_token: Mapped[Optional[str]] = mapped_column(String(32))
-    heartbeat_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
-    started_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
-    finished_at: Mapped[Optional[datetime]] = mapped_column(DateTime)
-    error_tail: Mapped[Optional[str]] = mapped_column(Text)
-    progress_episodes: Mapped[Optional[int]] = mapped_column(Integer)
+    claim_token: Mapped[str | None] = mapped_column(String(32))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime)
+    error_tail: Mapped[str | None] = mapped_column(Text)
+    progress_episodes: Mapped[int | None] = mapped_column(Integer)
 
-    code_version: Mapped[Optional[str]] = mapped_column(String(100))
-    test_median: Mapped[Optional[float]] = mapped_column(Float)
-    test_returns: Mapped[Optional[list]] = mapped_column(JSON)
-    learning_curve: Mapped[Optional[list]] = mapped_column(JSON)
-    episodes: Mapped[Optional[int]] = mapped_column(Integer)
-    env_steps: Mapped[Optional[int]] = mapped_column(Integer)
-    train_seconds: Mapped[Optional[float]] = mapped_column(Float)
-    diverged_episode: Mapped[Optional[int]] = mapped_column(Integer)
-    diverged_reason: Mapped[Optional[str]] = mapped_column(Text)
-    resumed_from_episode: Mapped[Optional[int]] = mapped_column(Integer)
+    code_version: Mapped[str | None] = mapped_column(String(100))
+    test_median: Mapped[float | None] = mapped_column(Float)
+    test_returns: Mapped[list | None] = mapped_column(JSON)
+    learning_curve: Mapped[list | None] = mapped_column(JSON)
+    episodes: Mapped[int | None] = mapped_column(Integer)
+    env_steps: Mapped[int | None] = mapped_column(Integer)
+    train_seconds: Mapped[float | None] = mapped_column(Float)
+    diverged_episode: Mapped[int | None] = mapped_column(Integer)
+    diverged_reason: Mapped[str | None] = mapped_column(Text)
+    resumed_from_episode: Mapped[int | None] = mapped_column(Integer)
     # The seeds it was trained with in one process (stacked SAC), None when it ran alone.
-    seed_group: Mapped[Optional[list]] = mapped_column(JSON(none_as_null=True))
+    seed_group: Mapped[list | None] = mapped_column(JSON(none_as_null=True))
     # Per-episode diagnostics, compacted (tdterm.diagnostics); where the handler came from;
     # the versions, CPU and OS it ran with (tdterm.provenance).
-    diagnostics: Mapped[Optional[dict]] = mapped_column(JSON(none_as_null=True))
-    handler_source: Mapped[Optional[dict]] = mapped_column(JSON(none_as_null=True))
-    provenance: Mapped[Optional[dict]] = mapped_column(JSON(none_as_null=True))
+    diagnostics: Mapped[dict | None] = mapped_column(JSON(none_as_null=True))
+    handler_source: Mapped[dict | None] = mapped_column(JSON(none_as_null=True))
+    provenance: Mapped[dict | None] = mapped_column(JSON(none_as_null=True))
 
     grids: Mapped[list[Grid]] = relationship(secondary="grid_runs", back_populates="runs")
 

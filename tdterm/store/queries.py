@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Optional
-
 from sqlalchemy import case, func, select, type_coerce
 from sqlalchemy.types import NullType
 
@@ -80,7 +78,7 @@ class Queries:
     def runs(self) -> list[Run]:
         return self.read()
 
-    def run(self, run_id: int) -> Optional[Run]:
+    def run(self, run_id: int) -> Run | None:
         """Run ``run_id``, or None; a ValueError naming the column where its row is malformed."""
         found = self.read(where=[Run.id == run_id])
         if self.malformed:
@@ -99,7 +97,7 @@ class Queries:
                 ).all()
             )
 
-    def policy(self, run_id: int) -> Optional[bytes]:
+    def policy(self, run_id: int) -> bytes | None:
         """The run's saved policy file (:mod:`tdterm.policy`), or None; a ValueError where the
         stored value is not bytes."""
         with self.session() as s:

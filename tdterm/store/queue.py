@@ -15,8 +15,8 @@ import os
 import secrets
 import socket
 import uuid
+from collections.abc import Iterable
 from datetime import datetime, timedelta, timezone
-from typing import Iterable, Optional
 
 from sqlalchemy import String, case, cast, delete, func, insert, null, select, tuple_, update
 from sqlalchemy.orm import Session
@@ -45,7 +45,7 @@ def claimable(max_attempts: int) -> tuple:
     return (Run.status == "pending", Run.attempts < max_attempts)
 
 
-def held(run_id: int, token: Optional[str]) -> list:
+def held(run_id: int, token: str | None) -> list:
     """Run ``run_id`` while it is running under claim ``token`` (any claim where None)."""
     conditions = [Run.id == run_id, Run.status == "running"]
     if token is not None:
@@ -58,7 +58,7 @@ def held(run_id: int, token: Optional[str]) -> list:
 FUTURE_SKEW_SECONDS = 600.0
 
 
-def _when(text) -> Optional[datetime]:
+def _when(text) -> datetime | None:
     """A stored time as its text reads (with or without microseconds, a 'T' or a space), as a
     naive UTC datetime; None where it is not one."""
     if not isinstance(text, str):
@@ -70,7 +70,7 @@ def _when(text) -> Optional[datetime]:
     return value.astimezone(timezone.utc).replace(tzinfo=None) if value.tzinfo else value
 
 
-def _staleness(here: bool, pid, heartbeat_at, cutoff, future) -> Optional[str]:
+def _staleness(here: bool, pid, heartbeat_at, cutoff, future) -> str | None:
     """Why a running row is taken back, or None: its driver gone (a pid on this host that is
     dead), no heartbeat, one older than ``cutoff`` or one past ``future``."""
     if here and pid is not None and not _pid_alive(pid):
@@ -173,7 +173,7 @@ class RunQueue:
             claim_token=uuid.uuid4().hex,
         )
 
-    def claim(self, *, host: str, pid: int, max_attempts: int) -> Optional[Run]:
+    def claim(self, *, host: str, pid: int, max_attempts: int) -> Run | None:
         """Atomically move one pending run to running for this driver (None if none is left).
 
         One UPDATE statement picks and takes the run, so two drivers on one database never
@@ -182,7 +182,7 @@ class RunQueue:
         while True:
             pick = select(Run.id).where(*claimable(max_attempts)).order_by(Run.id).limit(1).scalar_subquery()
 
-            def take(s: Session):
+            def take(s: Session, pick=pick):
                 claimed = s.execute(
                     update(Run)
                     .where(Run.id == pick, Run.status == "pending")
@@ -311,7 +311,7 @@ class RunQueue:
         )
 
     def fail(
-        self, run_id: int, error_tail: str, *, max_attempts: int, token: Optional[str] = None, retryable: bool = True
+        self, run_id: int, error_tail: str, *, max_attempts: int, token: str | None = None, retryable: bool = True
     ) -> str:
         """Record a failure of this driver's claim ``token``: the run goes back to pending
         while attempts are left and the error may pass (``retryable``), else it is failed.
@@ -334,7 +334,7 @@ class RunQueue:
 
         return self._write(record)
 
-    def release(self, claims: Iterable[tuple[int, Optional[str]]]) -> None:
+    def release(self, claims: Iterable[tuple[int, str | None]]) -> None:
         """Runs interrupted on purpose (Ctrl-C, a failed launch) go back to pending; the
         attempt is not counted. ``claims``: (run id, claim token)."""
         claims = list(claims)
@@ -351,7 +351,7 @@ class RunQueue:
 
         self._write(give_back)
 
-    def heartbeat(self, progress: dict[int, int], tokens: Optional[dict[int, str]] = None) -> None:
+    def heartbeat(self, progress: dict[int, int], tokens: dict[int, str] | None = None) -> None:
         if not progress:
             return
         now = utcnow()

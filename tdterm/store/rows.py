@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from typing import Any, Callable, Iterable, Optional
+from typing import Any
 
 from sqlalchemy import JSON, DateTime, Float, Integer, LargeBinary, String, Text, select, type_coerce
 from sqlalchemy.types import NullType
@@ -32,7 +33,7 @@ class _Malformed(ValueError):
     pass
 
 
-def parse_time(value: Any) -> Optional[datetime]:
+def parse_time(value: Any) -> datetime | None:
     """A stored time (a datetime, or SQLite's text with or without microseconds) as a naive
     UTC datetime; None where it is none."""
     if value is None:
@@ -143,7 +144,7 @@ class Rows:
     malformed: list[str] = field(default_factory=list)
 
 
-def read_runs(session, *, where: Iterable = (), columns: Optional[Iterable[str]] = None) -> Rows:
+def read_runs(session, *, where: Iterable = (), columns: Iterable[str] | None = None) -> Rows:
     """The runs matching ``where`` (SQL conditions), in id order, each column of ``columns``
     (default: every one) parsed and checked; the id is always read."""
     wanted = None if columns is None else {"id", *columns}
@@ -169,7 +170,7 @@ def read_runs(session, *, where: Iterable = (), columns: Optional[Iterable[str]]
     return out
 
 
-def read_policy(session, run_id: int) -> Optional[bytes]:
+def read_policy(session, run_id: int) -> bytes | None:
     """A run's stored policy file, as bytes, or None where it has none; a ValueError where the
     stored value is not bytes (text is never taken for a file's name)."""
     value = session.execute(
