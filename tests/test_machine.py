@@ -73,8 +73,8 @@ def test_the_bf16_probe_measures_once_per_cpu_and_then_answers_from_its_cache(tm
     assert measured > 0
     (cached,) = tmp_path.glob("bf16-probe-*.json")
     assert json.loads(cached.read_text())["speedup"] == measured
-    cached.write_text(json.dumps({"speedup": 123.0}))
-    assert machine.bf16_speedup() == 123.0  # the cache answers: no second measurement
+    cached.write_text(json.dumps({"speedup": 12.5}))
+    assert machine.bf16_speedup() == 12.5  # the cache answers (a speed-up a CPU can have): no second measurement
     monkeypatch.setenv("TDTERM_BF16", "sometimes")
     with pytest.raises(ValueError, match="TDTERM_BF16 must be 'fast' or 'slow'"):
         machine.bf16_speedup()
