@@ -1,5 +1,5 @@
 """The paper's three claims about its robot experiment (Section V), checked on ``swing-chain``
-runs (``tdterm report --tasks swing-chain --claims``).
+or ``swing-chain-v1`` runs (``tdterm report --tasks swing-chain-v1 --claims``).
 
 The paper, SAC only: (1) ``zero`` overestimates the value at the failure and converges to the
 failure as fast as possible; (2) ``ignore`` repeats the failure without learning why the
@@ -20,8 +20,8 @@ return. The criteria, fixed before the preset was run:
 2. holds where ``ignore``'s late failure rate is at least 0.5, its training episodes are
    clearly shorter than ``underest``'s, and its evaluated test return is clearly lower;
 3. holds where ``underest``'s test survival is at least 0.9, its amplitude term is above the
-   chain's when held still (HOLD_STILL_AMPLITUDE, ``benchmarks/swing_chain.py``: it swings), and
-   both other handlers' evaluated test returns are clearly lower than its own.
+   task's swing threshold (:data:`SWING_AMPLITUDE`: it swings), and both other handlers'
+   evaluated test returns are clearly lower than its own.
 
 "Clearly" is the tables' test: one-sided Welch over seeds, Holm-adjusted where two are made,
 p < alpha.
@@ -35,14 +35,21 @@ from collections.abc import Iterable, Mapping
 
 from .stats import holm, one_sided_welch
 
-__all__ = ["HOLD_STILL_AMPLITUDE", "LOWEST_REWARD", "evidence", "render_robot_claims"]
+__all__ = ["HOLD_STILL_AMPLITUDE", "LOWEST_REWARD", "ROBOT_TASKS", "SWING_AMPLITUDE", "evidence",
+           "render_robot_claims"]  # fmt: skip
 
-TASK = "swing-chain"
+ROBOT_TASKS = ("swing-chain", "swing-chain-v1")  # the versions of the robot experiment, oldest first
 LOWEST_REWARD = -4.0  # the reward's floor: -1 * 2 * 2 (swing_chain's three factors at their largest)
 TIME_LIMIT = 300
 # The amplitude term of the chain held still (zero actions), 20 test-seeded episodes:
 # python benchmarks/swing_chain.py (0.0001 at the commit that added swing-chain).
 HOLD_STILL_AMPLITUDE = 0.0001
+# Claim 3's "it swings": the amplitude term above which a policy swings the chain, per version.
+# Version 1's was fixed before any learner ran on it, between the hand-made policies' test
+# amplitudes (20 test-seeded episodes each, tdterm.envs.swing_chain_policies): held still 0.00037
+# (at most 0.0014), the resonant pump 0.144 (at least 0.10); 0.007 is their geometric mean, a
+# sustained swing of about 0.12 rad. Version 0 kept its first criterion.
+SWING_AMPLITUDE = {"swing-chain": HOLD_STILL_AMPLITUDE, "swing-chain-v1": 0.007}
 HOLDS, FAILS = "holds", "does not hold"
 
 
@@ -72,11 +79,11 @@ def _per_run(run: Mapping) -> dict | None:
     }
 
 
-def evidence(runs: Iterable[Mapping]) -> dict[str, list[dict]]:
-    """handler -> one row per finished SAC run of swing-chain (with diagnostics)."""
+def evidence(runs: Iterable[Mapping], task: str = "swing-chain") -> dict[str, list[dict]]:
+    """handler -> one row per finished SAC run of ``task`` (with diagnostics)."""
     out: dict[str, list[dict]] = {}
     for run in runs:
-        if run.get("task") != TASK or run.get("status") != "done" or run.get("algorithm") != "sac":
+        if run.get("task") != task or run.get("status") != "done" or run.get("algorithm") != "sac":
             continue
         row = _per_run(run)
         if row is not None:
@@ -129,13 +136,19 @@ def evidence_table(ev: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
-def render_robot_claims(runs: Iterable[Mapping], *, alpha: float = 0.05) -> str:
-    """The evidence table (mean (SD) over seeds) and the three claims, each marked."""
-    ev = evidence(runs)
+def _threshold_words(task: str, threshold: float) -> str:
+    # (version 0's reports say what they said when its database shipped)
+    return f"{threshold} held still" if task == "swing-chain" else f"the swing threshold {threshold}"
+
+
+def render_robot_claims(runs: Iterable[Mapping], *, alpha: float = 0.05, task: str = "swing-chain") -> str:
+    """The evidence table (mean (SD) over seeds) and the three claims on ``task``, each marked."""
+    ev = evidence(runs, task)
+    threshold = SWING_AMPLITUDE[task]
     missing = [h for h in ("zero", "ignore", "underest") if len(ev.get(h, [])) < 2]
     if missing:
         raise LookupError(
-            f"the robot experiment's claims need at least 2 finished SAC seeds of swing-chain (with diagnostics) "
+            f"the robot experiment's claims need at least 2 finished SAC seeds of {task} (with diagnostics) "
             f"per handler; too few for: {', '.join(missing)}"
         )
     zero, ignore, under = ev["zero"], ev["ignore"], ev["underest"]
@@ -160,13 +173,13 @@ def render_robot_claims(runs: Iterable[Mapping], *, alpha: float = 0.05) -> str:
     raw = [_lower(zero, under, "evaluated_return"), _lower(ignore, under, "evaluated_return")]
     adjusted = holm(raw) if not any(math.isnan(p) for p in raw) else [math.nan, math.nan]
     survives = _mean(under, "survival") >= 0.9
-    swings = _mean(under, "amplitude") > HOLD_STILL_AMPLITUDE
+    swings = _mean(under, "amplitude") > threshold
     best = all(p < alpha for p in adjusted)
     ok3 = survives and swings and best
     out.append(
         f"3. **`underest` alone learns to swing while keeping the current down** — {HOLDS if ok3 else FAILS}: "
         f"test survival {_mean(under, 'survival'):.3f} (≥ 0.9: {'yes' if survives else 'no'}); amplitude term "
-        f"{_mean(under, 'amplitude'):.5f} against {HOLD_STILL_AMPLITUDE} held still "
+        f"{_mean(under, 'amplitude'):.5f} against {_threshold_words(task, threshold)} "
         f"({'swings' if swings else 'does not swing'}); "
         f"evaluated test return {_mean(under, 'evaluated_return'):.1f} against `zero` "
         f"{_mean(zero, 'evaluated_return'):.1f} and `ignore` {_mean(ignore, 'evaluated_return'):.1f} (Holm-adjusted "

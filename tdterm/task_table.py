@@ -139,6 +139,21 @@ TASKS: dict[str, TaskSpec] = {
             truncation="bootstrap",
             metrics=("amplitude", "frequency", "synchrony", "survival"),
         ),
+        # Its second version (tdterm.envs.swing_chain_v1): a chain that can swing inside its
+        # current limit (no contact at the pivot, lighter links), two motors a VSA with a current
+        # each, and sensors as noisy as the robot's, read by the reward too. A task of its own,
+        # so that the runs made on the first version rebuild the env they trained on.
+        TaskSpec(
+            "swing-chain-v1",
+            0,
+            "mujoco",
+            "tdterm/SwingChain-v1",
+            300,
+            {},
+            "Swing chain (v1)",
+            truncation="bootstrap",
+            metrics=("amplitude", "frequency", "synchrony", "survival"),
+        ),
     ]
 }
 

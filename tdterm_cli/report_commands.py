@@ -54,7 +54,10 @@ def report(
 
     names = [n.strip() for item in tasks or [] for n in item.split(",") if n.strip()] or None
     if names is not None:
-        robot = claims and "swing-chain" in names  # the robot experiment's claims (tdterm.robot_claims)
+        from tdterm.robot_claims import ROBOT_TASKS
+
+        robot_tasks = [n for n in names if n in ROBOT_TASKS]  # the robot experiment's claims (tdterm.robot_claims)
+        robot = claims and bool(robot_tasks)
         paper_only = [flag for flag, on in (("--paper", paper), ("--claims", claims and not robot),
                                             ("--disagreements", disagreements)) if on]  # fmt: skip
         if paper_only:
@@ -102,8 +105,9 @@ def report(
         if robot:
             from tdterm.robot_claims import render_robot_claims
 
-            text += "\nThe paper's claims about its robot experiment, checked on swing-chain:\n\n"
-            text += render_robot_claims(runs, alpha=alpha)
+            for task in robot_tasks:
+                text += f"\nThe paper's claims about its robot experiment, checked on {task}:\n\n"
+                text += render_robot_claims(runs, alpha=alpha, task=task)
         elif claims:
             from tdterm.claims import render_claims
 

@@ -13,6 +13,7 @@ def test_registry_holds_the_papers_eight_tasks_and_the_robot_experiment():
     built_in = {n for n, s in TASKS.items() if s.source["kind"] == "built-in"}
     assert built_in == {
         "swing-chain",
+        "swing-chain-v1",
         "pendulum-mujoco",
         "pendulum-bullet",
         "reacher-mujoco",

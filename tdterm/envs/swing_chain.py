@@ -50,7 +50,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-__all__ = ["SwingChainEnv", "N_VSA", "CURRENT_LIMIT", "METRICS"]
+__all__ = ["CURRENT_LIMIT", "ChainView", "METRICS", "N_VSA", "SwingChainEnv"]
 
 N_VSA = 5  # actuated joints; with the passive joint at the bar, six axes
 LINK_LENGTH = 0.1
@@ -98,7 +98,35 @@ def _model_xml() -> str:
     )
 
 
-class SwingChainEnv(gym.Env):
+class ChainView:
+    """What both versions of the chain share: the swing angle from the bar to the chain's centre
+    of mass (what the paper's camera measures), and rendering. Needs ``model``, ``data``,
+    ``_mj``, ``_root``, ``_first``, ``render_mode`` and ``_renderer``."""
+
+    def _pendulum(self) -> tuple[float, float]:
+        """q_pend and its rate: the angle from the vertical of bar -> the chain's centre of mass."""
+        mj, m, d = self._mj, self.model, self.data
+        mj.mj_subtreeVel(m, d)
+        p = d.subtree_com[self._first] - d.xpos[self._root]
+        v = d.subtree_linvel[self._first]
+        r2 = p[0] * p[0] + p[2] * p[2]
+        return math.atan2(p[0], -p[2]), float((-p[2] * v[0] + p[0] * v[2]) / r2) if r2 > 1e-12 else 0.0
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = self._mj.Renderer(self.model, 480, 480)
+        self._renderer.update_scene(self.data, camera="side")
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class SwingChainEnv(ChainView, gym.Env):
     """Synchronized swinging of a chain of five VSAs hanging from a bar (see the module)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
@@ -122,16 +150,6 @@ class SwingChainEnv(gym.Env):
         self._k = np.full(N_VSA, K_MIN)
         self._smooth = np.zeros(2 * N_VSA)
         self._current = np.zeros(N_VSA)
-
-    # -- the chain's state ------------------------------------------------------------------
-    def _pendulum(self) -> tuple[float, float]:
-        """q_pend and its rate: the angle from the vertical of bar -> the chain's centre of mass."""
-        mj, m, d = self._mj, self.model, self.data
-        mj.mj_subtreeVel(m, d)
-        p = d.subtree_com[self._first] - d.xpos[self._root]
-        v = d.subtree_linvel[self._first]
-        r2 = p[0] * p[0] + p[2] * p[2]
-        return math.atan2(p[0], -p[2]), float((-p[2] * v[0] + p[0] * v[2]) / r2) if r2 > 1e-12 else 0.0
 
     def _set_springs(self) -> None:
         self.model.actuator_gainprm[:, 0] = self._k
@@ -207,16 +225,3 @@ class SwingChainEnv(gym.Env):
         if failed:
             info["failure"] = "overcurrent"
         return self._obs(), float(reward), bool(failed), False, info
-
-    def render(self):
-        if self.render_mode != "rgb_array":
-            return None
-        if self._renderer is None:
-            self._renderer = self._mj.Renderer(self.model, 480, 480)
-        self._renderer.update_scene(self.data, camera="side")
-        return self._renderer.render()
-
-    def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
