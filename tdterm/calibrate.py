@@ -1,5 +1,5 @@
 """This machine's rates, for the estimates (``tdterm calibrate``): what a run of each task costs
-here, measured the way a grid runs it, and cached per CPU and code version.
+here, measured the way a grid runs it, and cached per CPU (with the code version and load).
 
 For each task, short runs through :mod:`tdterm.training` (the code a grid worker runs), two
 processes at once (one a core, as ``--workers 2`` runs them, so that the rates include what
@@ -118,15 +118,41 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: str | None = None, 
 
 
 def _key() -> str:
-    """This CPU (model and numeric flags), torch's version and the code's commit."""
+    """This CPU (model and numeric flags) and torch's version. Not the code's commit: a commit
+    rarely changes what a run costs, and this CPU's last measurement is far nearer the truth
+    than another CPU's shipped table (the rates document names the code it was measured with,
+    and every estimate says so)."""
     from importlib import metadata
 
     try:
         torch_version = metadata.version("torch")
     except metadata.PackageNotFoundError:
         torch_version = None
-    code = code_version().removesuffix(".dirty")
-    return hashlib.sha256(json.dumps([cpu_model(), list(cpu_flags()), torch_version, code]).encode()).hexdigest()[:16]
+    return hashlib.sha256(json.dumps([cpu_model(), list(cpu_flags()), torch_version]).encode()).hexdigest()[:16]
+
+
+def machine_load() -> float | None:
+    """The 1-minute load average, or None where the OS does not say."""
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
+
+
+def busy(load: float | None) -> bool:
+    """Whether other work keeps at least half of this machine's cores busy: rates measured
+    then would undercount this CPU by the share the other work takes."""
+    cores = os.cpu_count() or 1
+    return load is not None and load >= max(0.5 * cores, 1.0)
+
+
+def clear() -> bool:
+    """Forget this CPU's calibration (tdterm calibrate --clear); whether there was one."""
+    try:
+        cache_path().unlink()
+        return True
+    except FileNotFoundError:
+        return False
 
 
 def cache_path() -> Path:
@@ -135,7 +161,7 @@ def cache_path() -> Path:
 
 
 def cached() -> dict | None:
-    """This machine's calibration, where one was made for this CPU and code version."""
+    """This machine's calibration, where one was made for this CPU (and torch version)."""
     doc = read_cache(cache_path())
     return doc if doc is not None and valid_rates(doc) else None
 
@@ -172,13 +198,14 @@ def calibrate(
     on_task: Callable[[str, dict], None] | None = None,
 ) -> dict:
     """Measure ``tasks`` (default: every built-in task whose simulator is installed)
-    ``workers`` at once, each in its own process, and cache the rates for this CPU and code
-    version (unless not ``cache``). The stack trains in ``precision`` (default: what
+    ``workers`` at once, each in its own process, and cache the rates for this CPU, with the code
+    version and the machine's load they were measured under (unless not ``cache``). The stack trains in ``precision`` (default: what
     ``auto`` resolves to here); one run a process is measured on the first task (the others at
     its ratio to the stack) or, ``single_everywhere``, on each. Returns the rates document
     ({"cpu", "code_version", "precision", "tasks": ...})."""
 
     tasks = list(TASKS) if tasks is None else list(tasks)
+    load = machine_load()  # before this calibration's own processes add theirs
     precision = precision or resolve_precision("auto")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     pending, running, results = list(tasks), [], {}
@@ -228,6 +255,12 @@ def calibrate(
         "code_version": code_version(),
         "precision": precision,
         "seconds": round(time.perf_counter() - start, 1),
+        "measured_at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        # The other work on this machine as the measurement began: a busy calibration is said
+        # with every estimate, and measured again on first need once the machine is idle.
+        "load": load,
+        "cores": os.cpu_count(),
+        "busy": busy(load),
         "sizes": {**sizes.__dict__, "sac_updates": list(sizes.sac_updates)},
         "tasks": results,
     }

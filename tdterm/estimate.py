@@ -49,7 +49,18 @@ def source() -> str:
     """Where the estimates' rates come from, in words (printed beside every estimate)."""
     r = rates()
     if r["source"] == "calibrated":
-        return f"rates measured on this CPU ({r.get('cpu', '?')}) by tdterm calibrate"
+        line = f"rates measured on this CPU ({r.get('cpu', '?')}) by tdterm calibrate"
+        from .provenance import code_version
+
+        made = str(r.get("code_version", "?"))
+        if made.removesuffix(".dirty") != code_version().removesuffix(".dirty"):
+            line += f" at code {made}"
+        if r.get("busy"):
+            line += (
+                f", while the machine was busy (load {r.get('load', 0):.1f} on {r.get('cores', '?')} cores: "
+                "they may be low; tdterm calibrate when it is idle)"
+            )
+        return line
     return (
         f"the shipped rates, measured on {r.get('cpu', '?')} at commit {r.get('commit', '?')}, not on this "
         "CPU: run tdterm calibrate (about 2 minutes) for estimates measured here"

@@ -13,29 +13,61 @@ AUTO_ENV = "TDTERM_AUTO_CALIBRATE"
 
 def calibrate(
     workers: int = typer.Option(2, "--workers", min=1, help="Measure this many tasks at once (as a grid runs)."),
+    show: bool = typer.Option(False, "--show", help="Show this CPU's cached rates, when and under what load."),
+    clear: bool = typer.Option(False, "--clear", help="Forget this CPU's cached rates."),
 ) -> None:
     """Measure what a run of each task costs on this CPU (PPO; SAC stacked 8 at the precision
     'auto' resolves to here, and fp32 one a process), two at once as a grid runs them, in about
-    2 minutes; cached per CPU and code version for --list-presets, status and the run header."""
+    2 minutes; cached per CPU (with the code version and the machine's load it was measured
+    under) for --list-presets, status and the run header."""
     from tdterm.calibrate import cache_path
     from tdterm.estimate import rates
     from tdterm.machine import bf16_speedup
 
+    if show or clear:
+        _show_or_clear(show, clear)
+        return
     busy = busy_line()
     if busy:
         typer.echo(f"warning: {busy}; the rates measured now will be low", err=True)
     speedup = bf16_speedup(refresh=True)
     typer.echo(f"bf16 matrix products on this CPU: {speedup:.2f}x fp32's speed (measured)", err=True)
     doc = _measure(workers)
-    for task, r in doc["tasks"].items():
-        stacked = next(v for k, v in r.items() if k.endswith("-x8"))
-        typer.echo(
-            f"{task:16s} PPO {r['ppo']['train_steps_per_s']:7.0f} steps/s | SAC {doc['precision']} x8 "
-            f"{1 / stacked['update_s_per_step']:5.0f} update-steps/s a run | SAC fp32 x1 "
-            f"{1 / r['sac-fp32-x1']['update_s_per_step']:5.0f} update-steps/s"
-        )
+    _print_rates(doc)
     rates.cache_clear()
     typer.echo(f"calibrated in {doc['seconds']:.0f} s: {cache_path()}", err=True)
+
+
+def _show_or_clear(show: bool, clear: bool) -> None:
+    from tdterm.calibrate import cache_path, cached
+    from tdterm.calibrate import clear as forget
+
+    if show:
+        doc = cached()
+        if doc is None:
+            typer.echo(f"no rates cached for this CPU ({cache_path()}): tdterm calibrate measures them")
+        else:
+            load = doc.get("load")
+            said = "unknown" if load is None else f"{load:.1f} on {doc.get('cores', '?')} cores"
+            typer.echo(f"{cache_path()}: measured on {doc.get('cpu', '?')} at {doc.get('measured_at', '?')} with code "
+                       f"{doc.get('code_version', '?')}, in {doc.get('seconds', '?')} s; load as it began: {said}"
+                       f"{' (busy: the rates may be low)' if doc.get('busy') else ''}")  # fmt: skip
+            _print_rates(doc)
+    if clear:
+        typer.echo("cleared this CPU's rates" if forget() else "no rates cached for this CPU", err=True)
+
+
+def _print_rates(doc: dict) -> None:
+    for task, r in doc["tasks"].items():
+        stacked = next((v for k, v in r.items() if k.endswith("-x8")), None)
+        line = f"{task:16s} PPO {r['ppo']['train_steps_per_s']:7.0f} steps/s" if "ppo" in r else f"{task:16s}"
+        if stacked:
+            line += (
+                f" | SAC {doc.get('precision', '?')} x8 {1 / stacked['update_s_per_step']:5.0f} update-steps/s a run"
+            )
+        if "sac-fp32-x1" in r:
+            line += f" | SAC fp32 x1 {1 / r['sac-fp32-x1']['update_s_per_step']:5.0f} update-steps/s"
+        typer.echo(line)
 
 
 def _measure(workers: int) -> dict:
@@ -47,14 +79,12 @@ def _measure(workers: int) -> dict:
 def busy_line() -> str:
     """Why a measurement now would be slow, or "": other work keeping at least half of this
     machine's cores busy (its 1-minute load average)."""
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):
+    from tdterm.calibrate import busy, machine_load
+
+    load = machine_load()
+    if not busy(load):
         return ""
-    cores = os.cpu_count() or 1
-    if load < max(0.5 * cores, 1.0):
-        return ""
-    return f"this machine is busy (load average {load:.1f} on {cores} cores)"
+    return f"this machine is busy (load average {load:.1f} on {os.cpu_count() or 1} cores)"
 
 
 def ensure_rates(*, reason: str) -> None:
@@ -64,15 +94,18 @@ def ensure_rates(*, reason: str) -> None:
     from tdterm.calibrate import cached
     from tdterm.estimate import rates
 
-    if cached() is not None or os.environ.get(AUTO_ENV, "1") == "0":
+    doc = cached()
+    if os.environ.get(AUTO_ENV, "1") == "0" or (doc is not None and not doc.get("busy")):
         return
     busy = busy_line()
     if busy:
         typer.echo(f"not calibrating: {busy}; estimating from the shipped rates (tdterm calibrate when idle)", err=True)
         return
+    again = doc is not None  # measured while the machine was busy; it is idle now
     typer.echo(
-        f"calibrating: {reason} needs this CPU's rates, measured once per CPU and code version "
-        "(about 2 minutes; tdterm calibrate)",
+        f"calibrating: {reason} needs this CPU's rates"
+        + (", last measured while the machine was busy" if again else ", measured once per CPU")
+        + " (about 2 minutes; tdterm calibrate)",
         err=True,
     )
     try:

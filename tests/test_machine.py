@@ -210,3 +210,69 @@ def test_no_calibration_on_first_need_while_the_machine_is_busy(tmp_path, monkey
         assert machine_commands.busy_line() == ""
     finally:
         estimate.rates.cache_clear()
+
+
+def _rates_doc(**extra):
+    return {"cpu": "test CPU", "code_version": "0.1.0+0123456789ab", "precision": "fp32",
+            "tasks": {"reacher-mujoco": {"ppo": {"train_steps_per_s": 4000.0, "test_s_per_episode": 0.0}}},
+            **extra}  # fmt: skip
+
+
+def test_this_cpus_rates_outlive_a_commit_and_each_estimate_names_the_code_they_were_measured_with(
+    tmp_path, monkeypatch
+):
+    from tdterm import calibrate, estimate
+
+    monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
+    calibrate.cache_path().write_text(json.dumps(_rates_doc(load=0.1, cores=2, busy=False)))
+    estimate.rates.cache_clear()
+    try:
+        assert estimate.rates()["source"] == "calibrated"
+        line = estimate.source()
+        assert "measured on this CPU (test CPU)" in line and "at code 0.1.0+0123456789ab" in line
+        assert "busy" not in line
+    finally:
+        estimate.rates.cache_clear()
+
+
+def test_a_calibration_taken_on_a_busy_machine_is_said_and_measured_again_once_it_is_idle(tmp_path, monkeypatch):
+    import os
+
+    from tdterm import calibrate, estimate
+    from tdterm_cli import machine_commands
+
+    cores = os.cpu_count() or 1
+    assert calibrate.busy(float(cores)) and not calibrate.busy(0.1) and not calibrate.busy(None)
+    monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv(machine_commands.AUTO_ENV, "1")
+    calibrate.cache_path().write_text(json.dumps(_rates_doc(load=float(cores), cores=cores, busy=True)))
+    measured = []
+    monkeypatch.setattr(machine_commands, "_measure", lambda workers: measured.append(workers))
+    estimate.rates.cache_clear()
+    try:
+        assert "while the machine was busy" in estimate.source()
+        monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
+        machine_commands.ensure_rates(reason="a test")
+        assert measured == []  # still busy: not measured beside other work
+        monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+        machine_commands.ensure_rates(reason="a test")
+        assert len(measured) == 1  # idle now: measured again
+        calibrate.cache_path().write_text(json.dumps(_rates_doc(load=0.0, cores=cores, busy=False)))
+        machine_commands.ensure_rates(reason="a test")
+        assert len(measured) == 1  # a quiet calibration is kept
+    finally:
+        estimate.rates.cache_clear()
+
+
+def test_calibrate_shows_and_clears_this_cpus_rates(tmp_path, monkeypatch):
+    from tdterm import calibrate
+
+    monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
+    shown = tdterm("calibrate", "--show", check=True).stdout
+    assert "no rates cached for this CPU" in shown
+    calibrate.cache_path().write_text(json.dumps(_rates_doc(load=1.5, cores=2, busy=True, measured_at="then")))
+    shown = tdterm("calibrate", "--show", check=True).stdout
+    assert "code 0.1.0+0123456789ab" in shown and "load as it began: 1.5 on 2 cores (busy" in shown
+    assert "reacher-mujoco" in shown and "4000 steps/s" in shown
+    assert "cleared this CPU's rates" in tdterm("calibrate", "--clear", check=True).stderr
+    assert not calibrate.cache_path().exists()
