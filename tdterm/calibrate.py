@@ -199,9 +199,10 @@ def calibrate(
 ) -> dict:
     """Measure ``tasks`` (default: every built-in task whose simulator is installed)
     ``workers`` at once, each in its own process, and cache the rates for this CPU, with the code
-    version and the machine's load they were measured under (unless not ``cache``). The stack trains in ``precision`` (default: what
-    ``auto`` resolves to here); one run a process is measured on the first task (the others at
-    its ratio to the stack) or, ``single_everywhere``, on each. Returns the rates document
+    version and the machine's load they were measured under (unless not ``cache``). The stack
+    trains in ``precision`` (default: what ``auto`` resolves to here); one run a process is
+    measured on the first task (the others at its ratio to the stack) or, ``single_everywhere``,
+    on each. Returns the rates document
     ({"cpu", "code_version", "precision", "tasks": ...})."""
 
     tasks = list(TASKS) if tasks is None else list(tasks)
