@@ -151,3 +151,30 @@ def test_bf16_backward_equals_bf16_autograd_exactly():
     net.backward(cache, weight)
     for got, ref in zip(net.grads, want):
         assert torch.equal(got, ref)
+
+
+@pytest.mark.parametrize(
+    "algorithm, overrides",
+    [("sac", {"hidden": 32, "batch_size": 32, "learning_starts": 50, "buffer_size": 2000}),
+     ("ppo", {"hidden": 16, "n_steps": 64, "minibatch_size": 32, "epochs": 2})],
+)  # fmt: skip
+def test_engine_autograd_trains_the_fast_paths_numbers_within_floating_point_tolerance(algorithm, overrides):
+    """The losses as written (through autograd) and the fast path (gradients by hand): one
+    update, so one run, within rounding; and the fast engine is the run's identity as before."""
+    import math
+
+    from tdterm.runs import RunConfig, run_key
+    from tdterm.training import train
+
+    def run(engine):
+        config = RunConfig(algorithm, "underest", "pendulum-mujoco", "negative", 2, 12, test_episodes=3,
+                           overrides={**overrides, "engine": engine})  # fmt: skip
+        return config, train(config, diagnostics=False)
+
+    (fast_config, fast), (slow_config, slow) = run("fast"), run("autograd")
+    assert fast.env_steps == slow.env_steps and fast.episodes == slow.episodes
+    assert math.isclose(fast.test_median, slow.test_median, rel_tol=1e-6)
+    assert all(math.isclose(a, b, rel_tol=1e-6) for a, b in zip(fast.learning_curve, slow.learning_curve))
+    assert fast.test_median != slow.test_median or fast.learning_curve != slow.learning_curve  # a path of its own
+    plain = RunConfig(algorithm, "underest", "pendulum-mujoco", "negative", 2, 12, test_episodes=3, overrides=overrides)
+    assert run_key(fast_config) == run_key(plain) != run_key(slow_config)

@@ -126,6 +126,9 @@ BOOL = Domain("bool")
 PRECISION = Domain("choice", PRECISIONS)
 VALUE_BOUNDS_DOC = "clamp V, V' and the targets to the range the reward allows (README: value bounds)"
 PRECISION_DOC = "bf16: bf16 matrix products, fp32 weights and optimizer state; auto in a grid: bf16 where faster"
+ENGINES = ("fast", "autograd")
+ENGINE = Domain("choice", ENGINES)
+ENGINE_DOC = "autograd: the losses as written, through torch's autograd (slower; where to try a loss first)"
 
 
 @dataclass(frozen=True)
@@ -146,6 +149,8 @@ class SACConfig:
     value_bounds: bool = hp(True, VALUE_BOUNDS_DOC, BOOL)
     precision: str = hp("fp32", PRECISION_DOC, PRECISION)
     divergence_factor: float = hp(100.0, "stop as diverged when |mean Q| exceeds this times the bounds", POSITIVE)
+    # Added after runs were stored: "fast" (gradients by hand) is what they trained with.
+    engine: str = hp("fast", ENGINE_DOC, ENGINE, neutral="fast")
 
 
 @dataclass(frozen=True)
@@ -175,6 +180,7 @@ class PPOConfig:
     normalize_reward: bool = hp(True, "divide rewards by a running std of the discounted return (never shifted)",
                                 BOOL, neutral=False, since=2)  # fmt: skip
     reward_clip: float = hp(10.0, "clip of the scaled rewards", POSITIVE, neutral=10.0)
+    engine: str = hp("fast", ENGINE_DOC, ENGINE, neutral="fast")
 
 
 def fields_table(config: Any) -> list[dict]:

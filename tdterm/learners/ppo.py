@@ -215,8 +215,10 @@ class PPOLearner:
             [r["obs"], r["action"], r["log_prob"][:, None], advantage[:, None], returns[:, None]], 1
         ).numpy()
         # fp32: forward and backward by hand in NumPy (measured: ~160 us a minibatch, against
-        # ~780 us for ~150 small operations through autograd); bf16 needs torch.
-        gradient = self._autograd_gradient if self.net.bf16 else self._numpy_gradient
+        # ~780 us for ~150 small operations through autograd); bf16 needs torch; engine
+        # "autograd" takes the loss as written (_autograd_gradient) in fp32 too.
+        autograd = self.net.bf16 or c.engine == "autograd"
+        gradient = self._autograd_gradient if autograd else self._numpy_gradient
         flat_grad, log_std_grad = self.net.grad.numpy(), self._log_std_grad_np
         loss_sum, batches = 0.0, 0
         parts = np.zeros(2)  # the policy and value losses, summed over minibatches
@@ -313,7 +315,11 @@ class PPOLearner:
         return float(loss)
 
     def _autograd_gradient(self, mb: np.ndarray, parts: np.ndarray) -> float:
-        """The same loss and gradient through torch's autograd (bf16 products)."""
+        """PPO's loss as written, its gradient through torch's autograd: the readable
+        specification of the update (engine "autograd", and bf16's path), which
+        :meth:`_numpy_gradient` computes by hand. To try a variant of the loss, change it here
+        and train with ``--set engine=autograd``; tests/test_gradients.py then says whether the
+        fast path still agrees."""
         c = self.config
         obs, action, old_log_prob, adv, ret = (torch.from_numpy(np.ascontiguousarray(x)) for x in self._split(mb))
         log_std = self.log_std

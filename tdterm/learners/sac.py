@@ -292,6 +292,10 @@ class SACLearner:
         temperature, then the targets. Gradients are taken by hand
         (:meth:`StackedMLP.backward`); :meth:`reference_update` is the same step through
         autograd, and a test checks one against the other."""
+        if self.config.engine == "autograd":
+            with torch.enable_grad():
+                self.reference_update(mask)
+            return
         batch = self.buffer.sample(self.config.batch_size, self.generators, mask)
         alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
         stats = {} if self.record_diagnostics else None
@@ -303,6 +307,10 @@ class SACLearner:
         self.actor_opt.step(mask)
         self.actor.refresh()
         self._soft_update()
+        self._record(mask, critic_loss, actor_loss, q_mean, alpha, stats)
+
+    def _record(self, mask, critic_loss: Tensor, actor_loss: Tensor, q_mean: Tensor, alpha: Tensor, stats) -> None:
+        """What an update leaves for the divergence check and the diagnostics."""
         on = torch.from_numpy(mask)
         self._last_loss = torch.where(on, critic_loss + actor_loss, self._last_loss)
         self._last_q = torch.where(on, q_mean, self._last_q)
@@ -434,22 +442,36 @@ class SACLearner:
         self.target.refresh()
 
     def reference_update(self, mask: np.ndarray) -> None:
-        """:meth:`update` with every gradient from torch's autograd on the same losses (slower):
-        the reference the hand-written derivatives are tested against."""
+        """SAC's update as written, every gradient from torch's autograd: the readable
+        specification of what :meth:`update` computes by hand (engine "autograd"; slower). The
+        same random numbers in the same order, the same losses:
+
+        * critics: 0.5 mean (Q_i(s, a) - y)^2 per twin, summed, y from the handler
+          (:meth:`_td_targets`);
+        * actor: mean(alpha log pi(a~|s) - min_i Q_i(s, a~)), a~ = tanh(mean + std noise) sampled
+          afresh, through the critics just updated;
+        * temperature: -log_alpha mean(log pi + target entropy);
+        * then the targets' Polyak step.
+
+        To try a variant of a loss, change it here and train with ``--set engine=autograd``;
+        tests/test_gradients.py then says whether the fast path still agrees."""
         n, size = self.n, self.config.batch_size
         batch = self.buffer.sample(size, self.generators, mask)
         alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
+        stats = {} if self.record_diagnostics else None
         with torch.no_grad():
-            target = self._td_targets(batch, alpha, mask)
+            target = self._td_targets(batch, alpha, mask, stats)
         q = self.critic(_twice(torch.cat([batch.obs, batch.action], -1))).float().view(n, 2, size)
-        (0.5 * (q - target.unsqueeze(1)).pow(2).mean(-1).sum(1)).sum().backward()
+        critic_loss = 0.5 * (q - target.unsqueeze(1)).pow(2).mean(-1).sum(1)
+        critic_loss.sum().backward()
         self.critic.collect_grads()
         self.critic_opt.step(mask)
         self.critic.refresh()
         self.critic.requires_grad_(False)
         new_action, log_prob = self._sample(batch.obs, self._noise(size, mask))
         q_new = self.critic(_twice(torch.cat([batch.obs, new_action], -1))).float().view(n, 2, size).amin(1)
-        (alpha * log_prob - q_new).mean(-1).sum().backward()
+        actor_loss = (alpha * log_prob - q_new).mean(-1)
+        actor_loss.sum().backward()
         self.critic.requires_grad_(True)
         (-(self.log_alpha * (log_prob.detach() + self.target_entropy).mean(-1))).sum().backward()
         self.actor.collect_grads()
@@ -459,7 +481,7 @@ class SACLearner:
         self.actor.refresh()
         with torch.no_grad():
             self._soft_update()
-        self.updates += mask
+            self._record(mask, critic_loss.detach(), actor_loss.detach(), q.detach().mean((1, 2)), alpha, stats)
 
     def check_divergence(self, m: int) -> None:
         if self.updates[m] == 0:
