@@ -13,7 +13,7 @@ import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 from .handlers import get_handler
 from .learners.configs import DEFAULTS, config_dict
@@ -40,6 +40,10 @@ __all__ = [
     "stack_key",
     "test_seed",
 ]
+
+# How a run ended: trained to its budget, or stopped as diverged (a stored "diverged" run is
+# "done" in the queue, with its diverged_episode set).
+ResultStatus = Literal["done", "diverged"]
 
 # Seeds every results backend stores alike: runs.seed is a 32-bit INTEGER on PostgreSQL.
 MAX_SEED = 2**31 - 1
@@ -220,7 +224,7 @@ class RunResult:
     config: dict
     hyperparameters: dict
     code_version: str
-    status: str  # "done" or "diverged"
+    status: ResultStatus
     test_median: float | None
     test_returns: list[float]
     episodes: int

@@ -331,12 +331,12 @@ def test_stacked_ppo_step_equals_separate_networks():
     from tdterm.handlers import td_target
 
     with torch.no_grad():
-        v_all = value(torch.cat([r["obs"], r["next_obs"]])).squeeze(-1)
+        v_all = value(torch.cat([r.obs, r.next_obs])).squeeze(-1)
     v, v_next = v_all.split(32)
     target = td_target(
-        r["reward"], v, v_next, r["terminated"], gamma=c.gamma, handler="underest", lam=0.5, bounds=ppo.bounds()
+        r.reward, v, v_next, r.terminated, gamma=c.gamma, handler="underest", lam=0.5, bounds=ppo.bounds()
     )
-    delta, not_done, adv, running = (target - v).tolist(), (1 - r["done"]).tolist(), [0.0] * 32, 0.0
+    delta, not_done, adv, running = (target - v).tolist(), (1 - r.done).tolist(), [0.0] * 32, 0.0
     for t in range(31, -1, -1):
         running = delta[t] + c.gamma * c.gae_lambda * not_done[t] * running
         adv[t] = running
@@ -345,9 +345,9 @@ def test_stacked_ppo_step_equals_separate_networks():
     order = torch.randperm(32, generator=torch.Generator().manual_seed(0 + 1))
     a = adv[order]
     a = (a - a.mean()) / (a.std() + 1e-8)
-    mean, val = policy(r["obs"][order]), value(r["obs"][order]).squeeze(-1)
-    log_prob = (-0.5 * ((r["action"][order] - mean) / log_std.exp()).pow(2) - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
-    ratio = (log_prob - r["log_prob"][order]).exp()
+    mean, val = policy(r.obs[order]), value(r.obs[order]).squeeze(-1)
+    log_prob = (-0.5 * ((r.action[order] - mean) / log_std.exp()).pow(2) - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+    ratio = (log_prob - r.log_prob[order]).exp()
     loss = -torch.min(ratio * a, ratio.clamp(0.8, 1.2) * a).mean() + 0.5 * (returns[order] - val).pow(2).mean()
     loss.backward()
     nn.utils.clip_grad_norm_(params, 0.05)

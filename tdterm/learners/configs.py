@@ -7,7 +7,7 @@ import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -25,13 +25,18 @@ class Diverged(RuntimeError):
     """Losses or values became non-finite or left the value bounds by far."""
 
 
+# What a field holds: an integer, a finite number, a finite number or None, true or false, or
+# one of a list of choices.
+DomainKind = Literal["int", "float", "float?", "bool", "choice"]
+
+
 @dataclass(frozen=True)
 class Domain:
-    """The values a field may take: ``kind`` (int, float, float? -- a float or None --, bool,
-    choice), ``low``/``high`` (None: unbounded; for a choice, ``low`` holds the choices) and
-    ``ends``: "[" / "]" inclusive, "(" / ")" exclusive."""
+    """The values a field may take: ``kind`` (:data:`DomainKind`), ``low``/``high`` (None:
+    unbounded; for a choice, ``low`` holds the choices) and ``ends``: "[" / "]" inclusive,
+    "(" / ")" exclusive."""
 
-    kind: str
+    kind: DomainKind
     low: Any = None
     high: Any = None
     ends: str = "[]"

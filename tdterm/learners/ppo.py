@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -49,6 +50,18 @@ def _orthogonal(net: StackedMLP, out_gains: tuple[float, ...], generator: torch.
     net.refresh()
 
 
+class RolloutTensors(NamedTuple):
+    """A rollout's columns as tensors (views of its arrays), one field each."""
+
+    obs: Tensor
+    next_obs: Tensor
+    action: Tensor
+    log_prob: Tensor
+    reward: Tensor
+    terminated: Tensor
+    done: Tensor  # the episode ended here (terminated or truncated)
+
+
 class Rollout:
     """The transitions of one rollout, preallocated (NumPy: one item store costs little)."""
 
@@ -65,8 +78,8 @@ class Rollout:
         self.done = np.empty(n, np.float32)  # the episode ended here (terminated or truncated)
         self.size = 0
 
-    def tensors(self) -> dict[str, Tensor]:
-        return {k: torch.from_numpy(getattr(self, k)) for k in self.KEYS}
+    def tensors(self) -> RolloutTensors:
+        return RolloutTensors(*(torch.from_numpy(getattr(self, k)) for k in self.KEYS))
 
     def state_dict(self) -> dict:
         n = self.size
@@ -184,15 +197,15 @@ class PPOLearner:
         n = self.rollout.n
         bounds = self.bounds() if c.value_bounds else None
         with torch.no_grad():
-            states = torch.cat([r["obs"], r["next_obs"]]).unsqueeze(0)
+            states = torch.cat([r.obs, r.next_obs]).unsqueeze(0)
             values = self.net(states, rows=slice(1, 2))[0, :, 0].float()
         value, next_value = values.split(n)
         stats = {} if self.record_diagnostics else None
         target = td_target(
-            r["reward"],
+            r.reward,
             value,
             next_value,
-            r["terminated"],
+            r.terminated,
             gamma=c.gamma,
             handler=self.handler,
             lam=self.lam,
@@ -211,9 +224,7 @@ class PPOLearner:
         if bounds is not None:
             returns = returns.clamp(*bounds)
         # Everything a minibatch reads, in one table: one gather per minibatch.
-        table = torch.cat(
-            [r["obs"], r["action"], r["log_prob"][:, None], advantage[:, None], returns[:, None]], 1
-        ).numpy()
+        table = torch.cat([r.obs, r.action, r.log_prob[:, None], advantage[:, None], returns[:, None]], 1).numpy()
         # fp32: forward and backward by hand in NumPy (measured: ~160 us a minibatch, against
         # ~780 us for ~150 small operations through autograd); bf16 needs torch; engine
         # "autograd" takes the loss as written (_autograd_gradient) in fp32 too.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Literal
 
 from sqlalchemy import (
     JSON,
@@ -28,7 +29,9 @@ NAMING_CONVENTION = {
     "pk": "pk_%(table_name)s",
 }
 
-STATUSES = ("pending", "running", "done", "failed")
+# A run's state in the queue (runs.status): pending -> running -> done | failed.
+Status = Literal["pending", "running", "done", "failed"]
+STATUSES: tuple[Status, ...] = ("pending", "running", "done", "failed")
 
 # Limits every backend enforces alike (SQLite would store more; PostgreSQL would refuse):
 # checked when a grid or run is checked, so no run fails on one backend only.
