@@ -15,7 +15,11 @@ core does, against one SB3 run on one core).
 
 Usage: python benchmarks/throughput.py [--repeats 3] [--sac-steps 3000] [--ppo-steps 20480]
        [--sac-variants fp32x1,bf16x1,bf16x8,bf16x8:underest] [--dmc-task walker-walk]
-       [--only sac|ppo] [--json-out FILE] [--against DIR]
+       [--only sac|ppo] [--ppo-normalize on|off] [--json-out FILE] [--against DIR]
+
+PPO runs at tdterm's defaults -- observation and reward normalization on -- against SB3's PPO
+inside ``VecNormalize`` (the same normalization, the comparison a user makes); ``--ppo-normalize
+off`` compares both without it.
 Needs the 'bench' extra (stable-baselines3), which tdterm itself never imports.
 
 With ``--against DIR`` (another checkout of tdterm, e.g. ``git worktree add DIR COMMIT``)
@@ -77,6 +81,11 @@ def child(args) -> None:
         if args.algo == "sac":
             model = SAC("MlpPolicy", env, device="cpu", **sac_settings(steps))
         else:
+            if args.normalize == "on":  # tdterm's PPO defaults: observations and rewards normalized
+                from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+                env = VecNormalize(DummyVecEnv([lambda: env]), norm_obs=True, norm_reward=True, clip_obs=10.0,
+                                   clip_reward=10.0, gamma=0.99)  # fmt: skip
             model = PPO(
                 "MlpPolicy",
                 env,
@@ -103,6 +112,8 @@ def child(args) -> None:
             from tdterm.training import RunConfig
 
         overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
+        if args.algo == "ppo" and args.normalize == "off":
+            overrides.update(normalize_obs=False, normalize_reward=False)
         if args.precision != "fp32":
             overrides["precision"] = args.precision
         configs = [
@@ -137,6 +148,7 @@ def measure(
     seed_batch: int = 1,
     handler: str = "zero",
     code_dir: Path | None = None,
+    normalize: str = "on",
 ) -> dict:
     code = [] if code_dir is None else ["--code", str(code_dir)]
     cmd = [
@@ -156,6 +168,8 @@ def measure(
         str(seed_batch),
         "--handler",
         handler,
+        "--normalize",
+        normalize,
         *code,
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -176,6 +190,13 @@ def main() -> int:
     parser.add_argument("--precision", default="fp32")
     parser.add_argument("--seed-batch", type=int, default=1, help=argparse.SUPPRESS)  # child only
     parser.add_argument("--handler", default="zero", help=argparse.SUPPRESS)  # child only
+    parser.add_argument("--normalize", default="on", help=argparse.SUPPRESS)  # child only
+    parser.add_argument(
+        "--ppo-normalize",
+        choices=["on", "off"],
+        default="on",
+        help="PPO with observation and reward normalization (tdterm's default; SB3 in VecNormalize)",
+    )
     parser.add_argument(
         "--sac-variants",
         default="fp32x1,bf16x1,bf16x8,bf16x8:underest",
@@ -237,7 +258,8 @@ def main() -> int:
         runs: dict[tuple, list] = {key: [] for key in keys}
         for _ in range(args.repeats):
             for key in runs:  # A B A B: one of each per repeat, in turn
-                runs[key].append(measure(key[0], algo, task, steps, key[1], key[2], key[3], key[4]))
+                runs[key].append(measure(key[0], algo, task, steps, key[1], key[2], key[3], key[4],
+                                         normalize=args.ppo_normalize))  # fmt: skip
         for (impl, precision, k, handler, code), rs in runs.items():
             base = (
                 runs[("sb3", "fp32", 1, "zero", None)]
