@@ -106,7 +106,7 @@ def _read_source(source, wanted, report):
         # Only the finished runs' whole rows (diagnostics and all) are read.
         rows = read_runs(s, where=[Run.status == "done"])
         runs = [r for r in rows.runs if r.id in finished]
-        left_out = [line for line in rows.malformed if wanted is None or any(f"run {i}:" in line for i in wanted)]
+        left_out = [line for i, line in zip(rows.malformed_ids, rows.malformed) if wanted is None or i in wanted]
         grids = {}
         columns = (Grid.id, Grid.name, Grid.spec, Grid.code_version, type_coerce(Grid.created_at, NullType()))
         for grid_id, name, spec, code, created in s.execute(select(*columns)).all():

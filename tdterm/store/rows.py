@@ -142,6 +142,7 @@ class Rows:
 
     runs: list[Run] = field(default_factory=list)
     malformed: list[str] = field(default_factory=list)
+    malformed_ids: list = field(default_factory=list)  # the id of each row left out, as stored
 
 
 def read_runs(session, *, where: Iterable = (), columns: Iterable[str] | None = None) -> Rows:
@@ -165,6 +166,7 @@ def read_runs(session, *, where: Iterable = (), columns: Iterable[str] | None = 
         except _Malformed as exc:
             who = raw["id"] if isinstance(raw["id"], int) else repr(raw["id"])[:20]
             out.malformed.append(f"run {who}: {exc}; left out")
+            out.malformed_ids.append(raw["id"])
             continue
         out.runs.append(Run(**values))
     return out
