@@ -1,6 +1,6 @@
 """What recording diagnostics costs a run (not part of the test suite).
 
-Trains the same run with diagnostics on and off (tdterm.training.train(diagnostics=...)), each
+Trains the same run with diagnostics on and off (tdterm.train.training.train(diagnostics=...)), each
 in a process of its own with one torch thread, the two side by side on two cores, which side
 runs on which core swapped each repeat; the time is the run's own train_seconds (training only,
 no test). Prints each pair, the median ratio on/off per learner, and checks that both sides
@@ -34,8 +34,8 @@ VARIANTS = {
 def child(variant: str, steps: int, diagnostics: bool, core: int) -> dict:
     os.sched_setaffinity(0, {core % (os.cpu_count() or 1)})
     os.environ["OMP_NUM_THREADS"] = "1"
-    from tdterm.runs import RunConfig
-    from tdterm.training import train_group
+    from tdterm.core.runs import RunConfig
+    from tdterm.train.training import train_group
 
     algorithm, seeds, overrides = VARIANTS[variant]
     configs = [

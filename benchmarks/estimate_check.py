@@ -1,4 +1,4 @@
-"""The wall-time estimate (`tdterm run --list-presets`, tdterm/estimate.py) against a grid
+"""The wall-time estimate (`tdterm run --list-presets`, tdterm/grids/estimate.py) against a grid
 that ran: per algorithm and task, the estimated core-seconds of its finished runs against the
 core time their processes took (a process's start to its last run's end, shared by a stack's
 runs), and the grid's wall time from its segments.
@@ -42,8 +42,8 @@ def main() -> int:
 
     import json
 
-    from tdterm.estimate import grid_seconds, run_seconds
-    from tdterm.runs import RunConfig
+    from tdterm.core.runs import RunConfig
+    from tdterm.grids.estimate import grid_seconds, run_seconds
 
     con = sqlite3.connect(f"file:{args.db}?mode=ro", uri=True)
     rows = con.execute(

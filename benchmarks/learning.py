@@ -43,8 +43,8 @@ def _run(job):
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from tdterm.runs import RunConfig
-    from tdterm.training import train_group
+    from tdterm.core.runs import RunConfig
+    from tdterm.train.training import train_group
 
     label, algo, handler, task, sign, steps, overrides, seeds, extra = job
     configs = [

@@ -67,7 +67,7 @@ def read_runs(paths: list[Path]) -> list[dict]:
 
 def analyse(rows: list[dict]) -> dict:
     """Cells {(task, sign, handler): {setting: [test medians]}}, and per setting its summary."""
-    from tdterm.stats import one_sided_welch
+    from tdterm.core.stats import one_sided_welch
 
     cells: dict[tuple, dict] = {}
     diverged = {s: 0 for s in SETTINGS}
@@ -142,7 +142,7 @@ def choose(cells: dict, summary: dict, seeds: int = 5) -> str:
 
 
 def render(result: dict) -> str:
-    from tdterm.stats import bootstrap_ci
+    from tdterm.core.stats import bootstrap_ci
 
     def text(values):
         if not values:

@@ -36,7 +36,7 @@ def _sb3_model(algo: str, env, seed: int):
     import torch.nn as nn
     from stable_baselines3 import PPO, SAC
 
-    from tdterm.learners import learner_config
+    from tdterm.train.learners import learner_config
 
     hp = learner_config(algo, {})
     if algo == "ppo":
@@ -60,10 +60,10 @@ def _run(job: dict) -> dict:
     import os
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from tdterm.process import prepare_process
+    from tdterm.core.process import prepare_process
 
     prepare_process()  # one thread, subnormals flushed: as every tdterm training process
-    from tdterm.runs import RunConfig, test_seed
+    from tdterm.core.runs import RunConfig, test_seed
 
     impl, algo, task, seed, steps = job["impl"], job["algo"], job["task"], job["seed"], job["steps"]
     norm = job.get("norm", "off")
@@ -72,19 +72,19 @@ def _run(job: dict) -> dict:
     config = RunConfig(algo, "zero", task, "original", seed, 10**7, steps, 100, "bootstrap", overrides=overrides)
     started = time.time()
     if impl == "tdterm":
-        from tdterm.training import train
+        from tdterm.train.training import train
 
         result = train(config)
         median, returns = result.test_median, result.test_returns
     else:
-        from tdterm.tasks import make_env
+        from tdterm.train.tasks import make_env
 
         env = make_env(task, "original", truncation="bootstrap")
         normalizer = None
         if norm != "off":
             from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-            from tdterm.learners import learner_config
+            from tdterm.train.learners import learner_config
 
             hp = learner_config("ppo", overrides)
             env = normalizer = VecNormalize(DummyVecEnv([lambda: env]), norm_obs=True, norm_reward=norm == "both",
@@ -106,16 +106,16 @@ def _run(job: dict) -> dict:
                     break
             returns.append(total)
         median = float(statistics.median(returns))
-    from tdterm.machine import cpu_model
-    from tdterm.provenance import code_version
+    from tdterm.core.machine import cpu_model
+    from tdterm.core.provenance import code_version
 
     return {**job, "test_median": median, "seconds": round(time.time() - started, 1), "cpu": cpu_model(),
             "code": code_version()}  # fmt: skip
 
 
 def _summary(rows: list[dict]) -> str:
-    from tdterm.machine import cpu_model
-    from tdterm.stats import bootstrap_ci, one_sided_welch
+    from tdterm.core.machine import cpu_model
+    from tdterm.core.stats import bootstrap_ci, one_sided_welch
 
     cells: dict[tuple, dict] = {}
     for r in rows:
@@ -149,7 +149,7 @@ def _summary(rows: list[dict]) -> str:
 
 
 def main() -> int:
-    from tdterm.task_table import TASKS
+    from tdterm.core.task_table import TASKS
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--algos", default="ppo,sac")

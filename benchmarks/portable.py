@@ -74,10 +74,10 @@ def child() -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from tdterm.machine import numerics
-    from tdterm.runs import RunConfig
-    from tdterm.tasks import make_env
-    from tdterm.training import train
+    from tdterm.core.machine import numerics
+    from tdterm.core.runs import RunConfig
+    from tdterm.train.tasks import make_env
+    from tdterm.train.training import train
 
     out, seconds = {"numerics": numerics()}, {}
     rng = np.random.default_rng(0)
@@ -123,7 +123,7 @@ def main() -> int:
     if args.child:
         Path(args.child).write_text(json.dumps(child()))  # a file: pybullet writes to stdout
         return 0
-    from tdterm.machine import cpu_model
+    from tdterm.core.machine import cpu_model
 
     print(f"CPU: {cpu_model()}")
     rows = {}

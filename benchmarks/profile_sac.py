@@ -24,7 +24,7 @@ def random_step(learner, rng, k: int, obs_dim: int, act_dim: int, terminal: floa
     ``terminal`` share of them terminal): the learner stores them and updates as in training."""
     import numpy as np
 
-    from tdterm.learners.base import Transitions
+    from tdterm.train.learners.base import Transitions
 
     learner.observe(
         Transitions(
@@ -52,8 +52,8 @@ def main() -> int:
     import torch
     from torch.profiler import profile
 
-    from tdterm.learners import make_learner
-    from tdterm.process import tune_malloc
+    from tdterm.core.process import tune_malloc
+    from tdterm.train.learners import make_learner
 
     tune_malloc()
     torch.set_num_threads(1)

@@ -54,7 +54,7 @@ from tdterm import training
 configs = json.loads(sys.argv[1])
 RunConfig = getattr(training, "RunConfig", None)
 if RunConfig is None:
-    from tdterm.runs import RunConfig
+    from tdterm.core.runs import RunConfig
 t = time.perf_counter()
 results = training.train_group([RunConfig(**c) for c in configs])
 print(json.dumps({"file": tdterm.__file__, "seconds": time.perf_counter() - t,

@@ -1,6 +1,6 @@
 """The paper's headline inside Stable-Baselines3's own SAC (not part of the test suite).
 
-HandlerSAC (tdterm.integrations.sb3) on pendulum-mujoco with the negative offset (-10), 60k
+HandlerSAC (tdterm.train.integrations.sb3) on pendulum-mujoco with the negative offset (-10), 60k
 env steps, one run per seed, two worker processes, one torch thread each: `zero` should
 collapse (test median < 100: the agent learns to end the episode at once) and `underest`
 reach >= 5x zero's median. Prints each run's test median (100 deterministic test episodes,
@@ -35,8 +35,8 @@ def _run(job):
 
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
-    from tdterm.integrations.sb3 import HandlerSAC
-    from tdterm.tasks import make_env
+    from tdterm.train.integrations.sb3 import HandlerSAC
+    from tdterm.train.tasks import make_env
 
     handler, seed, steps, truncation, targets = job
     started = time.time()

@@ -1,12 +1,12 @@
 """The stack size for two workers: per-run cost of a bf16 SAC update when two processes train
 stacks of the same size at once, one a core, as `tdterm run --workers 2` keeps this machine.
 
-The default stack (8, tdterm/execution/driver.py) was chosen from one process alone on an
+The default stack (8, tdterm/grids/execution/driver.py) was chosen from one process alone on an
 idle machine (benchmarks/profile_sac.py --seeds N). Two stacks at once share the CPU's cache
 and memory bandwidth, which favours smaller working sets: table1-lite's stacks at 63bce9b took
 4.0-4.2 ms a member-step stacked 8 and 3.7 ms stacked 6 on the reachers. This measures it:
 for each size, two child processes train a stack of that size at once through
-tdterm.training.train_group (the code a grid worker runs) with the handlers mixed as a
+tdterm.train.training.train_group (the code a grid worker runs) with the handlers mixed as a
 preset's stacks are (``underest`` first, then ``zero`` and ``ignore``) and a buffer filled with
 ``--random`` env steps of random actions first (a real run's buffer grows to its budget), then
 ``--updates`` env steps with one update each. The update's cost is the difference to a run of
@@ -40,9 +40,9 @@ def child(task: str, k: int, random_steps: int, updates: int, slot: int) -> dict
     import torch
 
     torch.set_num_threads(1)
-    from tdterm.runs import RunConfig
-    from tdterm.task_table import get_task
-    from tdterm.training import train_group
+    from tdterm.core.runs import RunConfig
+    from tdterm.core.task_table import get_task
+    from tdterm.train.training import train_group
 
     signs = tuple(get_task(task).offsets) or ("original",)
     # A preset's share of each handler; those that read V(s) first, as train_group orders them.
@@ -73,7 +73,7 @@ def main() -> int:
     if args.child:
         print(json.dumps(child(args.task, args.child[0], args.random, args.updates, args.child[1])))
         return 0
-    from tdterm.estimate import DEFAULT_STACK
+    from tdterm.grids.estimate import DEFAULT_STACK
 
     sizes = [int(s) for s in args.sizes.split(",")]
     order = [k for r in range(args.repeats) for k in (sizes if r % 2 == 0 else sizes[::-1])]

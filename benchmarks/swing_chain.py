@@ -1,6 +1,6 @@
 """The swing-chain task under fixed policies: what a random policy, holding still, an aggressive
 policy and a hand-made pump do to the chain -- the numbers behind the task's design
-(tdterm/envs/swing_chain.py, "Why these numbers") -- and the env's speed.
+(tdterm/train/envs/swing_chain.py, "Why these numbers") -- and the env's speed.
 
 For each policy, over EPISODES seeded episodes: the mean episode length (of the 300-step time
 limit), the return, each episode metric (as the training loop records it: its sum over the
@@ -11,7 +11,7 @@ Usage: python benchmarks/swing_chain.py [--episodes 20]
        python benchmarks/swing_chain.py --version 1 [--episodes 10] [--sweep]
 
 ``--version 1``: the design criteria of ``swing-chain-v1`` as a table of the hand-made policies
-of tdterm.envs.swing_chain_policies (what tests/test_swing_chain.py keeps): per policy, over its
+of tdterm.train.envs.swing_chain_policies (what tests/test_swing_chain.py keeps): per policy, over its
 seeded episodes, the mean return, the largest swing |q_pend| (true, not measured), the largest
 current, the mean length (steps to failure where it fails), the failures, the measured synchrony
 and the first step at which the chain swung 0.5 rad. ``--sweep`` also searches the pump's phase,
@@ -31,9 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 def main() -> int:
     import numpy as np
 
-    from tdterm.envs.swing_chain import METRICS
-    from tdterm.machine import cpu_model
-    from tdterm.tasks import make_env
+    from tdterm.core.machine import cpu_model
+    from tdterm.train.envs.swing_chain import METRICS
+    from tdterm.train.tasks import make_env
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--episodes", type=int, default=20)
@@ -98,9 +98,9 @@ def criteria(episodes: int, sweep: bool) -> int:
 
     import numpy as np
 
-    from tdterm.envs.swing_chain_policies import PUMP, episode, greedy_pump, hold_still, pump, uniform
-    from tdterm.envs.swing_chain_v1 import SwingChainV1Env
-    from tdterm.machine import cpu_flags, cpu_model
+    from tdterm.core.machine import cpu_flags, cpu_model
+    from tdterm.train.envs.swing_chain_policies import PUMP, episode, greedy_pump, hold_still, pump, uniform
+    from tdterm.train.envs.swing_chain_v1 import SwingChainV1Env
 
     env = SwingChainV1Env()
     policies = {

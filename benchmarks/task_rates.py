@@ -1,8 +1,8 @@
 """The shipped rates table (tdterm/data/rates.json): what `tdterm run --list-presets` and the
 other estimates fall back to on a CPU that has not run `tdterm calibrate`.
 
-The same measurement as `tdterm calibrate` (tdterm.calibrate: two runs at once, one a core, as
-`--workers 2` runs them), at full length (tdterm.calibrate.FULL: PPO on every sign the presets
+The same measurement as `tdterm calibrate` (tdterm.grids.calibrate: two runs at once, one a core, as
+`--workers 2` runs them), at full length (tdterm.grids.calibrate.FULL: PPO on every sign the presets
 run; SAC 2000 updates), with the stack in bf16 (the presets' precision on an AMX CPU, where
 the table is made) and fp32 one run a process measured on every task.
 
@@ -24,8 +24,8 @@ sys.path.insert(0, str(ROOT))
 
 
 def main() -> int:
-    from tdterm.calibrate import FULL, calibrate
-    from tdterm.grid import TABLE1_TASKS, TABLE2_TASKS
+    from tdterm.grids.calibrate import FULL, calibrate
+    from tdterm.grids.grid import TABLE1_TASKS, TABLE2_TASKS
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default=",".join(TABLE1_TASKS + TABLE2_TASKS))

@@ -61,7 +61,7 @@ def child(args) -> None:
     import torch
 
     torch.set_num_threads(1)
-    from tdterm.tasks import make_env
+    from tdterm.train.tasks import make_env
 
     env = make_env(args.task, "original", truncation="bootstrap")
     steps = args.steps
@@ -104,12 +104,12 @@ def child(args) -> None:
         model.learn(total_timesteps=steps)
         seconds = time.perf_counter() - start
     else:
-        from tdterm.training import train_group
+        from tdterm.train.training import train_group
 
         try:
-            from tdterm.runs import RunConfig
-        except ImportError:  # a checkout from before tdterm.runs (--against an older tree)
-            from tdterm.training import RunConfig
+            from tdterm.core.runs import RunConfig
+        except ImportError:  # a checkout from before tdterm.core.runs (--against an older tree)
+            from tdterm.train.training import RunConfig
 
         overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
         if args.algo == "ppo" and args.normalize == "off":
@@ -315,8 +315,8 @@ def main() -> int:
                 flush=True,
             )
 
-    from tdterm.grid import preset
-    from tdterm.task_table import get_task
+    from tdterm.core.task_table import get_task
+    from tdterm.grids.grid import preset
 
     if args.against is not None:
         if args.json_out:

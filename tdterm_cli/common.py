@@ -124,7 +124,7 @@ def database_errors(command):
         try:
             return command(*args, **kwargs)
         except (DriverError, sqlite3.DatabaseError) as exc:
-            from tdterm.store import redact
+            from tdterm.results.store import redact
 
             cause = getattr(exc, "orig", None) or exc
             first = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
@@ -137,7 +137,7 @@ def database_errors(command):
 def store_errors(db: str):
     """DatabaseError and the driver's own errors (OperationalError ...) as one line, exit 2,
     never with a password."""
-    from tdterm.store import DatabaseError, redact
+    from tdterm.results.store import DatabaseError, redact
 
     try:
         yield
@@ -152,7 +152,7 @@ def store_errors(db: str):
 
 def open_store(db: str, *, must_exist: bool, allow_empty: bool = True, writable: bool = False):
     """Open a results database and check its schema; nothing is written."""
-    from tdterm.store import Store
+    from tdterm.results.store import Store
 
     with store_errors(db):
         store = Store(db, must_exist=must_exist, writable=writable)
@@ -183,7 +183,7 @@ GridName = Annotated[str | None, typer.Option("--grid", help="Only the runs of t
 def selected_records(store, where: list[str] | None, grid: str | None, **options) -> list:
     """The store's run records picked by ``--where`` and ``--grid`` (one line, exit 2, on a
     key or grid that is not there), their names made printable."""
-    from tdterm.selection import parse_where, select_runs
+    from tdterm.results.selection import parse_where, select_runs
 
     records = [
         {k: printable(v) if isinstance(v, str) else [printable(x) for x in v] if k == "grids" else v
@@ -225,8 +225,8 @@ def consent_to_plugins(allow: list[str] | None, configs, ids=None) -> None:
     allowed when it was read), or whose module lists are malformed (``ids``: the runs'
     ids, to name the one). Every configuration a command will build a run from must pass
     here: the runs it was asked for and the ones trained with them (a seed group)."""
-    from tdterm.plugins import allow_plugins, refused
-    from tdterm.runs import plugin_modules
+    from tdterm.core.plugins import allow_plugins, refused
+    from tdterm.core.runs import plugin_modules
 
     allow_plugins([name for item in allow or [] for name in item.split(",")])
     asked: dict = {}

@@ -1,5 +1,5 @@
 """``tdterm config ALGORITHM``: a learner's hyperparameters -- field, default, range and what
-each does -- from the one place they are written (tdterm.learners.configs)."""
+each does -- from the one place they are written (tdterm.core.hyperparameters)."""
 
 from __future__ import annotations
 
@@ -25,8 +25,8 @@ def config(
 
 
 def config_text(algorithm: str, format: str = "text") -> str:
-    from tdterm.learners.configs import fields_table
-    from tdterm.learners.registry import ALGORITHMS
+    from tdterm.core.algorithms import ALGORITHMS
+    from tdterm.core.hyperparameters import fields_table
 
     entry = ALGORITHMS.get(algorithm)
     if entry is None:
@@ -46,7 +46,7 @@ def config_text(algorithm: str, format: str = "text") -> str:
     for r, d, c in zip(rows, defaults, changed):
         lines.append(f"  {r['field']:<{name_w}}  {d:<{value_w}}  {r['doc']}")
         lines.append(f"  {'':<{name_w}}  {'':<{value_w}}  values: {r['range']}" + (c and f"; default {c}"))
-    from tdterm.learners.configs import DEFAULTS
+    from tdterm.core.hyperparameters import DEFAULTS
 
     lines.append(f"Defaults of generation {DEFAULTS}; a stored run keeps the generation it was made under.")
     return "\n".join(lines)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from tdterm.launch import Launch
+from tdterm.grids.launch import Launch
 from tdterm_cli.common import (
     AllowPlugins,
     Db,
@@ -29,7 +29,7 @@ from tdterm_cli.launch_options import launch_options
 
 
 def _make_executor(store, launch):
-    from tdterm.launch import LaunchError, make_executor
+    from tdterm.grids.launch import LaunchError, make_executor
 
     try:
         return make_executor(store, launch)
@@ -47,8 +47,8 @@ def _resume_hint(store) -> str:
 
 
 def _launch(store, ex, launch: Launch) -> None:
-    from tdterm.execution.driver import drive
-    from tdterm.store import redact
+    from tdterm.grids.execution.driver import drive
+    from tdterm.results.store import redact
     from tdterm_cli.progress import GridReporter
 
     workers = ex.slots(launch.workers)
@@ -56,7 +56,7 @@ def _launch(store, ex, launch: Launch) -> None:
     _print_estimate(store, workers)
     stack = launch.stack
     if stack is None:
-        from tdterm.estimate import DEFAULT_STACK, choose_stack
+        from tdterm.grids.estimate import DEFAULT_STACK, choose_stack
 
         pending = store.claimable_algorithms(max_attempts=launch.max_attempts)
         stack = 1 if launch.seed_batch > 1 else choose_stack(pending, workers)
@@ -143,11 +143,11 @@ def run(
     launch: Launch,
 ) -> None:
     """Run a method x task x reward-sign x seed grid, storing every result in the database."""
-    from tdterm.grid import SpecError, load_spec
-    from tdterm.grid import preset as get_preset
+    from tdterm.grids.grid import SpecError, load_spec
+    from tdterm.grids.grid import preset as get_preset
 
     if list_presets:
-        from tdterm.grid import presets_table
+        from tdterm.grids.grid import presets_table
         from tdterm_cli.machine_commands import ensure_rates
 
         ensure_rates(reason="--list-presets")
@@ -168,8 +168,8 @@ def run(
             grid = grid.with_precision(precision)
     except SpecError as exc:
         raise fail(str(exc))
-    from tdterm.provenance import code_version
-    from tdterm.training import budget_warnings
+    from tdterm.core.provenance import code_version
+    from tdterm.train.training import budget_warnings
 
     for line in budget_warnings(grid.runs()):
         typer.echo(f"warning: {line}", err=True)
@@ -195,12 +195,12 @@ def _consent(store, allow_plugins, statuses) -> None:
 
 def _print_precisions(grid) -> None:
     """Say what precision each learner of a new grid trains in, where 'auto' chose it."""
-    from tdterm.learners.registry import ALGORITHMS
+    from tdterm.core.algorithms import ALGORITHMS
 
     chosen = [f"{a} {grid.overrides(a)['precision']}" for a in grid.algorithms
               if ALGORITHMS[a].grid_precision == "auto" and "precision" in grid.overrides(a)]  # fmt: skip
     if chosen:
-        from tdterm.machine import BF16_MIN_SPEEDUP
+        from tdterm.core.machine import BF16_MIN_SPEEDUP
 
         typer.echo(
             f"precision: {', '.join(chosen)} (auto and unset precisions are bf16 only where this CPU's bf16 "
@@ -270,7 +270,7 @@ def _warn_slow_precision(store) -> None:
     bf16 = sum(1 for c in configs if isinstance(c, dict) and (c.get("overrides") or {}).get("precision") == "bf16")
     if not bf16:
         return
-    from tdterm.machine import BF16_MIN_SPEEDUP, bf16_speedup, cpu_model
+    from tdterm.core.machine import BF16_MIN_SPEEDUP, bf16_speedup, cpu_model
 
     speedup = bf16_speedup()
     if speedup >= BF16_MIN_SPEEDUP:
@@ -289,12 +289,12 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
     """(runs, core-seconds, wall seconds, where the rates came from) of the stored
     configurations ``configs`` with ``workers`` processes, stacked as `tdterm run` would stack
     them: each run at the rate that the database's own finished runs took on this CPU where it
-    has one (:func:`tdterm.estimate.observed_rates`), else at this CPU's calibrated rates --
+    has one (:func:`tdterm.grids.estimate.observed_rates`), else at this CPU's calibrated rates --
     measured first (about 2 minutes) where the others' estimate is over ``calibrate_over``
     seconds of wall time -- else the shipped ones. None where a configuration is not one this
     code can estimate (a task or learner it does not know)."""
-    from tdterm.estimate import choose_stack, grid_seconds, observed_count, observed_rates, rates, source
-    from tdterm.runs import RunConfig
+    from tdterm.core.runs import RunConfig
+    from tdterm.grids.estimate import choose_stack, grid_seconds, observed_count, observed_rates, rates, source
 
     try:
         runs = [RunConfig.from_dict(c) for c in configs]
@@ -357,7 +357,7 @@ def _print_grids_and_configurations(console, store) -> None:
     report's --where picks from)."""
     from rich.table import Table
 
-    from tdterm.selection import configurations
+    from tdterm.results.selection import configurations
 
     grids = Table(title="grids")
     for col, justify in (("id", "right"), ("name", "left"), ("runs", "right"), ("done", "right"),
@@ -398,7 +398,7 @@ def export(
         raise fail("--format parquet needs --out FILE")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    from tdterm.export import export_rows, write_csv, write_parquet
+    from tdterm.results.export import export_rows, write_csv, write_parquet
 
     columns, rows = export_rows(selected_records(store, where, grid, test_returns=True))
     if fmt == "csv":

@@ -1,6 +1,6 @@
 """The launching options `run` and `resume` share, written once: :func:`launch_options` adds
-them to a command and hands it one checked :class:`tdterm.launch.Launch`. Each executor's own
-options come from its registry entry (tdterm.execution.base.EXECUTORS): a new executor needs
+them to a command and hands it one checked :class:`tdterm.grids.launch.Launch`. Each executor's own
+options come from its registry entry (tdterm.grids.execution.base.EXECUTORS): a new executor needs
 no edit here."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from tdterm.execution.base import EXECUTORS
+from tdterm.grids.execution.base import EXECUTORS
 from tdterm_cli.common import fail
 
 _SHARED = [
@@ -68,7 +68,7 @@ def _parameters() -> list[inspect.Parameter]:
 def launch_options(command: Callable) -> Callable:
     """``command(..., launch)`` as a Typer command with every launching option; it is called
     with the options checked into one Launch (a bad one: one line, exit 2, nothing touched)."""
-    from tdterm.launch import Launch, LaunchError, check_launch
+    from tdterm.grids.launch import Launch, LaunchError, check_launch
 
     signature = inspect.signature(command, eval_str=True)
     own = [p for p in signature.parameters.values() if p.name != "launch"]

@@ -7,7 +7,7 @@ import time
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from tdterm.report import short_count
+from tdterm.results.report import short_count
 
 err_console = Console(stderr=True)
 
@@ -35,7 +35,7 @@ def progress_columns() -> list:
 
 def train_with_progress(config, tensorboard=None):
     """Train one run with a bar that counts whichever budget binds (episodes or env steps)."""
-    from tdterm.training import train
+    from tdterm.train.training import train
 
     columns = progress_columns()
     sign = {"positive": "pos", "negative": "neg", "original": "orig"}.get(config.sign, config.sign)

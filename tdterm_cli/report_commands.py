@@ -50,13 +50,15 @@ def report(
 
     A cell holds one configuration: where the database holds several for one cell (another
     lambda, budget or hyperparameter), pick with --where or --grid, or show a swept key with --by."""
-    from tdterm.report import PAPER_TABLES, STATS
+    from tdterm.results.report import PAPER_TABLES, STATS
 
     names = [n.strip() for item in tasks or [] for n in item.split(",") if n.strip()] or None
     if names is not None:
-        from tdterm.robot_claims import ROBOT_TASKS
+        from tdterm.results.robot_claims import ROBOT_TASKS
 
-        robot_tasks = [n for n in names if n in ROBOT_TASKS]  # the robot experiment's claims (tdterm.robot_claims)
+        robot_tasks = [
+            n for n in names if n in ROBOT_TASKS
+        ]  # the robot experiment's claims (tdterm.results.robot_claims)
         robot = claims and bool(robot_tasks)
         paper_only = [flag for flag, on in (("--paper", paper), ("--claims", claims and not robot),
                                             ("--disagreements", disagreements)) if on]  # fmt: skip
@@ -80,7 +82,7 @@ def report(
         picked = " matching --where/--grid" if where or grid else ""
         raise fail(f"the database {store.display_url} holds no runs{picked}")
     _check_by(runs, by)
-    from tdterm.report import render, tasks_of_runs
+    from tdterm.results.report import render, tasks_of_runs
 
     if names is not None:
         _installed_tasks()
@@ -99,21 +101,21 @@ def report(
             return
         text = render(runs, table, "markdown" if fmt == "rich" else fmt, **options)
         if test_metrics:
-            from tdterm.report import test_metrics_table
+            from tdterm.results.report import test_metrics_table
 
             text += "\n" + test_metrics_table(runs, names, alpha=alpha)
         if robot:
-            from tdterm.robot_claims import render_robot_claims
+            from tdterm.results.robot_claims import render_robot_claims
 
             for task in robot_tasks:
                 text += f"\nThe paper's claims about its robot experiment, checked on {task}:\n\n"
                 text += render_robot_claims(runs, alpha=alpha, task=task)
         elif claims:
-            from tdterm.claims import render_claims
+            from tdterm.results.claims import render_claims
 
             text += "\nThe paper's claims, checked on this table:\n\n" + render_claims(runs, table, alpha=alpha)
         if disagreements:
-            from tdterm.disagreements import render_disagreements
+            from tdterm.results.disagreements import render_disagreements
 
             text += "\nCells whose underline verdict is not the paper's, and why:\n\n"
             text += render_disagreements(runs, table, alpha=alpha)
@@ -130,7 +132,7 @@ def report(
 def _installed_tasks() -> None:
     """Import installed packages' task plug-ins (their entry points: installing is the consent)
     for their headings; a database's own task modules are never imported by a report."""
-    from tdterm.plugins import PluginError, load_plugins
+    from tdterm.core.plugins import PluginError, load_plugins
 
     try:
         load_plugins(what="task")
@@ -142,7 +144,7 @@ def _check_by(runs, by: str | None) -> None:
     """One line, exit 2, for a --by key no selected run has."""
     if by is None:
         return
-    from tdterm.selection import check_key
+    from tdterm.results.selection import check_key
 
     try:
         check_key(runs, by)
@@ -184,7 +186,7 @@ def plot(
 
     With --profile: per algorithm and handler, the fraction of runs above each normalised
     score, and the interquartile mean of the normalised scores, with bootstrap bands."""
-    from tdterm.report import PAPER_TABLES
+    from tdterm.results.report import PAPER_TABLES
 
     if table not in PAPER_TABLES:
         raise fail(f"unknown table {table}; known tables: 1, 2")
@@ -209,8 +211,8 @@ def plot(
     store = open_store(db, must_exist=True, allow_empty=False)
     runs = selected_records(store, where, grid, curves=not profile, diagnostics=not profile)
     _check_by(runs, by)
-    from tdterm.plot import plot_learning_curves, plot_profiles
-    from tdterm.selection import check_configurations
+    from tdterm.results.plot import plot_learning_curves, plot_profiles
+    from tdterm.results.selection import check_configurations
 
     try:
         check_configurations([r for r in runs if r["status"] == "done"], by=None if profile else by)
@@ -220,7 +222,7 @@ def plot(
         if names is not None:
             _installed_tasks()
         if names == ["all"]:
-            from tdterm.report import tasks_of_runs
+            from tdterm.results.report import tasks_of_runs
 
             names = tasks_of_runs(runs)
         with replacing(out) as tmp:

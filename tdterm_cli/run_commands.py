@@ -116,7 +116,7 @@ def evaluate(
     if frames is not None and frames < 1:
         raise fail(f"--frames must be at least 1, got {frames}")
     if seed is not None:
-        from tdterm.runs import MAX_SEED
+        from tdterm.core.runs import MAX_SEED
 
         if not 0 <= seed <= MAX_SEED:
             raise fail(f"--seed must be an integer in [0, {MAX_SEED}] (what a run's seed can be), got {seed}")
@@ -144,10 +144,10 @@ def evaluate(
     if data is None:
         why = "it has not finished" if run.status != "done" else "it was stored before policies were saved"
         raise fail(f"run {run_id} has no saved policy ({why})")
-    from tdterm.evaluation import rollout
-    from tdterm.policy import Policy
-    from tdterm.runs import RunConfig
-    from tdterm.task_table import MissingExtraError
+    from tdterm.core.runs import RunConfig
+    from tdterm.core.task_table import MissingExtraError
+    from tdterm.train.evaluation import rollout
+    from tdterm.train.policy import Policy
 
     consent_to_plugins(allow_plugins, [run.config], [run.id])
     try:

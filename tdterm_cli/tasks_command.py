@@ -15,7 +15,7 @@ from tdterm_cli.config_command import ConfigFormat
 def tasks(
     spec: Path | None = typer.Option(None, "--spec", help="Also list the tasks this grid spec defines or loads."),
     task_modules: list[str] | None = typer.Option(
-        None, "--task-module", help="Import this module for its tasks (repeatable; see tdterm.plugins)."
+        None, "--task-module", help="Import this module for its tasks (repeatable; see tdterm.core.plugins)."
     ),
     format: ConfigFormat = typer.Option(ConfigFormat.text, "--format", help="text, or a markdown table."),
     as_json: bool = typer.Option(False, "--json", is_flag=True, help="One JSON object per task, one a line."),
@@ -23,9 +23,9 @@ def tasks(
     """List the tasks a grid, `tdterm train` or a report can name: each one's source, simulator
     and env id, time limit (steps, and whether reaching it is a termination or a truncation),
     signs with their reward offsets, and the episode metrics its env reports."""
-    from tdterm.grid import SpecError, load_spec
-    from tdterm.plugins import PluginError, load_plugins
-    from tdterm.task_table import task_rows
+    from tdterm.core.plugins import PluginError, load_plugins
+    from tdterm.core.task_table import task_rows
+    from tdterm.grids.grid import SpecError, load_spec
 
     try:
         load_plugins(task_modules or (), what="task")  # entry points too, and the modules named here

@@ -33,10 +33,10 @@ def train(
     ),
     as_json: bool = typer.Option(False, "--json", is_flag=True, help="Print one JSON object instead of a summary."),
     handler_modules: list[str] | None = typer.Option(
-        None, "--handler-module", help="Import this module for its handlers (repeatable; see tdterm.plugins)."
+        None, "--handler-module", help="Import this module for its handlers (repeatable; see tdterm.core.plugins)."
     ),
     task_modules: list[str] | None = typer.Option(
-        None, "--task-module", help="Import this module for its tasks (repeatable; see tdterm.plugins)."
+        None, "--task-module", help="Import this module for its tasks (repeatable; see tdterm.core.plugins)."
     ),
     tensorboard: Path | None = typer.Option(
         None,
@@ -50,9 +50,9 @@ def train(
     """Train one run, test its deterministic policy and print the result."""
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from tdterm.plugins import PluginError, allow_plugins, load_plugins
-    from tdterm.runs import RunConfig
-    from tdterm.task_table import MissingExtraError, get_task
+    from tdterm.core.plugins import PluginError, allow_plugins, load_plugins
+    from tdterm.core.runs import RunConfig
+    from tdterm.core.task_table import MissingExtraError, get_task
 
     allow_plugins([*(handler_modules or ()), *(task_modules or ())])  # named on this command line: consent
     try:
@@ -61,7 +61,7 @@ def train(
             truncation = get_task(task).default_truncation
         overrides = parse_sets(sets)
         if overrides.get("precision") == "auto":  # resolved here: the run stores what it trained in
-            from tdterm.machine import resolve_precision
+            from tdterm.core.machine import resolve_precision
 
             overrides["precision"] = resolve_precision("auto")
         config = RunConfig(
@@ -72,11 +72,11 @@ def train(
     except (ValueError, UsageError, PluginError) as exc:
         raise fail(str(exc))
     if tensorboard is not None:
-        from tdterm.tensorboard import EXTRA_HINT, available
+        from tdterm.train.tensorboard import EXTRA_HINT, available
 
         if not available():
             raise fail(EXTRA_HINT)
-    from tdterm.training import budget_warnings
+    from tdterm.train.training import budget_warnings
 
     for line in budget_warnings([config]):
         typer.echo(f"warning: {line}", err=True)
@@ -88,7 +88,7 @@ def train(
     except MissingExtraError as exc:
         raise fail(str(exc))
     if policy_out is not None and result.policy is not None:
-        from tdterm.files import atomic_write
+        from tdterm.core.files import atomic_write
 
         atomic_write(policy_out, lambda f: f.write(result.policy))
     for line in budget_warnings([config], result):

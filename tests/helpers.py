@@ -32,7 +32,7 @@ def _in_process(args):
 
     from typer.testing import CliRunner
 
-    from tdterm.store.engine import Database
+    from tdterm.results.store.engine import Database
     from tdterm_cli.app import app
 
     opened = []
@@ -101,7 +101,7 @@ def wait_for(predicate, timeout=300, interval=0.2, what="condition"):
 
 def results(db):
     """(key) -> (test_median, learning_curve, attempts, finished_at) of every run."""
-    from tdterm.store import Store
+    from tdterm.results.store import Store
 
     store = Store(str(db), must_exist=True)
     out = {}
@@ -134,7 +134,9 @@ def worker_pids(under):
             cmd = (entry / "cmdline").read_bytes().decode(errors="replace").split("\0")
         except OSError:
             continue
-        if "tdterm.execution.worker" in cmd and any(arg.startswith(root + os.sep) for arg in cmd for root in roots):
+        if "tdterm.grids.execution.worker" in cmd and any(
+            arg.startswith(root + os.sep) for arg in cmd for root in roots
+        ):
             pids.append(int(entry.name))
     return pids
 

@@ -68,8 +68,8 @@ def test_checking_a_grid_loads_no_torch():
     included) without the learners' torch: workers load it, the driver does not."""
     probe = """
 import sys
-from tdterm.grid import preset
-from tdterm.runs import RunConfig
+from tdterm.grids.grid import preset
+from tdterm.core.runs import RunConfig
 preset("paper-table1")
 overrides = {"hidden": "32", "precision": "bf16"}
 RunConfig("sac", "underest", "walker-walk", "original", 0, 5, overrides=overrides).validate()

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from helpers import tdterm
-from tdterm.learners import PPOConfig, SACConfig, learner_config
+from tdterm.train.learners import PPOConfig, SACConfig, learner_config
 
 README = Path(__file__).resolve().parent.parent / "docs" / "learners.md"  # the learners' page
 

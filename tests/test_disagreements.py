@@ -24,7 +24,7 @@ def _records(cells: dict, curves: dict) -> list[dict]:
 
 
 def test_trend_is_the_last_fifth_against_the_fifth_before():
-    from tdterm.disagreements import trend
+    from tdterm.results.disagreements import trend
 
     assert trend(_diagnostics(0.0, 100.0)) > 15.0  # rising: about 20 (a fifth of the rise)
     assert abs(trend(_diagnostics(50.0, 50.0))) < 1e-9
@@ -34,7 +34,7 @@ def test_trend_is_the_last_fifth_against_the_fifth_before():
 
 
 def test_each_disagreement_gets_the_first_reading_that_applies():
-    from tdterm.disagreements import render_disagreements
+    from tdterm.results.disagreements import render_disagreements
 
     flat, rising = _diagnostics(300.0, 300.0), _diagnostics(0.0, 3000.0)
     cells = {
@@ -88,7 +88,7 @@ def test_each_disagreement_gets_the_first_reading_that_applies():
 
 
 def test_a_group_with_one_seed_is_only_not_tested():
-    from tdterm.disagreements import render_disagreements
+    from tdterm.results.disagreements import render_disagreements
 
     cells = {("sac", h, "pendulum-mujoco", "negative"): [9000.0] for h in ("zero", "ignore", "underest")}
     text = render_disagreements(_records(cells, {}), 1)

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from helpers import tdterm
-from tdterm.task_table import tasks_of_table
+from tdterm.core.task_table import tasks_of_table
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLE = ROOT / "experiments.db.example"
@@ -100,7 +100,7 @@ def test_todays_code_reproduces_the_cheapest_run_of_a_shipped_database_where_its
     this machine has the versions and CPU facts the run was made with, the same test median,
     test returns and learning curve, bit for bit (under a minute); elsewhere verify says 'not
     comparable bit for bit', naming each difference, and exits 3 -- never an unexplained DIFFERS."""
-    from tdterm.provenance import bit_differences, provenance
+    from tdterm.core.provenance import bit_differences, provenance
 
     copy = tmp_path / "shipped.db"
     shutil.copy(db, copy)  # verify only reads; the copy keeps the shipped file untouched

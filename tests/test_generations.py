@@ -6,10 +6,10 @@ import json
 
 import pytest
 
-from tdterm.learners.configs import BOOL, DEFAULTS, hp
-from tdterm.policy import Policy
-from tdterm.runs import RunConfig, check_group, run_key
-from tdterm.training import budget_warnings, train
+from tdterm.core.hyperparameters import BOOL, DEFAULTS, hp
+from tdterm.core.runs import RunConfig, check_group, run_key
+from tdterm.train.policy import Policy
+from tdterm.train.training import budget_warnings, train
 
 
 def _stored(algorithm="ppo", **overrides):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from tdterm.learners import make_learner
-from tdterm.learners.base import Transitions
-from tdterm.learners.stacked import StackedMLP
+from tdterm.train.learners import make_learner
+from tdterm.train.learners.base import Transitions
+from tdterm.train.learners.stacked import StackedMLP
 
 
 @pytest.mark.parametrize("activation,out", [("relu", 1), ("relu", 5), ("tanh", 3)])
@@ -163,8 +163,8 @@ def test_engine_autograd_trains_the_fast_paths_numbers_within_floating_point_tol
     update, so one run, within rounding; and the fast engine is the run's identity as before."""
     import math
 
-    from tdterm.runs import RunConfig, run_key
-    from tdterm.training import train
+    from tdterm.core.runs import RunConfig, run_key
+    from tdterm.train.training import train
 
     def run(engine):
         config = RunConfig(algorithm, "underest", "pendulum-mujoco", "negative", 2, 12, test_episodes=3,

@@ -8,8 +8,8 @@ import sqlite3
 import pytest
 
 from helpers import counts_now, kill, results, spawn_tdterm, status, status_when_ready, tdterm, wait_for, worker_pids
-from tdterm.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
-from tdterm.machine import resolve_precision
+from tdterm.core.machine import resolve_precision
+from tdterm.grids.grid import PRESETS, SpecError, load_spec, preset, spec_from_dict
 
 
 def test_smoke_preset_completes_every_run(smoke_db):
@@ -94,8 +94,8 @@ def test_worker_killed_mid_run_resumes_from_its_checkpoint(tmp_path):
     assert run["status"] == "done" and run["attempts"] == 2
     assert run["resumed_from"] is not None and run["resumed_from"] % 50 == 0
 
-    from tdterm.grid import load_spec
-    from tdterm.training import train
+    from tdterm.grids.grid import load_spec
+    from tdterm.train.training import train
 
     whole = train(load_spec(spec).runs()[0])
     assert run["curve"] == whole.learning_curve and run["diagnostics"] == whole.diagnostics
@@ -166,10 +166,10 @@ def test_ctrl_c_saves_each_running_run_at_its_episode_end_and_resume_continues_i
     numbers. The driver's signal handler gets SIGINT once both runs are 10 episodes in."""
     import os
 
-    from tdterm.execution.driver import _Quiet, drive
-    from tdterm.execution.local import LocalExecutor
-    from tdterm.store import Store
-    from tdterm.training import train_group
+    from tdterm.grids.execution.driver import _Quiet, drive
+    from tdterm.grids.execution.local import LocalExecutor
+    from tdterm.results.store import Store
+    from tdterm.train.training import train_group
 
     spec = spec_from_dict(
         {"algorithms": ["sac"], "handlers": ["underest"], "tasks": ["pendulum-mujoco"], "signs": ["negative"],
@@ -255,8 +255,8 @@ def test_presets_follow_the_papers_protocol():
 
 
 def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
-    from tdterm.grid import TABLE1_TASKS, TABLE2_TASKS
-    from tdterm.handlers import PAPER_HANDLERS
+    from tdterm.core.handlers import PAPER_HANDLERS
+    from tdterm.grids.grid import TABLE1_TASKS, TABLE2_TASKS
 
     for name, tasks, signs in (("table1-lite", TABLE1_TASKS, {"positive", "negative"}),
                                ("table2-lite", TABLE2_TASKS, {"original"})):  # fmt: skip
@@ -276,8 +276,8 @@ def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
 
 
 def test_the_estimate_uses_each_tasks_measured_rates():
-    from tdterm.estimate import rates, run_seconds
-    from tdterm.runs import RunConfig
+    from tdterm.core.runs import RunConfig
+    from tdterm.grids.estimate import rates, run_seconds
 
     measured = rates()["tasks"]
     assert set(measured) >= {"pendulum-mujoco", "reacher-bullet", "walker-walk", "cartpole-sparse"}
@@ -423,7 +423,7 @@ def test_a_sweep_spec_expands_to_the_product_of_its_axes():
     assert all(r.overrides == {} for r in runs if r.algorithm == "ppo")
     assert all(r.overrides["batch_size"] == 16 for r in runs if r.algorithm == "sac")
     assert spec.sweeps() == {"lam": [0.0, 0.5, 1.0], "truncation": ["terminal", "bootstrap"], "sac.hidden": [16, 32]}
-    from tdterm.runs import run_key
+    from tdterm.core.runs import run_key
 
     assert len({run_key(r) for r in runs}) == len(runs)  # every combination its own configuration
     # Without sweeps, the order of a grid's runs is what it always was.
@@ -511,8 +511,8 @@ def test_bad_budgets_are_refused(budget, message):
 
 
 def test_status_estimates_the_time_left_of_the_runs_not_done(tmp_path):
-    from tdterm.estimate import grid_seconds
-    from tdterm.store import Store
+    from tdterm.grids.estimate import grid_seconds
+    from tdterm.results.store import Store
 
     db = tmp_path / "left.db"
     store = Store(str(db))
@@ -532,7 +532,7 @@ def test_the_estimate_of_the_runs_left_uses_the_times_this_databases_runs_took_o
     """A resumed grid is estimated from what its own finished runs took on this CPU (wall time
     from claim to result, a stack's over its members) before any calibrated or shipped rate;
     runs timed on another CPU, or resumed from a checkpoint, say nothing of this one."""
-    from tdterm.estimate import grid_seconds, observed_count, observed_key
+    from tdterm.grids.estimate import grid_seconds, observed_count, observed_key
 
     db = fresh_copy(smoke_db)
     con = sqlite3.connect(db)
@@ -574,9 +574,9 @@ def test_the_estimate_of_the_runs_left_uses_the_times_this_databases_runs_took_o
 
 def _timed(db):
     """The observed rates of a database's finished runs, and its runs left."""
-    from tdterm.estimate import observed_rates
-    from tdterm.runs import RunConfig
-    from tdterm.store import Store
+    from tdterm.core.runs import RunConfig
+    from tdterm.grids.estimate import observed_rates
+    from tdterm.results.store import Store
 
     store = Store(str(db))
     try:

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from tdterm.handlers import HANDLERS, kappa_max, register_handler, td_target, underest_correction
+from tdterm.core.handlers import HANDLERS, kappa_max, register_handler, td_target, underest_correction
 
 
 def t(*xs):

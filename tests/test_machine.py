@@ -22,7 +22,7 @@ TINY_SAC = (
 
 @pytest.mark.parametrize("speedup, expected", [(6.0, "bf16"), (1.25, "bf16"), (1.1, "fp32"), (0.02, "fp32")])
 def test_auto_is_bf16_only_where_bf16_products_measured_faster(speedup, expected):
-    from tdterm.machine import resolve_precision
+    from tdterm.core.machine import resolve_precision
 
     assert resolve_precision("auto", speedup) == expected
     assert resolve_precision("fp32", 6.0) == "fp32" and resolve_precision("bf16", 0.02) == "bf16"
@@ -30,7 +30,7 @@ def test_auto_is_bf16_only_where_bf16_products_measured_faster(speedup, expected
 
 @pytest.mark.parametrize("speedup, sac", [(6.0, "bf16"), (0.02, "fp32")], ids=["amx-like", "avx2-only"])
 def test_a_preset_trains_sac_in_bf16_on_an_amx_like_cpu_and_fp32_on_an_avx2_only_one(speedup, sac):
-    from tdterm.grid import PRESETS, resolve_precisions, spec_from_dict
+    from tdterm.grids.grid import PRESETS, resolve_precisions, spec_from_dict
 
     data = PRESETS["table1-lite"]
     assert data["sac"]["precision"] == "auto" and "ppo" not in data
@@ -65,7 +65,7 @@ def test_a_new_grid_stores_the_precision_auto_resolved_to_where_it_was_created(t
 
 
 def test_the_bf16_probe_measures_once_per_cpu_and_then_answers_from_its_cache(tmp_path, monkeypatch):
-    from tdterm import machine
+    from tdterm.core import machine
 
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
     monkeypatch.delenv("TDTERM_BF16", raising=False)
@@ -81,7 +81,7 @@ def test_the_bf16_probe_measures_once_per_cpu_and_then_answers_from_its_cache(tm
 
 
 def test_calibration_measures_this_cpu_caches_it_and_the_estimates_say_whose_rates_they_use(tmp_path, monkeypatch):
-    from tdterm import calibrate, estimate
+    from tdterm.grids import calibrate, estimate
 
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
     estimate.rates.cache_clear()
@@ -105,7 +105,7 @@ def test_calibration_measures_this_cpu_caches_it_and_the_estimates_say_whose_rat
 
 
 def test_a_run_stores_the_numeric_facts_that_decide_its_bits(smoke_db):
-    from tdterm.machine import numerics
+    from tdterm.core.machine import numerics
 
     con = sqlite3.connect(smoke_db)
     stored = {
@@ -139,7 +139,7 @@ def test_verify_names_what_differs_as_not_comparable_and_anyway_reruns_it(smoke_
 
 
 def test_a_run_stored_before_the_numeric_facts_is_judged_by_its_cpu_model():
-    from tdterm.provenance import bit_differences, provenance
+    from tdterm.core.provenance import bit_differences, provenance
 
     now = provenance()
     old = {k: v for k, v in now.items() if k != "numerics"}
@@ -193,7 +193,7 @@ def test_no_calibration_on_first_need_while_the_machine_is_busy(tmp_path, monkey
     the share the other work takes): a busy machine estimates from the shipped rates."""
     import os
 
-    from tdterm import estimate
+    from tdterm.grids import estimate
     from tdterm_cli import machine_commands
 
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
@@ -221,7 +221,7 @@ def _rates_doc(**extra):
 def test_this_cpus_rates_outlive_a_commit_and_each_estimate_names_the_code_they_were_measured_with(
     tmp_path, monkeypatch
 ):
-    from tdterm import calibrate, estimate
+    from tdterm.grids import calibrate, estimate
 
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
     calibrate.cache_path().write_text(json.dumps(_rates_doc(load=0.1, cores=2, busy=False)))
@@ -238,7 +238,7 @@ def test_this_cpus_rates_outlive_a_commit_and_each_estimate_names_the_code_they_
 def test_a_calibration_taken_on_a_busy_machine_is_said_and_measured_again_once_it_is_idle(tmp_path, monkeypatch):
     import os
 
-    from tdterm import calibrate, estimate
+    from tdterm.grids import calibrate, estimate
     from tdterm_cli import machine_commands
 
     cores = os.cpu_count() or 1
@@ -265,7 +265,7 @@ def test_a_calibration_taken_on_a_busy_machine_is_said_and_measured_again_once_i
 
 
 def test_calibrate_shows_and_clears_this_cpus_rates(tmp_path, monkeypatch):
-    from tdterm import calibrate
+    from tdterm.grids import calibrate
 
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
     shown = tdterm("calibrate", "--show", check=True).stdout

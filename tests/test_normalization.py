@@ -8,13 +8,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tdterm.evaluation import evaluate
-from tdterm.learners import PPOConfig, learner_config
-from tdterm.learners.configs import DEFAULTS, config_dict
-from tdterm.learners.normalize import RewardScaler, RunningMeanStd
-from tdterm.policy import Policy
-from tdterm.runs import RunConfig, run_key
-from tdterm.training import train
+from tdterm.core.hyperparameters import DEFAULTS, config_dict
+from tdterm.core.runs import RunConfig, run_key
+from tdterm.train.evaluation import evaluate
+from tdterm.train.learners import PPOConfig, learner_config
+from tdterm.train.learners.normalize import RewardScaler, RunningMeanStd
+from tdterm.train.policy import Policy
+from tdterm.train.training import train
 
 NEW_FIELDS = ("normalize_obs", "obs_clip", "normalize_reward", "reward_clip")
 
@@ -65,7 +65,7 @@ def test_reward_scaling_divides_by_a_positive_scale_and_keeps_the_sign(sign):
 
 @pytest.mark.parametrize("sign", ["positive", "negative"])
 def test_the_value_bounds_and_the_handler_read_the_scaled_reward(sign, small, monkeypatch):
-    import tdterm.learners.ppo as ppo
+    import tdterm.train.learners.ppo as ppo
 
     seen = {}
     real = ppo.td_target

@@ -64,8 +64,8 @@ def test_diagnostics_are_stored_for_every_learner_and_handler_and_are_finite(tin
 
 
 def test_diagnostics_change_no_number_of_a_run(small):
-    from tdterm.runs import RunConfig
-    from tdterm.training import train, train_group
+    from tdterm.core.runs import RunConfig
+    from tdterm.train.training import train, train_group
 
     for algorithm, overrides in (
         ("sac", small["sac"]),
@@ -86,7 +86,7 @@ def test_diagnostics_change_no_number_of_a_run(small):
 
 
 def test_long_runs_are_compacted_by_the_stated_rule():
-    from tdterm.diagnostics import POINTS, compact
+    from tdterm.core.diagnostics import POINTS, compact
 
     rows = [
         {"episode": i + 1, "env_steps": 3 * (i + 1), "return": float(i), "u_max": float(i % 7)} for i in range(1001)
@@ -138,7 +138,7 @@ def test_evaluate_errors_are_one_line(tiny_db):
 def test_a_policy_loads_with_weights_only(tiny_db, tmp_path):
     import torch
 
-    from tdterm.policy import Policy
+    from tdterm.train.policy import Policy
 
     ((data,),) = _rows(
         tiny_db, "select data from policies where run_id = (select min(id) from runs where algorithm = 'sac')"
@@ -177,7 +177,7 @@ def test_evaluate_video_writes_a_playable_mp4(task, tmp_path):
     pytest.importorskip("imageio_ffmpeg", reason="the 'video' extra is not installed")
     import imageio.v3 as iio
 
-    from tdterm.task_table import get_task
+    from tdterm.core.task_table import get_task
 
     spec = tmp_path / "one.toml"
     spec.write_text(

@@ -90,7 +90,7 @@ def _distribution(folder: Path) -> Path:
     info = folder / "tdterm_pointmass-0.1.0.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: tdterm-pointmass\nVersion: 0.1.0\n")
-    (info / "entry_points.txt").write_text("[tdterm.tasks]\npoint-mass = tdterm_pointmass\n")
+    (info / "entry_points.txt").write_text("[tdterm.train.tasks]\npoint-mass = tdterm_pointmass\n")
     (info / "top_level.txt").write_text("tdterm_pointmass\n")
     (info / "RECORD").write_text("tdterm_pointmass/__init__.py,,\n")
     return folder
@@ -147,7 +147,7 @@ def test_task_modules_a_database_names_are_imported_only_with_consent(tmp_path):
 
 
 def test_a_defined_env_id_naming_a_module_needs_consent_like_a_plug_in():
-    from tdterm.runs import plugin_modules
+    from tdterm.core.runs import plugin_modules
 
     config = {"handler_modules": ["h"], "task_modules": ["t"], "task_definition": {"env_id": "evil_pkg:Env-v0"}}
     assert plugin_modules(config) == ["h", "t", "evil_pkg"]
@@ -191,7 +191,7 @@ def test_a_defined_task_may_not_take_a_built_in_name(tmp_path):
 
 
 def test_a_grid_without_a_truncation_takes_each_tasks_own():
-    from tdterm.grid import spec_from_dict
+    from tdterm.grids.grid import spec_from_dict
 
     base = {"algorithms": ["sac"], "handlers": ["zero"], "signs": ["original"], "seeds": [0], "episodes": 2}
     mixed = spec_from_dict({**base, "tasks": ["swing-chain", "walker-walk"]})
@@ -204,7 +204,7 @@ def test_a_grid_without_a_truncation_takes_each_tasks_own():
 
 def test_runs_of_registered_tasks_keep_their_configuration_and_hash():
     """The new fields are left out of a config when empty: every stored run's hash is unchanged."""
-    from tdterm.runs import RunConfig, config_hash
+    from tdterm.core.runs import RunConfig, config_hash
 
     # A run made under the first generation of learner defaults (every stored run before them):
     config = RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 10, defaults=1)
@@ -221,7 +221,7 @@ def test_runs_of_registered_tasks_keep_their_configuration_and_hash():
 
 
 def _episodes(policy, n=4):
-    from tdterm.tasks import make_env
+    from tdterm.train.tasks import make_env
 
     env = make_env("swing-chain", "original", truncation="bootstrap")
     out = []
@@ -257,8 +257,8 @@ def test_swing_chain_rewards_are_negative_and_only_overcurrent_terminates():
 
 
 def test_a_swing_chain_run_records_the_tasks_metrics_in_training_and_test(tmp_path):
-    from tdterm.runs import RunConfig
-    from tdterm.training import train
+    from tdterm.core.runs import RunConfig
+    from tdterm.train.training import train
 
     sac = {"hidden": 16, "batch_size": 16, "learning_starts": 100}
     result = train(RunConfig("sac", "underest", "swing-chain", "original", 0, 3, test_episodes=2,
@@ -274,7 +274,7 @@ def test_a_swing_chain_run_records_the_tasks_metrics_in_training_and_test(tmp_pa
 
 
 def test_the_robot_sim_preset_is_the_papers_robot_experiment():
-    from tdterm.grid import preset
+    from tdterm.grids.grid import preset
 
     grid = preset("robot-sim")
     runs = grid.runs()
@@ -307,8 +307,8 @@ def test_report_tasks_refuses_the_papers_comparisons(tmp_path, smoke_db):
 def test_example_plug_in_module_is_what_the_readme_shows():
     sys.path.insert(0, str(EXAMPLE))
     try:
-        from tdterm.plugins import load_plugins
-        from tdterm.task_table import TASKS
+        from tdterm.core.plugins import load_plugins
+        from tdterm.core.task_table import TASKS
 
         load_plugins(["tdterm_pointmass"], what="task")
         assert TASKS["point-mass"].truncation == "bootstrap" and TASKS["point-mass"].source["kind"] == "module"
@@ -352,7 +352,7 @@ def test_a_small_swing_chain_grid_reports_its_test_metrics_and_plots_its_terms(t
 
 
 def test_the_robot_claims_are_judged_by_their_stated_criteria():
-    from tdterm.robot_claims import render_robot_claims
+    from tdterm.results.robot_claims import render_robot_claims
 
     def run(handler, seed, length, survival, amplitude, ret):
         cols = {"length": [300.0] * 8 + [length] * 2}

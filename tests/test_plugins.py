@@ -18,7 +18,7 @@ TINY = {"hidden": 16, "n_steps": 32, "minibatch_size": 16, "epochs": 2}
 def _module(folder: Path, name: str, handler: str, body: str = "return reward") -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / f"{name}.py").write_text(
-        "from tdterm.handlers import register_handler\n\n\n"
+        "from tdterm.core.handlers import register_handler\n\n\n"
         f"def rule(reward, value, next_value, gamma, lam):\n    {body}\n\n\n"
         f"register_handler({handler!r}, rule, uses_value=False)\n"
     )
@@ -26,13 +26,13 @@ def _module(folder: Path, name: str, handler: str, body: str = "return reward") 
 
 
 def _distribution(folder: Path, dist: str, version: str, module: str, handler: str) -> Path:
-    """An installed distribution on ``folder`` with a tdterm.handlers entry point (a dist-info
+    """An installed distribution on ``folder`` with a tdterm.core.handlers entry point (a dist-info
     folder is what pip writes; importlib.metadata reads it from sys.path)."""
     _module(folder, module, handler)
     info = folder / f"{dist.replace('-', '_')}-{version}.dist-info"  # the normalised name, as pip writes it
     info.mkdir()
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: {version}\n")
-    (info / "entry_points.txt").write_text(f"[tdterm.handlers]\n{handler} = {module}\n")
+    (info / "entry_points.txt").write_text(f"[tdterm.core.handlers]\n{handler} = {module}\n")
     (info / "top_level.txt").write_text(f"{module}\n")
     (info / "RECORD").write_text(f"{module}.py,,\n")
     return folder
@@ -145,7 +145,7 @@ def test_a_plugin_that_fails_to_import_is_one_line_exit_2(tmp_path):
 def test_the_driver_checks_a_plugin_spec_without_torch(tmp_path):
     plugins = _module(tmp_path / "plugins", "my_handlers", "halved")
     probe = (
-        "import sys; from tdterm.grid import load_spec; g = load_spec(sys.argv[1]); g.runs(); "
+        "import sys; from tdterm.grids.grid import load_spec; g = load_spec(sys.argv[1]); g.runs(); "
         "print(sorted(m for m in ('torch', 'gymnasium', 'mujoco') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", probe, str(_spec(tmp_path, ["halved"], ["my_handlers"]))],
@@ -157,12 +157,12 @@ def test_the_example_plugin_registers_a_handler_that_underestimates():
     torch = pytest.importorskip("torch")
     sys.path.insert(0, str(EXAMPLE))
     try:
-        from tdterm.plugins import load_handler_plugins
+        from tdterm.core.plugins import load_handler_plugins
 
         load_handler_plugins(["tdterm_pessimistic"])
     finally:
         sys.path.remove(str(EXAMPLE))
-    from tdterm.handlers import HANDLERS, td_target
+    from tdterm.core.handlers import HANDLERS, td_target
 
     assert HANDLERS["pessimistic"].source["module"] == "tdterm_pessimistic"
     r = torch.tensor([-1.0, -1.0, 0.5])

@@ -1,12 +1,12 @@
 """The run queue's state machine, in process: pending -> running -> done / failed, claims and
-their tokens, attempts, releases and recovery (tdterm.store.queue)."""
+their tokens, attempts, releases and recovery (tdterm.results.store.queue)."""
 
 from datetime import timedelta
 
 import pytest
 
-from tdterm.grid import spec_from_dict
-from tdterm.store import Run, Store, utcnow
+from tdterm.grids.grid import spec_from_dict
+from tdterm.results.store import Run, Store, utcnow
 
 GRID = {
     "name": "q",

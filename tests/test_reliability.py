@@ -17,14 +17,14 @@ import pytest
 import torch
 
 from helpers import counts_now, results, status, tdterm, wait_for, worker_pids
-from tdterm.execution.driver import drive
-from tdterm.execution.local import LocalExecutor
-from tdterm.grid import spec_from_dict
-from tdterm.runs import RunConfig, run_key
-from tdterm.store import Store
-from tdterm.training import train
+from tdterm.core.runs import RunConfig, run_key
+from tdterm.grids.execution.driver import drive
+from tdterm.grids.execution.local import LocalExecutor
+from tdterm.grids.grid import spec_from_dict
+from tdterm.results.store import Store
+from tdterm.train.training import train
 
-# A run's sealing as a driver gives it (tdterm.execution.seal): its key and its claim.
+# A run's sealing as a driver gives it (tdterm.grids.execution.seal): its key and its claim.
 SEALING = {"key": "ab" * 32, "attempt": "0" * 32}
 SMALL_PPO = {"hidden": 16, "n_steps": 32, "minibatch_size": 16, "epochs": 2}
 ONE_RUN = {
@@ -258,7 +258,7 @@ def test_a_writer_holding_the_lock_past_the_busy_timeout_does_not_kill_the_drive
 def test_a_large_grid_is_added_in_short_transactions_and_again_adds_nothing(tmp_path):
     from sqlalchemy import event
 
-    import tdterm.store.queue as store_module
+    import tdterm.results.store.queue as store_module
 
     db = tmp_path / "big.db"
     tdterm("db", "upgrade", "--db", db, check=True)
@@ -307,7 +307,7 @@ def test_two_drivers_adding_overlapping_grids_at_once(any_db):
 
 
 def test_taking_back_a_stale_run_never_overwrites_a_concurrent_finish(any_db, monkeypatch):
-    import tdterm.store.queue as store_module
+    import tdterm.results.store.queue as store_module
 
     store = Store(any_db)
     store.add_grid(spec_from_dict(ONE_RUN), code_version="t")
@@ -370,7 +370,7 @@ def test_the_largest_seed_is_stored_on_both(any_db):
 
 def test_cancelling_a_dask_run_stops_its_subprocess(tmp_path):
     pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
-    from tdterm.execution.dask import DaskExecutor
+    from tdterm.grids.execution.dask import DaskExecutor
 
     (config,) = spec_from_dict({**ONE_RUN, "episodes": 100_000}).runs()
     executor = DaskExecutor(tmp_path / "ck", 0, local_cluster=1)
@@ -385,8 +385,8 @@ def test_cancelling_a_dask_run_stops_its_subprocess(tmp_path):
 
 def test_stopping_a_dask_run_checkpoints_it_and_ends_its_subprocess(tmp_path):
     pytest.importorskip("distributed", reason="the 'dist' extra is not installed")
-    from tdterm.execution.dask import DaskExecutor
-    from tdterm.execution.worker import EXIT_STOPPED
+    from tdterm.grids.execution.dask import DaskExecutor
+    from tdterm.grids.execution.worker import EXIT_STOPPED
 
     (config,) = spec_from_dict({**ONE_RUN, "episodes": 100_000}).runs()
     executor = DaskExecutor(tmp_path / "ck", 5, local_cluster=1)
@@ -444,7 +444,7 @@ class _StuckExecutor:
 def test_a_stop_waits_at_most_its_grace_and_a_second_signal_ends_it_at_once(tmp_path, second_signal):
     """A worker that never ends on the stop: cancelled after ``stop_grace``, or at once on a
     second SIGINT; its run goes back to pending either way."""
-    from tdterm.execution.driver import _Quiet
+    from tdterm.grids.execution.driver import _Quiet
 
     db, store = _db_with_grid(tmp_path)
 
@@ -564,7 +564,7 @@ def test_a_checkpoint_folder_that_is_a_file_or_cannot_be_made(tmp_path):
 
 def test_a_read_only_database_is_refused_before_any_write(tmp_path, monkeypatch):
     """(The tests run as root, who may write any file: os.access is what tdterm asks.)"""
-    from tdterm.store import DatabaseError
+    from tdterm.results.store import DatabaseError
 
     db, _ = _db_with_grid(tmp_path)
     real = os.access
@@ -646,8 +646,8 @@ def test_a_bad_hyperparameter_is_refused_at_spec_time(smoke_db, tmp_path, table,
 def test_every_hyperparameter_has_a_checked_range_and_a_doc():
     import dataclasses
 
-    from tdterm.learners.configs import Domain, check_config
-    from tdterm.learners.registry import ALGORITHMS
+    from tdterm.core.algorithms import ALGORITHMS
+    from tdterm.core.hyperparameters import Domain, check_config
 
     for cls in (a.config for a in ALGORITHMS.values()):
         for f in dataclasses.fields(cls):
@@ -720,7 +720,7 @@ def test_the_grid_header_counts_a_run_as_running_once_it_is_launched(tmp_path):
     db, _ = _db_with_grid(tmp_path)
     seen = []
 
-    from tdterm.execution.driver import _Quiet
+    from tdterm.grids.execution.driver import _Quiet
 
     class Reporter(_Quiet):  # only the counts matter here
         def counts(self, counts):
@@ -832,7 +832,7 @@ def test_json_is_a_flag_in_the_help():
 
 
 def test_temporary_files_never_follow_a_planted_symlink(tmp_path):
-    from tdterm.files import atomic_write_text
+    from tdterm.core.files import atomic_write_text
 
     victim = tmp_path / "victim"
     victim.write_text("precious")
@@ -848,7 +848,7 @@ def test_a_temporary_file_whose_writer_still_runs_is_never_taken_for_stale(tmp_p
     the other is about to rename (it did, and the other copy failed with FileNotFoundError)."""
     import socket
 
-    from tdterm.files import FOREIGN_STALE_SECONDS, remove_stale_temps
+    from tdterm.core.files import FOREIGN_STALE_SECONDS, remove_stale_temps
 
     target = tmp_path / "run-1.pt"
     host = socket.gethostname()

@@ -7,8 +7,8 @@ import pandas as pd
 import pytest
 
 from helpers import tdterm
-from tdterm.report import load_published, summarize
-from tdterm.stats import holm
+from tdterm.core.stats import holm
+from tdterm.results.report import load_published, summarize
 
 
 def frame(cells):
@@ -221,7 +221,7 @@ def test_report_on_a_file_that_is_not_a_database_and_on_an_empty_one(tmp_path):
 def test_welch_matches_scipy_stats(seed):
     from scipy import stats
 
-    from tdterm.stats import one_sided_welch
+    from tdterm.core.stats import one_sided_welch
 
     rng = np.random.default_rng(seed)
     a, b = rng.normal(0, 1 + seed, 3 + seed), rng.normal(0.5, 1, 12)
@@ -232,7 +232,7 @@ def test_welch_matches_scipy_stats(seed):
 def test_student_t_cdf_matches_scipy():
     from scipy.special import stdtr
 
-    from tdterm.stats import student_t_cdf
+    from tdterm.core.stats import student_t_cdf
 
     for dof in (1.0, 1.3, 2.0, 5.5, 11.7, 30.0, 200.0):
         for t in (-40.0, -8.0, -3.0, -1.0, -0.1, 0.0, 0.5, 2.0, 6.0, 25.0):
@@ -252,7 +252,7 @@ def test_plot_is_one_paper_column_wide_and_takes_metric_x_and_band(smoke_db, tmp
 
 
 def test_a_mean_curve_needs_half_the_seeds_and_marks_where_they_drop_out():
-    from tdterm.plot import seed_curve
+    from tdterm.results.plot import seed_curve
 
     grid = np.linspace(0, 100, 11)
     long = (np.array([0.0, 100.0]), np.array([0.0, 10.0]))
@@ -272,8 +272,8 @@ def _records(cells):
 
 
 def test_claims_are_checked_group_by_group_from_the_underline_test():
-    from tdterm.claims import FAILS, HOLDS, UNTESTABLE, check
-    from tdterm.report import build_table
+    from tdterm.results.claims import FAILS, HOLDS, UNTESTABLE, check
+    from tdterm.results.report import build_table
 
     collapse = {"zero": [35.0, 36.0, 35.5, 34.9], "ignore": [8900.0, 8100.0, 9200.0, 8700.0],
                 "underest": [9000.0, 8000.0, 9300.0, 8800.0]}  # fmt: skip
@@ -311,8 +311,8 @@ def test_report_prints_the_claims(smoke_db):
 
 
 def test_learned_is_judged_on_the_papers_scale_for_the_task_and_sign_over_both_algorithms():
-    from tdterm.claims import HOLDS, UNTESTABLE, check, paper_scales
-    from tdterm.report import build_table
+    from tdterm.results.claims import HOLDS, UNTESTABLE, check, paper_scales
+    from tdterm.results.report import build_table
 
     # SAC pendulum-bullet positive: the paper's SAC means there span 6665.9-9043.3 (midpoint
     # 7854.6); the column's, with PPO's, 1915.8-9043.3 (midpoint 5479.6). 7475 is learning.

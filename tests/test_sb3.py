@@ -9,9 +9,9 @@ sb3 = pytest.importorskip("stable_baselines3", reason="the 'sb3' extra is not in
 import torch as th  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 
-from tdterm.handlers import td_target  # noqa: E402
-from tdterm.integrations.sb3 import HandlerPPO, HandlerSAC  # noqa: E402
-from tdterm.tasks import make_env  # noqa: E402
+from tdterm.core.handlers import td_target  # noqa: E402
+from tdterm.train.integrations.sb3 import HandlerPPO, HandlerSAC  # noqa: E402
+from tdterm.train.tasks import make_env  # noqa: E402
 
 
 def small() -> dict:

@@ -49,7 +49,7 @@ def test_dask_needs_a_scheduler_or_a_local_cluster(tmp_path):
 
 
 def _pg_results(url):
-    from tdterm.store import Store
+    from tdterm.results.store import Store
 
     store = Store(url, must_exist=True)
     out = {

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from helpers import kill, results, spawn_tdterm, tdterm, wait_for, worker_pids
-from tdterm.runs import RunConfig
-from tdterm.training import train, train_group
+from tdterm.core.runs import RunConfig
+from tdterm.train.training import train, train_group
 
 SAC = {"hidden": 16, "batch_size": 16, "learning_starts": 30}
 
@@ -101,7 +101,7 @@ def test_seeds_resume_from_their_own_checkpoints_in_any_grouping(tmp_path):
 def test_a_stop_checkpoints_each_member_at_its_episode_end_and_it_continues_unbroken(tmp_path):
     """``stop`` (what SIGTERM sets in a worker): every member saves at its next episode end,
     whatever the schedule, then Stopped; each continues to the unbroken numbers."""
-    from tdterm.training import Stopped
+    from tdterm.train.training import Stopped
 
     configs = _configs([0, 1, 2], episodes=14)
     paths = [tmp_path / f"seed{c.seed}.pt" for c in configs]
@@ -125,7 +125,7 @@ def test_a_stop_checkpoints_each_member_at_its_episode_end_and_it_continues_unbr
 
 
 def test_a_stopped_ppo_run_continues_unbroken(tmp_path):
-    from tdterm.training import Stopped
+    from tdterm.train.training import Stopped
 
     config = RunConfig("ppo", "underest", "pendulum-mujoco", "negative", 3, 30, test_episodes=3,
                        overrides={"hidden": 16, "n_steps": 64, "minibatch_size": 32, "epochs": 2})  # fmt: skip
@@ -181,8 +181,8 @@ def test_stacked_members_stay_bit_identical_over_many_updates():
     """Hundreds of updates on synthetic transitions: every member of a stack of five, mixed
     handlers, against itself alone (an Adam step over the whole stacked buffer once moved a
     member's last bias by an ulp after about a hundred updates)."""
-    from tdterm.learners import SACLearner, learner_config, make_members
-    from tdterm.learners.base import Transitions
+    from tdterm.train.learners import SACLearner, learner_config, make_members
+    from tdterm.train.learners.base import Transitions
 
     o = {"hidden": 16, "batch_size": 16, "learning_starts": 20}
     handlers = ["underest", "zero", "underest", "ignore", "underest"]
@@ -216,7 +216,7 @@ def test_stacked_members_stay_bit_identical_over_many_updates():
 
 @pytest.mark.parametrize("per_member", [False, True])
 def test_member_adam_is_torch_adam_per_member_and_a_masked_member_stays_put(per_member):
-    from tdterm.learners.stacked import MemberAdam, StackedMLP
+    from tdterm.train.learners.stacked import MemberAdam, StackedMLP
 
     gens = [torch.Generator().manual_seed(s) for s in (0, 1)]
     net = StackedMLP(2, 2, [3, 5, 1], generators=gens)
@@ -246,7 +246,7 @@ def test_member_adam_is_torch_adam_per_member_and_a_masked_member_stays_put(per_
 
 
 def test_members_start_from_their_own_seed():
-    from tdterm.learners import make_learner
+    from tdterm.train.learners import make_learner
 
     pair = make_learner("sac", 4, 2, handler="zero", lam=0.5, seed=[5, 6], overrides=SAC, capacity_hint=50)
     lone = make_learner("sac", 4, 2, handler="zero", lam=0.5, seed=6, overrides=SAC, capacity_hint=50)
@@ -297,7 +297,7 @@ def test_a_grid_stacks_sac_by_default_with_the_same_numbers(smoke_db, tmp_path):
 
 
 def test_the_default_stack_follows_the_grid_and_the_workers():
-    from tdterm.estimate import DEFAULT_STACK, choose_stack
+    from tdterm.grids.estimate import DEFAULT_STACK, choose_stack
 
     assert DEFAULT_STACK == 8
     assert choose_stack(["sac"] * 240, 2) == 8  # big grids: the fastest size per run
@@ -364,7 +364,7 @@ def test_a_killed_group_resumes_each_seed_from_its_checkpoint(tmp_path):
     out, err = driver.communicate(timeout=600)
     assert driver.returncode == 0, err
     runs = results(db)
-    from tdterm.grid import load_spec
+    from tdterm.grids.grid import load_spec
 
     configs = load_spec(spec).runs()
     unbroken = train_group(configs)  # the same grouping, never interrupted

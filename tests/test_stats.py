@@ -11,10 +11,10 @@ import pytest
 import scipy.stats
 
 from helpers import tdterm
-from tdterm.grid import spec_from_dict
-from tdterm.report import improvements, render, summarize
-from tdterm.stats import BOOTSTRAP, bootstrap_ci, improvement_ci, iqm, probability_of_improvement
-from tdterm.store import Store
+from tdterm.core.stats import BOOTSTRAP, bootstrap_ci, improvement_ci, iqm, probability_of_improvement
+from tdterm.grids.grid import spec_from_dict
+from tdterm.results.report import improvements, render, summarize
+from tdterm.results.store import Store
 
 BASE = {"algorithms": ["ppo"], "handlers": ["zero", "underest"], "tasks": ["pendulum-mujoco"],
         "signs": ["negative"], "seeds": [0, 1, 2], "episodes": 4, "test_episodes": 2}  # fmt: skip

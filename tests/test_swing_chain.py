@@ -1,5 +1,5 @@
 """``swing-chain`` version 1: the design criteria that make it a test of terminal handling, kept
-by hand-made policies (tdterm.envs.swing_chain_policies) on a few seeds, and what the version
+by hand-made policies (tdterm.train.envs.swing_chain_policies) on a few seeds, and what the version
 promises about its sensors and state. Version 0 stays as it was."""
 
 import math
@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from tdterm.envs.swing_chain_policies import PUMP, episode, greedy_pump, hold_still, pump, uniform
-from tdterm.envs.swing_chain_v1 import OBSERVATION, SwingChainV1Env
+from tdterm.train.envs.swing_chain_policies import PUMP, episode, greedy_pump, hold_still, pump, uniform
+from tdterm.train.envs.swing_chain_v1 import OBSERVATION, SwingChainV1Env
 
 SEEDS = (0, 1, 2)
 
@@ -70,18 +70,18 @@ def test_the_state_is_the_papers_72_numbers_and_the_noise_comes_from_the_envs_se
 def test_both_versions_are_registered_and_the_first_is_the_old_env():
     import gymnasium as gym
 
-    import tdterm.envs  # noqa: F401  (registers them)
-    from tdterm.envs.swing_chain import SwingChainEnv
-    from tdterm.task_table import TASKS
+    import tdterm.train.envs  # noqa: F401  (registers them)
+    from tdterm.core.task_table import TASKS
+    from tdterm.train.envs.swing_chain import SwingChainEnv
 
-    assert gym.spec("tdterm/SwingChain-v0").entry_point == "tdterm.envs.swing_chain:SwingChainEnv"
-    assert gym.spec("tdterm/SwingChain-v1").entry_point == "tdterm.envs.swing_chain_v1:SwingChainV1Env"
+    assert gym.spec("tdterm/SwingChain-v0").entry_point == "tdterm.train.envs.swing_chain:SwingChainEnv"
+    assert gym.spec("tdterm/SwingChain-v1").entry_point == "tdterm.train.envs.swing_chain_v1:SwingChainV1Env"
     assert TASKS["swing-chain"].env_id == "tdterm/SwingChain-v0" and SwingChainEnv().observation_space.shape == (39,)
     assert TASKS["swing-chain-v1"].env_id == "tdterm/SwingChain-v1"
 
 
 def test_claim_threes_swing_threshold_lies_between_holding_still_and_the_pump(env):
-    from tdterm.robot_claims import SWING_AMPLITUDE
+    from tdterm.results.robot_claims import SWING_AMPLITUDE
 
     def amplitude(policy, seed):  # the episode metric as a run stores it: its sum over the steps / 300
         obs, _ = env.reset(seed=seed)

@@ -3,8 +3,8 @@ import sys
 import numpy as np
 import pytest
 
-from tdterm.task_table import TASKS, MissingExtraError, reward_offset
-from tdterm.tasks import make_env
+from tdterm.core.task_table import TASKS, MissingExtraError, reward_offset
+from tdterm.train.tasks import make_env
 
 TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.signs if spec.source["kind"] == "built-in"]
 

@@ -5,11 +5,11 @@ import sys
 
 import pytest
 
-from tdterm.handlers import HANDLERS, register_handler
-from tdterm.learners import SACConfig, learner_config
-from tdterm.runs import RunConfig
-from tdterm.task_table import TASKS
-from tdterm.training import train
+from tdterm.core.handlers import HANDLERS, register_handler
+from tdterm.core.runs import RunConfig
+from tdterm.core.task_table import TASKS
+from tdterm.train.learners import SACConfig, learner_config
+from tdterm.train.training import train
 
 TASK_SIGNS = [(name, sign) for name, spec in TASKS.items() for sign in spec.signs]
 
@@ -39,7 +39,7 @@ def test_returns_are_reported_on_the_original_reward(small):
 def test_training_time_counts_env_resets_but_not_the_test(small, monkeypatch):
     import time
 
-    from tdterm import training
+    from tdterm.train import training
 
     reset, rollout = training._Member.reset, training.rollout
     monkeypatch.setattr(training._Member, "reset", lambda self: (time.sleep(0.05), reset(self)))
@@ -209,8 +209,8 @@ def test_bf16_compute_copies_follow_the_fp32_master(small):
     import numpy as np
     import torch
 
-    from tdterm.learners import make_learner
-    from tdterm.learners.base import Transitions
+    from tdterm.train.learners import make_learner
+    from tdterm.train.learners.base import Transitions
 
     learner = make_learner(
         "sac",
@@ -251,7 +251,7 @@ def test_bf16_compute_copies_follow_the_fp32_master(small):
 def test_time_limit_reaches_the_learner_as_set(truncation, flag, small, monkeypatch):
     """reacher-mujoco ends only at its 50-step limit: a termination for the handler in
     'terminal' mode (the paper), a bootstrapped truncation in 'bootstrap' mode."""
-    from tdterm.learners.sac import SACLearner
+    from tdterm.train.learners.sac import SACLearner
 
     seen = []
     original = SACLearner.observe
@@ -287,7 +287,7 @@ def test_stacked_ppo_step_equals_separate_networks():
     import torch
     from torch import nn
 
-    from tdterm.learners import make_learner
+    from tdterm.train.learners import make_learner
 
     ppo = make_learner(
         "ppo",
@@ -328,7 +328,7 @@ def test_stacked_ppo_step_equals_separate_networks():
         )
     # The rollout ppo just learned from, replayed through the separate networks.
     r, c = ppo.rollout.tensors(), ppo.config
-    from tdterm.handlers import td_target
+    from tdterm.core.handlers import td_target
 
     with torch.no_grad():
         v_all = value(torch.cat([r.obs, r.next_obs])).squeeze(-1)
@@ -364,7 +364,7 @@ def test_ppo_numpy_gradient_equals_autograd():
     import numpy as np
     import torch
 
-    from tdterm.learners import make_learner
+    from tdterm.train.learners import make_learner
 
     ppo = make_learner("ppo", 4, 3, handler="zero", lam=0.5, seed=0, overrides={"hidden": 16, "ent_coef": 0.01})
     with torch.no_grad():  # move the policy away from its near-zero start
@@ -406,7 +406,7 @@ def test_ppo_numpy_gradient_equals_autograd():
 def test_checkpoints_are_spaced_in_wall_time_and_change_no_number(small, tmp_path):
     """Due every episode, a checkpoint is skipped while less than checkpoint_seconds have
     passed since the last: a run of short episodes does not spend its time saving."""
-    import tdterm.training as training
+    import tdterm.train.training as training
 
     config = RunConfig("ppo", "zero", "pendulum-mujoco", "negative", 0, 60, test_episodes=2, overrides=small["ppo"])
     saved = []

@@ -11,7 +11,7 @@ import pytest
 from conftest import TINY_PPO
 
 from helpers import tdterm
-from tdterm.runs import RunConfig, run_key
+from tdterm.core.runs import RunConfig, run_key
 
 
 def _copy(db, folder):
@@ -49,7 +49,7 @@ def test_a_crafted_config_hash_fails_its_run_and_names_no_file_outside_the_check
 
 
 def test_the_executor_builds_file_names_only_from_checked_identities(tmp_path):
-    from tdterm.execution.local import LocalExecutor
+    from tdterm.grids.execution.local import LocalExecutor
 
     executor = LocalExecutor(tmp_path, 0)
     assert executor.paths(3, "0123456789abcdef")["checkpoint"] == tmp_path / "run-3-0123456789abcdef.pt"
@@ -268,8 +268,8 @@ def test_a_result_file_planted_in_the_checkpoint_folder_is_refused_and_the_run_t
 
 
 def test_a_result_sealed_for_another_run_database_or_median_is_refused(tmp_path):
-    from tdterm.execution.local import read_result
-    from tdterm.execution.seal import is_sealed, result_key, seal
+    from tdterm.grids.execution.local import read_result
+    from tdterm.grids.execution.seal import is_sealed, result_key, seal
 
     secret, other = "11" * 32, "22" * 32
     key = result_key(secret, 1, "0123456789abcdef")
@@ -291,7 +291,7 @@ def test_a_result_sealed_for_another_run_database_or_median_is_refused(tmp_path)
 
 
 def test_a_copied_database_gets_its_own_result_secret_at_its_first_resume_and_no_file_holds_it(tiny_db, tmp_path):
-    from tdterm.store import Store
+    from tdterm.results.store import Store
 
     first = _copy(tiny_db, tmp_path)
     maker = Store(str(tiny_db)).result_secret()
@@ -307,7 +307,7 @@ def test_a_copied_database_gets_its_own_result_secret_at_its_first_resume_and_no
 
 
 def test_a_running_run_keeps_the_secret_its_waiting_result_file_was_sealed_with(tiny_db, tmp_path):
-    from tdterm.store import Store
+    from tdterm.results.store import Store
 
     db = _copy(tiny_db, tmp_path)
     store = Store(str(db))

@@ -15,7 +15,7 @@ import pytest
 from conftest import TINY_PPO
 
 from helpers import checkpointed, tdterm
-from tdterm.runs import RunConfig, config_hash, run_key
+from tdterm.core.runs import RunConfig, config_hash, run_key
 
 
 def _copy(db, folder, name="copy.db"):
@@ -81,7 +81,7 @@ def test_module_names_stored_as_an_object_or_a_string_are_refused_and_never_impo
 
 
 def test_the_one_parser_of_module_names_refuses_every_shape_but_a_list_of_names():
-    from tdterm.plugins import PluginError, module_names
+    from tdterm.core.plugins import PluginError, module_names
 
     assert module_names(None) == () and module_names(["a.b", "c"]) == ("a.b", "c")
     for value in ({"a": 0}, "abc", 3, ["a b"], ["../x"], [""], [1], ["a" * 201], ["a", ["b"]]):
@@ -214,7 +214,7 @@ def test_a_database_tdterm_creates_is_its_makers_alone(tmp_path):
 @pytest.mark.parametrize("heartbeat", ["2999-01-01 00:00:00.000000", "2020-01-01 00:00:00", "2020-01-01T00:00:00",
                                        "not a time"])  # fmt: skip
 def test_a_running_row_with_a_crafted_heartbeat_is_taken_back(tiny_db, tmp_path, heartbeat):
-    from tdterm.store import Store
+    from tdterm.results.store import Store
 
     db = _copy(tiny_db, tmp_path)
     _set(db, 1, status="running", heartbeat_at=heartbeat, host="elsewhere", pid=1, claim_token="a" * 32)
@@ -224,8 +224,8 @@ def test_a_running_row_with_a_crafted_heartbeat_is_taken_back(tiny_db, tmp_path,
 
 
 def test_a_shipped_database_with_a_running_row_gets_a_new_secret_and_a_forged_result_is_not_stored(tiny_db, tmp_path):
-    from tdterm.execution.seal import result_key, seal
-    from tdterm.store import Store
+    from tdterm.grids.execution.seal import result_key, seal
+    from tdterm.results.store import Store
 
     db = _copy(tiny_db, tmp_path)
     maker = Store(str(db)).result_secret()  # the maker's secret, which the file carries
@@ -259,7 +259,7 @@ def test_calibration_starts_its_children_so_that_a_tdterm_folder_in_the_working_
     import subprocess
     import sys
 
-    import tdterm.calibrate as calibrate
+    import tdterm.grids.calibrate as calibrate
 
     started = []
 
@@ -273,16 +273,16 @@ def test_calibration_starts_its_children_so_that_a_tdterm_folder_in_the_working_
     monkeypatch.setattr(calibrate.subprocess, "Popen", popen)
     with pytest.raises(Stop):
         calibrate.calibrate(["reacher-mujoco"], workers=1, cache=False, precision="fp32")
-    assert started[0][:4] == [sys.executable, "-P", "-m", "tdterm.calibrate"]
+    assert started[0][:4] == [sys.executable, "-P", "-m", "tdterm.grids.calibrate"]
     monkeypatch.undo()  # (the module patched is subprocess itself)
     # What -P buys: a planted tdterm/ in the working folder is not the package the child imports.
     planted = tmp_path / "tdterm"
     planted.mkdir()
     flag = tmp_path / "imported"
     (planted / "__init__.py").write_text(f"open({str(flag)!r}, 'w').write('ran')\n")
-    from tdterm.process import module_command
+    from tdterm.core.process import module_command
 
-    subprocess.run(module_command("tdterm.task_table"), cwd=tmp_path, check=True, timeout=120)
+    subprocess.run(module_command("tdterm.core.task_table"), cwd=tmp_path, check=True, timeout=120)
     assert not flag.exists()
 
 
@@ -311,7 +311,7 @@ def _saved(state):
 
 
 def test_a_well_formed_small_policy_loads():
-    from tdterm.policy import Policy
+    from tdterm.train.policy import Policy
 
     policy = Policy.load(_saved(_policy_state()))
     assert policy.act_dim == 2 and policy([0.0, 0.0, 0.0]).shape == (2,)
@@ -334,7 +334,7 @@ def test_a_crafted_policy_is_refused_before_it_allocates(craft, message):
 
     import torch
 
-    from tdterm.policy import Policy
+    from tdterm.train.policy import Policy
 
     state = _policy_state()
     craft(state, torch)
@@ -351,7 +351,7 @@ def test_a_compressed_archive_that_unpacks_to_gigabytes_is_refused_from_its_dire
     import io
     import zipfile
 
-    from tdterm.policy import MAX_POLICY_BYTES, Policy
+    from tdterm.train.policy import MAX_POLICY_BYTES, Policy
 
     buffer = io.BytesIO()
     with (
@@ -445,9 +445,9 @@ def test_a_database_with_a_damaged_page_is_one_line_in_every_command(tiny_db, tm
 
 
 def test_a_claim_is_sealed_with_the_secret_another_driver_renewed_before_it(tiny_db, tmp_path):
-    from tdterm.execution.driver import drive
-    from tdterm.execution.seal import result_key
-    from tdterm.store import Store
+    from tdterm.grids.execution.driver import drive
+    from tdterm.grids.execution.seal import result_key
+    from tdterm.results.store import Store
 
     db = _copy(tiny_db, tmp_path)
     _set(db, 1, status="pending", test_median=None)
@@ -485,7 +485,7 @@ def test_a_claim_is_sealed_with_the_secret_another_driver_renewed_before_it(tiny
 
 @pytest.mark.parametrize("planted", ['{"speedup": "inf"}', '{"speedup": 1e400}', '{"speedup": 100}', "fifo", "[1]"])
 def test_a_planted_bf16_probe_cache_is_not_believed(tmp_path, monkeypatch, planted):
-    import tdterm.machine as machine
+    import tdterm.core.machine as machine
 
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
     monkeypatch.delenv(machine.BF16_ENV, raising=False)
@@ -502,7 +502,7 @@ def test_a_planted_bf16_probe_cache_is_not_believed(tmp_path, monkeypatch, plant
 
 @pytest.mark.parametrize("rate", [0, -1, "fast", 1e400])
 def test_a_planted_rates_cache_with_a_rate_no_estimate_can_divide_by_is_not_believed(tmp_path, monkeypatch, rate):
-    import tdterm.calibrate as calibrate
+    import tdterm.grids.calibrate as calibrate
 
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
     path = calibrate.cache_path()
@@ -522,7 +522,7 @@ def test_a_planted_rates_cache_with_a_rate_no_estimate_can_divide_by_is_not_beli
 def test_verify_cheapest_ranks_a_run_by_its_budget_not_by_its_stored_env_steps():
     from types import SimpleNamespace
 
-    from tdterm.verify import cheapest
+    from tdterm.grids.verify import cheapest
 
     honest = SimpleNamespace(id=1, config=RunConfig("ppo", "zero", "reacher-mujoco", "negative", 0, 10).to_dict(),
                              env_steps=500, seed_group=None)  # fmt: skip

@@ -14,10 +14,10 @@ ROOT = Path(__file__).resolve().parent.parent
 DATA_FILES = [
     "tdterm/data/published_tables.csv",
     "tdterm/data/rates.json",
-    "tdterm/store/migrations/env.py",
-    "tdterm/store/migrations/script.py.mako",
-    "tdterm/store/migrations/versions/0001_initial.py",
-    "tdterm/store/migrations/versions/0006_definition_in_hash.py",
+    "tdterm/results/store/migrations/env.py",
+    "tdterm/results/store/migrations/script.py.mako",
+    "tdterm/results/store/migrations/versions/0001_initial.py",
+    "tdterm/results/store/migrations/versions/0006_definition_in_hash.py",
 ]
 
 
@@ -35,7 +35,7 @@ def test_the_wheel_carries_every_data_file_and_works_installed_outside_the_sourc
     names = set(zipfile.ZipFile(wheel).namelist())
     missing = [f for f in DATA_FILES if f not in names]
     assert not missing, f"the wheel lacks {missing}"
-    versions = {p.name for p in (ROOT / "tdterm/store/migrations/versions").glob("*.py")}
+    versions = {p.name for p in (ROOT / "tdterm/results/store/migrations/versions").glob("*.py")}
     assert {n.rsplit("/", 1)[-1] for n in names if "/migrations/versions/" in n} == versions
 
     env_dir = tmp_path / "venv"
@@ -53,7 +53,7 @@ def test_the_wheel_carries_every_data_file_and_works_installed_outside_the_sourc
     where = _run(python, "-c", "import tdterm; print(tdterm.__file__)", cwd=work, env=env).stdout.strip()
     assert where.startswith(str(site)), where
     # The shipped rates as this CPU's calibration (so that --list-presets does not calibrate).
-    cache = Path(_run(python, "-c", "from tdterm.calibrate import cache_path; print(cache_path())",
+    cache = Path(_run(python, "-c", "from tdterm.grids.calibrate import cache_path; print(cache_path())",
                       cwd=work, env=env).stdout.strip())  # fmt: skip
     cache.parent.mkdir(parents=True, exist_ok=True)
     cache.write_text((ROOT / "tdterm/data/rates.json").read_text())

@@ -26,7 +26,7 @@ SHIPPED = {1: ROOT / "experiments.db.example", 2: ROOT / "examples" / "table2-li
 
 def todays_setting() -> str:
     """Which normalization grid's runs today's PPO defaults are: "obs" or "both"."""
-    from tdterm.learners import learner_config
+    from tdterm.train.learners import learner_config
 
     ppo = learner_config("ppo", {})
     if not ppo.normalize_obs:
@@ -63,9 +63,9 @@ def main(argv=None) -> int:
         raise SystemExit(f"{args.out} exists: give a new path")
     setting = todays_setting()
 
-    from tdterm.grid import spec_from_dict
-    from tdterm.provenance import code_version
-    from tdterm.store import Store
+    from tdterm.core.provenance import code_version
+    from tdterm.grids.grid import spec_from_dict
+    from tdterm.results.store import Store
 
     spec = spec_from_dict(stored_spec(shipped, f"table{args.table}-lite"))
     store = Store(str(args.out), must_exist=False, writable=True)

@@ -47,7 +47,7 @@ def curves(db: Path, checkpoints: Path) -> dict:
 def main() -> int:
     import numpy as np
 
-    from tdterm.machine import cpu_model
+    from tdterm.core.machine import cpu_model
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--db", type=Path, default=ROOT / "benchmarks/robot/pilot-v1.db")
