@@ -24,11 +24,11 @@ sys.path.insert(0, str(ROOT))
 
 
 def main() -> int:
+    from tdterm.core.task_table import tasks_of_table
     from tdterm.grids.calibrate import FULL, calibrate
-    from tdterm.grids.grid import TABLE1_TASKS, TABLE2_TASKS
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", default=",".join(TABLE1_TASKS + TABLE2_TASKS))
+    parser.add_argument("--tasks", default=",".join(t.name for table in (1, 2) for t in tasks_of_table(table)))
     parser.add_argument("--precision", default="bf16", choices=["bf16", "fp32"])
     parser.add_argument("--write", action="store_true", help="write tdterm/data/rates.json")
     args = parser.parse_args()

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import typer
 
+from tdterm.core.resolve import check_run
 from tdterm_cli.common import AllowPlugins, Db, check_out, consent_to_plugins, fail, open_store, printable, replacing
 
 VIDEO_FPS = 30
@@ -153,7 +154,7 @@ def evaluate(
     try:
         policy = Policy.load(data)
         config = RunConfig.from_dict(run.config)
-        config.validate()
+        check_run(config)
         returns, shots = rollout(
             policy if deterministic else None,
             config,

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import typer
 
+from tdterm.core.resolve import check_run
 from tdterm_cli.common import UsageError, fail, parse_sets, stdout_for_results
 
 
@@ -68,7 +69,7 @@ def train(
             algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, overrides,
             tuple(handler_modules or ()), None, tuple(task_modules or ()),
         )  # fmt: skip
-        config.validate()
+        check_run(config)
     except (ValueError, UsageError, PluginError) as exc:
         raise fail(str(exc))
     if tensorboard is not None:

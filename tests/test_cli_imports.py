@@ -69,10 +69,11 @@ def test_checking_a_grid_loads_no_torch():
     probe = """
 import sys
 from tdterm.grids.grid import preset
+from tdterm.core.resolve import check_run
 from tdterm.core.runs import RunConfig
 preset("paper-table1")
 overrides = {"hidden": "32", "precision": "bf16"}
-RunConfig("sac", "underest", "walker-walk", "original", 0, 5, overrides=overrides).validate()
+check_run(RunConfig("sac", "underest", "walker-walk", "original", 0, 5, overrides=overrides))
 print(sorted(m for m in ("torch", "mujoco", "dm_control", "pybullet") if m in sys.modules))
 """
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, check=True)

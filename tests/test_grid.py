@@ -256,10 +256,10 @@ def test_presets_follow_the_papers_protocol():
 
 def test_lite_presets_cover_every_cell_of_the_papers_tables_within_four_hours():
     from tdterm.core.handlers import PAPER_HANDLERS
-    from tdterm.grids.grid import TABLE1_TASKS, TABLE2_TASKS
+    from tdterm.core.task_table import tasks_of_table
 
-    for name, tasks, signs in (("table1-lite", TABLE1_TASKS, {"positive", "negative"}),
-                               ("table2-lite", TABLE2_TASKS, {"original"})):  # fmt: skip
+    for name, table, signs in (("table1-lite", 1, {"positive", "negative"}), ("table2-lite", 2, {"original"})):
+        tasks = [t.name for t in tasks_of_table(table)]
         # As on the AMX Xeon whose rates the shipped table holds: SAC resolves to bf16 there.
         g = spec_from_dict({**PRESETS[name], "sac": {"precision": "bf16"}})
         assert set(g.algorithms) == {"ppo", "sac"} and set(g.tasks) == set(tasks) and set(g.signs) == signs
@@ -583,3 +583,22 @@ def _timed(db):
         return observed_rates(store.timings()), [RunConfig.from_dict(c) for c in store.unfinished_configs()]
     finally:
         store.dispose()
+
+
+def test_the_presets_are_data_files_that_match_the_task_table():
+    """Each preset is a spec file under tdterm/grids/presets/ (loaded like a user's); the paper's
+    tables and their lite versions hold every task of their table and the paper's handlers."""
+    from tdterm.core.handlers import PAPER_HANDLERS
+    from tdterm.core.task_table import tasks_of_table
+    from tdterm.grids.grid import PRESETS, PRESETS_DIR, load_spec, preset
+
+    files = sorted(e.name.removesuffix(".toml") for e in PRESETS_DIR.iterdir() if e.name.endswith(".toml"))
+    assert files == sorted(PRESETS) and len(files) >= 9
+    for name in PRESETS:
+        assert preset(name).runs() == load_spec(str(PRESETS_DIR.joinpath(f"{name}.toml"))).runs()
+    for table, names in {1: ("paper-table1", "table1-lite"), 2: ("paper-table2", "table2-lite")}.items():
+        for name in names:
+            g = preset(name)
+            assert list(g.tasks) == [t.name for t in tasks_of_table(table)], name
+            assert tuple(g.handlers) == PAPER_HANDLERS and g.test_episodes == 100, name
+    assert len(preset("paper-table1").runs()) == 576 and preset("paper-table1").episodes == 2000

@@ -117,4 +117,4 @@ def test_registered_handler_is_usable_by_name():
     with pytest.raises(ValueError, match="'half-zero-test' is defined twice: by module test_handlers"):
         register_handler(name, lambda r, v, v2, g, lam: r)
     assert HANDLERS[name].source["module"] == "test_handlers"
-    assert HANDLERS["underest"].source["module"] == "tdterm.handlers"
+    assert HANDLERS["underest"].source["module"] == "tdterm.core.handlers"

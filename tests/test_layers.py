@@ -153,9 +153,13 @@ def test_a_wrong_way_import_is_found(tmp_path):
 def test_the_core_wing_imports_no_heavy_library():
     """Run identity, handlers and tasks as data load without torch, a simulator or a database."""
     core = sorted(n for n in _modules() if n.startswith("tdterm.core."))
-    code = "import sys\n" + "".join(f"import {n}\n" for n in core) + (
-        "heavy = [m for m in ('torch', 'mujoco', 'pybullet', 'dm_control', 'gymnasium', 'sqlalchemy', 'numpy')"
-        " if m in sys.modules]\nprint(','.join(heavy))"
+    code = (
+        "import sys\n"
+        + "".join(f"import {n}\n" for n in core)
+        + (
+            "heavy = [m for m in ('torch', 'mujoco', 'pybullet', 'dm_control', 'gymnasium', 'sqlalchemy', 'numpy')"
+            " if m in sys.modules]\nprint(','.join(heavy))"
+        )
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip() == "", out.stdout

@@ -160,7 +160,7 @@ def test_status_run_shows_config_budget_timings_result_and_provenance(tiny_db):
     record = json.loads(tdterm("status", "--db", tiny_db, "--run", 2, "--json", check=True).stdout)
     assert record["budget"] == {"episodes": 30, "max_steps": None, "test_episodes": 3}
     assert record["result"]["test_median"] is not None and record["timings"]["train_seconds"] > 0
-    assert record["handler_source"]["module"] == "tdterm.handlers" and record["policy_saved"] is True
+    assert record["handler_source"]["module"] == "tdterm.core.handlers" and record["policy_saved"] is True
     prov = record["provenance"]
     assert prov["python"].count(".") == 2 and prov["cpu"] and prov["os"]
     for name in ("torch", "numpy", "gymnasium", "mujoco", "pybullet", "pybullet-envs-gymnasium", "dm-control",

@@ -90,7 +90,7 @@ def _distribution(folder: Path) -> Path:
     info = folder / "tdterm_pointmass-0.1.0.dist-info"
     info.mkdir()
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: tdterm-pointmass\nVersion: 0.1.0\n")
-    (info / "entry_points.txt").write_text("[tdterm.train.tasks]\npoint-mass = tdterm_pointmass\n")
+    (info / "entry_points.txt").write_text("[tdterm.tasks]\npoint-mass = tdterm_pointmass\n")
     (info / "top_level.txt").write_text("tdterm_pointmass\n")
     (info / "RECORD").write_text("tdterm_pointmass/__init__.py,,\n")
     return folder

@@ -26,13 +26,13 @@ def _module(folder: Path, name: str, handler: str, body: str = "return reward") 
 
 
 def _distribution(folder: Path, dist: str, version: str, module: str, handler: str) -> Path:
-    """An installed distribution on ``folder`` with a tdterm.core.handlers entry point (a dist-info
+    """An installed distribution on ``folder`` with a tdterm.handlers entry point (a dist-info
     folder is what pip writes; importlib.metadata reads it from sys.path)."""
     _module(folder, module, handler)
     info = folder / f"{dist.replace('-', '_')}-{version}.dist-info"  # the normalised name, as pip writes it
     info.mkdir()
     (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: {version}\n")
-    (info / "entry_points.txt").write_text(f"[tdterm.core.handlers]\n{handler} = {module}\n")
+    (info / "entry_points.txt").write_text(f"[tdterm.handlers]\n{handler} = {module}\n")
     (info / "top_level.txt").write_text(f"{module}\n")
     (info / "RECORD").write_text(f"{module}.py,,\n")
     return folder
@@ -81,9 +81,9 @@ def test_a_spec_module_handler_runs_in_a_grid_and_its_source_is_recorded(tmp_pat
     spec = json.loads(sqlite3.connect(db).execute("select spec from grids").fetchone()[0])
     assert spec["handler_modules"] == ["my_handlers"]
     assert spec["handler_sources"]["halved"]["module"] == "my_handlers"
-    assert spec["handler_sources"]["zero"]["module"] == "tdterm.handlers"
+    assert spec["handler_sources"]["zero"]["module"] == "tdterm.core.handlers"
     rows = _row_sources(db)
-    assert rows["halved"]["module"] == "my_handlers" and rows["zero"]["module"] == "tdterm.handlers"
+    assert rows["halved"]["module"] == "my_handlers" and rows["zero"]["module"] == "tdterm.core.handlers"
 
 
 @EXECUTORS

@@ -1,8 +1,8 @@
 """Plug-ins: terminal handlers and tasks from installed packages and from named modules, loaded
 the same way in the driver (to check a spec) and in every worker (before training).
 
-* An installed package declares its modules in the entry-point groups ``tdterm.core.handlers`` and
-  ``tdterm.train.tasks`` (``[project.entry-points."tdterm.handlers"]`` in its pyproject.toml:
+* An installed package declares its modules in the entry-point groups ``tdterm.handlers`` and
+  ``tdterm.tasks`` (``[project.entry-points."tdterm.handlers"]`` in its pyproject.toml:
   ``pessimistic = "my_pkg.handlers"``); every process of tdterm imports them.
 * A grid spec names modules in ``handler_modules = ["my_pkg.handlers"]`` and ``task_modules``
   (and ``tdterm train --handler-module / --task-module``); each run carries the lists, so its
@@ -158,7 +158,7 @@ def _import(module: str, origin: str, what: str = "handler") -> None:
 
 
 def load_handler_plugins(modules: Iterable[str] = (), *, trusted: bool = True) -> None:
-    """Import the modules of every installed ``tdterm.core.handlers`` and ``tdterm.train.tasks`` entry
+    """Import the modules of every installed ``tdterm.handlers`` and ``tdterm.tasks`` entry
     point (once a process) and then the handler modules ``modules``: names the caller gives
     (``trusted``: a spec, a command line, a library user's own RunConfig), or, with
     ``trusted=False``, names read from a database or a worker's spec, which this process must

@@ -16,10 +16,9 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from tdterm.core.algorithms import learner_config, learner_overrides
-from tdterm.core.handlers import get_handler
 from tdterm.core.hyperparameters import DEFAULTS, config_dict
-from tdterm.core.plugins import load_plugins, module_names
-from tdterm.core.task_table import TRUNCATION_MODES, TaskSpec, define_task, get_task, reward_offset
+from tdterm.core.plugins import module_names
+from tdterm.core.task_table import TRUNCATION_MODES
 
 __all__ = [
     "MAX_SEED",
@@ -118,24 +117,6 @@ class RunConfig:
         """Its overrides with the fields whose default changed after its generation pinned at
         that generation's values: what to apply to today's defaults to train it."""
         return learner_overrides(self.algorithm, self.overrides, self.defaults)
-
-    def validate(self) -> None:
-        check_seed(self.seed)
-        for key in ("episodes", "test_episodes", "max_steps"):
-            check_count(key, getattr(self, key), optional=key == "max_steps")
-        check_lam(self.lam)
-        load_plugins(self.handler_modules, what="handler")
-        get_handler(self.handler)
-        reward_offset(self.task_spec(), self.sign)
-        learner_config(self.algorithm, self.learner_overrides())
-        check_truncation(self.truncation)
-
-    def task_spec(self) -> TaskSpec:
-        """The run's task: its plug-in modules imported and its definition registered first."""
-        load_plugins(self.task_modules, what="task")
-        if self.task_definition is not None:
-            return define_task(self.task, self.task_definition)
-        return get_task(self.task)
 
     def hyperparameters(self) -> dict:
         """The learner's full hyperparameters after overrides."""

@@ -12,7 +12,7 @@ Three kinds of entries, one registry (:data:`TASKS`):
   definition in its configuration (``task_definition``), so its worker, ``resume`` and
   ``verify`` rebuild the same task;
 * **plug-ins**: modules that call :func:`register_task` when imported, named by a spec's
-  ``task_modules`` or an installed package's ``tdterm.train.tasks`` entry point, loaded like handler
+  ``task_modules`` or an installed package's ``tdterm.tasks`` entry point, loaded like handler
   plug-ins (:mod:`tdterm.core.plugins`, the same consent rule for modules a database names).
 """
 

@@ -23,22 +23,19 @@ import itertools
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import tomllib
 
 from tdterm.core.algorithms import ALGORITHMS
-from tdterm.core.handlers import PAPER_HANDLERS
 from tdterm.core.runs import RunConfig, check_count, check_lam, check_seed, check_truncation
-from tdterm.core.task_table import tasks_of_table
 
 __all__ = [
     "GridSpec",
     "PRESETS",
     "SpecError",
-    "TABLE1_TASKS",
-    "TABLE2_TASKS",
     "load_spec",
     "preset",
     "presets_table",
@@ -431,135 +428,27 @@ def spec_from_dict(data: Mapping[str, Any]) -> GridSpec:
     return _from_mapping(data, "grid spec")
 
 
-TABLE1_TASKS = [t.name for t in tasks_of_table(1)]
-TABLE2_TASKS = [t.name for t in tasks_of_table(2)]
+PRESETS_DIR = resources.files("tdterm.grids").joinpath("presets")  # package data: a wheel carries them
 
 
-def _paper_table(name: str, tasks: list, signs: list, seeds: list, **budget) -> dict:
-    """A preset of every cell of one of the paper's tables: both learners, every handler, the
-    paper's 100 test episodes and time limit as a termination, SAC in bf16 where this CPU's
-    bf16 is faster (``auto``: an AMX Xeon), else fp32."""
-    return {
-        "name": name,
-        "algorithms": ["ppo", "sac"],
-        "handlers": list(PAPER_HANDLERS),
-        "tasks": tasks,
-        "signs": signs,
-        "seeds": seeds,
-        **budget,
-        "test_episodes": 100,
-        "truncation": "terminal",
-        "sac": {"precision": "auto"},
-    }
+def _read_presets() -> dict[str, dict]:
+    """The presets: each a grid spec in ``tdterm/grids/presets/NAME.toml`` (its comments say what
+    it is for), in the order ``--list-presets`` shows them (:data:`PRESET_ORDER`, then by name)."""
+    found = {}
+    for entry in PRESETS_DIR.iterdir():
+        if entry.name.endswith(".toml"):
+            data = tomllib.loads(entry.read_text())
+            if data.get("name") != entry.name.removesuffix(".toml"):
+                raise SpecError(f"preset file {entry.name}: its name must be {entry.name.removesuffix('.toml')!r}")
+            found[data["name"]] = data
+    order = [n for n in PRESET_ORDER if n in found] + sorted(set(found) - set(PRESET_ORDER))
+    return {n: found[n] for n in order}
 
 
-PRESETS: dict[str, dict] = {
-    "paper-table1": _paper_table(
-        "paper-table1", TABLE1_TASKS, ["positive", "negative"], list(range(12)), episodes=2000
-    ),
-    "paper-table2": _paper_table("paper-table2", TABLE2_TASKS, ["original"], list(range(12)), episodes=2000),
-    # Every cell of the paper's tables on one 2-core machine in at most 4 hours each (tdterm
-    # run --preset table1-lite --workers 2): 5 seeds, budgets in env steps (README, "The
-    # paper's tables, lite").
-    "table1-lite": _paper_table(
-        "table1-lite",
-        TABLE1_TASKS,
-        ["positive", "negative"],
-        list(range(5)),
-        episodes=1_000_000,
-        max_steps=300_000,
-        budget={"sac": {"max_steps": 50_000}},
-    ),
-    "table2-lite": _paper_table(
-        "table2-lite",
-        TABLE2_TASKS,
-        ["original"],
-        list(range(5)),
-        episodes=1_000_000,
-        max_steps=300_000,
-        budget={"sac": {"max_steps": 70_000}},
-    ),
-    # The paper's robot experiment (Section V) in simulation: SAC only, the three handlers, the
-    # task's negative reward and overcurrent failure, its 300-step time limit a truncation (not
-    # an exception, as in the paper). 30k env steps a run (100 episodes that reach the time
-    # limit): 15 runs in about 1.2 hours on 2 cores of an AVX2-only CPU.
-    "robot-sim": {
-        "name": "robot-sim",
-        "algorithms": ["sac"],
-        "handlers": list(PAPER_HANDLERS),
-        "tasks": ["swing-chain"],
-        "signs": ["original"],
-        "seeds": list(range(5)),
-        "episodes": 1_000_000,
-        "max_steps": 30_000,
-        "test_episodes": 100,
-        "truncation": "bootstrap",
-        "sac": {"precision": "auto"},
-    },
-    # The paper's headline on a laptop: PPO on pendulum-mujoco, every handler, both signs,
-    # 200k env steps a run (the budget measured to separate zero from underest). The step
-    # budget binds, not the episodes: 2000 episodes of an agent that falls at once are only
-    # ~10k steps, too few for a standard PPO to learn anything.
-    "quick": {
-        "name": "quick",
-        "algorithms": ["ppo"],
-        "handlers": list(PAPER_HANDLERS),
-        "tasks": ["pendulum-mujoco"],
-        "signs": ["positive", "negative"],
-        "seeds": [0, 1, 2],
-        "episodes": 100_000,
-        "max_steps": 200_000,
-        "test_episodes": 100,
-        "truncation": "terminal",
-    },
-    # The paper's lambda (0.5) against the alternatives, on the cells where the handlers differ
-    # most: underest on pendulum-mujoco, both signs, both learners; lam 0 is `ignore`'s target
-    # (no correction), 1 the full bound. SAC 60k env steps a run (what it needs to learn the
-    # task: benchmarks/learning.py), PPO 300k. Under an hour on 2 cores.
-    "lambda-sweep": {
-        "name": "lambda-sweep",
-        "algorithms": ["ppo", "sac"],
-        "handlers": ["underest"],
-        "tasks": ["pendulum-mujoco"],
-        "signs": ["positive", "negative"],
-        "seeds": [0, 1],
-        "lam": [0.0, 0.5, 1.0],
-        "episodes": 100_000,
-        "max_steps": 300_000,
-        "budget": {"sac": {"max_steps": 60_000}},
-        "test_episodes": 100,
-    },
-    # A time-limit end as a termination (the paper's setting) against a bootstrapped
-    # truncation, every handler, on reacher-mujoco, whose episodes always end at the limit.
-    # PPO 300k env steps a run, SAC 30k.
-    "truncation": {
-        "name": "truncation",
-        "algorithms": ["ppo", "sac"],
-        "handlers": list(PAPER_HANDLERS),
-        "tasks": ["reacher-mujoco"],
-        "signs": ["negative"],
-        "seeds": [0, 1],
-        "truncation": ["terminal", "bootstrap"],
-        "episodes": 100_000,
-        "max_steps": 300_000,
-        "budget": {"sac": {"max_steps": 30_000}},
-        "test_episodes": 100,
-    },
-    # Every code path in seconds: both learners, two handlers, small networks.
-    "smoke": {
-        "name": "smoke",
-        "algorithms": ["ppo", "sac"],
-        "handlers": ["zero", "underest"],
-        "tasks": ["pendulum-mujoco"],
-        "signs": ["negative"],
-        "seeds": [0, 1],
-        "episodes": 20,
-        "test_episodes": 3,
-        "truncation": "terminal",
-        "sac": {"hidden": 16, "batch_size": 16, "learning_starts": 20},
-        "ppo": {"hidden": 16, "n_steps": 32, "minibatch_size": 16, "epochs": 2},
-    },
-}
+# The paper's tables first, then the lite ones, the robot, the laptop-sized and the smoke test.
+PRESET_ORDER = ("paper-table1", "paper-table2", "table1-lite", "table2-lite", "robot-sim", "quick",
+                "lambda-sweep", "truncation", "smoke")  # fmt: skip
+PRESETS: dict[str, dict] = _read_presets()
 
 
 def preset(name: str) -> GridSpec:

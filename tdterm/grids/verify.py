@@ -19,6 +19,8 @@ import random
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from tdterm.core.resolve import check_run
+
 __all__ = [
     "EXIT_DIFFERS",
     "EXIT_NOT_COMPARABLE",
@@ -189,7 +191,7 @@ def verify(
             configs = [RunConfig.from_dict(r.config) for r in group]
             check_group(configs)
             for config in configs:
-                config.validate()
+                check_run(config)
         except (TypeError, ValueError, KeyError, AttributeError) as exc:
             raise LookupError(f"run {run.id}: its stored configuration cannot be re-run: {exc}") from None
         results = train_group(configs)

@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from tdterm.core.resolve import run_task
 from tdterm.core.runs import RunConfig, test_seed
 
 __all__ = ["add_metrics", "evaluate", "rollout"]
@@ -46,7 +47,7 @@ def rollout(
     its sum over the steps divided by the time limit (as the training loop records them)."""
     from tdterm.train.tasks import make_env  # the simulators load on first use
 
-    spec = config.task_spec()
+    spec = run_task(config)
     env = make_env(spec, config.sign, truncation=config.truncation, **({"render_mode": "rgb_array"} if film else {}))
     base = config.seed if seed is None else seed
     rng = np.random.default_rng(base)

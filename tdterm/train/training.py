@@ -23,6 +23,7 @@ from tdterm.core.diagnostics import compact
 from tdterm.core.handlers import get_handler
 from tdterm.core.process import prepare_process
 from tdterm.core.provenance import code_version, provenance
+from tdterm.core.resolve import check_run, run_task
 from tdterm.core.runs import RunConfig, RunResult, check_group, episode_seed, is_one_cell, member_key
 from tdterm.train.checkpoints import load_checkpoint, save_checkpoint
 from tdterm.train.evaluation import add_metrics, rollout
@@ -48,7 +49,7 @@ def budget_warnings(configs: Sequence[RunConfig], result: RunResult | None = Non
         if result is None and key in seen:
             continue
         seen.add(key)
-        spec = c.task_spec()
+        spec = run_task(c)
         hp = learner_config(c.algorithm, c.learner_overrides())
         name = get_algorithm(c.algorithm).first_update
         needed = max(getattr(hp, name), 1)
@@ -123,7 +124,7 @@ class _Member:
         self.obs = None
         self.episode_return = 0.0
         self.episode_steps = 0
-        self.metrics = dict.fromkeys(config.task_spec().metrics, 0.0)  # this episode's sums
+        self.metrics = dict.fromkeys(run_task(config).metrics, 0.0)  # this episode's sums
         self.diverged: tuple[int, str] | None = None
         self.done = False
 
@@ -174,7 +175,7 @@ def train_group(
     """
     check_group(configs)
     for config in configs:
-        config.validate()
+        check_run(config)
     options = GroupOptions(progress, checkpoint_paths, checkpoint_every, checkpoint_seconds, on_result,
                            diagnostics, tensorboard, stop)  # fmt: skip
     return _train_group(configs, options)
@@ -213,7 +214,7 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
         raise ValueError(f"{n} runs but {len(paths)} checkpoint paths")
     last_saved = [time.perf_counter()] * n  # when each member's last checkpoint was written
     c0 = configs[0]
-    spec = c0.task_spec()
+    spec = run_task(c0)
     members = [_Member(config, make_env(spec, config.sign, truncation=config.truncation)) for config in configs]
     space = members[0].env
     obs_dim = int(np.prod(space.observation_space.shape))
@@ -411,7 +412,7 @@ def _provenance(config: RunConfig) -> dict:
     """The machine and software a result came from; for a task that is not built in, where the
     task came from (its module, distribution and version, or the spec's definition)."""
     out = provenance()
-    source = config.task_spec().source
+    source = run_task(config).source
     if source.get("kind") != "built-in":
         out = {**out, "task_source": dict(source)}
     return out

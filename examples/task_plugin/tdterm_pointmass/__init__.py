@@ -4,7 +4,7 @@ A point in the plane, pushed by the action (a force in [-1, 1]^2), rewarded by m
 distance to the centre, fails (a termination) when it leaves the unit box. The reward is
 negative as it is ("original", "negative": offset 0); "positive" adds 3, so that every reward
 is positive. Its time limit, 100 steps, is a truncation (bootstrap). Importing this module
-registers the Gymnasium env and the task; installing the package (its ``tdterm.train.tasks`` entry
+registers the Gymnasium env and the task; installing the package (its ``tdterm.tasks`` entry
 point) makes every tdterm process import it.
 """
 

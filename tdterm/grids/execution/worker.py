@@ -30,6 +30,8 @@ import sys
 import traceback
 from pathlib import Path
 
+from tdterm.core.resolve import check_run
+
 # Errors that fail the same way on every attempt: retrying them only repeats the cause.
 NOT_RETRYABLE = (ImportError, SyntaxError)
 
@@ -67,7 +69,7 @@ def run_spec(spec: dict, progress_fd: int | None = None, keys: list | None = Non
     try:
         configs = [RunConfig.from_dict(m["config"]) for m in members]
         for config in configs:
-            config.validate()
+            check_run(config)
     except (TypeError, ValueError) as exc:
         raise ConfigError(str(exc)) from exc
     parent = os.getppid()
