@@ -4,14 +4,20 @@ opening a store. Commands import from here; nothing here imports a command."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import re
+import sqlite3
 import sys
 import tempfile
 from pathlib import Path
 from typing import Annotated
 
 import typer
+
+from tdterm.core.plugins import allow_plugins, refused
+from tdterm.core.runs import plugin_modules
+from tdterm.results.selection import parse_where, select_runs
 
 __all__ = [
     "AllowPlugins",
@@ -113,18 +119,15 @@ def database_errors(command):
     """``command`` with a database the driver cannot read (a damaged page, a file that is not
     one) said in one line, exit 2, instead of a traceback: every command is registered
     through this. Only the database driver's own errors are caught."""
-    import functools
 
     @functools.wraps(command)
     def wrapped(*args, **kwargs):
-        import sqlite3
-
         from sqlalchemy.exc import DatabaseError as DriverError
 
         try:
             return command(*args, **kwargs)
         except (DriverError, sqlite3.DatabaseError) as exc:
-            from tdterm.results.store import redact
+            from tdterm.results.store import redact  # noqa: PLC0415  (loads sqlalchemy on first use)
 
             cause = getattr(exc, "orig", None) or exc
             first = str(cause).splitlines()[0] if str(cause) else type(cause).__name__
@@ -137,7 +140,7 @@ def database_errors(command):
 def store_errors(db: str):
     """DatabaseError and the driver's own errors (OperationalError ...) as one line, exit 2,
     never with a password."""
-    from tdterm.results.store import DatabaseError, redact
+    from tdterm.results.store import DatabaseError, redact  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     try:
         yield
@@ -152,7 +155,7 @@ def store_errors(db: str):
 
 def open_store(db: str, *, must_exist: bool, allow_empty: bool = True, writable: bool = False):
     """Open a results database and check its schema; nothing is written."""
-    from tdterm.results.store import Store
+    from tdterm.results.store import Store  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     with store_errors(db):
         store = Store(db, must_exist=must_exist, writable=writable)
@@ -183,7 +186,6 @@ GridName = Annotated[str | None, typer.Option("--grid", help="Only the runs of t
 def selected_records(store, where: list[str] | None, grid: str | None, **options) -> list:
     """The store's run records picked by ``--where`` and ``--grid`` (one line, exit 2, on a
     key or grid that is not there), their names made printable."""
-    from tdterm.results.selection import parse_where, select_runs
 
     records = [
         {k: printable(v) if isinstance(v, str) else [printable(x) for x in v] if k == "grids" else v
@@ -225,8 +227,6 @@ def consent_to_plugins(allow: list[str] | None, configs, ids=None) -> None:
     allowed when it was read), or whose module lists are malformed (``ids``: the runs'
     ids, to name the one). Every configuration a command will build a run from must pass
     here: the runs it was asked for and the ones trained with them (a seed group)."""
-    from tdterm.core.plugins import allow_plugins, refused
-    from tdterm.core.runs import plugin_modules
 
     allow_plugins([name for item in allow or [] for name in item.split(",")])
     asked: dict = {}

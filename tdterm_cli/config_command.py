@@ -7,6 +7,8 @@ from enum import Enum
 
 import typer
 
+from tdterm.core.algorithms import ALGORITHMS
+from tdterm.core.hyperparameters import DEFAULTS, fields_table
 from tdterm_cli.common import fail
 
 
@@ -25,8 +27,6 @@ def config(
 
 
 def config_text(algorithm: str, format: str = "text") -> str:
-    from tdterm.core.algorithms import ALGORITHMS
-    from tdterm.core.hyperparameters import fields_table
 
     entry = ALGORITHMS.get(algorithm)
     if entry is None:
@@ -46,7 +46,6 @@ def config_text(algorithm: str, format: str = "text") -> str:
     for r, d, c in zip(rows, defaults, changed):
         lines.append(f"  {r['field']:<{name_w}}  {d:<{value_w}}  {r['doc']}")
         lines.append(f"  {'':<{name_w}}  {'':<{value_w}}  values: {r['range']}" + (c and f"; default {c}"))
-    from tdterm.core.hyperparameters import DEFAULTS
 
     lines.append(f"Defaults of generation {DEFAULTS}; a stored run keeps the generation it was made under.")
     return "\n".join(lines)

@@ -14,7 +14,7 @@ def db_compact(db: Db = "experiments.db") -> None:
     finished runs whose diagnostics keep their compacted curve (what `plot` draws), then
     VACUUM. Results, test returns, diagnostics and policies are kept."""
     store = open_store(db, must_exist=True, allow_empty=False, writable=True)
-    from tdterm.results.store.engine import readable_revisions
+    from tdterm.results.store.engine import readable_revisions  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     with store_errors(db):
         if store.current_revision() not in readable_revisions():
@@ -63,8 +63,8 @@ def db_merge(
     its grids, a pending or failed one takes the other's result, a finished one is kept (a
     different test median is said). Each run is first checked against its own stored
     configuration; one that does not match is left out, named. Nothing is imported or re-run."""
-    from tdterm.results.store.engine import readable_revisions
-    from tdterm.results.store.merge import merge_runs
+    from tdterm.results.store.engine import readable_revisions  # noqa: PLC0415  (loads sqlalchemy on first use)
+    from tdterm.results.store.merge import merge_runs  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     other = open_store(source, must_exist=True, allow_empty=False)
     with store_errors(source):

@@ -4,12 +4,30 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import sys
 from pathlib import Path
 
 import typer
 
-from tdterm.grids.launch import Launch
+from tdterm.core.algorithms import ALGORITHMS
+from tdterm.core.machine import BF16_MIN_SPEEDUP, bf16_speedup, cpu_model
+from tdterm.core.provenance import code_version
+from tdterm.core.resolve import budget_warnings
+from tdterm.core.runs import RunConfig
+from tdterm.grids.estimate import (
+    DEFAULT_STACK,
+    choose_stack,
+    grid_seconds,
+    observed_count,
+    observed_rates,
+    rates,
+    source,
+)
+from tdterm.grids.grid import SpecError, load_spec, presets_table
+from tdterm.grids.grid import preset as get_preset
+from tdterm.grids.launch import Launch, LaunchError, make_executor
+from tdterm.results.selection import configurations
 from tdterm_cli.common import (
     AllowPlugins,
     Db,
@@ -26,10 +44,11 @@ from tdterm_cli.common import (
     upgrade_store,
 )
 from tdterm_cli.launch_options import launch_options
+from tdterm_cli.machine_commands import ensure_rates
+from tdterm_cli.run_commands import show_run
 
 
 def _make_executor(store, launch):
-    from tdterm.grids.launch import LaunchError, make_executor
 
     try:
         return make_executor(store, launch)
@@ -38,7 +57,6 @@ def _make_executor(store, launch):
 
 
 def _resume_hint(store) -> str:
-    import shlex
 
     hint = f"tdterm resume --db {shlex.quote(store.hint_url)}"
     if store.hint_needs_password:
@@ -47,17 +65,15 @@ def _resume_hint(store) -> str:
 
 
 def _launch(store, ex, launch: Launch) -> None:
-    from tdterm.grids.execution.driver import drive
-    from tdterm.results.store import redact
-    from tdterm_cli.progress import GridReporter
+    from tdterm.grids.execution.driver import drive  # noqa: PLC0415  (loads sqlalchemy on first use)
+    from tdterm.results.store import redact  # noqa: PLC0415  (loads sqlalchemy on first use)
+    from tdterm_cli.progress import GridReporter  # noqa: PLC0415  (loads rich on first use)
 
     workers = ex.slots(launch.workers)
     _warn_slow_precision(store)
     _print_estimate(store, workers)
     stack = launch.stack
     if stack is None:
-        from tdterm.grids.estimate import DEFAULT_STACK, choose_stack
-
         pending = store.claimable_algorithms(max_attempts=launch.max_attempts)
         stack = 1 if launch.seed_batch > 1 else choose_stack(pending, workers)
         if stack > 1:
@@ -143,13 +159,8 @@ def run(
     launch: Launch,
 ) -> None:
     """Run a method x task x reward-sign x seed grid, storing every result in the database."""
-    from tdterm.grids.grid import SpecError, load_spec
-    from tdterm.grids.grid import preset as get_preset
 
     if list_presets:
-        from tdterm.grids.grid import presets_table
-        from tdterm_cli.machine_commands import ensure_rates
-
         ensure_rates(reason="--list-presets")
         rows, note = presets_table(os.cpu_count() or 1)
         # Plain aligned text: a boxed table cut names and numbers at 80 columns.
@@ -168,8 +179,6 @@ def run(
             grid = grid.with_precision(precision)
     except SpecError as exc:
         raise fail(str(exc))
-    from tdterm.core.provenance import code_version
-    from tdterm.train.training import budget_warnings
 
     for line in budget_warnings(grid.runs()):
         typer.echo(f"warning: {line}", err=True)
@@ -195,13 +204,10 @@ def _consent(store, allow_plugins, statuses) -> None:
 
 def _print_precisions(grid) -> None:
     """Say what precision each learner of a new grid trains in, where 'auto' chose it."""
-    from tdterm.core.algorithms import ALGORITHMS
 
     chosen = [f"{a} {grid.overrides(a)['precision']}" for a in grid.algorithms
               if ALGORITHMS[a].grid_precision == "auto" and "precision" in grid.overrides(a)]  # fmt: skip
     if chosen:
-        from tdterm.core.machine import BF16_MIN_SPEEDUP
-
         typer.echo(
             f"precision: {', '.join(chosen)} (auto and unset precisions are bf16 only where this CPU's bf16 "
             f"products are at least {BF16_MIN_SPEEDUP:g}x as fast as fp32's; stored with each run)",
@@ -234,8 +240,6 @@ def status(
     """Counts of runs by status, the failures with their error tails, and the time left."""
     store = open_store(db, must_exist=True, allow_empty=False)
     if run_id is not None:
-        from tdterm_cli.run_commands import show_run
-
         show_run(store, run_id, as_json=as_json)
         return
     counts = store.counts()
@@ -270,7 +274,6 @@ def _warn_slow_precision(store) -> None:
     bf16 = sum(1 for c in configs if isinstance(c, dict) and (c.get("overrides") or {}).get("precision") == "bf16")
     if not bf16:
         return
-    from tdterm.core.machine import BF16_MIN_SPEEDUP, bf16_speedup, cpu_model
 
     speedup = bf16_speedup()
     if speedup >= BF16_MIN_SPEEDUP:
@@ -293,8 +296,6 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
     measured first (about 2 minutes) where the others' estimate is over ``calibrate_over``
     seconds of wall time -- else the shipped ones. None where a configuration is not one this
     code can estimate (a task or learner it does not know)."""
-    from tdterm.core.runs import RunConfig
-    from tdterm.grids.estimate import choose_stack, grid_seconds, observed_count, observed_rates, rates, source
 
     try:
         runs = [RunConfig.from_dict(c) for c in configs]
@@ -308,8 +309,6 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
             and wall > calibrate_over
             and rates()["source"] != "calibrated"
         ):
-            from tdterm_cli.machine_commands import ensure_rates
-
             ensure_rates(reason=reason)
             core, wall = grid_seconds(runs, workers, stack, observed)
     except (KeyError, TypeError, ValueError):
@@ -357,8 +356,6 @@ def _print_grids_and_configurations(console, store) -> None:
     report's --where picks from)."""
     from rich.table import Table
 
-    from tdterm.results.selection import configurations
-
     grids = Table(title="grids")
     for col, justify in (("id", "right"), ("name", "left"), ("runs", "right"), ("done", "right"),
                          ("created", "left"), ("code", "left")):  # fmt: skip
@@ -398,7 +395,7 @@ def export(
         raise fail("--format parquet needs --out FILE")
     check_out(out)
     store = open_store(db, must_exist=True, allow_empty=False)
-    from tdterm.results.export import export_rows, write_csv, write_parquet
+    from tdterm.results.export import export_rows, write_csv, write_parquet  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     columns, rows = export_rows(selected_records(store, where, grid, test_returns=True))
     if fmt == "csv":

@@ -14,6 +14,7 @@ from typing import Annotated, Optional
 import typer
 
 from tdterm.grids.execution.base import EXECUTORS
+from tdterm.grids.launch import Launch, LaunchError, check_launch
 from tdterm_cli.common import fail
 
 _SHARED = [
@@ -68,7 +69,6 @@ def _parameters() -> list[inspect.Parameter]:
 def launch_options(command: Callable) -> Callable:
     """``command(..., launch)`` as a Typer command with every launching option; it is called
     with the options checked into one Launch (a bad one: one line, exit 2, nothing touched)."""
-    from tdterm.grids.launch import Launch, LaunchError, check_launch
 
     signature = inspect.signature(command, eval_str=True)
     own = [p for p in signature.parameters.values() if p.name != "launch"]

@@ -7,6 +7,12 @@ import os
 
 import typer
 
+from tdterm.core.machine import bf16_speedup
+from tdterm.grids.calibrate import busy, cache_path, cached, machine_load
+from tdterm.grids.calibrate import calibrate as measure
+from tdterm.grids.calibrate import clear as forget
+from tdterm.grids.estimate import rates
+
 # TDTERM_AUTO_CALIBRATE=0: estimates from the rates at hand, never a measurement on first need.
 AUTO_ENV = "TDTERM_AUTO_CALIBRATE"
 
@@ -20,9 +26,6 @@ def calibrate(
     'auto' resolves to here, and fp32 one a process), two at once as a grid runs them, in about
     2 minutes; cached per CPU (with the code version and the machine's load it was measured
     under) for --list-presets, status and the run header."""
-    from tdterm.core.machine import bf16_speedup
-    from tdterm.grids.calibrate import cache_path
-    from tdterm.grids.estimate import rates
 
     if show or clear:
         _show_or_clear(show, clear)
@@ -39,8 +42,6 @@ def calibrate(
 
 
 def _show_or_clear(show: bool, clear: bool) -> None:
-    from tdterm.grids.calibrate import cache_path, cached
-    from tdterm.grids.calibrate import clear as forget
 
     if show:
         doc = cached()
@@ -71,7 +72,6 @@ def _print_rates(doc: dict) -> None:
 
 
 def _measure(workers: int) -> dict:
-    from tdterm.grids.calibrate import calibrate as measure
 
     return measure(workers=workers, on_task=lambda task, _: typer.echo(f"  measured {task}", err=True))
 
@@ -79,7 +79,6 @@ def _measure(workers: int) -> dict:
 def busy_line() -> str:
     """Why a measurement now would be slow, or "": other work keeping at least half of this
     machine's cores busy (its 1-minute load average)."""
-    from tdterm.grids.calibrate import busy, machine_load
 
     load = machine_load()
     if not busy(load):
@@ -91,8 +90,6 @@ def ensure_rates(*, reason: str) -> None:
     """Calibrate now where this CPU has no rates for this code (unless $TDTERM_AUTO_CALIBRATE
     is 0, or the machine is busy: rates measured beside other work would be cached as this
     CPU's and undercount it); a calibration that fails leaves the shipped rates, with a warning."""
-    from tdterm.grids.calibrate import cached
-    from tdterm.grids.estimate import rates
 
     doc = cached()
     if os.environ.get(AUTO_ENV, "1") == "0" or (doc is not None and not doc.get("busy")):

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import statistics
 import time
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Column, Table
 
 from tdterm.results.report import short_count
 
@@ -15,7 +17,6 @@ err_console = Console(stderr=True)
 def progress_columns() -> list:
     """Bars that never cut a number: the text columns wrap onto a second line when the
     terminal is narrow (80 columns), the counts and clocks keep their full width."""
-    from rich.table import Column
 
     def wrapping(ratio: int) -> Column:
         return Column(ratio=ratio, overflow="fold", no_wrap=False)
@@ -35,7 +36,7 @@ def progress_columns() -> list:
 
 def train_with_progress(config, tensorboard=None):
     """Train one run with a bar that counts whichever budget binds (episodes or env steps)."""
-    from tdterm.train.training import train
+    from tdterm.train.training import train  # noqa: PLC0415  (loads numpy on first use)
 
     columns = progress_columns()
     sign = {"positive": "pos", "negative": "neg", "original": "orig"}.get(config.sign, config.sign)
@@ -62,7 +63,6 @@ def train_with_progress(config, tensorboard=None):
 
 def summarize_returns(returns) -> str:
     """min, quartiles and max of the test returns (all of them are in --json)."""
-    import statistics
 
     xs = sorted(returns)
     if len(xs) == 1:
@@ -83,7 +83,6 @@ def clock(value: float) -> str:
 
 
 def print_result(result) -> None:
-    from rich.table import Table
 
     console = Console()
     table = Table(title="tdterm train", show_header=False)

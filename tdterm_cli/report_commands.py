@@ -3,10 +3,18 @@
 from __future__ import annotations
 
 import os
+import shutil
+import sys
 from pathlib import Path
 
 import typer
 
+from tdterm.core.plugins import PluginError, load_plugins
+from tdterm.results.claims import render_claims
+from tdterm.results.disagreements import render_disagreements
+from tdterm.results.report import PAPER_TABLES, STATS, render, tasks_of_runs, test_metrics_table
+from tdterm.results.robot_claims import ROBOT_TASKS, render_robot_claims
+from tdterm.results.selection import check_configurations, check_key
 from tdterm_cli.common import Db, GridName, Where, check_out, fail, open_store, replacing, selected_records
 
 FORMATS = ("rich", "markdown", "latex", "csv")
@@ -50,12 +58,9 @@ def report(
 
     A cell holds one configuration: where the database holds several for one cell (another
     lambda, budget or hyperparameter), pick with --where or --grid, or show a swept key with --by."""
-    from tdterm.results.report import PAPER_TABLES, STATS
 
     names = [n.strip() for item in tasks or [] for n in item.split(",") if n.strip()] or None
     if names is not None:
-        from tdterm.results.robot_claims import ROBOT_TASKS
-
         robot_tasks = [
             n for n in names if n in ROBOT_TASKS
         ]  # the robot experiment's claims (tdterm.results.robot_claims)
@@ -82,7 +87,6 @@ def report(
         picked = " matching --where/--grid" if where or grid else ""
         raise fail(f"the database {store.display_url} holds no runs{picked}")
     _check_by(runs, by)
-    from tdterm.results.report import render, tasks_of_runs
 
     if names is not None:
         _installed_tasks()
@@ -91,9 +95,6 @@ def report(
     options = {"alpha": alpha, "paper": paper, "stat": stat, "ci": ci, "by": by, "tasks": names}
     try:
         if fmt == "rich" and out is None and not (claims or disagreements or test_metrics):
-            import shutil
-            import sys
-
             columns = os.environ.get("COLUMNS", "")
             tty = sys.stdout.isatty()
             width = int(columns) if columns.isdigit() else (shutil.get_terminal_size().columns if tty else 120)
@@ -101,22 +102,14 @@ def report(
             return
         text = render(runs, table, "markdown" if fmt == "rich" else fmt, **options)
         if test_metrics:
-            from tdterm.results.report import test_metrics_table
-
             text += "\n" + test_metrics_table(runs, names, alpha=alpha)
         if robot:
-            from tdterm.results.robot_claims import render_robot_claims
-
             for task in robot_tasks:
                 text += f"\nThe paper's claims about its robot experiment, checked on {task}:\n\n"
                 text += render_robot_claims(runs, alpha=alpha, task=task)
         elif claims:
-            from tdterm.results.claims import render_claims
-
             text += "\nThe paper's claims, checked on this table:\n\n" + render_claims(runs, table, alpha=alpha)
         if disagreements:
-            from tdterm.results.disagreements import render_disagreements
-
             text += "\nCells whose underline verdict is not the paper's, and why:\n\n"
             text += render_disagreements(runs, table, alpha=alpha)
     except LookupError as exc:
@@ -132,7 +125,6 @@ def report(
 def _installed_tasks() -> None:
     """Import installed packages' task plug-ins (their entry points: installing is the consent)
     for their headings; a database's own task modules are never imported by a report."""
-    from tdterm.core.plugins import PluginError, load_plugins
 
     try:
         load_plugins(what="task")
@@ -144,7 +136,6 @@ def _check_by(runs, by: str | None) -> None:
     """One line, exit 2, for a --by key no selected run has."""
     if by is None:
         return
-    from tdterm.results.selection import check_key
 
     try:
         check_key(runs, by)
@@ -186,7 +177,6 @@ def plot(
 
     With --profile: per algorithm and handler, the fraction of runs above each normalised
     score, and the interquartile mean of the normalised scores, with bootstrap bands."""
-    from tdterm.results.report import PAPER_TABLES
 
     if table not in PAPER_TABLES:
         raise fail(f"unknown table {table}; known tables: 1, 2")
@@ -211,8 +201,7 @@ def plot(
     store = open_store(db, must_exist=True, allow_empty=False)
     runs = selected_records(store, where, grid, curves=not profile, diagnostics=not profile)
     _check_by(runs, by)
-    from tdterm.results.plot import plot_learning_curves, plot_profiles
-    from tdterm.results.selection import check_configurations
+    from tdterm.results.plot import plot_learning_curves, plot_profiles  # noqa: PLC0415  (loads numpy, pandas on first use)
 
     try:
         check_configurations([r for r in runs if r["status"] == "done"], by=None if profile else by)
@@ -222,8 +211,6 @@ def plot(
         if names is not None:
             _installed_tasks()
         if names == ["all"]:
-            from tdterm.results.report import tasks_of_runs
-
             names = tasks_of_runs(runs)
         with replacing(out) as tmp:
             if profile:

@@ -3,6 +3,7 @@ saved policy (and films it)."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import statistics
@@ -11,6 +12,8 @@ from pathlib import Path
 import typer
 
 from tdterm.core.resolve import check_run
+from tdterm.core.runs import MAX_SEED, RunConfig
+from tdterm.core.task_table import MissingExtraError
 from tdterm_cli.common import AllowPlugins, Db, check_out, consent_to_plugins, fail, open_store, printable, replacing
 
 VIDEO_FPS = 30
@@ -117,8 +120,6 @@ def evaluate(
     if frames is not None and frames < 1:
         raise fail(f"--frames must be at least 1, got {frames}")
     if seed is not None:
-        from tdterm.core.runs import MAX_SEED
-
         if not 0 <= seed <= MAX_SEED:
             raise fail(f"--seed must be an integer in [0, {MAX_SEED}] (what a run's seed can be), got {seed}")
     if video is not None:
@@ -126,7 +127,6 @@ def evaluate(
         if str(video) in ("", ".") or video.is_dir() or video.suffix.lower() != ".mp4":
             raise fail(f"--video must name an .mp4 file, got {str(video)!r}")
         check_out(video, "--video")
-        import importlib.util
 
         if importlib.util.find_spec("imageio") is None or importlib.util.find_spec("imageio_ffmpeg") is None:
             raise fail(VIDEO_HINT)
@@ -145,10 +145,8 @@ def evaluate(
     if data is None:
         why = "it has not finished" if run.status != "done" else "it was stored before policies were saved"
         raise fail(f"run {run_id} has no saved policy ({why})")
-    from tdterm.core.runs import RunConfig
-    from tdterm.core.task_table import MissingExtraError
-    from tdterm.train.evaluation import rollout
-    from tdterm.train.policy import Policy
+    from tdterm.train.evaluation import rollout  # noqa: PLC0415  (loads numpy on first use)
+    from tdterm.train.policy import Policy  # noqa: PLC0415  (loads numpy on first use)
 
     consent_to_plugins(allow_plugins, [run.config], [run.id])
     try:

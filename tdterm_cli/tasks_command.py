@@ -8,6 +8,9 @@ from pathlib import Path
 
 import typer
 
+from tdterm.core.plugins import PluginError, load_plugins
+from tdterm.core.task_table import task_rows
+from tdterm.grids.grid import SpecError, load_spec
 from tdterm_cli.common import fail
 from tdterm_cli.config_command import ConfigFormat
 
@@ -23,9 +26,6 @@ def tasks(
     """List the tasks a grid, `tdterm train` or a report can name: each one's source, simulator
     and env id, time limit (steps, and whether reaching it is a termination or a truncation),
     signs with their reward offsets, and the episode metrics its env reports."""
-    from tdterm.core.plugins import PluginError, load_plugins
-    from tdterm.core.task_table import task_rows
-    from tdterm.grids.grid import SpecError, load_spec
 
     try:
         load_plugins(task_modules or (), what="task")  # entry points too, and the modules named here

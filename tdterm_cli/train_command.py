@@ -9,7 +9,13 @@ from pathlib import Path
 
 import typer
 
-from tdterm.core.resolve import check_run
+from tdterm.core.files import atomic_write
+from tdterm.core.machine import resolve_precision
+from tdterm.core.plugins import PluginError, allow_plugins, load_plugins
+from tdterm.core.resolve import budget_warnings, check_run
+from tdterm.core.runs import RunConfig
+from tdterm.core.task_table import MissingExtraError, get_task
+from tdterm.train.tensorboard import EXTRA_HINT, available
 from tdterm_cli.common import UsageError, fail, parse_sets, stdout_for_results
 
 
@@ -51,9 +57,6 @@ def train(
     """Train one run, test its deterministic policy and print the result."""
     # One thread per process, as grid workers run: set before torch's OpenMP starts.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from tdterm.core.plugins import PluginError, allow_plugins, load_plugins
-    from tdterm.core.runs import RunConfig
-    from tdterm.core.task_table import MissingExtraError, get_task
 
     allow_plugins([*(handler_modules or ()), *(task_modules or ())])  # named on this command line: consent
     try:
@@ -62,8 +65,6 @@ def train(
             truncation = get_task(task).default_truncation
         overrides = parse_sets(sets)
         if overrides.get("precision") == "auto":  # resolved here: the run stores what it trained in
-            from tdterm.core.machine import resolve_precision
-
             overrides["precision"] = resolve_precision("auto")
         config = RunConfig(
             algo, handler, task, sign, seed, episodes, max_steps, test_episodes, truncation, lam, overrides,
@@ -73,24 +74,19 @@ def train(
     except (ValueError, UsageError, PluginError) as exc:
         raise fail(str(exc))
     if tensorboard is not None:
-        from tdterm.train.tensorboard import EXTRA_HINT, available
-
         if not available():
             raise fail(EXTRA_HINT)
-    from tdterm.train.training import budget_warnings
 
     for line in budget_warnings([config]):
         typer.echo(f"warning: {line}", err=True)
     out = stdout_for_results() if as_json else sys.stdout
-    from tdterm_cli.progress import train_with_progress
+    from tdterm_cli.progress import train_with_progress  # noqa: PLC0415  (loads rich on first use)
 
     try:
         result = train_with_progress(config, tensorboard=tensorboard)
     except MissingExtraError as exc:
         raise fail(str(exc))
     if policy_out is not None and result.policy is not None:
-        from tdterm.core.files import atomic_write
-
         atomic_write(policy_out, lambda f: f.write(result.policy))
     for line in budget_warnings([config], result):
         typer.echo(f"warning: {line}", err=True)
@@ -115,6 +111,6 @@ def train(
         out.write(json.dumps({k: getattr(result, k) for k in keys}) + "\n")
         out.flush()
         return
-    from tdterm_cli.progress import print_result
+    from tdterm_cli.progress import print_result  # noqa: PLC0415  (loads rich on first use)
 
     print_result(result)

@@ -7,6 +7,13 @@ import os
 
 import typer
 
+from tdterm.core.provenance import code_version
+from tdterm.core.runs import MAX_SEED
+from tdterm.core.task_table import tasks_of_table
+from tdterm.grids.replicate import cells_of, replicate
+from tdterm.grids.verify import EXIT_DIFFERS, EXIT_NOT_COMPARABLE, cheapest, cost, group_of, sample
+from tdterm.grids.verify import verify as verify_runs
+from tdterm.results.report import format_number
 from tdterm_cli.common import (
     AllowPlugins,
     Db,
@@ -70,10 +77,6 @@ def verify(
             raise fail(f"{name} must be at least 1, got {n}")
     store = open_store(db, must_exist=True, allow_empty=False)
 
-    from tdterm.core.provenance import code_version
-    from tdterm.grids.verify import EXIT_DIFFERS, EXIT_NOT_COMPARABLE, cheapest, sample
-    from tdterm.grids.verify import verify as verify_runs
-
     finished = _finished(store)
     if run_ids:
         by_id = {r.id: r for r in finished}
@@ -85,7 +88,6 @@ def verify(
         raise fail(f"the database {store.display_url} holds no finished runs")
     else:
         runs = cheapest(finished, cheapest_n) if cheapest_n else sample(finished, sample_n)
-    from tdterm.grids.verify import group_of
 
     members: dict = {}  # every run a re-run trains: the chosen ones and their seed groups' members
     for run in runs:
@@ -132,8 +134,6 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
         raise fail(f"--table must be 1 or 2, got {table}")
     seed_list = None
     if seeds is not None:
-        from tdterm.core.runs import MAX_SEED
-
         try:
             seed_list = [int(s) for s in seeds.split(",") if s.strip()]
         except ValueError:
@@ -143,14 +143,10 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
     store = open_store(db, must_exist=True, allow_empty=False)
     from sqlalchemy import select
 
-    from tdterm.grids.replicate import cells_of, replicate
-    from tdterm.grids.verify import cost
-    from tdterm.results.store import Run
+    from tdterm.results.store import Run  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     picked = {r["id"] for r in selected_records(store, where, grid)}
     if table is not None:
-        from tdterm.core.task_table import tasks_of_table
-
         names = {t.name for t in tasks_of_table(table)}
         with store.session() as s:
             picked &= {i for i, t in s.execute(select(Run.id, Run.task)) if t in names}
@@ -171,7 +167,6 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
     typer.echo(f"replicating {len(cells)} cells ({n_runs} runs, {workers} at once) of {store.display_url}", err=True)
     result = replicate(cells, seeds=seed_list, workers=workers, stored_cells=list(every),
                        on_run=lambda done, total: typer.echo(f"  {done}/{total} runs done", err=True))  # fmt: skip
-    from tdterm.results.report import format_number
 
     rows = [("cell", "stored mean [95% CI]", "n", "re-run mean", "n", "within")]
     for c in result.cells:
@@ -194,7 +189,7 @@ def _replicate(db, cheapest_n, where, grid, table, seeds, workers, allow_plugins
 
 def _finished(store) -> list:
     """The finished runs, each row checked; a malformed one named and left out."""
-    from tdterm.results.store import Run
+    from tdterm.results.store import Run  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     runs = store.read(where=[Run.status == "done"])
     for line in store.malformed:

@@ -7,9 +7,10 @@ import json
 import pytest
 
 from tdterm.core.hyperparameters import BOOL, DEFAULTS, hp
+from tdterm.core.resolve import budget_warnings
 from tdterm.core.runs import RunConfig, check_group, run_key
 from tdterm.train.policy import Policy
-from tdterm.train.training import budget_warnings, train
+from tdterm.train.training import train
 
 
 def _stored(algorithm="ppo", **overrides):

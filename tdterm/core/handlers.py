@@ -35,6 +35,7 @@ A handler of your own (:func:`register_handler`, or a plug-in: :mod:`tdterm.core
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -82,7 +83,6 @@ def register_handler(
     """Add a handler to the registry so that every learner can use it by name. ``module``
     (default: the caller's) is recorded as its source; a name another module already
     registered is an error naming both."""
-    import sys
 
     if not isinstance(name, str) or not name or len(name) > 50:  # runs.handler holds 50 characters
         raise ValueError(f"a handler's name must be 1 to 50 characters, got {name!r}")

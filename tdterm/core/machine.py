@@ -12,9 +12,12 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import math
 import os
 import platform
+import stat
 import time
+from importlib import metadata
 from pathlib import Path
 
 __all__ = [
@@ -116,7 +119,6 @@ def _numpy_blas() -> str | None:
 
 
 def _probe_key() -> str:
-    from importlib import metadata
 
     try:
         torch_version = metadata.version("torch")  # torch-free: a cached answer imports nothing
@@ -193,8 +195,6 @@ def read_cache(path: Path) -> dict | None:
     regular file (a FIFO would block the read), over :data:`MAX_CACHE_BYTES`, not JSON, not
     an object, or holding a number that is not finite (``1e400``, ``NaN``). Cache contents are
     data: nothing in one is ever imported or run, and each reader checks its own fields."""
-    import math
-    import stat
 
     try:
         info = path.stat()

@@ -29,7 +29,11 @@ import os
 import re
 import sys
 from collections.abc import Iterable, Mapping
+from importlib import metadata
+from importlib.metadata import entry_points
 from typing import Any
+
+from tdterm import __version__
 
 __all__ = [
     "ALLOW_ENV",
@@ -56,12 +60,9 @@ _ENTRY_POINTS_LOADED = False
 def source_of(module: str) -> dict:
     """The module and, where an installed distribution provides it, that distribution's name
     and version."""
-    from importlib import metadata
 
     top = module.split(".")[0]
     if top == "tdterm":
-        from tdterm import __version__
-
         return {"module": module, "distribution": "tdterm", "version": __version__}
     try:
         names = metadata.packages_distributions().get(top) or []
@@ -183,8 +184,6 @@ def load_plugins(modules: Iterable[str] = (), *, trusted: bool = True, what: str
             )
     global _ENTRY_POINTS_LOADED
     if not _ENTRY_POINTS_LOADED:
-        from importlib.metadata import entry_points
-
         _ENTRY_POINTS_LOADED = True
         for group, kind in ((ENTRY_POINT_GROUP, "handler"), (TASK_ENTRY_POINT_GROUP, "task")):
             for ep in entry_points(group=group):

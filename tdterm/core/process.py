@@ -6,6 +6,7 @@ rather than leaving it to the worker.)"""
 
 from __future__ import annotations
 
+import ctypes
 import sys
 
 __all__ = ["module_command", "prepare_process", "tune_malloc"]
@@ -51,8 +52,6 @@ def tune_malloc() -> None:
         return
     _MALLOC_TUNED = True
     try:
-        import ctypes
-
         libc = ctypes.CDLL("libc.so.6")
         libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: glibc's largest (32 MiB on 64-bit)
         libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD

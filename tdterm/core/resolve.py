@@ -7,13 +7,16 @@ functions are the one place that turns its names into the things they name.
 
 from __future__ import annotations
 
-from tdterm.core.algorithms import learner_config
+import json
+from collections.abc import Sequence
+
+from tdterm.core.algorithms import get_algorithm, learner_config
 from tdterm.core.handlers import get_handler
 from tdterm.core.plugins import load_plugins
-from tdterm.core.runs import RunConfig, check_count, check_lam, check_seed, check_truncation
+from tdterm.core.runs import RunConfig, RunResult, check_count, check_lam, check_seed, check_truncation
 from tdterm.core.task_table import TaskSpec, define_task, get_task, reward_offset
 
-__all__ = ["check_run", "run_task"]
+__all__ = ["budget_warnings", "check_run", "run_task"]
 
 
 def run_task(config: RunConfig) -> TaskSpec:
@@ -37,3 +40,43 @@ def check_run(config: RunConfig) -> None:
     reward_offset(run_task(config), config.sign)
     learner_config(config.algorithm, config.learner_overrides())
     check_truncation(config.truncation)
+
+
+def budget_warnings(configs: Sequence[RunConfig], result: RunResult | None = None) -> list[str]:
+    """One line per distinct budget too small for the learner to update even once (the run
+    would end as the untrained initial policy): PPO's first update waits for ``n_steps``
+    env steps, SAC's for ``learning_starts``. Before a run the budget's most steps are
+    checked; with ``result`` (one run), the steps it took."""
+    lines, seen = [], set()
+    for c in configs:
+        # One check per distinct budget and learner (a grid repeats them over seeds and handlers).
+        key = (
+            c.algorithm,
+            c.task,
+            c.episodes,
+            c.max_steps,
+            json.dumps(c.learner_overrides(), sort_keys=True, default=str),
+        )
+        if result is None and key in seen:
+            continue
+        seen.add(key)
+        spec = run_task(c)
+        hp = learner_config(c.algorithm, c.learner_overrides())
+        name = get_algorithm(c.algorithm).first_update
+        needed = max(getattr(hp, name), 1)
+        if result is not None:
+            if result.env_steps < needed:
+                lines.append(
+                    f"the run ended after {result.env_steps} env steps ({result.episodes} episodes), before "
+                    f"the {needed} its first update needs ({name}): it tested an untrained policy"
+                )
+            continue
+        most = c.episodes * spec.max_steps if c.max_steps is None else min(c.max_steps, c.episodes * spec.max_steps)
+        if most < needed:
+            lines.append(
+                f"{c.algorithm} on {c.task}: {c.episodes} episodes"
+                + (f" / {c.max_steps} steps" if c.max_steps else "")
+                + f" give at most {most} env steps, fewer than the {needed} its first update needs "
+                f"({name}): the run tests an untrained policy"
+            )
+    return lines

@@ -18,9 +18,13 @@ Three kinds of entries, one registry (:data:`TASKS`):
 
 from __future__ import annotations
 
+import dataclasses
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
+
+from tdterm.core.plugins import describe_source, source_of
 
 __all__ = [
     "BACKEND_EXTRAS",
@@ -173,16 +177,12 @@ def register_task(spec: TaskSpec, *, module: str | None = None) -> TaskSpec:
     ``source`` is left as built-in is recorded as the calling module's (``module``: another's),
     with its distribution and version. Registering the same task again is a no-op; another task
     under a taken name is a ValueError naming both."""
-    import dataclasses
-    import sys
 
     if not isinstance(spec, TaskSpec):
         raise ValueError(f"register_task takes a TaskSpec, got {type(spec).__name__}")
     if spec.source.get("kind", "built-in") == "built-in" and spec.source.get("module") is None:
         caller = module or sys._getframe(1).f_globals.get("__name__", "__main__")
         if caller != __name__:
-            from tdterm.core.plugins import source_of
-
             spec = dataclasses.replace(spec, source={"kind": "module", **source_of(caller)})
     _check_spec(spec)
     known = TASKS.get(spec.name)
@@ -197,8 +197,6 @@ def register_task(spec: TaskSpec, *, module: str | None = None) -> TaskSpec:
 def _where(source: Mapping[str, Any]) -> str:
     kind = source.get("kind")
     if kind == "module":
-        from tdterm.core.plugins import describe_source
-
         return describe_source(source)
     if kind == "spec":
         return "a grid spec's [task] table"
@@ -295,8 +293,6 @@ def task_rows() -> list[dict]:
         src = t.source
         kind = src.get("kind", "built-in")
         if kind == "module":
-            from tdterm.core.plugins import describe_source
-
             origin = describe_source(src)
         else:
             origin = {"spec": "grid spec"}.get(kind, "built-in")

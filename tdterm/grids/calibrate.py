@@ -29,6 +29,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 from tdterm.core.machine import cache_dir, cpu_flags, cpu_model, read_cache, resolve_precision, write_json
@@ -65,7 +66,7 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: str | None = None, 
     import torch
 
     torch.set_num_threads(1)
-    from tdterm.train.training import train, train_group
+    from tdterm.train.training import train, train_group  # noqa: PLC0415  (loads numpy on first use)
 
     precision = precision or resolve_precision("auto")
     signs = tuple(get_task(task).offsets) or ("original",)
@@ -122,7 +123,6 @@ def _key() -> str:
     rarely changes what a run costs, and this CPU's last measurement is far nearer the truth
     than another CPU's shipped table (the rates document names the code it was measured with,
     and every estimate says so)."""
-    from importlib import metadata
 
     try:
         torch_version = metadata.version("torch")

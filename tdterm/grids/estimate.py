@@ -22,7 +22,11 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from tdterm.core.algorithms import ALGORITHMS, learner_config
+from tdterm.core.machine import bf16_speedup, cpu_flags, cpu_model
+from tdterm.core.provenance import code_version
+from tdterm.core.runs import RunConfig
 from tdterm.core.task_table import TASKS
+from tdterm.grids.calibrate import cached
 
 RATES_FILE = Path(__file__).resolve().parents[1] / "data" / "rates.json"  # tdterm/data
 # A worker process's start before its first step: Python, torch, the simulator, the env
@@ -34,7 +38,6 @@ PROCESS_SECONDS = 3.0
 def rates() -> dict:
     """The rates the estimates use: {"cpu", "tasks": {task: {"ppo": ..., "sac-bf16-x8": ...}},
     "source": "calibrated" or "shipped"}: this machine's calibration, else the shipped table."""
-    from tdterm.grids.calibrate import cached
 
     doc = cached()
     if doc is not None:
@@ -50,7 +53,6 @@ def source() -> str:
     r = rates()
     if r["source"] == "calibrated":
         line = f"rates measured on this CPU ({r.get('cpu', '?')}) by tdterm calibrate"
-        from tdterm.core.provenance import code_version
 
         made = str(r.get("code_version", "?"))
         if made.removesuffix(".dirty") != code_version().removesuffix(".dirty"):
@@ -113,15 +115,12 @@ def _sac_rates(measured: dict, precision: str, stack: int) -> dict | None:
         if precision == "bf16" and "sac-fp32-x8" in measured:
             # A bf16 stack where this CPU's calibration is fp32's (bf16 is slow here): fp32's
             # updates at the bf16 products' measured slow-down.
-            from tdterm.core.machine import bf16_speedup
 
             r = dict(measured["sac-fp32-x8"])
             r["update_s_per_step"] /= min(1.0, bf16_speedup())
             return r
     single = measured.get("sac-fp32-x1")  # one a process (a bound for a stack of fp32 runs)
     if single is not None and precision == "bf16" and rates()["source"] == "calibrated":
-        from tdterm.core.machine import bf16_speedup
-
         speedup = bf16_speedup()
         if speedup < 1.0:  # bf16 one a process where bf16 is slow: fp32's updates at its slow-down
             single = {**single, "update_s_per_step": single["update_s_per_step"] / speedup}
@@ -142,8 +141,6 @@ def observed_rates(records: Iterable[dict]) -> dict[tuple, float]:
     included, beside whatever else ran then, as a grid of the same workers runs again), a
     stack's over its members. Runs made on another CPU model or flags, resumed from a
     checkpoint, or of a configuration this code cannot read are left out."""
-    from tdterm.core.machine import cpu_flags, cpu_model
-    from tdterm.core.runs import RunConfig
 
     here, flags = cpu_model(), list(cpu_flags())
     by_key: dict[tuple, list[float]] = {}

@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -30,7 +31,15 @@ from typing import Any
 import tomllib
 
 from tdterm.core.algorithms import ALGORITHMS
+from tdterm.core.handlers import HANDLERS
+from tdterm.core.hyperparameters import PRECISIONS
+from tdterm.core.machine import resolve_precision
+from tdterm.core.plugins import PluginError, load_plugins
 from tdterm.core.runs import RunConfig, check_count, check_lam, check_seed, check_truncation
+from tdterm.core.task_table import TASKS, define_task, get_task
+from tdterm.grids.estimate import DEFAULT_STACK, choose_stack, grid_seconds, source
+from tdterm.results.report import short_count
+from tdterm.train.learners import learner_config
 
 __all__ = [
     "GridSpec",
@@ -159,7 +168,6 @@ class GridSpec:
         return out
 
     def _task_truncation(self, task: str) -> str:
-        from tdterm.core.task_table import get_task
 
         definition = self.task_definitions.get(task)
         if definition is not None:
@@ -185,7 +193,6 @@ class GridSpec:
         del d["task_definitions"]
         if self.task_definitions:
             d[TASK_TABLE] = json.loads(json.dumps(self.task_definitions))
-        from tdterm.core.handlers import HANDLERS
 
         # Where each handler came from when the grid was launched, where one is a plug-in's.
         sources = {h: HANDLERS[h].source for h in self.handlers if h in HANDLERS}
@@ -196,7 +203,6 @@ class GridSpec:
     def with_precision(self, precision: str, speedup: float | None = None) -> GridSpec:
         """The grid with every learner's ``precision`` set (tdterm run --precision); ``auto``
         resolved by this CPU (``speedup``: its bf16 speed-up, measured when not given)."""
-        from tdterm.core.hyperparameters import PRECISIONS
 
         if precision not in PRECISIONS + ("auto",):
             raise SpecError(f"unknown precision {precision!r}; known: {', '.join(PRECISIONS + ('auto',))}")
@@ -205,10 +211,6 @@ class GridSpec:
         return dataclasses.replace(self, learners=learners).validate()
 
     def validate(self) -> GridSpec:
-        from tdterm.core.handlers import HANDLERS
-        from tdterm.core.plugins import PluginError, load_plugins
-        from tdterm.core.task_table import TASKS, define_task, get_task
-        from tdterm.train.learners import learner_config
 
         for key, what in (("handler_modules", "handler"), ("task_modules", "task")):
             if not isinstance(getattr(self, key), (list, tuple)):
@@ -238,7 +240,7 @@ class GridSpec:
                 raise SpecError(f"'{axis}' must list at least one value")
             if len(set(values)) != len(values):
                 raise SpecError(f"'{axis}' lists a value twice: {list(values)}")
-        from tdterm.results.store.models import MAX_GRID_NAME
+        from tdterm.results.store.models import MAX_GRID_NAME  # noqa: PLC0415  (loads sqlalchemy on first use)
 
         try:
             for seed in self.seeds:
@@ -294,7 +296,6 @@ class GridSpec:
         """(core-hours, wall hours with ``workers`` processes) of the grid on this machine's
         measured rates (:mod:`tdterm.grids.estimate`), SAC stacked ``stack`` to a process (default:
         what `tdterm run` chooses for these workers)."""
-        from tdterm.grids.estimate import choose_stack, grid_seconds
 
         runs = self.runs()
         if stack is None:
@@ -309,7 +310,6 @@ def resolve_precisions(learners: Mapping[str, Mapping], algorithms, speedup: flo
     replaced by what this CPU resolves it to (:func:`tdterm.core.machine.resolve_precision`;
     ``speedup`` given: without measuring). A grid is one configuration wherever it is run:
     its runs are stored with the precision resolved where the grid was created."""
-    from tdterm.core.machine import resolve_precision
 
     out = {algo: dict(table) for algo, table in learners.items()}
     for algo in algorithms:
@@ -368,8 +368,6 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
         kwargs["task_definitions"] = {k: dict(v) for k, v in table.items()}
     if "truncation" not in data and kwargs["tasks"] and all(isinstance(t, str) for t in kwargs["tasks"]):
         # No truncation given: each task's own, where one has its own (stored as before otherwise).
-        from tdterm.core.plugins import PluginError, load_plugins
-        from tdterm.core.task_table import TASKS
 
         try:
             load_plugins(kwargs.get("task_modules") or (), trusted=True, what="task")
@@ -396,7 +394,6 @@ MAX_SPEC_BYTES = 1 << 20
 
 
 def load_spec(path: Path | str) -> GridSpec:
-    import stat
 
     path = Path(path)
     try:
@@ -463,9 +460,6 @@ def presets_table(cores: int) -> tuple[list[tuple[str, ...]], str]:
     """`tdterm run --list-presets`: a header row and one row per preset (name, runs, budget,
     seeds, core-hours, wall hours on ``cores`` workers, sweeps), and the note saying where the
     hours come from."""
-    from tdterm.core.machine import resolve_precision
-    from tdterm.grids.estimate import DEFAULT_STACK, source
-    from tdterm.results.report import short_count
 
     rows = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
     for name in PRESETS:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from tdterm.grids.execution.base import EXECUTORS, load_executor
+from tdterm.train.tensorboard import EXTRA_HINT, available
 
 __all__ = ["Launch", "LaunchError", "WORKERS_PER_CORE", "check_launch", "default_checkpoint_dir", "make_executor"]
 
@@ -104,7 +105,6 @@ def check_checkpoint_dir(path: Path) -> Path:
 
 def check_tensorboard(path: Path) -> Path:
     """The TensorBoard folder (made, never a chain of folders) and the extra it needs."""
-    from tdterm.train.tensorboard import EXTRA_HINT, available
 
     if not available():
         raise LaunchError(EXTRA_HINT)

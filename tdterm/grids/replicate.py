@@ -19,7 +19,13 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from multiprocessing import get_context
+
+from tdterm.core.runs import RunConfig
+from tdterm.core.stats import bootstrap_ci
+from tdterm.results.report import summarize
 
 __all__ = ["CellReplication", "GroupReplication", "Replication", "cells_of", "replicate"]
 
@@ -103,8 +109,7 @@ def _worker_init() -> None:
 
 
 def _train_one(config: dict) -> float | None:
-    from tdterm.core.runs import RunConfig
-    from tdterm.train.training import train
+    from tdterm.train.training import train  # noqa: PLC0415  (loads numpy on first use)
 
     return train(RunConfig.from_dict(config), diagnostics=False).test_median
 
@@ -120,11 +125,6 @@ def replicate(
     """Re-run ``cells`` (:func:`cells_of`, perhaps a subset) with their stored seeds, or
     ``seeds``, and compare; ``on_run(done, total)`` after each run. A group's verdicts are
     compared where every handler of it among ``stored_cells`` (default: ``cells``) was re-run."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
-
-    from tdterm.core.stats import bootstrap_ci
-    from tdterm.results.report import summarize
 
     jobs: list[tuple[tuple, dict]] = []
     out: dict[tuple, CellReplication] = {}

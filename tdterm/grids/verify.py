@@ -16,10 +16,14 @@ from __future__ import annotations
 
 import math
 import random
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+from tdterm.core.provenance import bit_differences, provenance
 from tdterm.core.resolve import check_run
+from tdterm.core.runs import RunConfig, check_group
+from tdterm.grids.estimate import run_seconds
 
 __all__ = [
     "EXIT_DIFFERS",
@@ -61,8 +65,6 @@ def cost(run) -> float:
     of its stored budget (what a re-run is allowed to train), times its group's size (a
     stacked run re-runs with its group). The row's own ``env_steps`` is not used: a re-run
     trains the budget, not what a row says it took."""
-    from tdterm.core.runs import RunConfig
-    from tdterm.grids.estimate import run_seconds
 
     group = len(run.seed_group) if isinstance(run.seed_group, list) and run.seed_group else 1
     try:
@@ -113,7 +115,7 @@ def compare(run, result) -> list[str]:
 def _member_run(store, run, key: list):
     """The stored run of a stack member [handler, sign, seed, config hash] of ``run``'s stack."""
 
-    from tdterm.results.store import Run
+    from tdterm.results.store import Run  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     handler, sign, seed, digest = key
     found = store.read(where=[
@@ -134,7 +136,7 @@ def group_of(store, run) -> list:
     its seed group (a cell's seeds) or its stack's members, or ``[run]``. A LookupError where
     its stored group is malformed or names a run that is not stored."""
 
-    from tdterm.results.store import Run
+    from tdterm.results.store import Run  # noqa: PLC0415  (loads sqlalchemy on first use)
 
     group = run.seed_group
     if not group:
@@ -168,11 +170,8 @@ def verify(
 ) -> list[Verdict]:
     """Re-execute each of ``runs`` (done rows of ``store``, diverged ones included) and compare;
     a run whose provenance is not comparable with this machine's is not re-run unless ``anyway``."""
-    import time
 
-    from tdterm.core.provenance import bit_differences, provenance
-    from tdterm.core.runs import RunConfig, check_group
-    from tdterm.train.training import train_group
+    from tdterm.train.training import train_group  # noqa: PLC0415  (loads numpy on first use)
 
     here = provenance()
     verdicts = []

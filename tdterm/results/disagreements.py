@@ -38,6 +38,7 @@ import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from tdterm.core.diagnostics import series
 from tdterm.results.claims import paper_scales, table_groups
 from tdterm.results.report import CELL, Cell, PaperTable, algorithm_label, build_table, format_number
 
@@ -56,7 +57,6 @@ def trend(diagnostics: dict | None, fraction: float = 0.2) -> float | None:
     """The mean training return over the last ``fraction`` of a run's env steps minus that over
     the ``fraction`` before (the stored points of :mod:`tdterm.core.diagnostics`), None where either
     stretch holds no point."""
-    from tdterm.core.diagnostics import series
 
     xs, ys = series(diagnostics, "return", "env_steps")
     if not xs:

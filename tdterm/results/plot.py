@@ -11,8 +11,11 @@ import numpy as np
 import pandas as pd
 
 from tdterm.core.algorithms import ALGORITHMS
+from tdterm.core.diagnostics import metric_names, series
 from tdterm.core.handlers import PAPER_HANDLERS
-from tdterm.results.report import PAPER_TABLES, algorithm_label
+from tdterm.core.stats import BOOTSTRAP
+from tdterm.results.report import PAPER_TABLES, algorithm_label, task_columns
+from tdterm.results.selection import by_value, value_text
 
 
 def _smooth(curve: np.ndarray, window: int) -> np.ndarray:
@@ -43,7 +46,6 @@ def _series(record, metric: str, x: str) -> tuple[np.ndarray, np.ndarray]:
     """A run's stored points of ``metric`` against ``x`` (``env_steps`` or ``episode``): from
     its diagnostics, or for ``return`` against episodes of a run stored without them, its
     learning curve."""
-    from tdterm.core.diagnostics import series
 
     diagnostics = record.get("diagnostics")
     if isinstance(diagnostics, dict):
@@ -107,11 +109,11 @@ def plot_learning_curves(
     ``band``: ``sd`` or ``ci`` (a 95% bootstrap interval of the mean over seeds). ``by`` (a
     swept key: lam, value_bounds, sac.hidden, ...) draws one line per handler and value. Drawn
     ``COLUMN_WIDTH_IN`` wide, two panels a row, 8-pt text."""
-    import matplotlib
+    import matplotlib  # noqa: PLC0415  (matplotlib loads on first use)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import matplotlib.ticker
+    import matplotlib.pyplot as plt  # noqa: PLC0415  (matplotlib loads on first use)
+    import matplotlib.ticker  # noqa: PLC0415  (matplotlib loads on first use)
 
     if tasks is None and table not in PAPER_TABLES:
         raise ValueError(f"unknown table {table!r}; known tables: 1, 2")
@@ -122,8 +124,6 @@ def plot_learning_curves(
     metrics = [metric] if isinstance(metric, str) else list(metric)
     runs = _frame(runs, ["algorithm", "handler", "task", "reward_sign", "seed", "learning_curve", "diagnostics"])
     if tasks is not None:
-        from tdterm.results.report import task_columns
-
         columns = task_columns(tasks, runs.to_dict("records"))
     else:
         columns = PAPER_TABLES[table]
@@ -139,8 +139,6 @@ def plot_learning_curves(
                 points[(index, name)] = (xs, _smooth(ys, smooth))
     runs = runs.loc[sorted({i for i, _ in points})].copy()
     if by is not None:
-        from tdterm.results.selection import by_value, value_text
-
         runs["handler"] = [f"{r['handler']} {by}={value_text(by_value(r, by))}" for _, r in runs.iterrows()]
     algorithms = [a for a in ALGORITHMS if a in set(runs["algorithm"])]
     if not algorithms:
@@ -226,7 +224,6 @@ def _handler_rank(label: str) -> int:
 
 
 def _metrics(diagnostics: dict) -> list[str]:
-    from tdterm.core.diagnostics import metric_names
 
     return metric_names(diagnostics)
 
@@ -255,13 +252,11 @@ def plot_profiles(runs, out: Path, *, table: int = 1, thresholds: int = 101) -> 
     exceeds each threshold, one line per handler) and the interquartile mean of the
     normalised scores per handler, both with 95% stratified-bootstrap bands
     (:mod:`tdterm.core.stats`: scipy.stats.bootstrap, each column's seeds resampled on their own)."""
-    import matplotlib
+    import matplotlib  # noqa: PLC0415  (matplotlib loads on first use)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from scipy.stats import bootstrap, trim_mean
-
-    from tdterm.core.stats import BOOTSTRAP
+    import matplotlib.pyplot as plt  # noqa: PLC0415  (matplotlib loads on first use)
+    from scipy.stats import bootstrap, trim_mean  # noqa: PLC0415  (scipy loads on first use)
 
     frame = normalized_scores(runs, table)
     taus = np.linspace(0.0, 1.0, thresholds)

@@ -21,8 +21,12 @@ from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
+from tdterm.core.algorithms import ALGORITHMS
 from tdterm.core.handlers import PAPER_HANDLERS
-from tdterm.core.stats import holm, one_sided_welch
+from tdterm.core.stats import BOOTSTRAP as b
+from tdterm.core.stats import bootstrap_ci, holm, improvement_ci, iqm, one_sided_welch, probability_of_improvement
+from tdterm.core.task_table import TASKS, tasks_of_table
+from tdterm.results.selection import by_value, check_configurations, value_text
 
 # Plain Python throughout -- no pandas, no NumPy: `tdterm report` starts in a fraction of the
 # time those imports take (pandas alone was most of its start-up).
@@ -66,7 +70,6 @@ UNDERLINE_RULE = (
 
 def algorithm_label(algorithm: str) -> str:
     """The paper's row label of an algorithm ("PPO-based"), from the algorithm registry."""
-    from tdterm.core.algorithms import ALGORITHMS
 
     entry = ALGORITHMS.get(algorithm)
     return entry.label if entry is not None else algorithm
@@ -82,7 +85,6 @@ class Column:
 def _paper_columns(table: int) -> list[Column]:
     """A paper table's columns, from the task table: Table I a column per task and sign
     (positive, negative), Table II one per task (original reward)."""
-    from tdterm.core.task_table import tasks_of_table
 
     if table == 1:
         return [
@@ -101,7 +103,6 @@ SIGN_ORDER = ("positive", "negative", "original")
 def task_columns(tasks: Sequence[str], runs: Iterable[Record]) -> list[Column]:
     """A table of any tasks (``tdterm report --tasks``): a column per task and each sign its
     runs have (positive, negative, original), headed by the task's column name (or its name)."""
-    from tdterm.core.task_table import TASKS
 
     records = _records(runs)
     out = []
@@ -119,7 +120,6 @@ def task_columns(tasks: Sequence[str], runs: Iterable[Record]) -> list[Column]:
 
 def tasks_of_runs(runs: Iterable[Record]) -> list[str]:
     """The tasks runs hold: registered ones in the registry's order, then the others by name."""
-    from tdterm.core.task_table import TASKS
 
     held = {r["task"] for r in _records(runs)}
     return [t for t in TASKS if t in held] + sorted(held - set(TASKS))
@@ -152,7 +152,6 @@ def summarize(runs, alpha: float = 0.05, *, ci: bool = False, bootstrap: Mapping
     export`` give them), a cell holding two configurations is refused
     (:class:`tdterm.results.selection.MixedConfigurations`), never averaged.
     """
-    from tdterm.core.stats import iqm
 
     runs = _records(runs)
     values: dict[tuple, list[float]] = {}
@@ -163,8 +162,6 @@ def summarize(runs, alpha: float = 0.05, *, ci: bool = False, bootstrap: Mapping
         if not _missing(run["test_median"]):
             values.setdefault(tuple(run[c] for c in CELL), []).append(float(run["test_median"]))
     if runs and all("config_hash" in r for r in runs):
-        from tdterm.results.selection import check_configurations
-
         check_configurations([r for r in runs if not _missing(r["test_median"])])
     out = [
         {
@@ -180,8 +177,6 @@ def summarize(runs, alpha: float = 0.05, *, ci: bool = False, bootstrap: Mapping
         for key, v in values.items()
     ]
     if ci:
-        from tdterm.core.stats import bootstrap_ci
-
         for cell, v in zip(out, values.values()):
             for name, prefix in (("mean", "ci"), ("iqm", "iqm"), ("median", "median")):
                 cell[f"{prefix}_low"], cell[f"{prefix}_high"] = bootstrap_ci(v, name, **(bootstrap or {}))
@@ -205,7 +200,6 @@ def improvements(runs, *, bootstrap: Mapping[str, Any] | None = None) -> list[di
     """Per (algorithm, task, reward_sign) group of two or more handlers: for each handler X,
     P(X > Y) over seeds against the best other handler Y (highest mean), with its bootstrap
     interval. Records: algorithm, task, reward_sign, handler, other, p, low, high, n, n_other."""
-    from tdterm.core.stats import improvement_ci, probability_of_improvement
 
     values: dict[tuple, list[float]] = {}
     for run in _records(runs):
@@ -328,8 +322,6 @@ def build_table(
     if not runs and not paper:
         raise LookupError(f"the database holds no runs for {table_name(table)} (--paper shows the published table)")
     if by is not None:
-        from tdterm.results.selection import by_value, check_configurations, value_text
-
         check_configurations(runs, by)
         runs = [{**r, "handler": f"{r['handler']} {by}={value_text(by_value(r, by))}"} for r in runs]
     done = [r for r in runs if r["status"] == "done" and not _missing(r["test_median"])]
@@ -341,7 +333,6 @@ def build_table(
     published = {}
     if paper:
         published = {(p["algorithm"], p["handler"], p["task"], p["reward_sign"]): p for p in load_published()}
-    from tdterm.core.algorithms import ALGORITHMS
 
     # With no runs at all (and --paper), the rows are the paper's.
     present = {r["algorithm"] for r in runs} or set(ALGORITHMS)
@@ -522,7 +513,6 @@ def budget_line(table: PaperTable) -> str:
 
 def interval_line(table: PaperTable) -> str:
     """How the intervals were computed (printed under a table that shows them)."""
-    from tdterm.core.stats import BOOTSTRAP as b
 
     return (
         f"Intervals: {b['level']:.0%} {b['method']} bootstrap over seeds (scipy.stats.bootstrap), "

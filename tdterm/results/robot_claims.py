@@ -33,6 +33,7 @@ import math
 import statistics
 from collections.abc import Iterable, Mapping
 
+from tdterm.core.handlers import PAPER_HANDLERS
 from tdterm.core.stats import holm, one_sided_welch
 
 __all__ = ["HOLD_STILL_AMPLITUDE", "LOWEST_REWARD", "ROBOT_TASKS", "SWING_AMPLITUDE", "evidence",
@@ -121,7 +122,6 @@ COLUMNS = [
 
 
 def evidence_table(ev: dict[str, list[dict]]) -> str:
-    from tdterm.core.handlers import PAPER_HANDLERS
 
     handlers = [h for h in PAPER_HANDLERS if h in ev] + sorted(set(ev) - set(PAPER_HANDLERS))
     lines = ["| handler | seeds | " + " | ".join(label for _, label, _ in COLUMNS) + " |",

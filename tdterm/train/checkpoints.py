@@ -17,7 +17,7 @@ __all__ = ["load_checkpoint", "save_checkpoint"]
 def save_checkpoint(path: Path, state: dict) -> None:
     """Write ``state`` to ``path`` (write, fsync, rename): a kill mid-write leaves the previous
     checkpoint whole."""
-    import torch
+    import torch  # noqa: PLC0415  (torch loads on first use)
 
     path = Path(path)
     path.parent.mkdir(exist_ok=True)  # its folder, never a chain of them
@@ -35,7 +35,7 @@ def load_checkpoint(path: Path, config: RunConfig) -> dict | None:
     containers only, so a crafted file in a shared checkpoint folder cannot run code. A refused
     file is renamed to ``NAME.refused`` for inspection, so it is read once, not every attempt.
     """
-    import torch
+    import torch  # noqa: PLC0415  (torch loads on first use)
 
     path = Path(path)
     remove_stale_temps(path)

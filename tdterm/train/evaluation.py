@@ -45,7 +45,7 @@ def rollout(
     :class:`tdterm.train.policy.Policy`) acts stochastically instead, its noise seeded from the seed.
     ``metrics`` (a dict) receives, for each of the task's episode metrics, one value per episode:
     its sum over the steps divided by the time limit (as the training loop records them)."""
-    from tdterm.train.tasks import make_env  # the simulators load on first use
+    from tdterm.train.tasks import make_env  # noqa: PLC0415  (the simulators load on first use)
 
     spec = run_task(config)
     env = make_env(spec, config.sign, truncation=config.truncation, **({"render_mode": "rgb_array"} if film else {}))

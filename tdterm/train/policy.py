@@ -22,6 +22,8 @@ same weights), so rerunning the run's test episodes gives its stored test median
 from __future__ import annotations
 
 import io
+import stat
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,7 +56,7 @@ def policy_bytes(
 ) -> bytes:
     """A policy file's bytes (``layers``: fp32 tensors [W0, b0, ...] of one network;
     ``obs_norm``: the observation statistics, if the network reads normalized observations)."""
-    import torch
+    import torch  # noqa: PLC0415  (torch loads on first use)
 
     state = {
         "format": FORMAT,
@@ -104,7 +106,7 @@ def _obs_norm(norm: Any, observation_space: Any) -> dict | None:
     file) is a ValueError naming it, not a failure mid-episode."""
     if norm is None:
         return None
-    import torch
+    import torch  # noqa: PLC0415  (torch loads on first use)
 
     size = int(np.prod(observation_space["shape"])) if isinstance(observation_space, dict) else -1
     ok = isinstance(norm, dict) and all(
@@ -134,7 +136,6 @@ def _malformed(what: str) -> ValueError:
 
 
 def _policy_bytes(source: Any) -> bytes:
-    import stat
 
     if isinstance(source, (bytes, bytearray, memoryview)):
         data = bytes(source)
@@ -154,7 +155,6 @@ def _policy_bytes(source: Any) -> bytes:
 def _check_archive(data: bytes) -> None:
     """torch.save's zip archive: what its members say they unpack to, bounded, read from the
     archive's directory before any member is unpacked."""
-    import zipfile
 
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as archive:
@@ -178,7 +178,7 @@ def _dims(value: Any, what: str) -> list[int]:
 def _tensor(value: Any, what: str, dtype) -> Any:
     """A dense tensor of ``dtype`` whose storage holds every number it shows (a stride-0 or
     overlapping view would grow to its full size at its first copy)."""
-    import torch
+    import torch  # noqa: PLC0415  (torch loads on first use)
 
     if not isinstance(value, torch.Tensor) or value.dtype != dtype or value.layout != torch.strided:
         raise _malformed(f"{what} must be a {dtype} tensor")
@@ -194,7 +194,7 @@ def check_state(state: Any) -> None:
     fp32 (in, out) weights and (1, out) biases from the observation's size to the head's, the
     spaces' shapes and bounds of their sizes, ``log_std`` of the action's. A ValueError
     naming the first thing wrong."""
-    import torch
+    import torch  # noqa: PLC0415  (torch loads on first use)
 
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise ValueError(f"not a tdterm policy file (format {FORMAT})")
@@ -267,7 +267,7 @@ class Policy:
         :data:`MAX_POLICY_BYTES` of a regular file), ``torch.load(weights_only=True)``, every
         size checked before anything of its size is allocated: a damaged or crafted file is a
         ValueError naming what is wrong (:func:`check_state`), never a memory exhaustion."""
-        import torch
+        import torch  # noqa: PLC0415  (torch loads on first use)
 
         data = _policy_bytes(source)
         _check_archive(data)

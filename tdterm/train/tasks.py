@@ -120,20 +120,20 @@ class QuietBullet(gym.Wrapper):
 def _register_backend(spec: TaskSpec) -> None:
     try:
         if spec.env_id.startswith("tdterm/"):
-            from tdterm.train import envs  # noqa: F401  (registers tdterm's own envs)
+            from tdterm.train import envs  # noqa: F401, PLC0415  (registers tdterm's own envs)
         if spec.backend == "mujoco":
-            import mujoco  # noqa: F401
+            import mujoco  # noqa: F401, PLC0415
         elif spec.backend == "bullet":
             with _quiet_fds(1, 2):
-                import pybullet_envs_gymnasium  # noqa: F401  (registers the Bullet envs)
+                import pybullet_envs_gymnasium  # noqa: F401, PLC0415  (registers the Bullet envs)
         elif spec.backend == "dmc":
             # No screen: no OpenGL backend is needed to simulate, and without this dm_control
             # probes GLFW and warns "GLFWError ... DISPLAY" in every process. (Set MUJOCO_GL,
             # e.g. to egl, to render.)
             if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
                 os.environ["MUJOCO_GL"] = "disable"
-            import dm_control  # noqa: F401
-            import shimmy  # noqa: F401
+            import dm_control  # noqa: F401, PLC0415
+            import shimmy  # noqa: F401, PLC0415
 
             gym.register_envs(shimmy)
     except ImportError as exc:

@@ -9,9 +9,12 @@ stays the record of truth; these files are for watching.
 
 from __future__ import annotations
 
+import importlib.util
 import re
 from collections.abc import Sequence
 from pathlib import Path
+
+from tdterm.core.runs import run_key
 
 __all__ = [
     "EXTRA_HINT",
@@ -25,7 +28,6 @@ EXTRA_HINT = "TensorBoard logs need the 'tensorboard' extra: pip install 'tdterm
 
 def available() -> bool:
     """Whether the writer's package is installed (checked without importing torch)."""
-    import importlib.util
 
     return importlib.util.find_spec("tensorboard") is not None
 
@@ -33,7 +35,6 @@ def available() -> bool:
 def run_folder(config) -> str:
     """``ALGO-TASK-SIGN-HANDLER-seedN-HASH``: one grid point; HASH, the first 8 characters of
     its stored ``config_hash``, tells sweeps apart."""
-    from tdterm.core.runs import run_key
 
     name = f"{config.algorithm}-{config.task}-{config.sign}-{config.handler}-seed{config.seed}"
     return re.sub(r"[^A-Za-z0-9_.=-]", "_", name) + "-" + run_key(config)[-1][:8]
@@ -44,7 +45,7 @@ class RunWriters:
 
     def __init__(self, root: Path, configs: Sequence):
         try:
-            from torch.utils.tensorboard import SummaryWriter
+            from torch.utils.tensorboard import SummaryWriter  # noqa: PLC0415  (torch loads on first use)
         except ImportError as exc:  # torch's writer needs the tensorboard package
             raise ImportError(EXTRA_HINT) from exc
         self.writers = [SummaryWriter(str(Path(root) / run_folder(c)), flush_secs=10) for c in configs]

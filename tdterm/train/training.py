@@ -9,7 +9,6 @@ episode boundary ends with the result an uninterrupted run gives.
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from collections.abc import Callable, Sequence
@@ -18,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from tdterm.core.algorithms import get_algorithm, learner_config
 from tdterm.core.diagnostics import compact
 from tdterm.core.handlers import get_handler
 from tdterm.core.process import prepare_process
@@ -27,48 +25,11 @@ from tdterm.core.resolve import check_run, run_task
 from tdterm.core.runs import RunConfig, RunResult, check_group, episode_seed, is_one_cell, member_key
 from tdterm.train.checkpoints import load_checkpoint, save_checkpoint
 from tdterm.train.evaluation import add_metrics, rollout
+from tdterm.train.learners import Diverged, make_members
+from tdterm.train.learners.base import Transitions
+from tdterm.train.tensorboard import RunWriters
 
-__all__ = ["GroupOptions", "Stopped", "budget_warnings", "train", "train_group"]
-
-
-def budget_warnings(configs: Sequence[RunConfig], result: RunResult | None = None) -> list[str]:
-    """One line per distinct budget too small for the learner to update even once (the run
-    would end as the untrained initial policy): PPO's first update waits for ``n_steps``
-    env steps, SAC's for ``learning_starts``. Before a run the budget's most steps are
-    checked; with ``result`` (one run), the steps it took."""
-    lines, seen = [], set()
-    for c in configs:
-        # One check per distinct budget and learner (a grid repeats them over seeds and handlers).
-        key = (
-            c.algorithm,
-            c.task,
-            c.episodes,
-            c.max_steps,
-            json.dumps(c.learner_overrides(), sort_keys=True, default=str),
-        )
-        if result is None and key in seen:
-            continue
-        seen.add(key)
-        spec = run_task(c)
-        hp = learner_config(c.algorithm, c.learner_overrides())
-        name = get_algorithm(c.algorithm).first_update
-        needed = max(getattr(hp, name), 1)
-        if result is not None:
-            if result.env_steps < needed:
-                lines.append(
-                    f"the run ended after {result.env_steps} env steps ({result.episodes} episodes), before "
-                    f"the {needed} its first update needs ({name}): it tested an untrained policy"
-                )
-            continue
-        most = c.episodes * spec.max_steps if c.max_steps is None else min(c.max_steps, c.episodes * spec.max_steps)
-        if most < needed:
-            lines.append(
-                f"{c.algorithm} on {c.task}: {c.episodes} episodes"
-                + (f" / {c.max_steps} steps" if c.max_steps else "")
-                + f" give at most {most} env steps, fewer than the {needed} its first update needs "
-                f"({name}): the run tests an untrained policy"
-            )
-    return lines
+__all__ = ["GroupOptions", "Stopped", "train", "train_group"]
 
 
 ProgressFn = Callable[[int, int, float], None]  # (episodes done, env steps, last return)
@@ -200,11 +161,9 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
     progress, checkpoint_paths, checkpoint_every, checkpoint_seconds = (
         o.progress, o.checkpoint_paths, o.checkpoint_every, o.checkpoint_seconds)  # fmt: skip
     on_result, diagnostics, tensorboard, stop = o.on_result, o.diagnostics, o.tensorboard, o.stop
-    import torch
+    import torch  # noqa: PLC0415  (torch loads on first use)
 
-    from tdterm.train.learners import Diverged, make_members
-    from tdterm.train.learners.base import Transitions
-    from tdterm.train.tasks import make_env
+    from tdterm.train.tasks import make_env  # noqa: PLC0415  (loads gymnasium on first use)
 
     prepare_process()  # one thread, malloc kept, subnormals flushed: every training process alike
     torch.manual_seed(configs[0].seed)
@@ -243,8 +202,6 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
             member.start_episode = len(member.curve)
     writers = None
     if tensorboard is not None:
-        from tdterm.train.tensorboard import RunWriters
-
         writers = RunWriters(tensorboard, configs)
 
     results: list[RunResult | None] = [None] * n

@@ -14,8 +14,9 @@ import time
 import uuid
 from pathlib import Path
 
-from distributed import Client, LocalCluster
+from distributed import Client, Event, LocalCluster
 
+from tdterm.core.plugins import allow_plugins as allow
 from tdterm.core.plugins import allowed
 from tdterm.grids.execution.base import Outcome, RunSpec
 from tdterm.grids.execution.local import LocalExecutor, remove_run_files
@@ -26,7 +27,6 @@ __all__ = ["DaskExecutor", "run_on_worker"]
 def _task_event(key: str, what: str = "cancel"):
     """The task's event the driver sets to stop it: ``cancel`` (now) or ``stop`` (at the runs'
     next episode ends, checkpointed)."""
-    from distributed import Event
 
     return Event(f"{key}-{what}")
 
@@ -45,7 +45,6 @@ def run_on_worker(
     local executor settles them. The driver cancels by setting the task's cancel event: the
     subprocess is then stopped here (``Future.cancel`` alone does not reach a running task);
     its stop event asks the subprocess to checkpoint its runs and end (LocalHandle.stop)."""
-    from tdterm.core.plugins import allow_plugins as allow
 
     allow(allow_plugins or [])  # the driver's consent, which this worker's environment lacks
     board = Path(tensorboard) if tensorboard else None

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from tdterm.core.files import atomic_write_text, fsync_dir, remove_stale_temps
 from tdterm.core.plugins import allowed
+from tdterm.core.process import module_command
 from tdterm.grids.execution.base import CONFIG_HASH, Outcome, RunSpec
 from tdterm.grids.execution.seal import is_sealed
 
@@ -73,7 +74,6 @@ def worker_command() -> list[str]:
     """The worker's command line. ``-P`` (Python 3.11+) keeps the working folder off
     ``sys.path``, so a ``tdterm/`` folder there (a checkout) cannot shadow the installed
     package; the worker also starts in its checkpoint folder, for Python 3.10."""
-    from tdterm.core.process import module_command
 
     return module_command("tdterm.grids.execution.worker")
 

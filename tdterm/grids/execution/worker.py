@@ -30,7 +30,12 @@ import sys
 import traceback
 from pathlib import Path
 
+from tdterm.core.files import atomic_write_text
+from tdterm.core.plugins import allow_plugins
 from tdterm.core.resolve import check_run
+from tdterm.core.runs import RunConfig
+from tdterm.core.task_table import MissingExtraError
+from tdterm.grids.execution.seal import seal
 
 # Errors that fail the same way on every attempt: retrying them only repeats the cause.
 NOT_RETRYABLE = (ImportError, SyntaxError)
@@ -45,10 +50,6 @@ class ConfigError(ValueError):
 def is_retryable(exc: BaseException) -> bool:
     if isinstance(exc, NOT_RETRYABLE + (ConfigError,)):
         return False
-    try:
-        from tdterm.core.task_table import MissingExtraError
-    except Exception:
-        return True
     return not isinstance(exc, MissingExtraError)
 
 
@@ -56,11 +57,7 @@ def run_spec(spec: dict, progress_fd: int | None = None, keys: list | None = Non
     """Train the spec's runs -- one, or several seeds of one cell together -- writing each
     run's result file the moment that run is done, sealed with that run's key (``keys``, in
     the order of the spec's runs; tdterm.grids.execution.seal)."""
-    from tdterm.core.files import atomic_write_text
-    from tdterm.core.plugins import allow_plugins
-    from tdterm.core.runs import RunConfig
-    from tdterm.grids.execution.seal import seal
-    from tdterm.train.training import Stopped, train_group
+    from tdterm.train.training import Stopped, train_group  # noqa: PLC0415  (loads numpy on first use)
 
     members = spec["runs"]
     if not isinstance(keys, list) or len(keys) != len(members) or not all(isinstance(k, str) for k in keys):

@@ -4,8 +4,11 @@ transactions retried while another writer holds the lock. :class:`Database` is t
 
 from __future__ import annotations
 
+import hashlib
 import os
+import re
 import socket
+import sqlite3
 import stat
 import sys
 import time
@@ -13,8 +16,9 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TypeVar
+from urllib.parse import quote
 
-from sqlalchemy import create_engine, event
+from sqlalchemy import create_engine, event, inspect, text
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session
@@ -91,8 +95,6 @@ def _connect_read_only(path: Path):
     and ``immutable=1`` where the file is in WAL mode and has no ``-wal`` beside it (no other
     connection is open: SQLite would otherwise create ``-wal`` and ``-shm`` files, which a
     reader cannot remove, beside a database it only read)."""
-    import sqlite3
-    from urllib.parse import quote
 
     uri = f"file:{quote(str(path.resolve()))}?mode=ro"
     try:
@@ -122,7 +124,7 @@ def _on_connect_sqlite(dbapi_connection, _record, *, writer: bool, private: Path
 
 
 def _alembic_config(connection):
-    from alembic.config import Config
+    from alembic.config import Config  # noqa: PLC0415  (alembic loads on first use)
 
     if not (MIGRATIONS / "env.py").exists():
         raise DatabaseError(
@@ -138,7 +140,6 @@ def _alembic_config(connection):
 def _revisions() -> dict[str, str | None]:
     """revision -> down_revision of the migrations shipped with this code (read from their
     files: read-only commands never import Alembic)."""
-    import re
 
     rev = re.compile(r"^revision\s*=\s*['\"]([^'\"]+)['\"]", re.M)
     down = re.compile(r"^down_revision\s*=\s*(?:['\"]([^'\"]+)['\"]|None)", re.M)
@@ -259,7 +260,6 @@ class Database:
         """The schema revision stored in the database (None: no tdterm schema yet).
 
         Read with a plain query rather than through Alembic, so read-only commands stay quick."""
-        from sqlalchemy import inspect, text
 
         if self.path is not None and not self.path.exists():
             return None  # connecting would create the file: a check must not
@@ -297,7 +297,7 @@ class Database:
         return current
 
     def upgrade(self) -> str:
-        from alembic import command
+        from alembic import command  # noqa: PLC0415  (alembic loads on first use)
 
         if self.check_schema() == head_revision():
             return head_revision()  # nothing to do: no write, no lock taken
@@ -310,7 +310,6 @@ class Database:
         autovacuum does this itself)."""
         if self.path is None:
             return
-        import sqlite3
 
         self.dispose()  # no pooled connection of ours may hold the file
         con = sqlite3.connect(self.path, isolation_level=None, timeout=LOCK_WAIT_SECONDS)
@@ -325,7 +324,6 @@ class Database:
         """Where this database is, as a digest: an SQLite file's host, device and inode (a copy,
         a clone or a download is another file), a server database's URL without its
         password. What a result secret is bound to (:meth:`RunQueue.result_secret`)."""
-        import hashlib
 
         if self.path is not None:
             info = self.path.stat()

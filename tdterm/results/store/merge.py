@@ -12,9 +12,11 @@ named. Nothing is imported from it: a run naming plug-in modules is copied, not 
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import statistics
+import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -144,8 +146,6 @@ def _policies(source, ids: list[int]) -> tuple[dict[int, bytes], list[str]]:
 
 
 def _is_zip(data: bytes) -> bool:
-    import io
-    import zipfile
 
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as archive:

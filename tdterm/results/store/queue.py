@@ -99,9 +99,9 @@ class RunQueue:
         """INSERT ... ON CONFLICT DO NOTHING on SQLite and PostgreSQL (plain INSERT elsewhere)."""
         name = self.write_engine.dialect.name
         if name == "sqlite":
-            from sqlalchemy.dialects.sqlite import insert as dialect_insert
+            from sqlalchemy.dialects.sqlite import insert as dialect_insert  # noqa: PLC0415  (sqlalchemy loads on first use)
         elif name == "postgresql":
-            from sqlalchemy.dialects.postgresql import insert as dialect_insert
+            from sqlalchemy.dialects.postgresql import insert as dialect_insert  # noqa: PLC0415  (sqlalchemy loads on first use)
         else:
             return insert(table)
         return dialect_insert(table).on_conflict_do_nothing()

@@ -132,7 +132,7 @@ class SwingChainEnv(ChainView, gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, render_mode: str | None = None, current_limit: float = CURRENT_LIMIT):
-        import mujoco
+        import mujoco  # noqa: PLC0415  (mujoco loads on first use)
 
         self._mj = mujoco
         self.model = mujoco.MjModel.from_xml_string(_model_xml())

@@ -43,6 +43,8 @@ from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.utils import obs_as_tensor
 
 from tdterm.core.handlers import get_handler, td_target
+from tdterm.core.plugins import load_handler_plugins
+from tdterm.core.runs import check_lam, check_truncation
 from tdterm.train.learners.common import RewardRange
 
 __all__ = ["HandlerPPO", "HandlerReplayBuffer", "HandlerSAC"]
@@ -50,8 +52,6 @@ __all__ = ["HandlerPPO", "HandlerReplayBuffer", "HandlerSAC"]
 
 def _set_handler(model, handler: str, lam: float, value_bounds: bool, truncation: str, targets: str) -> None:
     """Check the handler's settings (as a run's are checked) and keep them on ``model``."""
-    from tdterm.core.plugins import load_handler_plugins
-    from tdterm.core.runs import check_lam, check_truncation
 
     load_handler_plugins()
     get_handler(handler)

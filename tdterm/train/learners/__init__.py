@@ -11,6 +11,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from tdterm.core.algorithms import ALGORITHMS, Algorithm, get_algorithm, learner_config
+from tdterm.core.handlers import get_handler
 from tdterm.core.hyperparameters import Diverged, PPOConfig, SACConfig, apply_overrides
 
 __all__ = [
@@ -31,11 +32,11 @@ __all__ = [
 
 def __getattr__(name: str):
     if name == "SACLearner":
-        from tdterm.train.learners.sac import SACLearner
+        from tdterm.train.learners.sac import SACLearner  # noqa: PLC0415  (loads numpy, torch on first use)
 
         return SACLearner
     if name == "PPOLearner":
-        from tdterm.train.learners.ppo import PPOLearner
+        from tdterm.train.learners.ppo import PPOLearner  # noqa: PLC0415  (loads numpy, torch on first use)
 
         return PPOLearner
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
@@ -54,7 +55,6 @@ def make_learner(
 ):
     """The algorithm's own learner class with its defaults and ``overrides`` (``kwargs`` go to
     its constructor: e.g. SAC's ``capacity_hint``)."""
-    from tdterm.core.handlers import get_handler
 
     get_handler(handler)  # fail early with the list of known handlers
     config = learner_config(algo, overrides)
@@ -76,7 +76,6 @@ def make_members(
 ):
     """A :class:`~tdterm.train.learners.base.Learner` of the members ``seeds``: seeds of one grid
     cell (one ``handler`` and ``lam``), or of several cells of one task (one each)."""
-    from tdterm.core.handlers import get_handler
 
     for name in [handler] if isinstance(handler, str) else handler:
         get_handler(name)

@@ -36,7 +36,7 @@ class RunningMeanStd:
         self.count = total
 
     def state_dict(self) -> dict:
-        import torch  # checkpoints hold tensors: they load with weights_only=True
+        import torch  # noqa: PLC0415  (checkpoints hold tensors: they load with weights_only=True)
 
         return {"mean": torch.from_numpy(np.array(self.mean)), "var": torch.from_numpy(np.array(self.var)),
                 "count": float(self.count)}  # fmt: skip

@@ -32,6 +32,7 @@ from tdterm.train.learners.common import (
 )
 from tdterm.train.learners.normalize import ObservationNormalizer, RewardScaler
 from tdterm.train.learners.stacked import MemberAdam, StackedMLP
+from tdterm.train.policy import policy_bytes
 
 
 def _orthogonal(net: StackedMLP, out_gains: tuple[float, ...], generator: torch.Generator) -> None:
@@ -359,7 +360,6 @@ class PPOLearner:
 
     def policy(self, env, config: dict) -> bytes:
         """The final policy as a policy file (:mod:`tdterm.train.policy`): the mean network's row."""
-        from tdterm.train.policy import policy_bytes
 
         return policy_bytes(
             algorithm="ppo",

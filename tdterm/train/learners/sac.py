@@ -35,7 +35,7 @@ from tdterm.train.learners.common import (
     squashed_gaussian,
 )
 from tdterm.train.learners.stacked import MemberAdam, StackedMLP
-from tdterm.train.policy import LOG_STD_MAX, LOG_STD_MIN  # the clamp a saved policy applies too
+from tdterm.train.policy import LOG_STD_MAX, LOG_STD_MIN, policy_bytes  # the clamp a saved policy applies too
 
 
 class StackedReplay:
@@ -493,7 +493,6 @@ class SACLearner:
 
     def member_policy(self, m: int, env, config: dict) -> bytes:
         """Member ``m``'s final policy as a policy file (:mod:`tdterm.train.policy`)."""
-        from tdterm.train.policy import policy_bytes
 
         rows = self.actor.member_rows(m)
         return policy_bytes(

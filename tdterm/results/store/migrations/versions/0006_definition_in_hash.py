@@ -34,7 +34,7 @@ def _load(value):
 
 
 def upgrade() -> None:
-    from tdterm.core.runs import RunConfig, run_key
+    from tdterm.core.runs import RunConfig, run_key  # noqa: PLC0415  (today's run identity, read only when the migration runs)
 
     conn = op.get_bind()
     rows = conn.execute(
