@@ -71,7 +71,7 @@ def compact(rows: Sequence[dict], points: int = POINTS) -> dict | None:
             if name in AXES:
                 columns[name].append(chunk[-1].get(name))
                 continue
-            values = [r.get(name) for r in chunk if r.get(name) is not None]
+            values = [v for r in chunk if (v := r.get(name)) is not None]
             if not values:
                 columns[name].append(None)
             elif name in MAXIMA:

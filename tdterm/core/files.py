@@ -64,7 +64,10 @@ def atomic_write(path: Path, write: Callable[[IO[bytes]], None]) -> None:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write(path, lambda f: f.write(text.encode()))
+    def write(f: IO[bytes]) -> None:
+        f.write(text.encode())
+
+    atomic_write(path, write)
 
 
 def _writer_alive(name: str, mtime: float) -> bool:

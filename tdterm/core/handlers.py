@@ -38,7 +38,7 @@ import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, cast
 
 from tdterm.core.plugins import describe_source, source_of
 
@@ -189,7 +189,7 @@ def td_target(
     with torch.no_grad():
         reward, value, next_value = reward.detach(), value.detach(), next_value.detach()
         if bounds is not None:
-            lo, hi = bounds
+            lo, hi = cast("tuple[Any, Any]", bounds)  # a float or a tensor each: clamp takes both
             if bool(torch.as_tensor(lo > hi).any()):
                 raise ValueError(f"bounds must satisfy lo <= hi, got {bounds}")
             if stats is not None:

@@ -76,7 +76,7 @@ def source_of(module: str) -> dict:
     return {"module": module, "distribution": None, "version": None}
 
 
-def describe_source(source: dict | None) -> str:
+def describe_source(source: Mapping[str, Any] | None) -> str:
     if not source:
         return "an unknown module"
     version = f" {source['version']}" if source.get("version") else ""

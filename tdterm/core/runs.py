@@ -241,7 +241,7 @@ def run_key(config: RunConfig) -> tuple[str, str, str, str, int, str]:
     """(algorithm, handler, task, sign, seed, hash of everything else that changes the result:
     the budget, truncation, lambda, hyperparameters and, where present, the task's definition
     and the plug-in modules)."""
-    rest = {
+    rest: dict[str, Any] = {
         "episodes": config.episodes,
         "max_steps": config.max_steps,
         "test_episodes": config.test_episodes,

@@ -209,18 +209,19 @@ def calibrate(
     load = machine_load()  # before this calibration's own processes add theirs
     precision = precision or resolve_precision("auto")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
-    pending, running, results = list(tasks), [], {}
+    pending, results = list(tasks), {}
+    running: list[tuple[str, subprocess.Popen[str], Path]] = []
     start = time.perf_counter()
     while pending or running:
         while pending and len(running) < max(1, workers):
             task = pending.pop(0)
             # The child writes its rates to a file: pybullet's C library writes to its stdout.
-            fd, result = tempfile.mkstemp(prefix="tdterm-calibrate-", suffix=".json")
+            fd, name = tempfile.mkstemp(prefix="tdterm-calibrate-", suffix=".json")
             os.close(fd)
             single = "1" if single_everywhere or task == tasks[0] else ""
-            argv = module_command("tdterm.grids.calibrate", task, json.dumps(sizes.__dict__), precision, result, single)
+            argv = module_command("tdterm.grids.calibrate", task, json.dumps(sizes.__dict__), precision, name, single)
             proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
-            running.append((task, proc, Path(result)))
+            running.append((task, proc, Path(name)))
         time.sleep(0.2)
         for task, proc, result in list(running):
             if proc.poll() is None:

@@ -145,8 +145,8 @@ def observed_rates(records: Iterable[dict]) -> dict[tuple, float]:
     here, flags = cpu_model(), list(cpu_flags())
     by_key: dict[tuple, list[float]] = {}
     for r in records:
-        prov = r.get("provenance") if isinstance(r.get("provenance"), dict) else {}
-        numerics = prov.get("numerics") if isinstance(prov.get("numerics"), dict) else {}
+        prov = r["provenance"] if isinstance(r.get("provenance"), dict) else {}
+        numerics = prov["numerics"] if isinstance(prov.get("numerics"), dict) else {}
         if prov.get("cpu") != here or numerics.get("cpu_flags", flags) != flags or r.get("resumed_from_episode"):
             continue
         started, finished = r.get("started_at"), r.get("finished_at")

@@ -96,7 +96,11 @@ class GridSpec:
     def budget_for(self, algorithm: str, task: str) -> tuple[int, int | None, int]:
         """(episodes, max_steps, test_episodes) of a run: the top-level keys, overridden by
         ``[budget.TASK]``, then ``[budget.ALGO]``, then ``[budget."ALGO.TASK"]``."""
-        out = {"episodes": self.episodes, "max_steps": self.max_steps, "test_episodes": self.test_episodes}
+        out: dict[str, Any] = {
+            "episodes": self.episodes,
+            "max_steps": self.max_steps,
+            "test_episodes": self.test_episodes,
+        }
         for key in (task, algorithm, f"{algorithm}.{task}"):
             out.update(self.budget.get(key, {}))
         return out["episodes"], out["max_steps"], out["test_episodes"]
@@ -229,7 +233,7 @@ class GridSpec:
             except ValueError as exc:
                 raise SpecError(f"[{TASK_TABLE}.{name}]: {exc}") from None
 
-        known = {"algorithms": ALGORITHMS, "handlers": HANDLERS, "tasks": TASKS}
+        known: dict[str, Mapping[str, Any]] = {"algorithms": ALGORITHMS, "handlers": HANDLERS, "tasks": TASKS}
         for axis, registry in known.items():
             for value in getattr(self, axis):
                 if value not in registry:
@@ -256,7 +260,9 @@ class GridSpec:
             for sign in self.signs:
                 if sign not in offered:
                     raise SpecError(f"task {task!r} offers the signs {', '.join(offered)}, not {sign!r}")
-        budgets = [("", {"episodes": self.episodes, "test_episodes": self.test_episodes, "max_steps": self.max_steps})]
+        budgets: list[tuple[str, Mapping[str, Any]]] = [
+            ("", {"episodes": self.episodes, "test_episodes": self.test_episodes, "max_steps": self.max_steps})
+        ]
         if not isinstance(self.budget, Mapping):
             raise SpecError(f"'budget' must be a table of budgets, got {self.budget!r}")
         scopes = set(self.algorithms) | set(self.tasks) | {f"{a}.{t}" for a in self.algorithms for t in self.tasks}
@@ -354,7 +360,7 @@ def _from_mapping(data: Mapping[str, Any], origin: str) -> GridSpec:
     for table in LEARNER_TABLES:
         if table in data and not isinstance(data[table], dict):
             raise SpecError(f"{origin}: '{table}' must be a table of hyperparameters")
-    kwargs = {k: tuple(data[k]) for k in AXES}
+    kwargs: dict[str, Any] = {k: tuple(data[k]) for k in AXES}
     kwargs.update({k: data[k] for k in SCALARS if k in data})
     if "budget" in kwargs and isinstance(kwargs["budget"], dict):
         kwargs["budget"] = {k: dict(v) if isinstance(v, dict) else v for k, v in kwargs["budget"].items()}
@@ -461,7 +467,7 @@ def presets_table(cores: int) -> tuple[list[tuple[str, ...]], str]:
     seeds, core-hours, wall hours on ``cores`` workers, sweeps), and the note saying where the
     hours come from."""
 
-    rows = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
+    rows: list[tuple[str, ...]] = [("preset", "runs", "budget", "seeds", "core-h", f"h, {cores} cores", "sweeps")]
     for name in PRESETS:
         g = preset(name)
         sweeps = "; ".join(f"{k} {'/'.join(f'{v:g}' if isinstance(v, float) else str(v) for v in vs)}"

@@ -131,7 +131,10 @@ def replicate(
     for key, runs in cells.items():
         stored = [float(r.test_median) for r in runs]
         low, high = bootstrap_ci(stored, "mean") if len(stored) > 1 else (stored[0], stored[0])
-        out[key] = CellReplication(*key, stored=stored, low=low, high=high)
+        algorithm, handler, task, reward_sign, config_hash = key
+        out[key] = CellReplication(
+            algorithm, handler, task, reward_sign, config_hash, stored=stored, low=low, high=high
+        )
         template = dict(runs[0].config)
         for seed in seeds if seeds is not None else [r.seed for r in runs]:
             jobs.append((key, {**template, "seed": int(seed)}))
@@ -156,7 +159,7 @@ def replicate(
                              "reward_sign": c.reward_sign, "seed": i, "test_median": m})  # fmt: skip
         return rows
 
-    verdicts = {which: {} for which in ("stored", "rerun")}
+    verdicts: dict[str, dict] = {which: {} for which in ("stored", "rerun")}
     for which in verdicts:
         for row in summarize(records(which)):
             group = (row["algorithm"], row["task"], row["reward_sign"])

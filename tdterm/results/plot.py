@@ -156,7 +156,7 @@ def plot_learning_curves(
     width = COLUMN_WIDTH_IN
     fig, axes = plt.subplots(nrows, ncols, figsize=(width, 0.35 + 1.75 * nrows), squeeze=False, layout="constrained")
     rng = np.random.default_rng(0)
-    seen = {}
+    seen: dict = {}
     # One algorithm and column, several metrics: each panel is titled by its metric, the
     # legend by the algorithm and column.
     single = len(metrics) > 1 and len({(a, c) for a, c, _ in panels}) == 1

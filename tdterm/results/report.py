@@ -579,7 +579,9 @@ def _rich(paper_table: PaperTable, *, alpha: float, paper: bool, ci: bool, width
         return max([label] + [len(x) for x in lines]) + 3
 
     fixed = max(len(algorithm_label(a)) for a, _ in rows) + max(len(h) for _, h in rows) + 8
-    blocks, block, used = [], [], fixed
+    blocks: list[list[int]] = []
+    block: list[int] = []
+    used = fixed
     for j in shown:
         if block and used + need(j) > console.width:
             blocks.append(block)

@@ -5,7 +5,7 @@ reward, seeded as the run's test episodes are) and the episodes ``tdterm evaluat
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -51,7 +51,7 @@ def rollout(
     env = make_env(spec, config.sign, truncation=config.truncation, **({"render_mode": "rgb_array"} if film else {}))
     base = config.seed if seed is None else seed
     rng = np.random.default_rng(base)
-    act = policy if sample is None else (lambda o: sample.sample(o, rng))
+    act = cast(Callable[[np.ndarray], np.ndarray], policy) if sample is None else (lambda o: sample.sample(o, rng))
     returns, frames = [], []
     for i in range(config.test_episodes if episodes is None else episodes):
         obs, _ = env.reset(seed=test_seed(base, i))

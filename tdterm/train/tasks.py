@@ -14,7 +14,7 @@ import contextlib
 import os
 import sys
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -63,7 +63,7 @@ class TimeLimitAsTermination(gym.Wrapper):
 class Float32Observation(gym.ObservationWrapper):
     def __init__(self, env: gym.Env):
         super().__init__(env)
-        space = env.observation_space
+        space = cast(gym.spaces.Box, env.observation_space)
         self.observation_space = gym.spaces.Box(
             low=space.low.astype(np.float32), high=space.high.astype(np.float32), dtype=np.float32
         )
@@ -172,7 +172,7 @@ def make_env(task: str | TaskSpec, sign: str, *, truncation: str = "terminal", *
         if spec.backend == "dmc":
             env = gym.wrappers.FlattenObservation(env)
         env = Float32Observation(env)
-        space = env.action_space
+        space = cast(gym.spaces.Box, env.action_space)
         if not (np.all(space.low == -1.0) and np.all(space.high == 1.0)):  # already [-1, 1]: skip
             env = gym.wrappers.RescaleAction(env, np.float32(-1.0), np.float32(1.0))
     env = RewardOffset(env, offset)

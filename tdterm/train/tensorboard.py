@@ -48,7 +48,9 @@ class RunWriters:
             from torch.utils.tensorboard import SummaryWriter  # noqa: PLC0415  (torch loads on first use)
         except ImportError as exc:  # torch's writer needs the tensorboard package
             raise ImportError(EXTRA_HINT) from exc
-        self.writers = [SummaryWriter(str(Path(root) / run_folder(c)), flush_secs=10) for c in configs]
+        self.writers: list[SummaryWriter | None] = [
+            SummaryWriter(str(Path(root) / run_folder(c)), flush_secs=10) for c in configs
+        ]
 
     def write(self, m: int, row: dict) -> None:
         writer = self.writers[m]
@@ -62,6 +64,7 @@ class RunWriters:
             writer.add_scalar(f"env_steps/{name}", value, steps)
 
     def close(self, m: int) -> None:
-        if self.writers[m] is not None:
-            self.writers[m].close()
+        writer = self.writers[m]
+        if writer is not None:
+            writer.close()
             self.writers[m] = None

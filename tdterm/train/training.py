@@ -216,14 +216,14 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
         member.done = True
         active[m] = False
         learner.retire(m)
-        results[m] = _result(member, lambda o: learner.act_member(m, o), group)
+        result = results[m] = _result(member, lambda o: learner.act_member(m, o), group)
         if member.diverged is None:
-            results[m].policy = learner.member_policy(m, member.env, member.config.to_dict())
+            result.policy = learner.member_policy(m, member.env, member.config.to_dict())
         member.env.close()
         if writers is not None:
             writers.close(m)
         if on_result is not None:
-            on_result(m, results[m])
+            on_result(m, result)
 
     for m, member in enumerate(members):
         if len(member.curve) >= member.config.episodes or not member.budget_left():
@@ -294,7 +294,7 @@ def _train_group(configs: Sequence[RunConfig], options: GroupOptions) -> list[Ru
             path = paths[m]
             due = path is not None and checkpoint_every > 0 and episode % checkpoint_every == 0
             stopping = stop is not None and stop()
-            if (stopping and path is not None) or (due and time.perf_counter() - last_saved[m] >= checkpoint_seconds):
+            if path is not None and (stopping or (due and time.perf_counter() - last_saved[m] >= checkpoint_seconds)):
                 saving = time.perf_counter()
                 save_checkpoint(
                     path,

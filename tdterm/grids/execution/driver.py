@@ -148,7 +148,7 @@ def drive(
             return
         store.heartbeat(
             {rid: h.episodes.get(rid, 0) for h in running for rid in h.open},
-            {rid: tokens.get(rid) for h in running for rid in h.open if tokens.get(rid)},
+            {rid: token for h in running for rid in h.open if (token := tokens.get(rid))},
         )
         last_beat = now
 

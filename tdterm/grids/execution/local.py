@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 from pathlib import Path
+from typing import IO, cast
 
 from tdterm.core.files import atomic_write_text, fsync_dir, remove_stale_temps
 from tdterm.core.plugins import allowed
@@ -310,8 +311,9 @@ class LocalExecutor:
         finally:
             os.close(write_fd)
         try:  # the keys of the runs it trains, in the spec's order (a few hundred bytes)
-            proc.stdin.write(json.dumps([s["key"] for (_, _, _, s), _ in training]).encode())
-            proc.stdin.close()
+            stdin = cast(IO[bytes], proc.stdin)  # opened with stdin=PIPE above
+            stdin.write(json.dumps([s["key"] for (_, _, _, s), _ in training]).encode())
+            stdin.close()
         except OSError:
             pass  # the worker is already gone: poll reports how it ended
         return LocalHandle(run_ids, proc, read_fd, paths, configs, keys, first["log"], first["spec"], ready)

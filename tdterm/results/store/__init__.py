@@ -10,7 +10,7 @@ opened with WAL, ``synchronous=FULL``, a busy timeout and foreign keys on; any S
 
 from __future__ import annotations
 
-from tdterm.results.store.engine import Database, DatabaseError, database_url, head_revision, known_revisions, utcnow
+from tdterm.results.store.engine import DatabaseError, database_url, head_revision, known_revisions, utcnow
 from tdterm.results.store.models import MAX_GRID_NAME, MAX_NAME, STATUSES, Base, Grid, GridRun, Run
 from tdterm.results.store.queries import RECORD_COLUMNS, Queries
 from tdterm.results.store.queue import RunQueue
@@ -36,6 +36,6 @@ __all__ = [
 ]
 
 
-class Store(Database, RunQueue, Queries):
+class Store(RunQueue, Queries):
     """A results database: its connection (:class:`~.engine.Database`), its run queue
     (:class:`~.queue.RunQueue`) and its reads (:class:`~.queries.Queries`)."""

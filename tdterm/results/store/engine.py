@@ -15,11 +15,11 @@ import time
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar, cast
 from urllib.parse import quote
 
 from sqlalchemy import create_engine, event, inspect, text
-from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.engine import CursorResult, Engine, make_url
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session
 
@@ -35,6 +35,7 @@ __all__ = [
     "head_revision",
     "known_revisions",
     "readable_revisions",
+    "updated",
     "utcnow",
 ]
 
@@ -166,7 +167,8 @@ READABLE_FROM = "0004"
 def readable_revisions() -> set[str]:
     """The revisions a read-only command takes as they are: :data:`READABLE_FROM` to the head."""
     graph = _revisions()
-    chain, revision = set(), head_revision()
+    chain: set[str] = set()
+    revision: str | None = head_revision()
     while revision is not None:
         chain.add(revision)
         if revision == READABLE_FROM:
@@ -365,3 +367,8 @@ class Database:
                     said = True
             time.sleep(delay)
             delay = min(delay * 2, 2.0)
+
+
+def updated(session: Session, statement: Any) -> int:
+    """Execute an UPDATE or DELETE in ``session``; how many rows it changed."""
+    return cast(CursorResult, session.execute(statement)).rowcount

@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session
 from sqlalchemy.types import NullType
 
 from tdterm.core.runs import RunConfig, check_count, check_lam, check_seed, check_truncation, run_key
-from tdterm.results.store.engine import DatabaseError, utcnow
+from tdterm.results.store.engine import DatabaseError, updated, utcnow
 from tdterm.results.store.models import MAX_GRID_NAME, MAX_NAME, Grid, GridRun, Policy, Run
 from tdterm.results.store.rows import parse_time, read_runs
 
@@ -215,7 +215,7 @@ def merge_runs(source, target, ids: Iterable[int] | None = None) -> MergeReport:
                 elif here is not None:  # pending or failed: the other's result finishes it
                     result = {k: v for k, v in _columns(run).items() if k not in (*_KEY, "config", "hyperparameters")}
                     waiting = (Run.id == here.id, Run.status.in_(("pending", "failed")))
-                    if not s.execute(update(Run).where(*waiting).values(**result, claim_token=None, pid=None)).rowcount:
+                    if not updated(s, update(Run).where(*waiting).values(**result, claim_token=None, pid=None)):
                         step.busy.append(f"run {run.id}: claimed here meanwhile (run {here.id}); left to its driver")
                         continue
                     s.execute(delete(Policy).where(Policy.run_id == here.id))

@@ -6,6 +6,7 @@ from sqlalchemy import case, func, select, type_coerce
 from sqlalchemy.types import NullType
 
 from tdterm.core.algorithms import trained_hyperparameters
+from tdterm.results.store.engine import Database
 from tdterm.results.store.models import STATUSES, Grid, GridRun, Run
 from tdterm.results.store.rows import parse_time, read_policy, read_runs
 
@@ -34,7 +35,7 @@ RECORD_COLUMNS = [
 ]
 
 
-class Queries:
+class Queries(Database):
     """Reads, on :class:`tdterm.results.store.engine.Database`'s read sessions."""
 
     def counts(self) -> dict[str, int]:
@@ -54,7 +55,7 @@ class Queries:
         if self.current_revision() is None:
             return []
         with self.session() as s:
-            return [tuple(row) for row in s.execute(
+            return [(row[0], row[1]) for row in s.execute(
                 select(Run.id, Run.config).where(Run.status.in_(statuses)).order_by(Run.id)).all()]  # fmt: skip
 
     def timings(self) -> list[dict]:

@@ -17,12 +17,13 @@ import socket
 import uuid
 from collections.abc import Iterable
 from datetime import datetime, timedelta, timezone
+from typing import Any, TypeGuard
 
 from sqlalchemy import String, case, cast, delete, func, insert, null, select, tuple_, update
 from sqlalchemy.orm import Session
 
 from tdterm.core.runs import run_key, stack_key
-from tdterm.results.store.engine import utcnow
+from tdterm.results.store.engine import Database, updated, utcnow
 from tdterm.results.store.models import Grid, GridRun, Key, Policy, Run
 
 __all__ = ["RunQueue", "claimable", "held"]
@@ -31,7 +32,7 @@ __all__ = ["RunQueue", "claimable", "held"]
 INSERT_CHUNK = 500
 
 
-def _is_secret(value) -> bool:
+def _is_secret(value: object) -> TypeGuard[str]:
     """A result secret as the migration makes one: 64 lower-case hex digits."""
     return isinstance(value, str) and len(value) == 64 and all(c in "0123456789abcdef" for c in value)
 
@@ -92,7 +93,7 @@ def uncounted_attempt():
     return case((Run.attempts > 0, Run.attempts - 1), else_=0)
 
 
-class RunQueue:
+class RunQueue(Database):
     """The queue's operations, on :class:`tdterm.results.store.engine.Database`'s transactions."""
 
     def _insert_ignore(self, table):
@@ -254,7 +255,7 @@ class RunQueue:
                 .scalars()
                 .all()
             )
-            return [s.get(Run, i) for i in sorted(ids)]
+            return [run for i in sorted(ids) if (run := s.get(Run, i)) is not None]
 
         return self._write(take)
 
@@ -288,7 +289,7 @@ class RunQueue:
         data = base64.b64decode(policy) if isinstance(policy, str) else policy
 
         def store(s: Session) -> bool:
-            stored = s.execute(update(Run).where(Run.id == run_id, Run.status != "done").values(**values)).rowcount == 1
+            stored = updated(s, update(Run).where(Run.id == run_id, Run.status != "done").values(**values)) == 1
             if stored and data is not None:
                 s.execute(delete(Policy).where(Policy.run_id == run_id))
                 s.add(Policy(run_id=run_id, data=data))
@@ -301,12 +302,11 @@ class RunQueue:
         its compacted curve (returns against episodes and env steps, tdterm.core.diagnostics);
         returns how many. For a database to ship or archive: nothing else changes."""
         return self._write(
-            lambda s: (
-                s.execute(
-                    update(Run)
-                    .where(Run.status == "done", Run.diagnostics.is_not(None), Run.learning_curve.is_not(None))
-                    .values(learning_curve=null())
-                ).rowcount
+            lambda s: updated(
+                s,
+                update(Run)
+                .where(Run.status == "done", Run.diagnostics.is_not(None), Run.learning_curve.is_not(None))
+                .values(learning_curve=null()),
             )
         )
 
@@ -318,6 +318,7 @@ class RunQueue:
         One conditional UPDATE: a run since finished, or claimed again by another driver, is
         left as it is. Returns the run's status afterwards."""
         conditions = held(run_id, token)
+        status: Any
         if retryable:
             status = case((Run.attempts < max_attempts, "pending"), else_="failed")
         else:
@@ -406,7 +407,8 @@ class RunQueue:
                 was_token, was_pid, was_beat, why = stale[run_id]
                 if (token, pid, heartbeat_at) != (was_token, was_pid, was_beat):
                     continue  # claimed again, or beat, since it was read: not stale
-                changed = s.execute(
+                changed = updated(
+                    s,
                     update(Run)
                     .where(*held(run_id, token))
                     .values(
@@ -415,8 +417,8 @@ class RunQueue:
                         claim_token=None,
                         attempts=uncounted_attempt(),
                         error_tail=f"{why}; back to pending (the interrupted attempt is not counted)",
-                    )
-                ).rowcount
+                    ),
+                )
                 if changed:
                     recovered.append(run_id)
             return recovered
@@ -448,7 +450,7 @@ class RunQueue:
                 s.add_all([Key(name="result", value=new), Key(name="result-place", value=place)])
                 return new
             nothing_running = ~select(Run.id).where(Run.status == "running").exists()
-            changed = s.execute(update(Key).where(Key.name == "result", nothing_running).values(value=new)).rowcount
+            changed = updated(s, update(Key).where(Key.name == "result", nothing_running).values(value=new))
             return new if changed else value
 
         with self.session() as s:
@@ -459,10 +461,8 @@ class RunQueue:
 
     def retry_failed(self, *, max_attempts: int) -> int:
         return self._write(
-            lambda s: (
-                s.execute(
-                    update(Run).where(Run.status == "failed", Run.attempts < max_attempts).values(status="pending")
-                ).rowcount
+            lambda s: updated(
+                s, update(Run).where(Run.status == "failed", Run.attempts < max_attempts).values(status="pending")
             )
         )
 

@@ -103,6 +103,12 @@ class ChainView:
     of mass (what the paper's camera measures), and rendering. Needs ``model``, ``data``,
     ``_mj``, ``_root``, ``_first``, ``render_mode`` and ``_renderer``."""
 
+    model: Any  # mujoco.MjModel
+    data: Any  # mujoco.MjData
+    _mj: Any  # the mujoco module
+    _root: int
+    _first: int
+
     def _pendulum(self) -> tuple[float, float]:
         """q_pend and its rate: the angle from the vertical of bar -> the chain's centre of mass."""
         mj, m, d = self._mj, self.model, self.data

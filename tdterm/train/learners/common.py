@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch
@@ -120,7 +120,7 @@ def check_divergence(
 
 
 def numpy_rng_state(rng: np.random.Generator) -> dict:
-    return rng.bit_generator.state
+    return cast(dict, rng.bit_generator.state)
 
 
 def set_numpy_rng_state(rng: np.random.Generator, state: dict) -> None:

@@ -26,7 +26,7 @@ class RunningMeanStd:
         self.var = np.ones(shape, np.float64)
         self.count = 1e-4
 
-    def update(self, x: np.ndarray) -> None:
+    def update(self, x: np.ndarray | float) -> None:
         """Add one sample (an array of ``shape``)."""
         x = np.asarray(x, np.float64)
         delta = x - self.mean
