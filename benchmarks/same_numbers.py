@@ -50,7 +50,10 @@ import json, sys, time
 import torch
 torch.set_num_threads(1)
 import tdterm
-from tdterm import training
+try:
+    from tdterm.train import training  # the four wings
+except ImportError:
+    from tdterm import training  # before them
 configs = json.loads(sys.argv[1])
 RunConfig = getattr(training, "RunConfig", None)
 if RunConfig is None:
