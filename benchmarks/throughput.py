@@ -61,7 +61,10 @@ def child(args) -> None:
     import torch
 
     torch.set_num_threads(1)
-    from tdterm.train.tasks import make_env
+    try:
+        from tdterm.train.tasks import make_env
+    except ImportError:  # a checkout from before the four wings (--against an older tree)
+        from tdterm.tasks import make_env
 
     env = make_env(args.task, "original", truncation="bootstrap")
     steps = args.steps
@@ -104,12 +107,12 @@ def child(args) -> None:
         model.learn(total_timesteps=steps)
         seconds = time.perf_counter() - start
     else:
-        from tdterm.train.training import train_group
-
         try:
             from tdterm.core.runs import RunConfig
-        except ImportError:  # a checkout from before tdterm.core.runs (--against an older tree)
-            from tdterm.train.training import RunConfig
+            from tdterm.train.training import train_group
+        except ImportError:  # a checkout from before the four wings (--against an older tree)
+            from tdterm.runs import RunConfig
+            from tdterm.training import train_group
 
         overrides = {"learning_starts": SAC_WARMUP} if args.algo == "sac" else {}
         if args.algo == "ppo" and args.normalize == "off":
