@@ -42,3 +42,22 @@ def test_a_value_out_of_range_is_refused_with_the_range_config_shows():
 def test_an_unknown_algorithm_is_one_line_exit_2():
     proc = tdterm("config", "td3")
     assert proc.returncode == 2 and proc.stderr.strip() == "error: unknown algorithm 'td3'; known: ppo, sac"
+
+
+def test_a_domain_says_what_it_admits_and_parses_set_values():
+    """A choice holds its choices, an optional number admits None ('none' on --set); the error
+    names what was expected."""
+    import pytest
+
+    from tdterm.core.hyperparameters import PRECISION, SACConfig, apply_overrides, fields_table
+
+    assert PRECISION.admits("bf16") and not PRECISION.admits("fp16") and PRECISION.describe() == "one of 'fp32', 'bf16'"
+    config = apply_overrides(SACConfig(), {"target_entropy": "none", "gamma": "0.9"})
+    assert config.target_entropy is None and config.gamma == 0.9
+    assert apply_overrides(SACConfig(), {"target_entropy": "-2"}).target_entropy == -2.0
+    with pytest.raises(ValueError, match=r"expected a number or none"):
+        apply_overrides(SACConfig(), {"target_entropy": "abc"})
+    with pytest.raises(ValueError, match=r"expected a number\)"):
+        apply_overrides(SACConfig(), {"gamma": "abc"})
+    row = next(r for r in fields_table(SACConfig) if r["field"] == "target_entropy")
+    assert row["kind"] == "float" and row["range"] == "a finite number or none"

@@ -25,30 +25,32 @@ class Diverged(RuntimeError):
     """Losses or values became non-finite or left the value bounds by far."""
 
 
-# What a field holds: an integer, a finite number, a finite number or None, true or false, or
-# one of a list of choices.
-DomainKind = Literal["int", "float", "float?", "bool", "choice"]
+# What a field holds: an integer, a finite number, true or false, or one of a list of choices
+# (and, where the domain is optional, None too).
+DomainKind = Literal["int", "float", "bool", "choice"]
 
 
 @dataclass(frozen=True)
 class Domain:
-    """The values a field may take: ``kind`` (:data:`DomainKind`), ``low``/``high`` (None:
-    unbounded; for a choice, ``low`` holds the choices) and ``ends``: "[" / "]" inclusive,
-    "(" / ")" exclusive."""
+    """The values a field may take: ``kind`` (:data:`DomainKind`); for a number ``low`` and
+    ``high`` (None: unbounded) and ``ends`` ("[" / "]" inclusive, "(" / ")" exclusive); for a
+    choice its ``choices``; ``optional``: None is a value too."""
 
     kind: DomainKind
-    low: Any = None
-    high: Any = None
+    low: float | None = None
+    high: float | None = None
     ends: str = "[]"
+    choices: tuple[str, ...] = ()
+    optional: bool = False
 
     def describe(self) -> str:
         if self.kind == "bool":
             return "true or false"
         if self.kind == "choice":
-            return "one of " + ", ".join(repr(c) for c in self.low)
+            return "one of " + ", ".join(repr(c) for c in self.choices)
         noun = "an integer" if self.kind == "int" else "a finite number"
         if self.low is None and self.high is None:
-            return noun + (" or none" if self.kind.endswith("?") else "")
+            return noun + (" or none" if self.optional else "")
         left = "(-inf, " if self.low is None else f"{self.ends[0]}{self.low}, "
         right = "inf)" if self.high is None else f"{self.high}{self.ends[1]}"
         return f"{noun} in {left}{right}"
@@ -57,8 +59,8 @@ class Domain:
         if self.kind == "bool":
             return isinstance(value, bool)
         if self.kind == "choice":
-            return value in self.low
-        if self.kind == "float?" and value is None:
+            return value in self.choices
+        if self.optional and value is None:
             return True
         if self.kind == "int":
             ok = isinstance(value, int) and not isinstance(value, bool)
@@ -128,11 +130,11 @@ GAMMA = Domain("float", 0.0, 1.0, "()")  # 1 would make the value bounds r / (1 
 POSITIVE = Domain("float", 0.0, None, "()")
 AT_LEAST_1 = Domain("int", 1)
 BOOL = Domain("bool")
-PRECISION = Domain("choice", PRECISIONS)
+PRECISION = Domain("choice", choices=PRECISIONS)
 VALUE_BOUNDS_DOC = "clamp V, V' and the targets to the range the reward allows (README: value bounds)"
 PRECISION_DOC = "bf16: bf16 matrix products, fp32 weights and optimizer state; auto in a grid: bf16 where faster"
 ENGINES = ("fast", "autograd")
-ENGINE = Domain("choice", ENGINES)
+ENGINE = Domain("choice", choices=ENGINES)
 ENGINE_DOC = "autograd: the losses as written, through torch's autograd (slower; where to try a loss first)"
 
 
@@ -150,7 +152,7 @@ class SACConfig:
     tau: float = hp(0.005, "Polyak factor of the target critics", Domain("float", 0.0, 1.0, "(]"))
     init_alpha: float = hp(1.0, "initial entropy temperature", POSITIVE)
     target_entropy: float | None = hp(None, "the temperature's target entropy; none: -(action dimension)",
-                                         Domain("float?"))  # fmt: skip
+                                         Domain("float", optional=True))  # fmt: skip
     value_bounds: bool = hp(True, VALUE_BOUNDS_DOC, BOOL)
     precision: str = hp("fp32", PRECISION_DOC, PRECISION)
     divergence_factor: float = hp(100.0, "stop as diverged when |mean Q| exceeds this times the bounds", POSITIVE)
@@ -195,7 +197,7 @@ def fields_table(config: Any) -> list[dict]:
     rows = []
     for f in dataclasses.fields(config):
         domain = f.metadata["domain"]
-        rows.append({"field": f.name, "kind": domain.kind.rstrip("?"), "default": f.default,
+        rows.append({"field": f.name, "kind": domain.kind, "default": f.default,
                      "range": domain.describe(), "doc": f.metadata["doc"], "since": f.metadata.get("since", 1),
                      "before": f.metadata.get("neutral")})  # fmt: skip
     return rows
@@ -221,13 +223,14 @@ def apply_overrides(config: Any, overrides: Mapping[str, Any] | None) -> Any:
     for key, raw in overrides.items():
         if key not in fields:
             raise ValueError(f"unknown {type(config).__name__} field {key!r}; known fields: {', '.join(fields)}")
-        changes[key] = _coerce(key, raw, fields[key].metadata["domain"].kind)
+        changes[key] = _coerce(key, raw, fields[key].metadata["domain"])
     return dataclasses.replace(config, **changes)
 
 
-def _coerce(key: str, raw: Any, kind: str) -> Any:
-    """``raw`` as a value of a field of ``kind`` (a string from ``--set`` is parsed; other
+def _coerce(key: str, raw: Any, domain: Domain) -> Any:
+    """``raw`` as a value of a field of ``domain`` (a string from ``--set`` is parsed; other
     values pass, an int becoming a float where the field is one)."""
+    kind = domain.kind
     if not isinstance(raw, str):
         if kind == "bool" and not isinstance(raw, bool):
             raise ValueError(f"{key} must be true or false, got {raw!r}")
@@ -243,13 +246,14 @@ def _coerce(key: str, raw: Any, kind: str) -> Any:
             if lowered in ("false", "0", "no", "off"):
                 return False
             raise ValueError
-        if value.lower() in ("none", "null") and kind == "float?":
+        if value.lower() in ("none", "null") and domain.optional:
             return None
         if kind == "int":
             return int(float(value)) if float(value).is_integer() else int(value)
-        if kind in ("float", "float?"):
+        if kind == "float":
             return float(value)
     except ValueError:
-        expected = {"bool": "true or false", "int": "an integer", "float": "a number", "float?": "a number or none"}
-        raise ValueError(f"bad value {raw!r} for {key} (expected {expected.get(kind, kind)})") from None
+        expected = {"bool": "true or false", "int": "an integer", "float": "a number"}.get(kind, kind)
+        expected += " or none" if domain.optional else ""
+        raise ValueError(f"bad value {raw!r} for {key} (expected {expected})") from None
     return value
