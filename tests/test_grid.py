@@ -602,3 +602,6 @@ def test_the_presets_are_data_files_that_match_the_task_table():
             assert list(g.tasks) == [t.name for t in tasks_of_table(table)], name
             assert tuple(g.handlers) == PAPER_HANDLERS and g.test_episodes == 100, name
     assert len(preset("paper-table1").runs()) == 576 and preset("paper-table1").episodes == 2000
+    robot = preset("robot-sim-v1")  # the robot experiment as the issue asks it: SAC, 3 handlers, >= 5 seeds
+    assert (robot.algorithms, robot.tasks, tuple(robot.handlers)) == (("sac",), ("swing-chain-v1",), PAPER_HANDLERS)
+    assert len(robot.seeds) >= 5 and robot.test_episodes == 100 and robot.max_steps == 200_000

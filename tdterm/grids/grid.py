@@ -449,7 +449,7 @@ def _read_presets() -> dict[str, dict]:
 
 
 # The paper's tables first, then the lite ones, the robot, the laptop-sized and the smoke test.
-PRESET_ORDER = ("paper-table1", "paper-table2", "table1-lite", "table2-lite", "robot-sim", "quick",
+PRESET_ORDER = ("paper-table1", "paper-table2", "table1-lite", "table2-lite", "robot-sim", "robot-sim-v1", "quick",
                 "lambda-sweep", "truncation", "smoke")  # fmt: skip
 PRESETS: dict[str, dict] = _read_presets()
 

@@ -316,7 +316,14 @@ class SACLearner:
         self._last_q = torch.where(on, q_mean, self._last_q)
         self.updates += mask
         if stats is not None:
-            row = torch.stack([q_mean, critic_loss, actor_loss, alpha[:, 0], *(stats[k] for k in _SUMMED[4:])], 1)
+            named = {
+                **stats,
+                "q_mean": q_mean,
+                "critic_loss": critic_loss,
+                "actor_loss": actor_loss,
+                "alpha": alpha[:, 0],
+            }
+            row = torch.stack([named[k] for k in _SUMMED], 1)
             self._diag_sum += torch.where(on.unsqueeze(1), row, 0.0)
             self._diag_max = torch.where(on, torch.maximum(self._diag_max, stats["gap_max"]), self._diag_max)
             self._diag_updates += mask
