@@ -27,7 +27,6 @@ def config(
 
 
 def config_text(algorithm: str, format: str = "text") -> str:
-
     entry = ALGORITHMS.get(algorithm)
     if entry is None:
         raise fail(f"unknown algorithm {algorithm!r}; known: {', '.join(ALGORITHMS)}")

@@ -49,7 +49,6 @@ from tdterm_cli.run_commands import show_run
 
 
 def _make_executor(store, launch):
-
     try:
         return make_executor(store, launch)
     except LaunchError as exc:
@@ -57,7 +56,6 @@ def _make_executor(store, launch):
 
 
 def _resume_hint(store) -> str:
-
     hint = f"tdterm resume --db {shlex.quote(store.hint_url)}"
     if store.hint_needs_password:
         hint += "  (the password is left out: set PGPASSWORD or use ~/.pgpass)"

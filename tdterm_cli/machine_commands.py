@@ -42,7 +42,6 @@ def calibrate(
 
 
 def _show_or_clear(show: bool, clear: bool) -> None:
-
     if show:
         doc = cached()
         if doc is None:
@@ -72,7 +71,6 @@ def _print_rates(doc: dict) -> None:
 
 
 def _measure(workers: int) -> dict:
-
     return measure(workers=workers, on_task=lambda task, _: typer.echo(f"  measured {task}", err=True))
 
 

@@ -83,7 +83,6 @@ def clock(value: float) -> str:
 
 
 def print_result(result) -> None:
-
     console = Console()
     table = Table(title="tdterm train", show_header=False)
     c = result.config

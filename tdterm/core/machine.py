@@ -119,7 +119,6 @@ def _numpy_blas() -> str | None:
 
 
 def _probe_key() -> str:
-
     try:
         torch_version = metadata.version("torch")  # torch-free: a cached answer imports nothing
     except metadata.PackageNotFoundError:

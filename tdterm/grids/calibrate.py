@@ -156,7 +156,6 @@ def clear() -> bool:
 
 
 def cache_path() -> Path:
-
     return cache_dir() / f"rates-{_key()}.json"
 
 

@@ -172,7 +172,6 @@ class GridSpec:
         return out
 
     def _task_truncation(self, task: str) -> str:
-
         definition = self.task_definitions.get(task)
         if definition is not None:
             return definition.get("truncation") or "terminal"
@@ -215,7 +214,6 @@ class GridSpec:
         return dataclasses.replace(self, learners=learners).validate()
 
     def validate(self) -> GridSpec:
-
         for key, what in (("handler_modules", "handler"), ("task_modules", "task")):
             if not isinstance(getattr(self, key), (list, tuple)):
                 raise SpecError(f"'{key}' must be a list of module names, got {getattr(self, key)!r}")
@@ -400,7 +398,6 @@ MAX_SPEC_BYTES = 1 << 20
 
 
 def load_spec(path: Path | str) -> GridSpec:
-
     path = Path(path)
     try:
         info = path.stat()

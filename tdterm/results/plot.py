@@ -224,7 +224,6 @@ def _handler_rank(label: str) -> int:
 
 
 def _metrics(diagnostics: dict) -> list[str]:
-
     return metric_names(diagnostics)
 
 

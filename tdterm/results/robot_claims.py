@@ -122,7 +122,6 @@ COLUMNS = [
 
 
 def evidence_table(ev: dict[str, list[dict]]) -> str:
-
     handlers = [h for h in PAPER_HANDLERS if h in ev] + sorted(set(ev) - set(PAPER_HANDLERS))
     lines = ["| handler | seeds | " + " | ".join(label for _, label, _ in COLUMNS) + " |",
              "| --- | --- |" + " --- |" * len(COLUMNS)]  # fmt: skip

@@ -136,7 +136,6 @@ def _malformed(what: str) -> ValueError:
 
 
 def _policy_bytes(source: Any) -> bytes:
-
     if isinstance(source, (bytes, bytearray, memoryview)):
         data = bytes(source)
     elif isinstance(source, Path):

@@ -146,7 +146,6 @@ def _policies(source, ids: list[int]) -> tuple[dict[int, bytes], list[str]]:
 
 
 def _is_zip(data: bytes) -> bool:
-
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as archive:
             return bool(archive.infolist())
