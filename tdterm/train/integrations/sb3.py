@@ -91,6 +91,13 @@ class HandlerSAC(SAC):
     """SB3's SAC with ``handler`` (zero, ignore, underest, or a plug-in's) deciding the TD
     target at terminal transitions; every other argument is SAC's."""
 
+    handler: str  # these five: set by _set_handler
+    lam: float
+    value_bounds: bool
+    truncation: str
+    targets: str
+    replay_buffer: HandlerReplayBuffer
+
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
                  truncation: str = "bootstrap", targets: str = "terminal", **kwargs: Any):  # fmt: skip
         _set_handler(self, handler, lam, value_bounds, truncation, targets)
@@ -197,6 +204,12 @@ class _TerminalTargets(BaseCallback):
 class HandlerPPO(PPO):
     """SB3's PPO with ``handler`` deciding the TD target at terminal transitions (through the
     one-step TD errors its GAE sums); every other argument is PPO's."""
+
+    handler: str  # these five: set by _set_handler
+    lam: float
+    value_bounds: bool
+    truncation: str
+    targets: str
 
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
                  truncation: str = "bootstrap", targets: str = "terminal", **kwargs: Any):  # fmt: skip

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch
@@ -126,7 +126,7 @@ class PPOLearner:
         self.opt = MemberAdam([self.net], 1, c.lr, c.adam_eps, extra=[(self.log_std, self.log_std_grad)])
         self._policy_np = self.net.numpy_layers(0)
         self._layers_np = self.net.numpy_layers()  # (2, in, out) / (2, 1, out) views
-        self._grads_np = list(zip(*[iter([g.numpy() for g in self.net.grads])] * 2))
+        self._grads_np = list(zip(*[iter([g.numpy() for g in cast(list, self.net.grads)])] * 2))
         self._log_std_np = self.log_std.detach().numpy()[0]
         self._log_std_grad_np = self.log_std_grad.numpy()[0]
         self.rollout = Rollout(c.n_steps, obs_dim, act_dim)
@@ -201,7 +201,7 @@ class PPOLearner:
             states = torch.cat([r.obs, r.next_obs]).unsqueeze(0)
             values = self.net(states, rows=slice(1, 2))[0, :, 0].float()
         value, next_value = values.split(n)
-        stats = {} if self.record_diagnostics else None
+        stats: dict[str, Tensor] | None = {} if self.record_diagnostics else None
         target = td_target(
             r.reward,
             value,
@@ -231,7 +231,7 @@ class PPOLearner:
         # "autograd" takes the loss as written (_autograd_gradient) in fp32 too.
         autograd = self.net.bf16 or c.engine == "autograd"
         gradient = self._autograd_gradient if autograd else self._numpy_gradient
-        flat_grad, log_std_grad = self.net.grad.numpy(), self._log_std_grad_np
+        flat_grad, log_std_grad = cast(Tensor, self.net.grad).numpy(), self._log_std_grad_np
         loss_sum, batches = 0.0, 0
         parts = np.zeros(2)  # the policy and value losses, summed over minibatches
         for _ in range(c.epochs):
@@ -348,7 +348,7 @@ class PPOLearner:
             loss = loss - c.ent_coef * (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum()
         loss.backward()
         self.net.collect_grads()
-        self.log_std_grad.copy_(log_std.grad)
+        self.log_std_grad.copy_(cast(Tensor, log_std.grad))
         log_std.grad = None
         return float(loss.detach())
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch
@@ -60,7 +60,9 @@ class StackedReplay:
         self.pos[members] = (pos + 1) % self.capacity
         self.size[members] = np.minimum(self.size[members] + 1, self.capacity)
 
-    def sample(self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool]) -> Batch:
+    def sample(
+        self, batch_size: int, generators: Sequence[torch.Generator], mask: Sequence[bool] | np.ndarray
+    ) -> Batch:
         zeros = torch.zeros(batch_size, dtype=torch.int64)
         idx = torch.stack(
             [
@@ -298,7 +300,7 @@ class SACLearner:
             return
         batch = self.buffer.sample(self.config.batch_size, self.generators, mask)
         alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
-        stats = {} if self.record_diagnostics else None
+        stats: dict[str, Tensor] | None = {} if self.record_diagnostics else None
         target = self._td_targets(batch, alpha, mask, stats)
         critic_loss, q_mean = self._critic_step(batch, target, mask)
         actor_loss, log_prob = self._actor_step(batch.obs, alpha, mask)
@@ -382,7 +384,7 @@ class SACLearner:
                              bounds=bounds, stats=stats, **common)  # fmt: skip
         target = torch.empty(self.n, size)
         for members, handler, lam in self._handler_groups:
-            part = {} if stats is not None else None
+            part: dict[str, Tensor] | None = {} if stats is not None else None
             target[members] = td_target(
                 batch.reward[members],
                 value[members],
@@ -395,7 +397,7 @@ class SACLearner:
                 **common,
             )
             for key, v in (part or {}).items():
-                stats.setdefault(key, torch.zeros(self.n))[members] = v
+                cast(dict, stats).setdefault(key, torch.zeros(self.n))[members] = v  # part is a dict where stats is
         return target
 
     def _critic_step(self, batch: Batch, target: Tensor, mask: np.ndarray) -> tuple[Tensor, Tensor]:
@@ -429,7 +431,7 @@ class SACLearner:
         g_input = self.critic.backward(
             critic_cache, g_q.view(2 * n, size, 1), weights=False, input_grad=slice(self.obs_dim, None)
         )  # the action's columns
-        g_action = g_input.float().view(n, 2, size, ad).sum(1)
+        g_action = cast(Tensor, g_input).float().view(n, 2, size, ad).sum(1)
         # Through a = tanh(u) and log pi = N(noise) - log_std - log(1 - tanh(u)^2):
         # d log pi / d u = 2 tanh(u), d u / d mean = 1, d u / d log_std = std noise.
         g_log_prob = (alpha / size).unsqueeze(-1)
@@ -465,7 +467,7 @@ class SACLearner:
         n, size = self.n, self.config.batch_size
         batch = self.buffer.sample(size, self.generators, mask)
         alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
-        stats = {} if self.record_diagnostics else None
+        stats: dict[str, Tensor] | None = {} if self.record_diagnostics else None
         with torch.no_grad():
             target = self._td_targets(batch, alpha, mask, stats)
         q = self.critic(_twice(torch.cat([batch.obs, batch.action], -1))).float().view(n, 2, size)
@@ -482,7 +484,7 @@ class SACLearner:
         self.critic.requires_grad_(True)
         (-(self.log_alpha * (log_prob.detach() + self.target_entropy).mean(-1))).sum().backward()
         self.actor.collect_grads()
-        self.alpha_grad.copy_(self.log_alpha.grad)
+        self.alpha_grad.copy_(cast(Tensor, self.log_alpha.grad))
         self.log_alpha.grad = None
         self.actor_opt.step(mask)
         self.actor.refresh()
@@ -569,7 +571,7 @@ def make_members(
     seeds: Sequence[int],
     config: SACConfig,
     budget_steps: int,
-) -> SACLearner:
+) -> SACLearner | Reordered:
     """SAC's :class:`~tdterm.train.learners.base.LearnerFactory`: all members stacked in one
     learner (one handler and lambda, or one each), each replay buffer no larger than the
     budget's env steps. Members whose handler reads V(s) go first inside (a stack's target

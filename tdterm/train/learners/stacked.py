@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import torch
@@ -68,9 +69,15 @@ class StackedMLP:
             self.grad_c = None
         # The tensors the products run on: leaves of autograd that alias flat_c (or flat).
         self.params = [v.detach().requires_grad_(trainable) for v in self._compute_views(self.flat_c, self.flat)]
-        self.grad = torch.zeros(self.numel) if trainable else None
-        self.grads = self._views(self.grad) if trainable else None
-        self.grads_c = self._compute_views(self.grad_c, self.grad) if self.bf16 and trainable else None
+        # Gradient buffers only where the net trains (an actor's or critic's, not a target's).
+        self.grad: Tensor | None = None
+        self.grads: list[Tensor] | None = None
+        self.grads_c: list[Tensor] | None = None
+        if trainable:
+            self.grad = torch.zeros(self.numel)
+            self.grads = self._views(self.grad)
+            if self.bf16:
+                self.grads_c = self._compute_views(cast(Tensor, self.grad_c), self.grad)
 
     def _compute_views(self, low: Tensor, master: Tensor) -> list[Tensor]:
         """The blocks the products use: views of ``low`` (the bf16 copy, or the fp32 buffer
@@ -165,6 +172,7 @@ class StackedMLP:
         products, which make them copy their operands."""
         g = grad.float().contiguous()
         grads = self.grads_c if self.bf16 else self.grads
+        assert grads is not None, "backward of a net that does not train"
         layers = len(self.params) // 2
         for i in range(layers - 1, -1, -1):
             h, w = inputs[i], self.params[2 * i]
@@ -206,6 +214,7 @@ class StackedMLP:
                 else:
                     g = torch.ops.aten.tanh_backward(g, h)
         if weights and self.bf16:
+            assert self.grad is not None and self.grad_c is not None
             self.grad[: self.split].copy_(self.grad_c)
         return g if input_grad is not None else None
 
@@ -216,7 +225,9 @@ class StackedMLP:
     def collect_grads(self) -> None:
         """Move the leaves' gradients into the flat fp32 gradient (one cat, one cast)."""
         grads = [p.grad.view(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=p.dtype) for p in self.params]
+        assert self.grad is not None, "gradients of a net that does not train"
         if self.bf16:
+            assert self.grad_c is not None
             torch.cat(grads[:-2], out=self.grad_c)
             self.grad[: self.split].copy_(self.grad_c)
             torch.cat(grads[-2:], out=self.grad[self.split :])
@@ -319,6 +330,7 @@ class MemberAdam:
         self.whole: list[tuple[Tensor, Tensor]] = []
         self.per_member: list[list[tuple[Tensor, Tensor]]] = [[] for _ in range(members)]
         for net in nets:
+            assert net.grad is not None and net.grads is not None, "an optimizer of a net that does not train"
             self.whole.append((net.flat, net.grad))
             for m in range(members):
                 rows = net.member_rows(m)
@@ -329,9 +341,9 @@ class MemberAdam:
                 self.per_member[m].append((value.detach()[m : m + 1], grad[m : m + 1]))
         self.exp_avg = [torch.zeros_like(p) for p, _ in self.whole]
         self.exp_avg_sq = [torch.zeros_like(p) for p, _ in self.whole]
-        self._moments_per_member = [[] for _ in range(members)]
+        self._moments_per_member: list[list[list[Tensor]]] = [[] for _ in range(members)]
         for moments in (self.exp_avg, self.exp_avg_sq):
-            views = [[] for _ in range(members)]
+            views: list[list[Tensor]] = [[] for _ in range(members)]
             for net_or_extra, buffer in zip(list(nets) + [None] * len(extra or ()), moments):
                 for m in range(members):
                     if net_or_extra is None:
@@ -364,7 +376,7 @@ class MemberAdam:
         )
 
     @torch.no_grad()
-    def step(self, mask: Sequence[bool]) -> None:
+    def step(self, mask: Sequence[bool] | np.ndarray) -> None:
         mask = np.asarray(mask, bool)
         if not self.per_member_kernels and mask.all() and (self.steps == self.steps[0]).all():
             self.steps += 1
