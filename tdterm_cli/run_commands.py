@@ -6,13 +6,11 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import statistics
 from pathlib import Path
 
 import typer
 
-from tdterm.core.resolve import check_run
-from tdterm.core.runs import MAX_SEED, RunConfig
+from tdterm.core.runs import MAX_SEED
 from tdterm.core.task_table import MissingExtraError
 from tdterm_cli.common import AllowPlugins, Db, check_out, consent_to_plugins, fail, open_store, printable, replacing
 
@@ -145,30 +143,21 @@ def evaluate(
     if data is None:
         why = "it has not finished" if run.status != "done" else "it was stored before policies were saved"
         raise fail(f"run {run_id} has no saved policy ({why})")
-    from tdterm.train.evaluation import rollout  # noqa: PLC0415  (loads numpy on first use)
-    from tdterm.train.policy import Policy  # noqa: PLC0415  (loads numpy on first use)
+    from tdterm.train.evaluation import evaluate_stored, write_video  # noqa: PLC0415  (loads numpy on first use)
 
     consent_to_plugins(allow_plugins, [run.config], [run.id])
     try:
-        policy = Policy.load(data)
-        config = RunConfig.from_dict(run.config)
-        check_run(config)
-        returns, shots = rollout(
-            policy if deterministic else None,
-            config,
-            episodes=episodes if episodes is not None else config.test_episodes,
-            seed=seed,
-            sample=None if deterministic else policy,
-            film=video is not None,
-            max_frames=frames,
-        )
+        done = evaluate_stored(data, run.config, episodes=episodes, seed=seed, deterministic=deterministic,
+                               film=video is not None, max_frames=frames)  # fmt: skip
     except (MissingExtraError, ValueError, TypeError, KeyError) as exc:  # a plug-in, a config this code refuses
         raise fail(f"run {run_id}: {exc}")
-    median = statistics.median(returns)
+    returns, median, shots = done.returns, done.median, done.frames
     if video is not None:
         with replacing(video) as tmp:
-            _write_video(tmp, shots, fps=VIDEO_FPS)
-    same = seed is None and episodes in (None, config.test_episodes) and deterministic
+            try:
+                write_video(tmp, shots, fps=VIDEO_FPS)
+            except ValueError as exc:
+                raise fail(str(exc))
     if as_json:
         out = {"run": run_id, "returns": returns, "median": median, "stored_test_median": run.test_median}
         if video is not None:
@@ -178,21 +167,8 @@ def evaluate(
     typer.echo(f"run {run_id} {run.algorithm}/{run.handler} {run.task} {run.reward_sign} seed {run.seed}")
     typer.echo("returns: " + " ".join(f"{r:.1f}" for r in returns))
     line = f"median {median:.4f} over {len(returns)} episodes"
-    if same and run.test_median is not None:
+    if done.own_test_episodes and run.test_median is not None:
         line += f" (stored test median {run.test_median:.4f}: {'the same' if median == run.test_median else 'DIFFERS'})"
     typer.echo(line)
     if video is not None:
         typer.echo(f"video: {video} ({len(shots)} frames of the first episode)")
-
-
-def _write_video(path: Path, frames: list, fps: int) -> None:
-    import imageio.v2 as imageio
-
-    if not frames:
-        raise fail("the environment rendered no frames")
-    writer = imageio.get_writer(str(path), fps=fps, codec="libx264", quality=7, macro_block_size=8)
-    try:
-        for frame in frames:
-            writer.append_data(frame)
-    finally:
-        writer.close()
