@@ -23,6 +23,7 @@ from tdterm.grids.estimate import (
     observed_rates,
     rates,
     source,
+    unmeasured,
 )
 from tdterm.grids.grid import SpecError, load_spec, presets_table
 from tdterm.grids.grid import preset as get_preset
@@ -317,6 +318,12 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
         where = f"{seen} at the times this database's finished runs took on this CPU, the rest at {source()}"
     else:
         where = source()
+    missing = unmeasured(runs, stack, observed)
+    if missing:
+        where += (
+            f"; no rate measured for {', '.join(missing)}: the algorithm's generic rate, which can be several "
+            "times off (tdterm calibrate measures every task)"
+        )
     return runs, core, wall, where
 
 

@@ -276,3 +276,22 @@ def test_calibrate_shows_and_clears_this_cpus_rates(tmp_path, monkeypatch):
     assert "reacher-mujoco" in shown and "4000 steps/s" in shown
     assert "cleared this CPU's rates" in tdterm("calibrate", "--clear", check=True).stderr
     assert not calibrate.cache_path().exists()
+
+
+def test_an_estimate_names_the_tasks_it_costs_at_the_generic_rate(monkeypatch):
+    """A task no measured rate covers (one newer than this CPU's calibration) is costed at the
+    algorithm's generic rate, and the estimate says so, naming it; an observed time covers it."""
+    from tdterm.core.algorithms import ALGORITHMS
+    from tdterm.core.runs import RunConfig
+    from tdterm.grids import estimate
+
+    doc = {"source": "calibrated", "tasks": {"pendulum-mujoco": {"ppo": {"train_steps_per_s": 1000.0,
+                                                                       "test_s_per_episode": 0.5}}}}  # fmt: skip
+    monkeypatch.setattr(estimate, "rates", lambda: doc)
+    known = RunConfig("ppo", "zero", "pendulum-mujoco", "positive", 0, 10, max_steps=5000, test_episodes=2)
+    new = RunConfig("sac", "zero", "swing-chain-v1", "original", 0, 1000, max_steps=5000, test_episodes=2)
+    assert estimate.unmeasured([known, new], 8) == ["swing-chain-v1 (sac)"]
+    assert estimate.run_seconds(known) == 5000 / 1000.0 + 2 * 0.5
+    assert estimate.run_seconds(new, 8) == 5000 / ALGORITHMS["sac"].rate
+    observed = {estimate.observed_key(new, 8): 0.01}
+    assert estimate.unmeasured([known, new], 8, observed) == []

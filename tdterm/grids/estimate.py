@@ -88,7 +88,12 @@ def budget_steps(config) -> int:
 
 def run_seconds(config, stack: int = 1) -> float:
     """Seconds on one core of the run ``config`` (a RunConfig), trained ``stack`` to a process."""
+    seconds = _measured_seconds(config, stack)
+    return seconds if seconds is not None else budget_steps(config) / ALGORITHMS[config.algorithm].rate
 
+
+def _measured_seconds(config, stack: int) -> float | None:
+    """:func:`run_seconds` from the task's measured rates, or None where none covers the run."""
     steps = budget_steps(config)
     measured = rates()["tasks"].get(config.task, {})
     learner = learner_config(config.algorithm, config.learner_overrides())
@@ -104,7 +109,22 @@ def run_seconds(config, stack: int = 1) -> float:
                 + (steps - random) * r["update_s_per_step"]
                 + config.test_episodes * r["test_s_per_episode"]
             )
-    return steps / ALGORITHMS[config.algorithm].rate
+    return None
+
+
+def unmeasured(configs: Iterable, stack: int, observed: dict | None = None) -> list[str]:
+    """'task (algorithm)' for the runs among ``configs`` that :func:`grid_seconds` costs at the
+    algorithm's generic rate, which can be several times off: no observed time (``observed``)
+    and no measured rate of their task (a task newer than this CPU's calibration, or not in the
+    shipped table)."""
+    return sorted(
+        {
+            f"{c.task} ({c.algorithm})"
+            for c in configs
+            if observed_key(c, _stack_of(c, stack)) not in (observed or {})
+            and _measured_seconds(c, _stack_of(c, stack)) is None
+        }
+    )
 
 
 def _sac_rates(measured: dict, precision: str, stack: int) -> dict | None:

@@ -37,7 +37,7 @@ from tdterm.core.machine import resolve_precision
 from tdterm.core.plugins import PluginError, load_plugins
 from tdterm.core.runs import RunConfig, check_count, check_lam, check_seed, check_truncation
 from tdterm.core.task_table import TASKS, define_task, get_task
-from tdterm.grids.estimate import DEFAULT_STACK, choose_stack, grid_seconds, source
+from tdterm.grids.estimate import DEFAULT_STACK, choose_stack, grid_seconds, source, unmeasured
 from tdterm.results.report import short_count
 from tdterm.train.learners import learner_config
 
@@ -483,10 +483,17 @@ def presets_table(cores: int) -> tuple[list[tuple[str, ...]], str]:
             budget = ", ".join(f"{a} {'/'.join(sorted(v))}" for a, v in texts.items())
         hours, wall = g.core_hours(workers=cores)
         rows.append((name, str(len(g.runs())), budget, str(len(g.seeds)), f"{hours:.1f}", f"{wall:.1f}", sweeps))
+    missing = sorted({m for name in PRESETS for m in unmeasured(preset(name).runs(), DEFAULT_STACK)})
     note = (
         "core-h: the runs' steps (their step budget, else every episode at its time limit) and test episodes "
         f"at the rates measured per task and learner (SAC stacked {DEFAULT_STACK} a process, in "
         f"{resolve_precision('auto')}: what precision 'auto' resolves to on this CPU), two runs at once; "
         f"{source()}; h, {cores} cores: wall hours with {cores} workers"
+        + (
+            f"; no rate measured for {', '.join(missing)}: the algorithm's generic rate, which can be several "
+            "times off (tdterm calibrate measures every task)"
+            if missing
+            else ""
+        )
     )
     return rows, note
