@@ -19,18 +19,19 @@ import statistics
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
-from typing import Any
+from typing import Any, cast
 
 from tdterm.core.algorithms import ALGORITHMS
 from tdterm.core.handlers import PAPER_HANDLERS
 from tdterm.core.stats import BOOTSTRAP as b
 from tdterm.core.stats import bootstrap_ci, holm, improvement_ci, iqm, one_sided_welch, probability_of_improvement
 from tdterm.core.task_table import TASKS, tasks_of_table
-from tdterm.results.selection import by_value, check_configurations, value_text
+from tdterm.results.records import RunRecord
+from tdterm.results.selection import by_value, cell_of, check_configurations, value_text
 
 # Plain Python throughout -- no pandas, no NumPy: `tdterm report` starts in a fraction of the
 # time those imports take (pandas alone was most of its start-up).
-Record = Mapping[str, Any]
+Record = RunRecord  # one run as Queries.run_records reads it
 
 __all__ = [
     "CELL",
@@ -325,10 +326,10 @@ def build_table(
         check_configurations(runs, by)
         runs = [{**r, "handler": f"{r['handler']} {by}={value_text(by_value(r, by))}"} for r in runs]
     done = [r for r in runs if r["status"] == "done" and not _missing(r["test_median"])]
-    index = {tuple(r[c] for c in CELL): r for r in summarize(done, alpha, ci=ci)}
+    index = {tuple(r[c] for c in CELL): r for r in summarize(done, alpha, ci=ci)}  # (summaries: plain dicts)
     planned: dict[tuple, int] = {}
     for r in runs:
-        key = tuple(r[c] for c in CELL)
+        key = cell_of(r)
         planned[key] = planned.get(key, 0) + 1
     published = {}
     if paper:
@@ -359,11 +360,11 @@ def build_table(
                 cells[(algorithm, handler, j)] = cell
 
     def median(key: str) -> float | None:
-        values = [r[key] for r in done if not _missing(r.get(key))]
+        values = [r[key] for r in cast("list[dict[str, Any]]", done) if not _missing(r.get(key))]
         return float(statistics.median(values)) if values else None
 
     def distinct(key: str) -> list[int]:
-        return sorted({int(r[key]) for r in runs if not _missing(r.get(key))})
+        return sorted({int(r[key]) for r in cast("list[dict[str, Any]]", runs) if not _missing(r.get(key))})
 
     budget = {
         "trained_episodes": median("episodes"),

@@ -11,8 +11,10 @@ lists the configurations and how to pick. Plain Python, like :mod:`tdterm.result
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
+
+from tdterm.results.records import RunRecord
 
 __all__ = [
     "MixedConfigurations",
@@ -26,8 +28,15 @@ __all__ = [
     "value_text",
 ]
 
-Record = Mapping[str, Any]
+Record = RunRecord  # one run as Queries.run_records reads it
 CELL = ("algorithm", "handler", "task", "reward_sign")
+
+
+def cell_of(run: Record) -> tuple[str, str, str, str]:
+    """The table cell a run belongs to: (algorithm, handler, task, reward sign)."""
+    return (run["algorithm"], run["handler"], run["task"], run["reward_sign"])
+
+
 # Keys of a run's record that --where and --by read directly (besides the hyperparameters).
 RUN_KEYS = {
     "algorithm": "algorithm", "handler": "handler", "task": "task", "sign": "reward_sign",
@@ -170,7 +179,7 @@ def check_configurations(runs: Sequence[Record], by: str | None = None) -> None:
     than one configuration; its one-line message lists them and how to pick one."""
     hashes: dict[tuple, set] = {}
     for run in runs:
-        key = tuple(run[c] for c in CELL) + ((value_text(by_value(run, by)),) if by else ())
+        key = cell_of(run) + ((value_text(by_value(run, by)),) if by else ())
         hashes.setdefault(key, set()).add(run["config_hash"])
     mixed = [cell for cell, found in hashes.items() if len(found) > 1]
     if not mixed:

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 from sqlalchemy import case, func, select, type_coerce
 from sqlalchemy.types import NullType
 
 from tdterm.core.algorithms import trained_hyperparameters
+from tdterm.results.records import RunRecord
 from tdterm.results.store.engine import Database
 from tdterm.results.store.models import STATUSES, Grid, GridRun, Run
 from tdterm.results.store.rows import parse_time, read_policy, read_runs
 
-__all__ = ["Queries", "RECORD_COLUMNS"]
+__all__ = ["Queries", "RECORD_COLUMNS", "RunRecord"]
 
 # What `report` and `export` read of each run.
 RECORD_COLUMNS = [
@@ -104,7 +107,9 @@ class Queries(Database):
         with self.session() as s:
             return read_policy(s, run_id)
 
-    def run_records(self, *, curves: bool = False, test_returns: bool = False, diagnostics: bool = False) -> list[dict]:
+    def run_records(
+        self, *, curves: bool = False, test_returns: bool = False, diagnostics: bool = False
+    ) -> list[RunRecord]:
         """One dict per run, in id order: the keys of :data:`RECORD_COLUMNS`, and what tells
         its configuration apart (``lam``, ``truncation``, ``hyperparameters``: a dict) and the
         names of the grids that hold it (``grids``); with ``curves`` its ``learning_curve``,
@@ -121,9 +126,9 @@ class Queries(Database):
                 names = grids.setdefault(run_id, [])
                 if name not in names:
                     names.append(name)
-        out = []
+        out: list[RunRecord] = []
         for run in runs:
-            record = {c: getattr(run, c) for c in RECORD_COLUMNS}
+            record = cast(RunRecord, {c: getattr(run, c) for c in RECORD_COLUMNS})
             config, hyper = run.config, run.hyperparameters
             record["lam"] = config.get("lam")
             record["truncation"] = config.get("truncation")
