@@ -9,6 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Column, Table
 
+from tdterm.results.records import StatusCounts
 from tdterm.results.report import short_count
 
 err_console = Console(stderr=True)
@@ -197,7 +198,7 @@ class GridReporter:
             soft_wrap=True,
         )
 
-    def counts(self, counts: dict) -> None:
+    def counts(self, counts: StatusCounts) -> None:
         if self.grid_task is None:
             return
         total = sum(counts.values())

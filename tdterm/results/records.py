@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any, TypedDict
 
-__all__ = ["RunRecord"]
+__all__ = ["RunRecord", "StatusCounts"]
 
 
 class RunRecord(TypedDict, total=False):
@@ -41,3 +41,13 @@ class RunRecord(TypedDict, total=False):
     learning_curve: list[float] | None
     diagnostics: dict[str, Any] | None
     test_returns: list[float] | None
+
+
+class StatusCounts(TypedDict):
+    """How many runs a results database holds in each state of the run queue
+    (:meth:`tdterm.results.store.Queries.counts`)."""
+
+    pending: int
+    running: int
+    done: int
+    failed: int

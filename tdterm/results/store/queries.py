@@ -8,7 +8,7 @@ from sqlalchemy import case, func, select, type_coerce
 from sqlalchemy.types import NullType
 
 from tdterm.core.algorithms import trained_hyperparameters
-from tdterm.results.records import RunRecord
+from tdterm.results.records import RunRecord, StatusCounts
 from tdterm.results.store.engine import Database
 from tdterm.results.store.models import STATUSES, Grid, GridRun, Run
 from tdterm.results.store.rows import parse_time, read_policy, read_runs
@@ -41,10 +41,10 @@ RECORD_COLUMNS = [
 class Queries(Database):
     """Reads, on :class:`tdterm.results.store.engine.Database`'s read sessions."""
 
-    def counts(self) -> dict[str, int]:
+    def counts(self) -> StatusCounts:
         with self.session() as s:
             rows = dict(s.execute(select(Run.status, func.count()).group_by(Run.status)).all())
-        return {status: int(rows.get(status, 0)) for status in STATUSES}
+        return cast(StatusCounts, {status: int(rows.get(status, 0)) for status in STATUSES})
 
     def unfinished_configs(self) -> list[dict]:
         """The stored configuration of every pending and running run, in id order."""
