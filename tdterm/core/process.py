@@ -6,7 +6,6 @@ rather than leaving it to the worker.)"""
 
 from __future__ import annotations
 
-import ctypes
 import sys
 
 __all__ = ["module_command", "prepare_process", "tune_malloc"]
@@ -51,6 +50,8 @@ def tune_malloc() -> None:
     if _MALLOC_TUNED:
         return
     _MALLOC_TUNED = True
+    import ctypes  # noqa: PLC0415  (kept off the CLI's start-up path: every command imports this module)
+
     try:
         libc = ctypes.CDLL("libc.so.6")
         libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: glibc's largest (32 MiB on 64-bit)

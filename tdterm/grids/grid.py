@@ -19,6 +19,7 @@ them apart and show a swept value with ``--by``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import stat
@@ -448,7 +449,27 @@ def _read_presets() -> dict[str, dict]:
 # The paper's tables first, then the lite ones, the robot, the laptop-sized and the smoke test.
 PRESET_ORDER = ("paper-table1", "paper-table2", "table1-lite", "table2-lite", "robot-sim", "robot-sim-v1", "quick",
                 "lambda-sweep", "truncation", "smoke")  # fmt: skip
-PRESETS: dict[str, dict] = _read_presets()
+
+
+class _Presets(Mapping[str, dict]):
+    """The presets by name, read from their files on first use (not at import: every command
+    imports this module)."""
+
+    @functools.cached_property
+    def _data(self) -> dict[str, dict]:
+        return _read_presets()
+
+    def __getitem__(self, name: str) -> dict:
+        return self._data[name]
+
+    def __iter__(self):
+        return iter(self._data)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+PRESETS: Mapping[str, dict] = _Presets()
 
 
 def preset(name: str) -> GridSpec:

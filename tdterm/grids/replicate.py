@@ -19,9 +19,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 
 from tdterm.core.runs import RunConfig
 from tdterm.core.stats import bootstrap_ci
@@ -138,6 +136,9 @@ def replicate(
         template = dict(runs[0].config)
         for seed in seeds if seeds is not None else [r.seed for r in runs]:
             jobs.append((key, {**template, "seed": int(seed)}))
+    from concurrent.futures import ProcessPoolExecutor, as_completed  # noqa: PLC0415  (kept off the CLI's start-up path: every command imports this module)
+    from multiprocessing import get_context  # noqa: PLC0415  (kept off the CLI's start-up path: every command imports this module)
+
     started = time.perf_counter()
     results: dict[tuple, list[tuple[int, float | None]]] = {}
     with ProcessPoolExecutor(max(1, workers), mp_context=get_context("spawn"), initializer=_worker_init) as pool:
