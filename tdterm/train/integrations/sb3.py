@@ -63,6 +63,16 @@ def _set_handler(model, handler: str, lam: float, value_bounds: bool, truncation
     model.targets = targets
 
 
+class _HandlerSettings:
+    """What :func:`_set_handler` keeps on a model (declared for the type checker; no behaviour)."""
+
+    handler: str
+    lam: float
+    value_bounds: bool
+    truncation: str
+    targets: str
+
+
 class HandlerReplayBuffer(ReplayBuffer):
     """SB3's replay buffer, keeping the reward range seen, whose samples carry the handler's
     targets at terminal transitions (:meth:`HandlerSAC.handler_targets`)."""
@@ -87,15 +97,10 @@ class HandlerReplayBuffer(ReplayBuffer):
         return state
 
 
-class HandlerSAC(SAC):
+class HandlerSAC(_HandlerSettings, SAC):
     """SB3's SAC with ``handler`` (zero, ignore, underest, or a plug-in's) deciding the TD
     target at terminal transitions; every other argument is SAC's."""
 
-    handler: str  # these five: set by _set_handler
-    lam: float
-    value_bounds: bool
-    truncation: str
-    targets: str
     replay_buffer: HandlerReplayBuffer
 
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
@@ -201,15 +206,9 @@ class _TerminalTargets(BaseCallback):
         return True
 
 
-class HandlerPPO(PPO):
+class HandlerPPO(_HandlerSettings, PPO):
     """SB3's PPO with ``handler`` deciding the TD target at terminal transitions (through the
     one-step TD errors its GAE sums); every other argument is PPO's."""
-
-    handler: str  # these five: set by _set_handler
-    lam: float
-    value_bounds: bool
-    truncation: str
-    targets: str
 
     def __init__(self, policy, env, *, handler: str = "underest", lam: float = 0.5, value_bounds: bool = True,
                  truncation: str = "bootstrap", targets: str = "terminal", **kwargs: Any):  # fmt: skip
