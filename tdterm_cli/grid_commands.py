@@ -15,12 +15,14 @@ from tdterm.core.machine import BF16_MIN_SPEEDUP, bf16_speedup, cpu_model
 from tdterm.core.provenance import code_version
 from tdterm.core.resolve import budget_warnings
 from tdterm.core.runs import RunConfig
+from tdterm.grids.calibrate import machine_load
 from tdterm.grids.estimate import (
     DEFAULT_STACK,
     choose_stack,
     grid_seconds,
     observed_count,
     observed_rates,
+    process_share,
     rates,
     source,
     unmeasured,
@@ -287,13 +289,14 @@ def _warn_slow_precision(store) -> None:
     )
 
 
-def _estimate(store, configs: list, workers: int, *, calibrate_over: float | None, reason: str):
+def _estimate(store, configs: list, workers: int, *, calibrate_over: float | None, reason: str, share: float = 1.0):
     """(runs, core-seconds, wall seconds, where the rates came from) of the stored
     configurations ``configs`` with ``workers`` processes, stacked as `tdterm run` would stack
     them: each run at the rate that the database's own finished runs took on this CPU where it
     has one (:func:`tdterm.grids.estimate.observed_rates`), else at this CPU's calibrated rates --
     measured first (about 2 minutes) where the others' estimate is over ``calibrate_over``
-    seconds of wall time -- else the shipped ones. None where a configuration is not one this
+    seconds of wall time -- else the shipped ones, each process at ``share`` of a core
+    (:func:`tdterm.grids.estimate.process_share`). None where a configuration is not one this
     code can estimate (a task or learner it does not know)."""
 
     try:
@@ -301,7 +304,7 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
         stack = choose_stack([r.algorithm for r in runs], workers)
         observed = observed_rates(store.timings())
         seen = observed_count(runs, stack, observed)
-        core, wall = grid_seconds(runs, workers, stack, observed)
+        core, wall = grid_seconds(runs, workers, stack, observed, share)
         if (
             seen < len(runs)
             and calibrate_over is not None
@@ -309,7 +312,7 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
             and rates()["source"] != "calibrated"
         ):
             ensure_rates(reason=reason)
-            core, wall = grid_seconds(runs, workers, stack, observed)
+            core, wall = grid_seconds(runs, workers, stack, observed, share)
     except (KeyError, TypeError, ValueError):
         return None
     if seen == len(runs):
@@ -330,11 +333,18 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
 def _print_estimate(store, workers: int) -> None:
     """The run header's estimate of the runs left (calibrating first where it is over an hour
     and no run of the database was timed here: then 2 minutes of calibration are worth it)."""
+    load = machine_load()  # the other work, before this grid's processes start
+    share = process_share(workers, load)
     found = _estimate(store, store.unfinished_configs(), workers, calibrate_over=3600.0,
-                      reason="the estimate of a grid over an hour")  # fmt: skip
+                      reason="the estimate of a grid over an hour", share=share)  # fmt: skip
     if not found or not found[0]:
         return
     runs, _, wall, where = found
+    if share < 0.995 and load is not None:
+        where += (
+            f"; beside the machine's other work (load {load:.1f} on {os.cpu_count() or 1} cores) each worker "
+            f"has ≈ {share:.2f} of a core"
+        )
     typer.echo(f"estimate: {len(runs)} runs left, ≈ {wall / 3600:.2f} h of wall time with {workers} "
                f"worker{'s' if workers > 1 else ''} ({where})", err=True)  # fmt: skip
 

@@ -32,7 +32,8 @@ def calibrate(
         return
     busy = busy_line()
     if busy:
-        typer.echo(f"warning: {busy}; the rates measured now will be low", err=True)
+        typer.echo(f"note: {busy}: measuring takes longer; the rates are CPU time, which the other work does not "
+                   "lengthen", err=True)  # fmt: skip
     speedup = bf16_speedup(refresh=True)
     typer.echo(f"bf16 matrix products on this CPU: {speedup:.2f}x fp32's speed (measured)", err=True)
     doc = _measure(workers)
@@ -51,7 +52,8 @@ def _show_or_clear(show: bool, clear: bool) -> None:
             said = "unknown" if load is None else f"{load:.1f} on {doc.get('cores', '?')} cores"
             typer.echo(f"{cache_path()}: measured on {doc.get('cpu', '?')} at {doc.get('measured_at', '?')} with code "
                        f"{doc.get('code_version', '?')}, in {doc.get('seconds', '?')} s; load as it began: {said}"
-                       f"{' (busy: the rates may be low)' if doc.get('busy') else ''}")  # fmt: skip
+                       f"{' (busy: the rates may be low)' if doc.get('busy') and doc.get('clock') != 'cpu' else ''}"
+                       f"{'; CPU time' if doc.get('clock') == 'cpu' else '; wall time'}")  # fmt: skip
             _print_rates(doc)
     if clear:
         typer.echo("cleared this CPU's rates" if forget() else "no rates cached for this CPU", err=True)
@@ -85,22 +87,22 @@ def busy_line() -> str:
 
 
 def ensure_rates(*, reason: str) -> None:
-    """Calibrate now where this CPU has no rates for this code (unless $TDTERM_AUTO_CALIBRATE
-    is 0, or the machine is busy: rates measured beside other work would be cached as this
-    CPU's and undercount it); a calibration that fails leaves the shipped rates, with a warning."""
+    """Calibrate now where this CPU has no rates (unless $TDTERM_AUTO_CALIBRATE is 0), or only
+    wall-clock ones measured while the machine was busy (they undercount it) -- the rates are
+    CPU time, so a busy machine slows the measurement, not the rates; a calibration that fails
+    leaves the shipped rates, with a warning."""
 
     doc = cached()
-    if os.environ.get(AUTO_ENV, "1") == "0" or (doc is not None and not doc.get("busy")):
+    if os.environ.get(AUTO_ENV, "1") == "0" or (doc is not None and (doc.get("clock") == "cpu" or not doc.get("busy"))):
         return
     busy = busy_line()
-    if busy:
-        typer.echo(f"not calibrating: {busy}; estimating from the shipped rates (tdterm calibrate when idle)", err=True)
+    if doc is not None and busy:  # wall-clock rates taken busy: measured again once it is idle
+        typer.echo(f"not calibrating again: {busy} (tdterm calibrate measures in CPU time)", err=True)
         return
-    again = doc is not None  # measured while the machine was busy; it is idle now
     typer.echo(
         f"calibrating: {reason} needs this CPU's rates"
-        + (", last measured while the machine was busy" if again else ", measured once per CPU")
-        + " (about 2 minutes; tdterm calibrate)",
+        + (", last measured in wall time while the machine was busy" if doc is not None else ", measured once per CPU")
+        + f" (about 2 minutes{', longer: ' + busy if busy else ''}; tdterm calibrate)",
         err=True,
     )
     try:

@@ -188,9 +188,9 @@ def test_the_lock_names_the_versions_the_shipped_databases_were_made_with():
                     assert pins[name.lower()] == version.split("+")[0], (db.name, name)
 
 
-def test_no_calibration_on_first_need_while_the_machine_is_busy(tmp_path, monkeypatch):
-    """Rates measured beside other work would be cached as this CPU's (and undercount it by
-    the share the other work takes): a busy machine estimates from the shipped rates."""
+def test_a_busy_machine_calibrates_on_first_need_in_cpu_time(tmp_path, monkeypatch):
+    """The rates are CPU time: a busy machine slows the measurement, not the rates, so one
+    with no rates calibrates on first need anyway, and says the load."""
     import os
 
     from tdterm.grids import estimate
@@ -200,16 +200,95 @@ def test_no_calibration_on_first_need_while_the_machine_is_busy(tmp_path, monkey
     monkeypatch.setenv(machine_commands.AUTO_ENV, "1")
     cores = os.cpu_count() or 1
     monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
-    monkeypatch.setattr(machine_commands, "_measure", lambda workers: (_ for _ in ()).throw(AssertionError("measured")))
+    measured = []
+    monkeypatch.setattr(machine_commands, "_measure", lambda workers: measured.append(workers))
     estimate.rates.cache_clear()
     try:
-        proc = tdterm("run", "--list-presets", check=True)
-        assert "not calibrating: this machine is busy (load average" in proc.stderr
-        assert "the shipped rates, measured on" in proc.stdout and not list(tmp_path.glob("rates-*.json"))
+        machine_commands.ensure_rates(reason="a test")
+        assert len(measured) == 1
         monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
         assert machine_commands.busy_line() == ""
     finally:
         estimate.rates.cache_clear()
+
+
+def test_a_calibrations_times_are_the_cpu_time_of_the_measuring_process(monkeypatch):
+    """cpu_timed: a call that waits (as a process does for a core another takes) has a share
+    of a core near 0, so its wall time stands for almost no CPU time; a call's share is its CPU
+    time over its wall time, at most a core."""
+    import time
+
+    from tdterm.grids import calibrate
+
+    out, wall, share = calibrate.cpu_timed(lambda: time.sleep(0.3) or "slept")
+    assert out == "slept" and wall >= 0.3 and share < 0.2
+    clocks = {"wall": 100.0, "cpu": 10.0}
+    monkeypatch.setattr(calibrate.time, "perf_counter", lambda: clocks["wall"])
+    monkeypatch.setattr(calibrate.time, "process_time", lambda: clocks["cpu"])
+
+    def work(wall, cpu):
+        def call():
+            clocks["wall"] += wall
+            clocks["cpu"] += cpu
+
+        return call
+
+    assert calibrate.cpu_timed(work(2.0, 1.5))[1:] == (2.0, 0.75)  # 2 s waited for 1.5 s of a core
+    assert calibrate.cpu_timed(work(2.0, 3.0))[1:] == (2.0, 1.0)  # threads: still a core at most
+
+
+def test_the_estimate_stretches_measured_rates_by_each_workers_share_of_a_core():
+    """Measured rates are CPU time on a core of its own: a worker beside other work takes
+    longer by its share of a core; times this database's runs took are used as they were."""
+    from tdterm.core.runs import RunConfig
+    from tdterm.grids import estimate
+
+    assert estimate.process_share(2, 0.0, cores=2) == 1.0
+    assert estimate.process_share(1, 1.0, cores=2) == 1.0  # one worker beside one busy core
+    assert estimate.process_share(1, 2.0, cores=2) == pytest.approx(2 / 3)
+    assert estimate.process_share(4, 0.0, cores=2) == 0.5
+    assert estimate.process_share(2, None, cores=2) == 1.0
+    run = RunConfig("ppo", "zero", "pendulum-mujoco", "positive", 0, 10, max_steps=5000, test_episodes=2)
+    other = RunConfig("ppo", "zero", "pendulum-mujoco", "positive", 1, 10, max_steps=5000, test_episodes=2)
+    core, wall = estimate.grid_seconds([run, other], 2, 1)
+    core_busy, wall_busy = estimate.grid_seconds([run, other], 2, 1, share=0.5)
+    assert core_busy == pytest.approx(core) and wall_busy == pytest.approx(2 * wall)
+    observed = {estimate.observed_key(run, 1): 0.01}  # 50 s a run, as they took
+    assert estimate.grid_seconds([run], 1, 1, observed, share=0.5) == pytest.approx((50.0, 50.0))
+
+
+def test_the_run_header_says_the_load_and_each_workers_share_of_a_core(tmp_path, monkeypatch, capsys):
+    import os
+
+    from tdterm.core.runs import RunConfig
+    from tdterm.grids import estimate
+    from tdterm_cli import grid_commands
+
+    monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))  # the shipped rates
+    estimate.rates.cache_clear()
+    config = RunConfig("ppo", "zero", "pendulum-mujoco", "positive", 0, 10**6, max_steps=5 * 10**6, test_episodes=2)
+
+    class Store:
+        def unfinished_configs(self):
+            return [config.to_dict()]
+
+        def timings(self):
+            return []
+
+    monkeypatch.setenv("TDTERM_AUTO_CALIBRATE", "0")
+    cores = os.cpu_count() or 1
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    grid_commands._print_estimate(Store(), 1)
+    quiet = capsys.readouterr().err
+    assert "estimate: 1 runs left" in quiet and "of a core" not in quiet
+    monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
+    grid_commands._print_estimate(Store(), 1)
+    busy = capsys.readouterr().err
+    share = cores / (cores + 2.0)
+    assert f"(load {cores + 1.0:.1f} on {cores} cores) each worker has ≈ {share:.2f} of a core" in busy
+    hours = lambda text: float(re.search(r"≈ ([0-9.]+) h", text).group(1))  # noqa: E731
+    assert hours(busy) == pytest.approx(hours(quiet) / share, rel=0.05)
+    estimate.rates.cache_clear()
 
 
 def _rates_doc(**extra):
@@ -250,7 +329,7 @@ def test_a_calibration_taken_on_a_busy_machine_is_said_and_measured_again_once_i
     monkeypatch.setattr(machine_commands, "_measure", lambda workers: measured.append(workers))
     estimate.rates.cache_clear()
     try:
-        assert "while the machine was busy" in estimate.source()
+        assert "while the machine was busy" in estimate.source() and "may be low" in estimate.source()
         monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
         machine_commands.ensure_rates(reason="a test")
         assert measured == []  # still busy: not measured beside other work
@@ -260,6 +339,13 @@ def test_a_calibration_taken_on_a_busy_machine_is_said_and_measured_again_once_i
         calibrate.cache_path().write_text(json.dumps(_rates_doc(load=0.0, cores=cores, busy=False)))
         machine_commands.ensure_rates(reason="a test")
         assert len(measured) == 1  # a quiet calibration is kept
+        # One in CPU time taken busy is kept too, and said.
+        doc = _rates_doc(load=float(cores), cores=cores, busy=True, clock="cpu")
+        calibrate.cache_path().write_text(json.dumps(doc))
+        estimate.rates.cache_clear()
+        machine_commands.ensure_rates(reason="a test")
+        assert len(measured) == 1
+        assert "in CPU time, while the machine was busy" in estimate.source() and "may be low" not in estimate.source()
     finally:
         estimate.rates.cache_clear()
 

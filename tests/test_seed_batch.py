@@ -157,6 +157,23 @@ def test_only_runs_of_one_task_and_learner_setting_train_together():
         train_group([a, a])
 
 
+def test_a_stored_seed_group_reads_back_as_the_seeds_or_the_members_it_names():
+    from tdterm.core.runs import StackMember, member_key, read_seed_group
+
+    a, b = _configs([0, 1])
+    other = RunConfig("sac", "zero", "pendulum-mujoco", "positive", 2, 12, test_episodes=3, overrides=SAC)
+    stack = read_seed_group([member_key(a), member_key(other)])
+    assert stack.seeds == () and len(stack) == 2
+    assert stack.members[1] == StackMember("zero", "positive", 2, member_key(other)[3])
+    cell = read_seed_group([a.seed, b.seed])
+    assert cell.seeds == (0, 1) and cell.members == () and len(cell) == 2
+    assert len(read_seed_group(None)) == 0 and len(read_seed_group([])) == 0
+    bad_members = ([["zero", "positive", "2", "hash"]], r"of \[handler"), ([[1, 2, 3]], r"of \[handler")
+    for bad, said in (({"a": 1}, "is not a list"), ([0, True], "of seeds"), ([0, [0]], "of seeds"), *bad_members):
+        with pytest.raises(ValueError, match=said):
+            read_seed_group(bad)
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_a_member_of_a_stack_across_cells_gets_the_numbers_it_gets_alone(precision):
     """Handlers (with and without V(s)), signs, lambdas, seeds and budgets mixed in one stack."""

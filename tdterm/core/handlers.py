@@ -38,7 +38,7 @@ import math
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any, TypedDict, cast
 
 from tdterm.core.plugins import describe_source, source_of
 
@@ -48,6 +48,7 @@ if TYPE_CHECKING:  # torch loads with the learners: checking a grid's handler na
 __all__ = [
     "HANDLERS",
     "PAPER_HANDLERS",
+    "TargetStats",
     "TerminalHandler",
     "get_handler",
     "kappa_max",
@@ -153,6 +154,18 @@ register_handler(
 PAPER_HANDLERS = ("zero", "ignore", "underest")
 
 
+class TargetStats(TypedDict, total=False):
+    """What :func:`td_target` reports of a batch, each reduced over the last axis (one number
+    per seed for stacked (members, batch) inputs); filled by the call, the targets unchanged."""
+
+    v_clamped: Tensor  # the fraction of V(s) the bounds moved (0 without bounds)
+    next_v_clamped: Tensor  # ... of V(s')
+    target_clamped: Tensor  # ... of y
+    gap_sum: Tensor  # at terminal transitions: the sum of r + gamma V(s') - y
+    gap_max: Tensor  # ... its largest (-inf where there was no terminal transition)
+    terminals: Tensor  # how many terminal transitions there were
+
+
 def td_target(
     reward: Tensor,
     value: Tensor,
@@ -163,7 +176,7 @@ def td_target(
     handler: str,
     lam: float = 0.5,
     bounds: tuple[float | Tensor, float | Tensor] | None = None,
-    stats: dict | None = None,
+    stats: TargetStats | None = None,
 ) -> Tensor:
     """TD targets y for a batch of transitions (all tensors of one shape).
 
@@ -173,8 +186,8 @@ def td_target(
     may be tensors that broadcast against the batch: one range per seed); with
     ``bounds=None`` the paper's formula stands as written. The result carries no gradient.
 
-    ``stats`` (a dict) receives diagnostics, reduced over the last axis (per seed for stacked
-    (members, batch) inputs), without changing the targets: ``v_clamped``, ``next_v_clamped``
+    ``stats`` (a :class:`TargetStats`, a dict) receives diagnostics, reduced over the last axis
+    (per seed for stacked (members, batch) inputs), without changing the targets: ``v_clamped``, ``next_v_clamped``
     and ``target_clamped``, the fractions of V(s), V(s') and y the bounds moved; and at
     terminal transitions ``gap_sum``, ``gap_max`` and ``terminals``: the sum and largest of
     what the handler takes off the bootstrapped target, r + gamma V(s') - y (U~ for

@@ -13,7 +13,7 @@ import hashlib
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from tdterm.core.algorithms import learner_config, learner_overrides
 from tdterm.core.hyperparameters import DEFAULTS, config_dict
@@ -25,6 +25,8 @@ __all__ = [
     "STACK_KEYS",
     "RunConfig",
     "RunResult",
+    "SeedGroup",
+    "StackMember",
     "check_count",
     "check_group",
     "check_lam",
@@ -35,6 +37,7 @@ __all__ = [
     "is_one_cell",
     "member_key",
     "plugin_modules",
+    "read_seed_group",
     "run_key",
     "stack_key",
     "test_seed",
@@ -216,7 +219,7 @@ class RunResult:
     diverged_reason: str | None = None
     resumed_from_episode: int | None = None  # the checkpoint's episode, if it continued one
     # What was trained with it in one process, if anything: the seeds of its cell, or (a stack
-    # across cells) each member's [handler, sign, seed, config hash].
+    # across cells) each member's [handler, sign, seed, config hash] (read: read_seed_group).
     seed_group: list | None = None
     handler_source: dict | None = None  # where its handler came from: module, distribution, version
     diagnostics: dict | None = None  # per-episode diagnostics, compacted (tdterm.core.diagnostics)
@@ -306,6 +309,48 @@ def member_key(config: RunConfig) -> list:
     config hash] -- with the algorithm and task the stack shares, a run's key."""
     _, handler, _, sign, seed, digest = run_key(config)
     return [handler, sign, seed, digest]
+
+
+class StackMember(NamedTuple):
+    """A member of a stack across cells, read from a stored seed group (:func:`member_key`)."""
+
+    handler: str
+    sign: str
+    seed: int
+    config_hash: str
+
+
+@dataclass(frozen=True)
+class SeedGroup:
+    """A stored ``seed_group`` read (:func:`read_seed_group`): what a run trained with in one
+    process, itself included -- a stack of one cell's ``seeds``, or a stack across cells'
+    ``members``; both empty where it trained alone."""
+
+    seeds: tuple[int, ...] = ()
+    members: tuple[StackMember, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.seeds) or len(self.members)
+
+
+def read_seed_group(value: object) -> SeedGroup:
+    """A stored ``seed_group`` (None, a list of seeds, or a list of :func:`member_key` lists)
+    read; a ValueError, saying what it is not, where it is none of them."""
+    if value is None or value == []:
+        return SeedGroup()
+    if not isinstance(value, list):
+        raise ValueError("is not a list")
+    if isinstance(value[0], list):
+        if not all(
+            isinstance(m, list) and len(m) == 4 and isinstance(m[0], str) and isinstance(m[1], str)
+            and isinstance(m[2], int) and not isinstance(m[2], bool) and isinstance(m[3], str)
+            for m in value
+        ):  # fmt: skip
+            raise ValueError("is not a list of [handler, sign, seed, hash]")
+        return SeedGroup(members=tuple(StackMember(*key) for key in value))
+    if not all(isinstance(seed, int) and not isinstance(seed, bool) for seed in value):
+        raise ValueError("is not a list of seeds")
+    return SeedGroup(seeds=tuple(value))
 
 
 def _seed(*parts: int) -> int:

@@ -5,6 +5,11 @@ For each task, short runs through :mod:`tdterm.train.training` (the code a grid 
 processes at once (one a core, as ``--workers 2`` runs them, so that the rates include what
 two busy cores cost each other):
 
+Every time is the measuring process's CPU time (each wall-clock time read at the share of a core
+the process had meanwhile): what a run costs on a core of its own, whatever else the machine
+does while it is measured. The share each task had is kept (``cpu_share``), and the estimates
+divide by the share the runs will have (:func:`tdterm.grids.estimate.process_share`).
+
 - PPO (fp32): env steps per second of training, and seconds per test episode (each the
   difference between two runs, so that a process's set-up is not counted in them);
 - SAC stacked 8 a process at the precision ``auto`` resolves to on this CPU (the presets'
@@ -28,9 +33,10 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import metadata
 from pathlib import Path
+from typing import TypeVar
 
 from tdterm.core.machine import cache_dir, cpu_flags, cpu_model, read_cache, resolve_precision, write_json
 from tdterm.core.process import module_command
@@ -38,9 +44,10 @@ from tdterm.core.provenance import code_version
 from tdterm.core.runs import RunConfig
 from tdterm.core.task_table import TASKS, MissingExtraError, get_task
 
-__all__ = ["FULL", "QUICK", "Sizes", "cache_path", "calibrate", "cached", "measure_task"]
+__all__ = ["FULL", "QUICK", "Sizes", "cache_path", "calibrate", "cached", "cpu_timed", "measure_task"]
 
 STACK = 8
+T = TypeVar("T")
 # The stack's handlers: a preset's three in about equal shares, those that read V(s) together.
 MIX = ("underest", "underest", "underest", "zero", "zero", "zero", "ignore", "ignore")
 
@@ -72,10 +79,13 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: str | None = None, 
     signs = tuple(get_task(task).offsets) or ("original",)
     out: dict = {}
 
+    shares: list[float] = []
+
     def timed(configs):
-        start = time.perf_counter()
-        results = train_group(configs, diagnostics=False) if len(configs) > 1 else [train(configs[0])]
-        return time.perf_counter() - start, results
+        """(seconds, results), both in this process's CPU time (:func:`cpu_timed`)."""
+        results, wall, share = cpu_timed(lambda: train_group(configs) if len(configs) > 1 else [train(configs[0])])
+        shares.append(share)
+        return wall * share, [replace(r, train_seconds=r.train_seconds * share) for r in results]
 
     # PPO: two runs, one rollout and one test episode against ppo_steps more and three: the
     # differences are the training steps' and the test episodes' cost, without the process's
@@ -91,6 +101,7 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: str | None = None, 
     out["ppo"] = {
         "train_steps_per_s": len(per_step) / sum(per_step),
         "test_s_per_episode": sum(per_test) / len(per_test),
+        "cpu_share": min(shares),
     }
     variants = [(f"sac-{precision}-x{STACK}", precision, STACK)] + ([("sac-fp32-x1", "fp32", 1)] if single else [])
     for label, prec, k in variants:
@@ -114,8 +125,20 @@ def measure_task(task: str, sizes: Sizes = QUICK, precision: str | None = None, 
             "random_s_per_step": max(0.0, train_a - few * k * update) / sizes.sac_random / k,
             "update_s_per_step": update,
             "test_s_per_episode": max(0.0, (wall_b - train_b) - (wall_a - train_a)) / k,
+            "cpu_share": min(shares[-2:]),
         }
     return out
+
+
+def cpu_timed(call: Callable[[], T]) -> tuple[T, float, float]:
+    """(what ``call`` returns, its wall seconds, the share of a core this process had
+    meanwhile): its CPU time over its wall time, at most 1. A wall-clock time read inside the
+    call, times that share, is the CPU time it stands for: the time it would have taken on a
+    core of its own, whatever else the machine did meanwhile."""
+    start, cpu = time.perf_counter(), time.process_time()
+    out = call()
+    wall = time.perf_counter() - start
+    return out, wall, min(1.0, (time.process_time() - cpu) / wall) if wall > 0 else 1.0
 
 
 def _key() -> str:
@@ -252,13 +275,17 @@ def calibrate(
             row.setdefault("sac-fp32-x1", {k: row[stacked][k] * ratio[k] for k in row[stacked]})
     doc = {
         "measured_by": "tdterm calibrate (two runs at once, one torch thread each)",
+        # Every time in CPU seconds of the measuring process (its wall times at the share of a
+        # core it had, each task's least share as cpu_share): a core to itself's times.
+        "clock": "cpu",
         "cpu": cpu_model(),
         "code_version": code_version(),
         "precision": precision,
         "seconds": round(time.perf_counter() - start, 1),
         "measured_at": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-        # The other work on this machine as the measurement began: a busy calibration is said
-        # with every estimate, and measured again on first need once the machine is idle.
+        # The other work on this machine as the measurement began, said with every estimate
+        # (in CPU time it slows the calibration, not its rates; a calibration of wall times
+        # from before, "clock" absent, taken busy is measured again once the machine is idle).
         "load": load,
         "cores": os.cpu_count(),
         "busy": busy(load),

@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import json
 import math
+import os
 import statistics
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -24,7 +25,7 @@ from pathlib import Path
 from tdterm.core.algorithms import ALGORITHMS, learner_config
 from tdterm.core.machine import bf16_speedup, cpu_flags, cpu_model
 from tdterm.core.provenance import code_version
-from tdterm.core.runs import RunConfig
+from tdterm.core.runs import RunConfig, read_seed_group
 from tdterm.core.task_table import TASKS
 from tdterm.grids.calibrate import cached
 
@@ -57,7 +58,10 @@ def source() -> str:
         made = str(r.get("code_version", "?"))
         if made.removesuffix(".dirty") != code_version().removesuffix(".dirty"):
             line += f" at code {made}"
-        if r.get("busy"):
+        if r.get("busy") and r.get("clock") == "cpu":
+            line += f" in CPU time, while the machine was busy (load {r.get('load', 0):.1f} on {r.get('cores', '?')}"
+            line += " cores)"
+        elif r.get("busy"):  # wall times, from a calibration before they were CPU time
             line += (
                 f", while the machine was busy (load {r.get('load', 0):.1f} on {r.get('cores', '?')} cores: "
                 "they may be low; tdterm calibrate when it is idle)"
@@ -65,8 +69,13 @@ def source() -> str:
         return line
     return (
         f"the shipped rates, measured on {r.get('cpu', '?')} at commit {r.get('commit', '?')}, not on this "
-        "CPU: run tdterm calibrate (about 2 minutes) for estimates measured here"
+        f"CPU, and {SHIPPED_OFF}: run tdterm calibrate (about 2 minutes) for estimates measured here"
     )
+
+
+# How far the shipped table (a Xeon with AMX) is from another CPU kind's own rates: its PPO and
+# SAC rates over a quiet calibration's on a 2-core AMD EPYC with AVX2 only, per task.
+SHIPPED_OFF = "on another CPU they can be several times off (1.7x to 2.9x too fast on a 2-core AVX2-only AMD EPYC)"
 
 
 def time_limit(config) -> int:
@@ -172,8 +181,8 @@ def observed_rates(records: Iterable[dict]) -> dict[tuple, float]:
         started, finished = r.get("started_at"), r.get("finished_at")
         if started is None or finished is None:
             continue
-        members = len(r["seed_group"]) if isinstance(r.get("seed_group"), list) and r["seed_group"] else 1
         try:
+            members = len(read_seed_group(r.get("seed_group"))) or 1
             config = RunConfig.from_dict(r["config"])
             key, steps = observed_key(config, members), budget_steps(config)
         except (KeyError, TypeError, ValueError):
@@ -193,23 +202,41 @@ def _stack_of(config, stack: int) -> int:
     return stack if ALGORITHMS[config.algorithm].stacks_seeds else 1
 
 
-def grid_seconds(configs, workers: int, stack: int, observed: dict | None = None) -> tuple[float, float]:
+def grid_seconds(
+    configs, workers: int, stack: int, observed: dict | None = None, share: float = 1.0
+) -> tuple[float, float]:
     """(core-seconds, wall seconds) of the runs ``configs`` with ``workers`` processes at once,
     each process's start included: the core-seconds over the workers, or the longest process
     where that is longer (a stack of runs ends with its longest). ``observed``
-    (:func:`observed_rates`): the rates this database's own runs took here, used first."""
-    per_run, longest, processes = [], 0.0, 0.0
+    (:func:`observed_rates`): the rates this database's own runs took here, used first, as
+    they were (beside whatever ran then); the other runs' rates are CPU time on a core of their
+    own, stretched in the wall time by each process's ``share`` of a core
+    (:func:`process_share`)."""
+    share = min(1.0, max(share, 1e-3))
+    core = wall = longest = 0.0
     for c in configs:
         k = _stack_of(c, stack)
         rate = observed.get(observed_key(c, k)) if observed else None
         if rate is not None:  # an observed time has its process's start in it
-            per_run.append(budget_steps(c) * rate)
+            seconds = budget_steps(c) * rate
+            stretched = seconds
         else:
-            per_run.append(run_seconds(c, k))
-            processes += 1.0 / k
-        longest = max(longest, per_run[-1] * k)  # a process of k such runs
-    total = sum(per_run) + PROCESS_SECONDS * processes
-    return total, max(total / max(1, workers), longest)
+            seconds = run_seconds(c, k) + PROCESS_SECONDS / k
+            stretched = seconds / share
+        core += seconds
+        wall += stretched
+        longest = max(longest, stretched * k)  # a process of k such runs
+    return core, max(wall / max(1, workers), longest)
+
+
+def process_share(workers: int, load: float | None, cores: int | None = None) -> float:
+    """The share of a core each of a grid's ``workers`` processes can expect: the machine's
+    cores shared evenly among them and the other work already there (``load``: the 1-minute
+    load average before they start; None where the OS does not say), at most a core each.
+    Two workers on two idle cores: 1; one worker beside one busy core: 1; one worker beside
+    two busy cores: 2/3; four workers on two idle cores: 1/2."""
+    cores = cores or os.cpu_count() or 1
+    return min(1.0, cores / (max(0.0, load or 0.0) + max(1, workers)))
 
 
 # The most runs a process stacks by default. Per-member time of one bf16 SAC update at the

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 from tdterm.core.provenance import bit_differences, provenance
 from tdterm.core.resolve import check_run
-from tdterm.core.runs import RunConfig, check_group
+from tdterm.core.runs import RunConfig, StackMember, check_group, read_seed_group
 from tdterm.grids.estimate import run_seconds
 
 __all__ = [
@@ -66,7 +66,10 @@ def cost(run) -> float:
     stacked run re-runs with its group). The row's own ``env_steps`` is not used: a re-run
     trains the budget, not what a row says it took."""
 
-    group = len(run.seed_group) if isinstance(run.seed_group, list) and run.seed_group else 1
+    try:
+        group = len(read_seed_group(run.seed_group)) or 1
+    except ValueError:
+        group = 1
     try:
         config = RunConfig.from_dict(run.config)
     except (KeyError, TypeError, ValueError):
@@ -112,8 +115,8 @@ def compare(run, result) -> list[str]:
     return out
 
 
-def _member_run(store, run, key: list):
-    """The stored run of a stack member [handler, sign, seed, config hash] of ``run``'s stack."""
+def _member_run(store, run, key: StackMember):
+    """The stored run of a stack member of ``run``'s stack."""
 
     from tdterm.results.store import Run  # noqa: PLC0415  (loads sqlalchemy on first use)
 
@@ -138,28 +141,26 @@ def group_of(store, run) -> list:
 
     from tdterm.results.store import Run  # noqa: PLC0415  (loads sqlalchemy on first use)
 
-    group = run.seed_group
+    try:
+        group = read_seed_group(run.seed_group)
+    except ValueError as exc:
+        raise LookupError(f"run {run.id}: its stored seed_group {exc}") from None
     if not group:
         return [run]
-    if not isinstance(group, list):
-        raise LookupError(f"run {run.id}: its stored seed_group is not a list")
-    if isinstance(group[0], list):  # a stack across cells
-        if not all(isinstance(key, list) and len(key) == 4 for key in group):
-            raise LookupError(f"run {run.id}: its stored seed_group is not a list of [handler, sign, seed, hash]")
-        members = [_member_run(store, run, key) for key in group]
+    if group.members:  # a stack across cells
+        members = [_member_run(store, run, key) for key in group.members]
     else:
-        if not all(isinstance(seed, int) and not isinstance(seed, bool) for seed in group):
-            raise LookupError(f"run {run.id}: its stored seed_group is not a list of seeds")
+        seeds = list(group.seeds)
         rows = store.read(where=[
             Run.algorithm == run.algorithm, Run.handler == run.handler, Run.task == run.task,
-            Run.reward_sign == run.reward_sign, Run.config_hash == run.config_hash, Run.seed.in_(group)])  # fmt: skip
+            Run.reward_sign == run.reward_sign, Run.config_hash == run.config_hash, Run.seed.in_(seeds)])  # fmt: skip
         if store.malformed:
             raise LookupError(f"run {run.id} was trained with a run whose row is malformed: {store.malformed[0]}")
         by_seed = {r.seed: r for r in rows}
-        missing = [s for s in group if s not in by_seed]
+        missing = [s for s in seeds if s not in by_seed]
         if missing:
-            raise LookupError(f"run {run.id} was trained with seeds {group}; seeds {missing} are not stored")
-        members = [by_seed[s] for s in group]
+            raise LookupError(f"run {run.id} was trained with seeds {seeds}; seeds {missing} are not stored")
+        members = [by_seed[s] for s in seeds]
     if run.id not in [m.id for m in members]:
         raise LookupError(f"run {run.id}: its stored seed_group does not hold the run itself")
     return members

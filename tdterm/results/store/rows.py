@@ -24,6 +24,7 @@ from typing import Any
 from sqlalchemy import JSON, DateTime, Float, Integer, LargeBinary, String, Text, select, type_coerce
 from sqlalchemy.types import NullType
 
+from tdterm.core.runs import read_seed_group
 from tdterm.results.store.models import Policy, Run
 
 __all__ = ["Rows", "parse_time", "read_policy", "read_runs"]
@@ -86,14 +87,10 @@ def _seed_group(value: Any) -> Any:
         return None
     if not isinstance(value, list):
         raise _Malformed("is not a list")
-    seeds = all(isinstance(s, int) and not isinstance(s, bool) for s in value)
-    members = all(
-        isinstance(m, list) and len(m) == 4 and isinstance(m[0], str) and isinstance(m[1], str)
-        and isinstance(m[2], int) and not isinstance(m[2], bool) and isinstance(m[3], str)
-        for m in value
-    )  # fmt: skip
-    if not (seeds or members):
-        raise _Malformed("is not a list of seeds or of [handler, sign, seed, hash]")
+    try:
+        read_seed_group(value)
+    except ValueError:
+        raise _Malformed("is not a list of seeds or of [handler, sign, seed, hash]") from None
     return value
 
 

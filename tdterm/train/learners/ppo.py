@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from tdterm.core.handlers import td_target
+from tdterm.core.handlers import TargetStats, td_target
 from tdterm.core.hyperparameters import PPOConfig, check_config
 from tdterm.train.learners.base import SeedsInTurn
 from tdterm.train.learners.common import (
@@ -201,7 +201,7 @@ class PPOLearner:
             states = torch.cat([r.obs, r.next_obs]).unsqueeze(0)
             values = self.net(states, rows=slice(1, 2))[0, :, 0].float()
         value, next_value = values.split(n)
-        stats: dict[str, Tensor] | None = {} if self.record_diagnostics else None
+        stats: TargetStats | None = {} if self.record_diagnostics else None
         target = td_target(
             r.reward,
             value,

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from tdterm.core.handlers import get_handler, td_target
+from tdterm.core.handlers import TargetStats, get_handler, td_target
 from tdterm.core.hyperparameters import SACConfig, check_config
 from tdterm.train.learners.base import Reordered, Transitions
 from tdterm.train.learners.common import (
@@ -300,7 +300,7 @@ class SACLearner:
             return
         batch = self.buffer.sample(self.config.batch_size, self.generators, mask)
         alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
-        stats: dict[str, Tensor] | None = {} if self.record_diagnostics else None
+        stats: TargetStats | None = {} if self.record_diagnostics else None
         target = self._td_targets(batch, alpha, mask, stats)
         critic_loss, q_mean = self._critic_step(batch, target, mask)
         actor_loss, log_prob = self._actor_step(batch.obs, alpha, mask)
@@ -311,15 +311,17 @@ class SACLearner:
         self._soft_update()
         self._record(mask, critic_loss, actor_loss, q_mean, alpha, stats)
 
-    def _record(self, mask, critic_loss: Tensor, actor_loss: Tensor, q_mean: Tensor, alpha: Tensor, stats) -> None:
+    def _record(
+        self, mask, critic_loss: Tensor, actor_loss: Tensor, q_mean: Tensor, alpha: Tensor, stats: TargetStats | None
+    ) -> None:
         """What an update leaves for the divergence check and the diagnostics."""
         on = torch.from_numpy(mask)
         self._last_loss = torch.where(on, critic_loss + actor_loss, self._last_loss)
         self._last_q = torch.where(on, q_mean, self._last_q)
         self.updates += mask
         if stats is not None:
-            named = {
-                **stats,
+            named: dict[str, Tensor] = {
+                **cast("dict[str, Tensor]", stats),
                 "q_mean": q_mean,
                 "critic_loss": critic_loss,
                 "actor_loss": actor_loss,
@@ -358,7 +360,7 @@ class SACLearner:
         self._diag_last[m] = out
         return dict(out)
 
-    def _td_targets(self, batch: Batch, alpha: Tensor, mask: np.ndarray, stats: dict | None = None) -> Tensor:
+    def _td_targets(self, batch: Batch, alpha: Tensor, mask: np.ndarray, stats: TargetStats | None = None) -> Tensor:
         """y from :func:`tdterm.core.handlers.td_target`, with the soft values V = min_i Q'_i(s, a)
         - alpha log pi(a|s) of s' (and of s, where the handler reads it), one sampled action
         each: one actor pass and one target-critic pass serve both. In a stack across cells,
@@ -384,7 +386,7 @@ class SACLearner:
                              bounds=bounds, stats=stats, **common)  # fmt: skip
         target = torch.empty(self.n, size)
         for members, handler, lam in self._handler_groups:
-            part: dict[str, Tensor] | None = {} if stats is not None else None
+            part: TargetStats | None = {} if stats is not None else None
             target[members] = td_target(
                 batch.reward[members],
                 value[members],
@@ -467,7 +469,7 @@ class SACLearner:
         n, size = self.n, self.config.batch_size
         batch = self.buffer.sample(size, self.generators, mask)
         alpha = member_exp(self.log_alpha.detach()).unsqueeze(1)
-        stats: dict[str, Tensor] | None = {} if self.record_diagnostics else None
+        stats: TargetStats | None = {} if self.record_diagnostics else None
         with torch.no_grad():
             target = self._td_targets(batch, alpha, mask, stats)
         q = self.critic(_twice(torch.cat([batch.obs, batch.action], -1))).float().view(n, 2, size)
