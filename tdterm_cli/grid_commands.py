@@ -354,7 +354,9 @@ def _print_time_left(console, store, workers: int) -> None:
     configs = store.unfinished_configs()
     if not configs:
         return
-    found = _estimate(store, configs, workers, calibrate_over=0.0, reason="the time left")
+    # Not the load: the grid's own workers may be what keeps the machine busy now.
+    share = process_share(workers, None)
+    found = _estimate(store, configs, workers, calibrate_over=0.0, reason="the time left", share=share)
     if not found:
         return
     runs, core, wall, where = found

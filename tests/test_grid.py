@@ -511,7 +511,7 @@ def test_bad_budgets_are_refused(budget, message):
 
 
 def test_status_estimates_the_time_left_of_the_runs_not_done(tmp_path):
-    from tdterm.grids.estimate import grid_seconds
+    from tdterm.grids.estimate import grid_seconds, process_share
     from tdterm.results.store import Store
 
     db = tmp_path / "left.db"
@@ -521,7 +521,7 @@ def test_status_estimates_the_time_left_of_the_runs_not_done(tmp_path):
     store.add_grid(spec, code_version="t")
     store.dispose()
     out = tdterm("status", "--db", db, "--workers", "2", check=True).stdout
-    core, wall = grid_seconds(spec.runs(), 2, 8)  # 240 runs: SAC stacks of 8 for 2 workers
+    core, wall = grid_seconds(spec.runs(), 2, 8, share=process_share(2, None))  # SAC stacks of 8 for 2 workers
     assert f"left: 240 runs (running ones counted whole), ≈ {core / 3600:.1f} core-hours" in " ".join(out.split())
     assert f"≈ {wall / 3600:.1f} h of wall time with 2 workers" in " ".join(out.split())
     one = " ".join(tdterm("status", "--db", db, "--workers", "1", check=True).stdout.split())

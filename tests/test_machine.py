@@ -92,9 +92,11 @@ def test_calibration_measures_this_cpu_caches_it_and_the_estimates_say_whose_rat
         tiny = calibrate.Sizes(ppo_steps=64, sac_random=20, sac_updates=(2, 6), all_signs=False)
         doc = calibrate.calibrate(["reacher-mujoco", "pendulum-mujoco"], sizes=tiny, workers=2)
         assert set(doc["tasks"]) == {"reacher-mujoco", "pendulum-mujoco"}
+        assert doc["clock"] == "cpu"
         for row in doc["tasks"].values():
             assert set(row) == {"ppo", f"sac-{doc['precision']}-x8", "sac-fp32-x1"}
             assert row["ppo"]["train_steps_per_s"] > 0 and row["sac-fp32-x1"]["update_s_per_step"] > 0
+            assert all(0 < learner["cpu_share"] <= 1 for learner in row.values())  # a share of a core
         assert calibrate.cached() == doc
         estimate.rates.cache_clear()
         assert estimate.rates()["source"] == "calibrated" and "measured on this CPU" in estimate.source()

@@ -271,6 +271,7 @@ def calibrate(
     stacked = f"sac-{precision}-x{STACK}"
     if "sac-fp32-x1" in first:
         ratio = {k: first["sac-fp32-x1"][k] / max(first[stacked][k], 1e-12) for k in first["sac-fp32-x1"]}
+        ratio["cpu_share"] = 1.0  # a derived row's share is its stack's, not a time to scale
         for row in results.values():
             row.setdefault("sac-fp32-x1", {k: row[stacked][k] * ratio[k] for k in row[stacked]})
     doc = {
