@@ -15,7 +15,7 @@ from tdterm.core.machine import BF16_MIN_SPEEDUP, bf16_speedup, cpu_model
 from tdterm.core.provenance import code_version
 from tdterm.core.resolve import budget_warnings
 from tdterm.core.runs import RunConfig
-from tdterm.grids.calibrate import machine_load
+from tdterm.grids.calibrate import current_load
 from tdterm.grids.estimate import (
     DEFAULT_STACK,
     choose_stack,
@@ -333,7 +333,7 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
 def _print_estimate(store, workers: int) -> None:
     """The run header's estimate of the runs left (calibrating first where it is over an hour
     and no run of the database was timed here: then 2 minutes of calibration are worth it)."""
-    load = machine_load()  # the other work, before this grid's processes start
+    load = current_load()  # the other work now, before this grid's processes start
     share = process_share(workers, load)
     found = _estimate(store, store.unfinished_configs(), workers, calibrate_over=3600.0,
                       reason="the estimate of a grid over an hour", share=share)  # fmt: skip
@@ -342,8 +342,8 @@ def _print_estimate(store, workers: int) -> None:
     runs, _, wall, where = found
     if share < 0.995 and load is not None:
         where += (
-            f"; beside the machine's other work (load {load:.1f} on {os.cpu_count() or 1} cores) each worker "
-            f"has ≈ {share:.2f} of a core"
+            f"; beside the machine's other work ({load:.1f} processes running on {os.cpu_count() or 1} cores) "
+            f"each worker has ≈ {share:.2f} of a core"
         )
     typer.echo(f"estimate: {len(runs)} runs left, ≈ {wall / 3600:.2f} h of wall time with {workers} "
                f"worker{'s' if workers > 1 else ''} ({where})", err=True)  # fmt: skip

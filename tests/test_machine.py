@@ -259,6 +259,21 @@ def test_the_estimate_stretches_measured_rates_by_each_workers_share_of_a_core()
     assert estimate.grid_seconds([run], 1, 1, observed, share=0.5) == pytest.approx((50.0, 50.0))
 
 
+def test_the_load_now_is_the_runnable_count_less_the_reader(tmp_path, monkeypatch):
+    """Not the 1-minute average, which still counts work that has just ended."""
+    import os
+
+    from tdterm.grids import calibrate
+
+    loadavg = tmp_path / "loadavg"
+    loadavg.write_text("3.65 3.51 2.55 3/121 8659\n")  # two others running, and this reader
+    assert calibrate.current_load(samples=3, interval=0.0, path=str(loadavg)) == 2.0
+    loadavg.write_text("0.90 0.50 0.20 1/99 12\n")
+    assert calibrate.current_load(samples=1, path=str(loadavg)) == 0.0
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.5, 0.0, 0.0))
+    assert calibrate.current_load(path=str(tmp_path / "absent")) == 1.5  # no /proc: the average
+
+
 def test_the_run_header_says_the_load_and_each_workers_share_of_a_core(tmp_path, monkeypatch, capsys):
     import os
 
@@ -279,15 +294,15 @@ def test_the_run_header_says_the_load_and_each_workers_share_of_a_core(tmp_path,
 
     monkeypatch.setenv("TDTERM_AUTO_CALIBRATE", "0")
     cores = os.cpu_count() or 1
-    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    monkeypatch.setattr(grid_commands, "current_load", lambda: 0.0)
     grid_commands._print_estimate(Store(), 1)
     quiet = capsys.readouterr().err
     assert "estimate: 1 runs left" in quiet and "of a core" not in quiet
-    monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
+    monkeypatch.setattr(grid_commands, "current_load", lambda: float(cores) + 1.0)
     grid_commands._print_estimate(Store(), 1)
     busy = capsys.readouterr().err
     share = cores / (cores + 2.0)
-    assert f"(load {cores + 1.0:.1f} on {cores} cores) each worker has ≈ {share:.2f} of a core" in busy
+    assert f"({cores + 1.0:.1f} processes running on {cores} cores) each worker has ≈ {share:.2f} of a core" in busy
     hours = lambda text: float(re.search(r"≈ ([0-9.]+) h", text).group(1))  # noqa: E731
     assert hours(busy) == pytest.approx(hours(quiet) / share, rel=0.05)
     estimate.rates.cache_clear()

@@ -162,6 +162,24 @@ def machine_load() -> float | None:
         return None
 
 
+def current_load(samples: int = 5, interval: float = 0.05, path: str = "/proc/loadavg") -> float | None:
+    """How many processes besides this one want a core now: the count of runnable ones that
+    ``/proc/loadavg`` gives (its fourth field, less this reader), averaged over ``samples``
+    reads ``interval`` seconds apart; the 1-minute load average where there is no such file.
+    (The average lags by minutes: it still counts work that has just ended.)"""
+    counts = []
+    for i in range(max(1, samples)):
+        try:
+            with open(path) as f:
+                running = int(f.read().split()[3].split("/")[0])
+        except (OSError, IndexError, ValueError):
+            return machine_load()
+        counts.append(max(0, running - 1))
+        if i + 1 < samples:
+            time.sleep(interval)
+    return sum(counts) / len(counts)
+
+
 def busy(load: float | None) -> bool:
     """Whether other work keeps at least half of this machine's cores busy: rates measured
     then would undercount this CPU by the share the other work takes."""

@@ -231,8 +231,9 @@ def grid_seconds(
 
 def process_share(workers: int, load: float | None, cores: int | None = None) -> float:
     """The share of a core each of a grid's ``workers`` processes can expect: the machine's
-    cores shared evenly among them and the other work already there (``load``: the 1-minute
-    load average before they start; None where the OS does not say), at most a core each.
+    cores shared evenly among them and the other work already there (``load``: how many other
+    processes want a core as they start, :func:`tdterm.grids.calibrate.current_load`; None:
+    none known), at most a core each.
     Two workers on two idle cores: 1; one worker beside one busy core: 1; one worker beside
     two busy cores: 2/3; four workers on two idle cores: 1/2."""
     cores = cores or os.cpu_count() or 1
