@@ -130,6 +130,16 @@ def test_companions_are_other_seeds_of_the_same_cell(store):
     assert store.claim_companions(run, host="here", pid=1, max_attempts=3, limit=0) == []
 
 
+def test_companions_across_cells_follow_the_queue_so_a_stopped_grid_is_balanced(store):
+    # The grid's order is seed-major: (zero, 0), (underest, 0), (zero, 1), ... A stack across
+    # cells takes the next runs in that order, so stopping after the first stack leaves each
+    # handler with its first seed, not one handler with three seeds and the other with none.
+    run = _claim(store)
+    companions = store.claim_companions(run, host="here", pid=1, max_attempts=3, limit=2, across_cells=True)
+    assert [(c.handler, c.seed) for c in [run, *companions]] == [("zero", 0), ("underest", 0), ("zero", 1)]
+    assert all(c.status == "running" for c in companions)
+
+
 def test_stranded_runs_are_counted_and_claims_end(store):
     assert store.claim_possible(max_attempts=3)
     with store.writer() as s, s.begin():

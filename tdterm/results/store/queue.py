@@ -211,7 +211,9 @@ class RunQueue(Database):
         seeds of its grid cell (same algorithm, handler, task, sign and config hash), or with
         ``across_cells`` any run of its algorithm and task with the same learner settings
         (``overrides`` and plug-in modules of its config): other handlers, signs, lambdas,
-        seeds and budgets. Runs of ``run``'s own cell come first."""
+        seeds and budgets, taken in the queue's order (the grid's: each seed's cells before the
+        next seed's), so a grid stopped part-way has every cell at its first seeds rather than
+        some cells complete and others not begun."""
         if limit < 1:
             return []
         if across_cells:
@@ -220,10 +222,7 @@ class RunQueue(Database):
                 rows = s.execute(select(Run.id, Run.handler, Run.reward_sign, Run.config_hash, Run.config)
                                  .where(*claimable(max_attempts), *same).order_by(Run.id)).all()  # fmt: skip
             mine = stack_key(run.config or {})
-            stackable = [r for r in rows if stack_key(r.config or {}) == mine]
-            own = (run.handler, run.reward_sign, run.config_hash)
-            stackable.sort(key=lambda r: ((r.handler, r.reward_sign, r.config_hash) != own, r.id))
-            chosen = [r.id for r in stackable[:limit]]
+            chosen = [r.id for r in rows if stack_key(r.config or {}) == mine][:limit]
             if not chosen:
                 return []
             condition = Run.id.in_(chosen)
