@@ -8,7 +8,7 @@ import os
 import typer
 
 from tdterm.core.machine import bf16_speedup
-from tdterm.grids.calibrate import busy, cache_path, cached, machine_load
+from tdterm.grids.calibrate import busy, cache_path, cached, current_load
 from tdterm.grids.calibrate import calibrate as measure
 from tdterm.grids.calibrate import clear as forget
 from tdterm.grids.estimate import rates
@@ -78,12 +78,12 @@ def _measure(workers: int) -> dict:
 
 def busy_line() -> str:
     """Why a measurement now would be slow, or "": other work keeping at least half of this
-    machine's cores busy (its 1-minute load average)."""
+    machine's cores busy (the processes that want a core now, current_load)."""
 
-    load = machine_load()
+    load = current_load()
     if not busy(load):
         return ""
-    return f"this machine is busy (load average {load:.1f} on {os.cpu_count() or 1} cores)"
+    return f"this machine is busy ({load:.1f} other processes running on {os.cpu_count() or 1} cores)"
 
 
 def ensure_rates(*, reason: str) -> None:

@@ -201,14 +201,14 @@ def test_a_busy_machine_calibrates_on_first_need_in_cpu_time(tmp_path, monkeypat
     monkeypatch.setenv("TDTERM_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv(machine_commands.AUTO_ENV, "1")
     cores = os.cpu_count() or 1
-    monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
+    monkeypatch.setattr(machine_commands, "current_load", lambda: float(cores) + 1.0)
     measured = []
     monkeypatch.setattr(machine_commands, "_measure", lambda workers: measured.append(workers))
     estimate.rates.cache_clear()
     try:
         machine_commands.ensure_rates(reason="a test")
         assert len(measured) == 1
-        monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+        monkeypatch.setattr(machine_commands, "current_load", lambda: 0.0)
         assert machine_commands.busy_line() == ""
     finally:
         estimate.rates.cache_clear()
@@ -347,10 +347,10 @@ def test_a_calibration_taken_on_a_busy_machine_is_said_and_measured_again_once_i
     estimate.rates.cache_clear()
     try:
         assert "while the machine was busy" in estimate.source() and "may be low" in estimate.source()
-        monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 1.0, 0.0, 0.0))
+        monkeypatch.setattr(machine_commands, "current_load", lambda: float(cores) + 1.0)
         machine_commands.ensure_rates(reason="a test")
         assert measured == []  # still busy: not measured beside other work
-        monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+        monkeypatch.setattr(machine_commands, "current_load", lambda: 0.0)
         machine_commands.ensure_rates(reason="a test")
         assert len(measured) == 1  # idle now: measured again
         calibrate.cache_path().write_text(json.dumps(_rates_doc(load=0.0, cores=cores, busy=False)))
@@ -398,3 +398,40 @@ def test_an_estimate_names_the_tasks_it_costs_at_the_generic_rate(monkeypatch):
     assert estimate.run_seconds(new, 8) == 5000 / ALGORITHMS["sac"].rate
     observed = {estimate.observed_key(new, 8): 0.01}
     assert estimate.unmeasured([known, new], 8, observed) == []
+
+
+def test_a_calibration_says_the_processes_running_as_it_began_not_the_lagging_average(monkeypatch):
+    """The busy flag a calibration records comes from current_load (the runnable processes now),
+    not the 1-minute average, which still counts a grid that stopped just before."""
+    import os
+    from pathlib import Path
+
+    from tdterm.grids import calibrate
+
+    class Done:  # a child that finds the task's simulator missing: nothing measured, no time spent
+        returncode = 0
+
+        def poll(self):
+            return 0
+
+        def communicate(self):
+            return "", ""
+
+    real = calibrate.subprocess.Popen
+
+    def popen(argv, **kwargs):
+        if "tdterm.grids.calibrate" not in argv:  # (the code version's git, say)
+            return real(argv, **kwargs)
+        Path(argv[-2]).write_text(json.dumps({"missing": "not installed"}))
+        return Done()
+
+    cores = os.cpu_count() or 1
+    monkeypatch.setattr(calibrate.subprocess, "Popen", popen)
+    monkeypatch.setattr(os, "getloadavg", lambda: (float(cores) + 2.0, 0.0, 0.0))  # a grid that just ended
+    monkeypatch.setattr(calibrate, "current_load", lambda: 0.0)
+    doc = calibrate.calibrate(["reacher-mujoco"], workers=1, cache=False, precision="fp32")
+    assert (doc["load"], doc["busy"]) == (0.0, False)
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    monkeypatch.setattr(calibrate, "current_load", lambda: float(cores) + 1.0)  # two others running now
+    doc = calibrate.calibrate(["reacher-mujoco"], workers=1, cache=False, precision="fp32")
+    assert (doc["load"], doc["busy"]) == (float(cores) + 1.0, True)

@@ -246,7 +246,9 @@ def calibrate(
     ({"cpu", "code_version", "precision", "tasks": ...})."""
 
     tasks = list(TASKS) if tasks is None else list(tasks)
-    load = machine_load()  # before this calibration's own processes add theirs
+    # The processes that want a core now, before this calibration's own add theirs (not the
+    # 1-minute average, which still counts a grid that stopped a minute ago).
+    load = current_load()
     precision = precision or resolve_precision("auto")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     pending, results = list(tasks), {}
