@@ -12,7 +12,7 @@ from tdterm.core.hyperparameters import DEFAULTS, config_dict
 from tdterm.core.runs import RunConfig, run_key
 from tdterm.train.evaluation import evaluate
 from tdterm.train.learners import PPOConfig, learner_config
-from tdterm.train.learners.normalize import RewardScaler, RunningMeanStd
+from tdterm.train.learners.normalize import ObservationNormalizer, RewardScaler, RunningMeanStd, ScalarMeanStd
 from tdterm.train.policy import Policy
 from tdterm.train.training import train
 
@@ -48,6 +48,38 @@ def test_running_statistics_are_the_samples_mean_and_variance():
         stats.update(x)
     np.testing.assert_allclose(stats.mean, xs.mean(0), rtol=1e-6)
     np.testing.assert_allclose(stats.var, xs.var(0), rtol=1e-3)
+
+
+def test_the_scalar_statistics_are_numpys_to_the_bit_and_keep_its_state():
+    """The reward's statistics in Python floats: the same float64 operations as RunningMeanStd
+    on a 0-d array, so the same bits, and a state either loads."""
+    rng = np.random.default_rng(4)
+    fast, numpy_stats = ScalarMeanStd(), RunningMeanStd()
+    for x in (rng.standard_normal(3000) * rng.uniform(0.01, 500, 3000)).astype(np.float32):
+        fast.update(x)
+        numpy_stats.update(x)
+        assert (fast.mean, fast.var) == (float(numpy_stats.mean), float(numpy_stats.var))
+    state = fast.state_dict()
+    assert {k: (v.dtype, v.shape) for k, v in state.items() if k != "count"} == {
+        k: (v.dtype, v.shape) for k, v in numpy_stats.state_dict().items() if k != "count"
+    }
+    other = ScalarMeanStd()
+    other.load_state_dict(numpy_stats.state_dict())
+    assert (other.mean, other.var, other.count) == (fast.mean, fast.var, fast.count)
+
+
+def test_the_observation_scale_kept_between_calls_follows_every_change_of_the_statistics():
+    norm = ObservationNormalizer(3, clip=10.0)
+    obs = np.array([1.0, -2.0, 30.0], np.float32)
+    before = norm(obs)
+    norm.stats.update(obs * 4)
+    after = norm(obs)
+    assert not np.array_equal(before, after)
+    expected = np.clip((obs.astype(np.float64) - norm.stats.mean) / np.sqrt(norm.stats.var + 1e-8), -10, 10)
+    assert after.tobytes() == expected.astype(np.float32).tobytes()
+    fresh = RunningMeanStd(3)
+    norm.stats.load_state_dict(fresh.state_dict())  # back to the start: the kept scale with it
+    assert norm(obs).tobytes() == before.tobytes()
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])

@@ -36,11 +36,20 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC's clamp of the log-std
 NORM_EPSILON = 1e-8  # in sqrt(var + eps) of observation and reward normalization
 
 
-def normalize_observation(obs: np.ndarray, mean: np.ndarray, var: np.ndarray, clip: float) -> np.ndarray:
+def observation_scale(var: np.ndarray) -> np.ndarray:
+    """``sqrt(var + eps)``, what :func:`normalize_observation` divides by."""
+    return np.sqrt(var + NORM_EPSILON)
+
+
+def normalize_observation(
+    obs: np.ndarray, mean: np.ndarray, var: np.ndarray, clip: float, std: np.ndarray | None = None
+) -> np.ndarray:
     """``clip((obs - mean) / sqrt(var + eps), -clip, clip)`` in float64, as float32: the input
-    of a network trained with observation normalization, in training and from a saved policy."""
-    x = (np.asarray(obs, np.float64) - mean) / np.sqrt(var + NORM_EPSILON)
-    return np.clip(x, -clip, clip).astype(np.float32)
+    of a network trained with observation normalization, in training and from a saved policy
+    (``std``: ``observation_scale(var)`` where the caller keeps it). The clip is minimum(maximum)
+    -- np.clip's result, without its cost on a small array."""
+    x = (np.asarray(obs, np.float64) - mean) / (observation_scale(var) if std is None else std)
+    return np.minimum(np.maximum(x, -clip), clip).astype(np.float32)
 
 
 def space_dict(space) -> dict:

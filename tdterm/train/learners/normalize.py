@@ -13,27 +13,33 @@ import math
 
 import numpy as np
 
-from tdterm.train.policy import NORM_EPSILON, normalize_observation
+from tdterm.train.policy import NORM_EPSILON, normalize_observation, observation_scale
+
+
+def _add_sample(mean, var, count: float, x):
+    """The mean, variance and count with one more sample ``x`` (Chan et al.'s update for a
+    batch of one), in float64: NumPy arrays or Python floats, the same operations in one order."""
+    delta = x - mean
+    total = count + 1.0
+    return mean + delta / total, (var * count + delta * delta * count / total) / total, total
 
 
 class RunningMeanStd:
     """A running mean and (population) variance in float64, updated a batch at a time by the
     parallel algorithm (Chan et al.), started as Stable-Baselines3's is: mean 0, variance 1,
-    count 1e-4."""
+    count 1e-4. ``version`` counts the changes (a cached function of the statistics knows
+    when it is stale)."""
 
     def __init__(self, shape: int | tuple = ()):
         self.mean = np.zeros(shape, np.float64)
         self.var = np.ones(shape, np.float64)
         self.count = 1e-4
+        self.version = 0
 
     def update(self, x: np.ndarray | float) -> None:
         """Add one sample (an array of ``shape``)."""
-        x = np.asarray(x, np.float64)
-        delta = x - self.mean
-        total = self.count + 1.0
-        self.mean = self.mean + delta / total
-        self.var = (self.var * self.count + delta * delta * self.count / total) / total
-        self.count = total
+        self.mean, self.var, self.count = _add_sample(self.mean, self.var, self.count, np.asarray(x, np.float64))
+        self.version += 1
 
     def state_dict(self) -> dict:
         import torch  # noqa: PLC0415  (checkpoints hold tensors: they load with weights_only=True)
@@ -45,6 +51,31 @@ class RunningMeanStd:
         self.mean = np.array(state["mean"], np.float64)
         self.var = np.array(state["var"], np.float64)
         self.count = float(state["count"])
+        self.version += 1
+
+
+class ScalarMeanStd:
+    """:class:`RunningMeanStd` of one number, in Python floats: the same float64 operations in
+    the same order, so the same bits, without NumPy's cost per operation on a 0-d array (about
+    a microsecond each, ten a step); its state is RunningMeanStd's (0-d float64 tensors)."""
+
+    def __init__(self):
+        self.mean, self.var, self.count, self.version = 0.0, 1.0, 1e-4, 0
+
+    def update(self, x) -> None:
+        self.mean, self.var, self.count = _add_sample(self.mean, self.var, self.count, float(x))
+        self.version += 1
+
+    def state_dict(self) -> dict:
+        import torch  # noqa: PLC0415
+
+        return {"mean": torch.tensor(self.mean, dtype=torch.float64),
+                "var": torch.tensor(self.var, dtype=torch.float64), "count": float(self.count)}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        self.mean, self.var = float(state["mean"]), float(state["var"])
+        self.count = float(state["count"])
+        self.version += 1
 
 
 class ObservationNormalizer:
@@ -54,9 +85,14 @@ class ObservationNormalizer:
     def __init__(self, obs_dim: int, clip: float):
         self.stats = RunningMeanStd(obs_dim)
         self.clip = float(clip)
+        self._std: tuple[int, np.ndarray] | None = None  # (stats.version, sqrt(var + eps))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return normalize_observation(obs, self.stats.mean, self.stats.var, self.clip)
+        # sqrt(var + eps) once per change of the statistics (an observation acted on and the
+        # next one normalized in between: one computation, not two).
+        if self._std is None or self._std[0] != self.stats.version:
+            self._std = (self.stats.version, observation_scale(self.stats.var))
+        return normalize_observation(obs, self.stats.mean, self.stats.var, self.clip, std=self._std[1])
 
     def policy_state(self) -> dict:
         """What a saved policy keeps to act as the learner does (:mod:`tdterm.train.policy`)."""
@@ -69,7 +105,7 @@ class RewardScaler:
     [-clip, clip]: scaled, never shifted (the sign is kept)."""
 
     def __init__(self, gamma: float, clip: float):
-        self.stats = RunningMeanStd()
+        self.stats = ScalarMeanStd()
         self.gamma = float(gamma)
         self.clip = float(clip)
         self.ret = 0.0  # the discounted return of the episode so far
