@@ -225,7 +225,42 @@ def resume(db: Db = "experiments.db", allow_plugins: AllowPlugins = None, *, lau
     upgrade_store(store, db)
     retried = store.retry_failed(max_attempts=launch.max_attempts)
     typer.echo(f"resume: {retried} failed runs back to pending", err=True)
+    _say_checkpoints(store, ex, launch)
     _launch(store, ex, launch)
+
+
+def _say_checkpoints(store, ex, launch: Launch) -> None:
+    """Which runs that trained before continue from a checkpoint, and which start again
+    because theirs is not where this executor looks (a checkpoint stays on the machine that
+    wrote it: a database carried to another machine without its folder)."""
+    paths = getattr(ex, "paths", None)
+    trained = store.trained_before(max_attempts=launch.max_attempts)
+    if paths is None or not trained:
+        return
+
+    def checkpointed(run_id: int, config_hash: str) -> bool:
+        try:
+            return paths(run_id, config_hash)["checkpoint"].exists()
+        except ValueError:  # not a run's identity (a crafted row): refused when claimed, not said here
+            return True
+
+    missing = [(i, episodes) for i, h, episodes in trained if not checkpointed(i, h)]
+    kept = len(trained) - len(missing)
+    if kept:
+        typer.echo(f"resume: {kept} runs continue from their checkpoints", err=True)
+    if missing:
+        folder = printable(str(getattr(ex, "checkpoint_dir", "the checkpoint folder")))
+        typer.echo(
+            f"resume: {len(missing)} runs had trained (up to {max(e for _, e in missing)} episodes: runs "
+            f"{_id_list([i for i, _ in missing])}) but have no checkpoint in {folder}: they start again from "
+            "their first episode (a checkpoint stays on the machine that wrote it: carry the folder with the "
+            "database, or --checkpoint-dir where it is)",
+            err=True,
+        )
+
+
+def _id_list(ids: list[int], shown: int = 8) -> str:
+    return ", ".join(map(str, ids[:shown])) + (f" and {len(ids) - shown} more" if len(ids) > shown else "")
 
 
 def status(

@@ -605,3 +605,24 @@ def test_the_presets_are_data_files_that_match_the_task_table():
     robot = preset("robot-sim-v1")  # the robot experiment as the issue asks it: SAC, 3 handlers, >= 5 seeds
     assert (robot.algorithms, robot.tasks, tuple(robot.handlers)) == (("sac",), ("swing-chain-v1",), PAPER_HANDLERS)
     assert len(robot.seeds) >= 5 and robot.test_episodes == 100 and robot.max_steps == 200_000
+
+
+def test_resume_says_which_runs_that_trained_start_again_for_want_of_their_checkpoints(tmp_path):
+    """A database carried to another machine without its checkpoint folder: the runs that had
+    trained are named, with how far they had come, before they start again from episode one."""
+    db = tmp_path / "moved.db"
+    spec = tmp_path / "ppo.toml"
+    spec.write_text(PPO_GRID.replace("episodes = 150", "episodes = 3"))
+    tdterm("run", spec, "--db", db, "--workers", "2", check=True)
+    con = sqlite3.connect(db)
+    with con:  # two runs interrupted on another machine, 40 and 75 episodes in; one never started
+        con.execute("update runs set status = 'pending', progress_episodes = 40 where id = 1")
+        con.execute("update runs set status = 'pending', progress_episodes = 75 where id = 3")
+        con.execute("update runs set status = 'pending', progress_episodes = 0 where id = 4")
+    con.close()
+    proc = tdterm("resume", "--db", db, "--workers", "2", check=True)
+    assert "2 runs had trained (up to 75 episodes: runs 1, 3) but have no checkpoint in" in proc.stderr
+    assert str(tmp_path) in proc.stderr and "continue from their checkpoints" not in proc.stderr
+    assert status(db)["done"] == 4
+    proc = tdterm("resume", "--db", db, "--workers", "1", check=True)
+    assert "had trained" not in proc.stderr  # nothing left to say

@@ -199,6 +199,18 @@ class RunQueue(Database):
             if run is not _RACED:
                 return run  # the run taken, or None: none is left
 
+    def trained_before(self, *, max_attempts: int) -> list[tuple[int, str, int]]:
+        """(id, config hash, episodes) of every run a claim may take that has trained before:
+        a heartbeat counted its episodes, then it went back to pending (an interrupted driver,
+        a lost worker). Whether it continues depends on its checkpoint being where it is sought."""
+        with self.session() as s:
+            rows = s.execute(
+                select(Run.id, Run.config_hash, Run.progress_episodes)
+                .where(*claimable(max_attempts), Run.progress_episodes > 0)
+                .order_by(Run.id)
+            ).all()
+        return [(int(i), str(h), int(e or 0)) for i, h, e in rows]
+
     def claimable_algorithms(self, *, max_attempts: int) -> list[str]:
         """The algorithm of every run a claim may take."""
         with self.session() as s:
