@@ -6,6 +6,8 @@ import json
 import os
 import shlex
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import typer
@@ -29,7 +31,7 @@ from tdterm.grids.estimate import (
 )
 from tdterm.grids.grid import SpecError, load_spec, presets_table
 from tdterm.grids.grid import preset as get_preset
-from tdterm.grids.launch import Launch, LaunchError, make_executor
+from tdterm.grids.launch import Launch, LaunchError, make_executor, parse_until
 from tdterm.results.selection import configurations
 from tdterm_cli.common import (
     AllowPlugins,
@@ -72,7 +74,15 @@ def _launch(store, ex, launch: Launch) -> None:
 
     workers = ex.slots(launch.workers)
     _warn_slow_precision(store)
-    _print_estimate(store, workers)
+    share = _print_estimate(store, workers)
+    until = parse_until(launch.until) if launch.until is not None else None
+    if until is not None:
+        typer.echo(
+            f"until {time.strftime('%H:%M', time.localtime(until))} ({(until - time.time()) / 3600:.2f} h from now): "
+            "a process whose runs are estimated not to finish by then is not started; at that time the running "
+            "runs save their checkpoints at their next episode end and go back to pending",
+            err=True,
+        )
     stack = launch.stack
     if stack is None:
         pending = store.claimable_algorithms(max_attempts=launch.max_attempts)
@@ -94,6 +104,8 @@ def _launch(store, ex, launch: Launch) -> None:
                 reporter=reporter,
                 seed_batch=launch.seed_batch,
                 stack=stack,
+                until=until,
+                need=_process_need(store, share) if until is not None else None,
             )
     except Exception as exc:
         from sqlalchemy.exc import SQLAlchemyError
@@ -120,6 +132,22 @@ def _launch(store, ex, launch: Launch) -> None:
         f"{counts['failed']} failed",
         err=True,
     )
+    if summary.not_started:
+        typer.echo(
+            f"not started for --until: runs {_id_list(summary.not_started)} (a process of them needs "
+            f"≈ {summary.not_started_need / 3600:.2f} h, {max(0.0, summary.not_started_left) / 3600:.2f} h were "
+            f"left), nor the runs after them; continue with: {_resume_hint(store)}",
+            err=True,
+        )
+    if summary.until and summary.interrupted:
+        typer.echo(
+            f"stopped at the --until time: {len(summary.released)} running runs went back to pending, each to "
+            f"continue from its last checkpoint; continue with: {_resume_hint(store)}",
+            err=True,
+        )
+        return
+    if summary.until:
+        return
     if summary.interrupted:
         typer.echo(
             f"interrupted: {len(summary.released)} running runs went back to pending, each to continue from "
@@ -365,15 +393,32 @@ def _estimate(store, configs: list, workers: int, *, calibrate_over: float | Non
     return runs, core, wall, where
 
 
-def _print_estimate(store, workers: int) -> None:
+def _process_need(store, share: float) -> Callable[[list], float]:
+    """--until's estimate: the wall seconds of one process training the claimed runs, at the
+    rates of the run header (this database's finished runs here, else this CPU's calibration),
+    each process at ``share`` of a core."""
+    observed = observed_rates(store.timings())
+
+    def need(group: list) -> float:
+        try:
+            runs = [RunConfig.from_dict(r.config) for r in group]
+            return grid_seconds(runs, 1, len(runs), observed, share)[1]
+        except (KeyError, TypeError, ValueError):
+            return 0.0  # not a run this code can estimate: started, and its own error says why
+
+    return need
+
+
+def _print_estimate(store, workers: int) -> float:
     """The run header's estimate of the runs left (calibrating first where it is over an hour
-    and no run of the database was timed here: then 2 minutes of calibration are worth it)."""
+    and no run of the database was timed here: then 2 minutes of calibration are worth it);
+    returns each worker's expected share of a core."""
     load = current_load()  # the other work now, before this grid's processes start
     share = process_share(workers, load)
     found = _estimate(store, store.unfinished_configs(), workers, calibrate_over=3600.0,
                       reason="the estimate of a grid over an hour", share=share)  # fmt: skip
     if not found or not found[0]:
-        return
+        return share
     runs, _, wall, where = found
     if share < 0.995 and load is not None:
         where += (
@@ -382,6 +427,7 @@ def _print_estimate(store, workers: int) -> None:
         )
     typer.echo(f"estimate: {len(runs)} runs left, ≈ {wall / 3600:.2f} h of wall time with {workers} "
                f"worker{'s' if workers > 1 else ''} ({where})", err=True)  # fmt: skip
+    return share
 
 
 def _print_time_left(console, store, workers: int) -> None:

@@ -41,6 +41,14 @@ _SHARED = [
         "(handlers, signs, lambdas, seeds, budgets; each run's numbers are unchanged). Default: up to 8, "
         "fewer where the grid would not fill --workers processes; 1: one run a process.",
         show_default=False)),
+    ("until", Optional[str], None, typer.Option(
+        "--until",
+        help="Stop by this time: a clock time HH:MM (the next one) or a duration (45m, 2.5h). A process "
+        "whose runs this CPU's rates say cannot finish by then is not started; at the time, running runs "
+        "save their checkpoints at their next episode end and go back to pending (exit 0; tdterm resume "
+        "continues). For a session or an allocation with an end: no core spends its time on work that "
+        "would be cut off.",
+        show_default=False)),
     ("tensorboard", Optional[Path], None, typer.Option(
         "--tensorboard",
         help="Also write each run's per-episode diagnostics live as TensorBoard event files under this "

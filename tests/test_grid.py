@@ -626,3 +626,59 @@ def test_resume_says_which_runs_that_trained_start_again_for_want_of_their_check
     assert status(db)["done"] == 4
     proc = tdterm("resume", "--db", db, "--workers", "1", check=True)
     assert "had trained" not in proc.stderr  # nothing left to say
+
+
+def test_until_takes_a_clock_time_or_a_duration_and_refuses_anything_else(tmp_path):
+    import datetime
+
+    from tdterm.grids.launch import LaunchError, parse_until
+
+    now = datetime.datetime(2026, 12, 25, 12, 0, 30).timestamp()
+    assert parse_until("13:50", now) == datetime.datetime(2026, 12, 25, 13, 50).timestamp()
+    assert parse_until("11:00", now) == datetime.datetime(2026, 12, 26, 11, 0).timestamp()  # past: tomorrow's
+    assert parse_until("45m", now) == now + 2700 and parse_until("2.5h", now) == now + 9000
+    assert parse_until("90s", now) == now + 90
+    for bad in ("soon", "25:00", "0h", "-1h", "13:5", ""):
+        with pytest.raises(LaunchError, match="--until"):
+            parse_until(bad, now)
+    proc = tdterm("resume", "--db", tmp_path / "none.db", "--until", "tea time")
+    assert proc.returncode == 2 and "--until must be a clock time" in proc.stderr
+    assert not (tmp_path / "none.db").exists()
+
+
+def test_until_starts_no_process_that_would_be_cut_off_and_stops_the_running_ones_at_the_time(tmp_path):
+    """A process estimated to need more than the time left is not started (its runs stay
+    pending, no attempt counted, exit 0); at the time, a running run checkpoints and goes back
+    to pending; resume then finishes the grid to the numbers of an uninterrupted one."""
+    import time
+
+    from tdterm.grids.execution.driver import drive
+    from tdterm.grids.execution.local import LocalExecutor
+    from tdterm.results.store import Store
+
+    db = tmp_path / "until.db"
+    spec = tmp_path / "ppo.toml"
+    spec.write_text(PPO_GRID.replace("episodes = 150", "episodes = 100000\nmax_steps = 20000"))
+    proc = tdterm("run", spec, "--db", db, "--workers", "2", "--until", "1s")
+    assert proc.returncode == 0, proc.stderr
+    assert "not started for --until: runs 1" in proc.stderr and "h were left" in proc.stderr
+    assert status(db) == {"pending": 4, "running": 0, "done": 0, "failed": 0}
+    con = sqlite3.connect(db)
+    assert con.execute("select max(attempts) from runs").fetchone()[0] == 0
+    con.close()
+    store = Store(str(db))
+    checkpoints = tmp_path / "ck"
+    # Estimated to fit (need: 0 s), but 20000 env steps do not end within 10 s: stopped at the time.
+    summary = drive(store, LocalExecutor(checkpoints, 1), workers=1, until=time.time() + 10.0,
+                    need=lambda group: 0.0, poll_interval=0.05)  # fmt: skip
+    assert summary.until and summary.interrupted and summary.released == [1]
+    assert status(db)["pending"] == 4 and list(checkpoints.glob("run-1-*.pt"))
+    store.dispose()
+    tdterm("resume", "--db", db, "--workers", "2", "--checkpoint-dir", checkpoints, "--until", "2h", check=True)
+    assert status(db)["done"] == 4
+    reference = tmp_path / "reference.db"
+    tdterm("run", spec, "--db", reference, "--workers", "2", check=True)
+    mine, theirs = results(db), results(reference)
+    assert {k: (v["curve"], v["test_returns"]) for k, v in mine.items()} == {
+        k: (v["curve"], v["test_returns"]) for k, v in theirs.items()
+    }

@@ -8,7 +8,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import re
 import tempfile
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +19,15 @@ from typing import Any
 from tdterm.grids.execution.base import EXECUTORS, load_executor
 from tdterm.train.tensorboard import EXTRA_HINT, available
 
-__all__ = ["Launch", "LaunchError", "WORKERS_PER_CORE", "check_launch", "default_checkpoint_dir", "make_executor"]
+__all__ = [
+    "Launch",
+    "LaunchError",
+    "WORKERS_PER_CORE",
+    "check_launch",
+    "default_checkpoint_dir",
+    "make_executor",
+    "parse_until",
+]
 
 # More processes than this per core only thrash: each run holds one core (torch, one thread).
 WORKERS_PER_CORE = 4
@@ -42,6 +52,27 @@ class Launch:
     seed_batch: int = 1
     stack: int | None = None  # None: chosen from the grid and the workers (tdterm.grids.estimate.choose_stack)
     tensorboard: Path | None = None
+    until: str | None = None  # --until: a clock time (HH:MM, the next one) or a duration (90m, 2.5h)
+
+
+def parse_until(text: str, now: float | None = None) -> float:
+    """``--until``'s time as epoch seconds: a clock time ``HH:MM`` (local, the next such
+    moment) or a duration from now (``45m``, ``2.5h``, ``90s``); LaunchError otherwise."""
+    import datetime  # noqa: PLC0415
+
+    now = time.time() if now is None else now
+    text = text.strip()
+    clock = re.fullmatch(r"([01]?\d|2[0-3]):([0-5]\d)", text)
+    if clock:
+        today = datetime.datetime.fromtimestamp(now)
+        at = today.replace(hour=int(clock[1]), minute=int(clock[2]), second=0, microsecond=0)
+        if at.timestamp() <= now:
+            at += datetime.timedelta(days=1)
+        return at.timestamp()
+    span = re.fullmatch(r"(\d+(?:\.\d+)?)\s*(s|m|h)", text)
+    if span and float(span[1]) > 0:
+        return now + float(span[1]) * {"s": 1, "m": 60, "h": 3600}[span[2]]
+    raise LaunchError(f"--until must be a clock time HH:MM or a duration such as 45m or 2.5h, got {text!r}")
 
 
 def check_launch(launch: Launch) -> tuple[Launch, list[str]]:
@@ -56,6 +87,8 @@ def check_launch(launch: Launch) -> tuple[Launch, list[str]]:
         raise LaunchError("give --seed-batch (seeds of one cell) or --stack (runs across cells), not both")
     if x.workers is not None and x.workers < 1:
         raise LaunchError(f"--workers must be at least 1, got {x.workers}")
+    if x.until is not None:
+        parse_until(x.until)
     if x.max_attempts < 1:
         raise LaunchError(f"--max-attempts must be at least 1, got {x.max_attempts}")
     if x.checkpoint_every < 0:

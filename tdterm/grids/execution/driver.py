@@ -6,6 +6,7 @@ import os
 import signal
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -50,6 +51,10 @@ class DriveSummary:
     failed: int = 0
     retried: int = 0
     interrupted: bool = False
+    until: bool = False  # stopped at the --until time (interrupted too), or left work that would not fit
+    not_started: list[int] = field(default_factory=list)  # runs left pending: their estimate passed --until
+    not_started_need: float = 0.0  # seconds their process was estimated to take
+    not_started_left: float = 0.0  # seconds left before --until then
     recovered: list[int] = field(default_factory=list)  # stale running rows sent back to pending
     released: list[int] = field(default_factory=list)
 
@@ -67,6 +72,8 @@ def drive(
     seed_batch: int = 1,
     stack: int = 1,
     stop_grace: float = 120.0,
+    until: float | None = None,
+    need: Callable[[list], float] | None = None,
 ) -> DriveSummary:
     """Run every pending run of the database, at most ``workers`` processes at once.
 
@@ -77,6 +84,9 @@ def drive(
     SIGINT/SIGTERM stop cleanly: each running run saves its checkpoint at its next episode
     end (:meth:`Handle.stop`; at most ``stop_grace`` seconds, or until a second signal), runs
     that finish meanwhile are stored, and the others go back to pending.
+    With ``until`` (epoch seconds) the same stop comes at that time, and a process is not
+    started where ``need(runs)`` -- the seconds its claimed runs are estimated to take -- is
+    more than the time left: its runs go back untouched and nothing more is claimed.
     """
     if seed_batch < 1:
         raise ValueError(f"seed_batch must be at least 1, got {seed_batch}")
@@ -158,9 +168,18 @@ def drive(
     try:
         summary.recovered = store.recover_stale(stale_after=stale_after)
         reporter.counts(store.counts())
+        closed = False  # --until: the next process would not have finished; nothing more is claimed
         while not stop["flag"]:
+            if until is not None and time.time() >= until:
+                summary.until = stop["flag"] = True
+                break
             launched = False
-            while len(running) < workers and not stop["flag"] and store.claim_possible(max_attempts=max_attempts):
+            while (
+                len(running) < workers
+                and not stop["flag"]
+                and not closed
+                and store.claim_possible(max_attempts=max_attempts)
+            ):
                 run = store.claim(host=host, pid=pid, max_attempts=max_attempts)
                 if run is None:
                     break
@@ -182,6 +201,14 @@ def drive(
                 if not group:
                     launched = True
                     continue
+                left = None if until is None else until - time.time()
+                needed = need(group) if left is not None and need is not None else 0.0
+                if left is not None and needed > left:
+                    store.release([(r.id, r.claim_token) for r in group])  # untouched: no attempt counted
+                    summary.until, closed = True, True
+                    summary.not_started = [r.id for r in group]
+                    summary.not_started_need, summary.not_started_left = needed, left
+                    break
                 # The secret as it is now, read after the claim: another driver that renewed it
                 # while this one had nothing running cannot leave this claim's key stale.
                 secret = store.result_secret()
@@ -202,7 +229,7 @@ def drive(
                 reporter.counts(store.counts())
             for handle in list(running):
                 collect(handle)
-            if not running and not store.claim_possible(max_attempts=max_attempts):
+            if not running and (closed or not store.claim_possible(max_attempts=max_attempts)):
                 break
             beat()
             time.sleep(poll_interval)
