@@ -344,6 +344,9 @@ def test_a_small_swing_chain_grid_reports_its_test_metrics_and_plots_its_terms(t
     assert png.stat().st_size > 0
     bad = tdterm("plot", "--db", db, "--tasks", "all", "--metric", "return,nope", "--out", png)
     assert bad.returncode == 2 and "no stored diagnostic 'nope'" in bad.stderr
+    table = tdterm("plot", "--db", db, "--out", png)  # a paper table's panels would all be empty
+    assert table.returncode == 2 and "holds no runs for Table I: --tasks names" in table.stderr
+    assert "(held: swing-chain)" in table.stderr
     alone = tdterm("report", "--db", db, "--test-metrics")
     assert alone.returncode == 2 and "--test-metrics goes with --tasks" in alone.stderr
     # The robot experiment's claims need every paper handler: this grid has no `ignore`.

@@ -14,7 +14,7 @@ from tdterm.core.algorithms import ALGORITHMS
 from tdterm.core.diagnostics import metric_names, series
 from tdterm.core.handlers import PAPER_HANDLERS
 from tdterm.core.stats import BOOTSTRAP
-from tdterm.results.report import PAPER_TABLES, algorithm_label, task_columns
+from tdterm.results.report import PAPER_TABLES, algorithm_label, table_name, task_columns
 from tdterm.results.selection import by_value, value_text
 
 
@@ -127,6 +127,12 @@ def plot_learning_curves(
         columns = task_columns(tasks, runs.to_dict("records"))
     else:
         columns = PAPER_TABLES[table]
+        wanted = {(c.task, c.sign) for c in columns}
+        if not any((t, s) in wanted for t, s in zip(runs["task"], runs["reward_sign"])):
+            held = ", ".join(sorted(set(runs["task"]))) or "none"
+            raise LookupError(
+                f"the database holds no runs for {table_name(table)}: --tasks names the tasks to draw (held: {held})"
+            )
     known = sorted({m for d in runs["diagnostics"] if isinstance(d, dict) for m in _metrics(d)})
     for name in metrics:
         if name != "return" and name not in known:
