@@ -12,11 +12,16 @@ that cost nothing could reach against SB3.
 The timers wrap methods in place (a perf_counter pair per call); their own cost is measured
 and printed, and the rates they give are a little below throughput.py's.
 
+With ``--stacking K`` it also measures what stepping K members of a grid together (one NumPy
+call for all, as SAC's stacks do) would save: the policy's forward pass as it acts and a
+minibatch's forward and backward pass, K members one by one against one batched call, with
+whether the batched numbers are the same bits.
+
 With ``--against DIR`` (another checkout, e.g. ``git worktree add DIR COMMIT``) that tree's
 tdterm is profiled too, in the same alternation: a change's profile before and after.
 
 Usage: python benchmarks/profile_ppo.py [--task pendulum-mujoco] [--steps 20480] [--repeats 2]
-       [--against DIR]
+       [--against DIR] [--stacking 8]
 Needs the 'bench' extra (stable-baselines3).
 """
 
@@ -174,18 +179,90 @@ def run(impl: str, args, code: str | None = None) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def stacking(k: int, obs_dim: int, act_dim: int, repeats: int = 900) -> None:
+    """K members' acting forward pass and minibatch forward+backward, one by one and batched."""
+    import numpy as np
+    import torch
+
+    from tdterm.train.learners.stacked import StackedMLP
+
+    torch.set_num_threads(1)
+    sizes = [obs_dim, 64, 64, act_dim]
+    gens = [torch.Generator().manual_seed(s) for s in range(k)]
+    stacked = StackedMLP(k, 2, sizes, generators=gens, activation="tanh")
+    singles = [
+        StackedMLP(1, 2, sizes, generators=[torch.Generator().manual_seed(s)], activation="tanh") for s in range(k)
+    ]
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((k, obs_dim)).astype(np.float32)
+    batch = rng.standard_normal((k, 64, obs_dim)).astype(np.float32)
+    g_out = rng.standard_normal((2 * k, 64, act_dim)).astype(np.float32)
+    policy_all = [(w[0::2], b[0::2]) for w, b in stacked.numpy_layers()]  # each member's policy row
+    layers_all = stacked.numpy_layers()
+    grads_all = list(zip(*[iter([g.numpy() for g in stacked.grads])] * 2))
+    one = [(n.numpy_layers(0), n.numpy_layers(), list(zip(*[iter([g.numpy() for g in n.grads])] * 2))) for n in singles]
+
+    def act_each():
+        return [singles[m].numpy_forward(one[m][0], obs[m]) for m in range(k)]
+
+    def act_batched():
+        return stacked.numpy_forward(policy_all, obs[:, None, :])
+
+    def minibatch_each():
+        for m in range(k):
+            cache: list = []
+            singles[m].numpy_forward(one[m][1], batch[m], cache=cache)
+            singles[m].numpy_backward(one[m][1], cache, g_out[2 * m : 2 * m + 2].copy(), one[m][2])
+
+    def minibatch_batched():
+        cache: list = []
+        stacked.numpy_forward(layers_all, np.repeat(batch, 2, axis=0), cache=cache)
+        stacked.numpy_backward(layers_all, cache, g_out.copy(), grads_all)
+
+    def clock(f, n):
+        start = time.perf_counter()
+        for _ in range(n):
+            f()
+        return (time.perf_counter() - start) / n * 1e6
+
+    def paired(f, g, rounds=9):
+        """Medians over rounds alternating f and g (a busy machine's speed moves within seconds)."""
+        f(), g()
+        times = [(clock(f, max(1, repeats // rounds)), clock(g, max(1, repeats // rounds))) for _ in range(rounds)]
+        return statistics.median(t for t, _ in times), statistics.median(t for _, t in times)
+
+    # The same weights in both (the stacked net's rows copied into the singles), for the bits.
+    for m, net in enumerate(singles):
+        for block, mine in zip(stacked.master, net.master):
+            mine.copy_(block[2 * m : 2 * m + 2])
+    same_act = all(a.tobytes() == b.tobytes() for a, b in zip(act_each(), act_batched()[:, 0]))
+    a_each, a_batched = paired(act_each, act_batched)
+    mb_each, mb_batched = paired(minibatch_each, minibatch_batched)
+    same_grad = all(
+        np.array_equal(g1[0], g2[0][2 * m : 2 * m + 2]) for m in range(k) for g1, g2 in zip(one[m][2], grads_all)
+    )
+    print(f"\nstepping {k} members together ({obs_dim} observations, {act_dim} actions, 64x64 tanh, minibatch 64):")
+    print(f"  acting forward:         {a_each / k:6.1f} us a member one by one, {a_batched / k:6.1f} batched "
+          f"({a_each / a_batched:.1f}x; same bits: {same_act})")  # fmt: skip
+    print(f"  minibatch fwd+backward: {mb_each / k:6.1f} us a member one by one, {mb_batched / k:6.1f} batched "
+          f"({mb_each / mb_batched:.2f}x; same bits: {same_grad})")  # fmt: skip
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="pendulum-mujoco")
     p.add_argument("--steps", type=int, default=20480)
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--against", metavar="DIR", help="also profile the tdterm in DIR (before a change)")
+    p.add_argument("--stacking", type=int, metavar="K", help="also measure K members stepped together")
     p.add_argument("--child", choices=["tdterm", "sb3"], dest="impl", help=argparse.SUPPRESS)
     p.add_argument("--code", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.impl:
         child(args)
         return 0
+    import numpy as np
+
     from tdterm.core.machine import cpu_flags, cpu_model
 
     flags = cpu_flags()
@@ -219,6 +296,11 @@ def main() -> int:
         if side.startswith("tdterm@"):
             pairs = [b["seconds"] / a["seconds"] for a, b in zip(runs["tdterm"], runs[side])]
             print(f"\ntdterm / {side}: {statistics.median(pairs):.3f}x (pairs: {', '.join(f'{x:.3f}' for x in pairs)})")
+    if args.stacking:
+        from tdterm.train.tasks import make_env
+
+        env = make_env(args.task, "original", truncation="bootstrap")
+        stacking(args.stacking, int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)))
     pairs = [s["seconds"] / t["seconds"] for s, t in zip(runs["sb3"], runs["tdterm"])]
     env_us = per_step["tdterm"]["env.step"] + per_step["tdterm"]["env.reset"]
     print(f"\ntdterm / SB3: {statistics.median(pairs):.2f}x (pairs: {', '.join(f'{x:.2f}' for x in pairs)})")
